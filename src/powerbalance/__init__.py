@@ -1,0 +1,29 @@
+"""powerbalance: indirect adaptive control of nonlinearly parameterised dissipative systems.
+
+Layers, in the order data flows:
+
+* :mod:`.model`       plant (eq. (sys)) and separable power balance (A3, eq. (calg))
+* :mod:`.filters`     strictly proper stable filters F(p) (eq. (f), remark P8)
+* :mod:`.regression`  PBEP (Proposition 1) and standard LRE (Proposition 2)
+* :mod:`.estimators`  G+D (Lemma 1) and gradient (eq. (graest))
+* :mod:`.control`     certainty-equivalent control (Proposition 3)
+* :mod:`.simulate`    closed loop in continuous time; :mod:`.fast` compiled loop
+* :mod:`.plotting`    figures (the only module importing matplotlib)
+"""
+
+from .control import CertaintyEquivalentController
+from .estimators import AbstractEstimator, GDEstimator, GradientEstimator
+from .filters import LTIFilter, first_order
+from .linalg import adjugate
+from .model import Plant, PowerBalance
+from .regression import PBEP, StandardLRE
+from .results import SimulationResult
+from .simulate import ClosedLoop, simulate
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "AbstractEstimator", "CertaintyEquivalentController", "ClosedLoop", "GDEstimator", "GradientEstimator",
+    "LTIFilter", "PBEP", "Plant", "PowerBalance", "SimulationResult", "StandardLRE", "adjugate",
+    "first_order", "simulate",
+]

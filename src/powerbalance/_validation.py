@@ -1,0 +1,136 @@
+"""Argument checks shared by every layer.
+
+Each check raises ``ValueError`` (or ``TypeError``) whose message names the
+argument, what was expected and what was given, so that malformed input is
+rejected where it enters the library and never travels on as NaN.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+__all__ = [
+    "as_vector",
+    "as_matrix",
+    "positive_scalar",
+    "nonnegative_scalar",
+    "finite_array",
+    "positive_definite",
+    "call_checked",
+    "reject_unknown",
+]
+
+
+def _describe(value) -> str:
+    arr = np.asarray(value) if not callable(value) else None
+    if arr is None:
+        return type(value).__name__
+    if arr.ndim == 0:
+        return f"{arr.item()!r}"
+    return f"array of shape {arr.shape}"
+
+
+def finite_array(name: str, value, dtype=float) -> np.ndarray:
+    """Return ``value`` as a float array, rejecting NaN and inf."""
+    try:
+        arr = np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name}: expected a real number or array, got {type(value).__name__}") from exc
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: expected finite values, got {arr!r} (contains NaN or inf)")
+    return arr
+
+
+def as_vector(name: str, value, size: int | None = None) -> np.ndarray:
+    """Return ``value`` as a finite 1-D float array of length ``size``.
+
+    Scalars are accepted when ``size`` is 1 or None.
+    """
+    arr = finite_array(name, value)
+    if arr.ndim == 0:
+        arr = arr.reshape(1)
+    if arr.ndim != 1:
+        raise ValueError(f"{name}: expected a vector of shape ({size if size is not None else 'k'},), got array of shape {arr.shape}")
+    if size is not None and arr.shape[0] != size:
+        raise ValueError(f"{name}: expected shape ({size},), got shape {arr.shape}")
+    return arr.copy()
+
+
+def as_matrix(name: str, value, shape: tuple[int | None, int | None]) -> np.ndarray:
+    """Return ``value`` as a finite 2-D float array with the given shape (None: any)."""
+    arr = finite_array(name, value)
+    if arr.ndim != 2 or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        want = "(" + ", ".join("k" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name}: expected a matrix of shape {want}, got {_describe(value)}")
+    return arr.copy()
+
+
+def positive_scalar(name: str, value) -> float:
+    """Return ``value`` as a float, requiring it finite and > 0."""
+    arr = finite_array(name, value)
+    if arr.ndim != 0 and arr.size != 1:
+        raise ValueError(f"{name}: expected a positive scalar, got {_describe(value)}")
+    v = float(arr.reshape(()))
+    if not v > 0.0:
+        raise ValueError(f"{name}: expected a positive scalar, got {v!r}")
+    return v
+
+
+def nonnegative_scalar(name: str, value) -> float:
+    """Return ``value`` as a float, requiring it finite and >= 0."""
+    arr = finite_array(name, value)
+    if arr.size != 1:
+        raise ValueError(f"{name}: expected a non-negative scalar, got {_describe(value)}")
+    v = float(arr.reshape(()))
+    if v < 0.0:
+        raise ValueError(f"{name}: expected a non-negative scalar, got {v!r}")
+    return v
+
+
+def positive_definite(name: str, value, size: int) -> np.ndarray:
+    """Return ``value`` as a symmetric positive definite ``size x size`` matrix."""
+    arr = finite_array(name, value)
+    if arr.ndim == 0 and size == 1:
+        arr = arr.reshape(1, 1)
+    arr = as_matrix(name, arr, (size, size))
+    if not np.allclose(arr, arr.T, rtol=1e-12, atol=1e-12):
+        raise ValueError(f"{name}: expected a symmetric positive definite ({size}, {size}) matrix, got a non-symmetric one")
+    eig = np.linalg.eigvalsh(arr)
+    if eig[0] <= 0.0:
+        raise ValueError(
+            f"{name}: expected a symmetric positive definite ({size}, {size}) matrix, "
+            f"got one with smallest eigenvalue {eig[0]:.3g}"
+        )
+    return arr
+
+
+def call_checked(name: str, func: Callable, args: tuple, shape: tuple[int, ...] | None) -> np.ndarray:
+    """Call ``func(*args)`` and check the shape of what it returns.
+
+    ``shape`` None only checks that the result is a finite array.
+    Scalars are accepted for shape ``()`` and ``(1,)``.
+    """
+    if not callable(func):
+        raise TypeError(f"{name}: expected a callable, got {type(func).__name__}")
+    try:
+        out = func(*args)
+    except Exception as exc:  # report the user function that failed and with what
+        raise ValueError(f"{name}: calling it at the probe point raised {type(exc).__name__}: {exc}") from exc
+    arr = np.asarray(out, dtype=float)
+    if shape is not None:
+        if shape == (1,) and arr.ndim == 0:
+            arr = arr.reshape(1)
+        if shape == () and arr.shape == (1,):
+            arr = arr.reshape(())
+        if arr.shape != shape:
+            raise ValueError(f"{name}: expected it to return shape {shape}, got shape {arr.shape}")
+    return arr
+
+
+def reject_unknown(where: str, kwargs: dict) -> None:
+    """Raise ``TypeError`` listing unexpected keyword arguments."""
+    if kwargs:
+        names = ", ".join(sorted(kwargs))
+        raise TypeError(f"{where}: unexpected keyword argument(s): {names}")

@@ -1,0 +1,58 @@
+"""Certainty-equivalent control ``u = beta(x, theta_hat, t)`` (Proposition 3)."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from ._validation import reject_unknown
+
+__all__ = ["CertaintyEquivalentController"]
+
+
+class CertaintyEquivalentController:
+    """Certainty-equivalent controller of Proposition 3.
+
+    The user's known-parameter law ``beta(x, theta, t)`` (assumption A5) is
+    applied with the estimate in place of ``theta``: ``u = beta(x, theta_hat, t)``.
+
+    Parameters
+    ----------
+    beta : callable ``(x, theta, t) -> (m,)``
+        Stabilising law of A5 for known parameters.
+    m : int
+        Number of controls.
+    x_star : callable ``t -> (n,)`` or array_like (n,), optional
+        Desired trajectory (tracking) or set point (regulation); used for
+        the tracking error in results, not by ``beta`` itself.
+    recover : callable, optional
+        Map from the estimator's output to the ``theta`` that ``beta`` takes
+        (e.g. from an overparameterised ``Theta = C(theta)`` back to ``theta``,
+        remark P3). Identity by default.
+    """
+
+    def __init__(self, beta: Callable, *, m: int, x_star=None, recover: Callable | None = None, **kwargs):
+        reject_unknown("CertaintyEquivalentController", kwargs)
+        if not callable(beta):
+            raise TypeError(f"beta: expected a callable (x, theta, t) -> (m,), got {type(beta).__name__}")
+        if recover is not None and not callable(recover):
+            raise TypeError(f"recover: expected a callable, got {type(recover).__name__}")
+        self.beta, self.m, self.recover = beta, int(m), recover
+        self._x_star = x_star
+
+    def parameters(self, estimate) -> np.ndarray:
+        """The ``theta`` passed to ``beta`` for a given estimator output."""
+        return estimate if self.recover is None else np.asarray(self.recover(estimate), dtype=float)
+
+    def __call__(self, x, estimate, t) -> np.ndarray:
+        """``u = beta(x, theta_hat, t)``."""
+        return np.atleast_1d(np.asarray(self.beta(x, self.parameters(estimate), t), dtype=float))
+
+    def x_star(self, t):
+        """Desired state at time ``t`` (None when not given)."""
+        if self._x_star is None:
+            return None
+        if callable(self._x_star):
+            return np.asarray(self._x_star(t), dtype=float)
+        return np.asarray(self._x_star, dtype=float)

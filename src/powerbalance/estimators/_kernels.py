@@ -1,0 +1,156 @@
+"""Compiled kernels of the estimators' equations.
+
+One implementation of each equation, used by both faces of an estimator:
+the continuous-time vector field (closed-loop simulation) and the exact
+sampled-data step (``update``). State layouts:
+
+* G+D: ``[theta_g (p), Phi (p*p, row major), theta_hat (q)]``
+* gradient: ``[Theta_hat (p)]``
+
+``params`` of G+D: ``[gamma_g, gamma, PT (q*p, row major), theta_g0 (p)]``.
+Kernels return a status: 0 ok, 1 non-finite input, 2 non-finite result (the
+state is then left unchanged by the caller).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ..linalg import det_adj, exact_gradient_step, phi1_times
+
+OK, BAD_INPUT, BAD_RESULT = 0, 1, 2
+
+
+@njit(cache=True)
+def all_finite(a):
+    for v in a.ravel():
+        if not np.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True)
+def mixing(theta_g, Phi, theta_g0):
+    """``Delta = det(I - Phi)`` and ``calY = adj(I - Phi)(theta_g - Phi theta_g0)`` (eq. (aydelt))."""
+    p = Phi.shape[0]
+    I_Phi = np.eye(p) - Phi
+    delta, adj = det_adj(I_Phi)
+    calY = adj @ (theta_g - Phi @ theta_g0)
+    return delta, calY
+
+
+@njit(cache=True)
+def second_stage_field(delta, calY, G_hat, PT, gamma):
+    """Right-hand side of eq. (thet): ``gamma P T Delta (calY - Delta G(theta_hat))``."""
+    return gamma * delta * (PT @ (calY - delta * G_hat))
+
+
+@njit(cache=True)
+def gd_unpack(state, p, q):
+    theta_g = state[:p]
+    Phi = state[p:p + p * p].reshape(p, p)
+    theta_hat = state[p + p * p:p + p * p + q]
+    return theta_g, Phi, theta_hat
+
+
+@njit(cache=True)
+def gd_params(params, p, q):
+    gamma_g = params[0]
+    gamma = params[1]
+    PT = params[2:2 + q * p].reshape(q, p)
+    theta_g0 = params[2 + q * p:2 + q * p + p]
+    return gamma_g, gamma, PT, theta_g0
+
+
+@njit(cache=True)
+def gd_first_stage(work, params, y, omega, dt, p, q, aux):
+    """Exact step of eqs. (thegt), (phit) on ``work``; ``aux = [Delta, calY...]`` after the step."""
+    if not (all_finite(y) and all_finite(omega)):
+        return BAD_INPUT
+    gamma_g, gamma, PT, theta_g0 = gd_params(params, p, q)
+    theta_g, Phi, theta_hat = gd_unpack(work, p, q)
+    exact_gradient_step(theta_g, Phi, y, omega, gamma_g * dt)
+    delta, calY = mixing(theta_g, Phi, theta_g0)
+    aux[0] = delta
+    aux[1:1 + p] = calY
+    return OK
+
+
+@njit(cache=True)
+def gd_second_stage(work, params, G_hat, J_G, dt, p, q, aux):
+    """Exponential-Euler step of eq. (thet) with ``Delta``, ``calY`` held at their new values.
+
+    ``theta_hat+ = theta_hat + h phi_1(h J) F`` with ``F`` the field of eq. (thet)
+    and ``J = -gamma Delta^2 P T dG/dtheta``: exact when ``T G`` is affine in
+    ``theta`` (both examples of the paper), a Newton step as ``h -> inf``, and
+    exactly zero when ``Delta = 0``.
+    """
+    if not (all_finite(G_hat) and all_finite(J_G)):
+        return BAD_RESULT
+    gamma_g, gamma, PT, theta_g0 = gd_params(params, p, q)
+    theta_g, Phi, theta_hat = gd_unpack(work, p, q)
+    delta = aux[0]
+    calY = aux[1:1 + p]
+    F = second_stage_field(delta, calY, G_hat, PT, gamma)
+    J = -gamma * delta * delta * (PT @ J_G)
+    theta_hat += phi1_times(J, F, dt)
+    if not all_finite(work):
+        return BAD_RESULT
+    return OK
+
+
+@njit(cache=True)
+def fd_jacobian(G, theta, G0):
+    """Central-difference Jacobian of a compiled map ``G`` at ``theta``."""
+    q = theta.shape[0]
+    p = G0.shape[0]
+    J = np.empty((p, q))
+    for k in range(q):
+        hk = 6.0554544523933395e-06 * max(1.0, abs(theta[k]))  # eps ** (1/3)
+        tp = theta.copy()
+        tm = theta.copy()
+        tp[k] += hk
+        tm[k] -= hk
+        J[:, k] = (G(tp) - G(tm)) / (2.0 * hk)
+    return J
+
+
+def make_fused_update(G, G_jacobian=None):
+    """Compile one G+D ``update`` for a compiled map ``G`` (and optional Jacobian).
+
+    The whole step (first stage, mixing, second stage) runs in one call.
+    """
+
+    if G_jacobian is None:
+        @njit
+        def jac(theta, G0):
+            return fd_jacobian(G, theta, G0)
+    else:
+        @njit
+        def jac(theta, G0):
+            return G_jacobian(theta)
+
+    @njit
+    def update(work, params, y, omega, dt, p, q, aux):
+        status = gd_first_stage(work, params, y, omega, dt, p, q, aux)
+        if status != OK:
+            return status
+        th = work[p + p * p:p + p * p + q].copy()
+        G_hat = np.asarray(G(th), dtype=np.float64)
+        J_G = np.asarray(jac(th, G_hat), dtype=np.float64)
+        return gd_second_stage(work, params, G_hat, J_G, dt, p, q, aux)
+
+    return update
+
+
+@njit(cache=True)
+def gradient_update(work, gamma, y, omega, dt):
+    """Exact step of the gradient estimator eq. (graest) with held signals."""
+    if not (all_finite(y) and all_finite(omega)):
+        return BAD_INPUT
+    empty = np.empty((work.shape[0], 0))
+    exact_gradient_step(work, empty, y, omega, gamma * dt)
+    if not all_finite(work):
+        return BAD_RESULT
+    return OK

@@ -1,0 +1,222 @@
+"""Electrical circuit of §5.2, eq. (circuit): the standard scheme fails, G+D succeeds.
+
+States ``x = (x1, x2)`` (inductor current, capacitor voltage), unknown
+``theta = (theta1, theta2)`` (inductance, with capacitance ``theta1^alpha``,
+and load resistance), known source ``E`` and exponent ``alpha``::
+
+    theta1 x1'        = -x2 u + E
+    theta1^alpha x2'  = -theta2 x2 + x1 u,        ports u_p = (u, E), y_p = (0, x1)
+
+Power balance (A3): ``S = (theta1 x1^2 + theta1^alpha x2^2) / 2``,
+``d = theta2 x2^2``, ``s = E x1``; so ``phi_S = (x1^2, x2^2) / 2``,
+``G_S = (theta1, theta1^alpha)``, ``phi_d = x2^2``, ``G_d = theta2``,
+``b_s = E x1`` and ``G(theta) = (theta1, theta1^alpha, theta2)`` (p = 3, q = 2).
+(The paper labels ``col(theta1, theta1^alpha)`` as ``G_s``; from the storage
+function it is ``G_S``.)
+
+Controller (eq. (beta2)): ``u = -kp (theta2 kappa^2 / E x2 - kappa x1) + E / kappa``
+regulates ``x2`` to ``kappa``, with ``x1* = theta2 kappa^2 / E``.
+
+Standard LRE (Proposition 2): ``Y = pF[x]``,
+``Omega^T = F[[-x2 u + E, 0, 0], [0, x1 u, -x2]]``,
+``Theta = (1/theta1, 1/theta1^alpha, theta2/theta1^alpha)``.
+
+Defaults and why
+----------------
+The paper gives the parameters and gains (``theta = (1, 1.5)``, ``E = 15``,
+``alpha = 2``, ``kp = 10``, ``kappa = 15``; G+D ``gamma_g = 100``,
+``gamma = 50``, ``lam = 10``, ``P = I``, ``T = [[1,0,0],[0,0,1]]``; gradient
+``gamma = 30``) but no initial conditions, and not how the controller gets
+``theta2`` from ``Theta``. The defaults here are the natural setting under
+which the run reproduces the reported ``Theta_hat -> (1.00, 0.17, 0.25)``:
+
+* ``x(0) = 0`` for both schemes; filters started exactly (see
+  :mod:`powerbalance.filters`);
+* gradient: ``Theta_hat(0) = 0`` and ``theta2_hat = Theta3_hat / Theta1_hat^alpha``
+  (i.e. ``theta1_hat = 1 / Theta1_hat`` and ``theta2_hat = Theta3_hat theta1_hat^alpha``),
+  with ``Theta1_hat`` floored at ``1e-3`` so the map is defined at the start;
+* G+D: ``theta_g0 = 0``, ``theta0 = (0.5, 0.5)``; ``t_final = 20`` s.
+
+The recovery ``Theta3 / Theta2`` would *not* reproduce the paper: the
+(Theta2, Theta3) regressor becomes parallel to (1.5, -1) at any equilibrium,
+so the unexcited error direction is (1, 1.5) and the ratio of the estimates
+goes to 1.5 whatever happens, and the loop then regulates. G+D from
+``x(0) = 0`` converges for ``theta2_hat(0) <= 1`` and stalls (Delta ~ 1e-3)
+from larger starts; this is the paper's estimator, not a numerical artefact.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ..model import Plant, PowerBalance
+from ..regression import PBEP, StandardLRE
+from ._common import Example
+
+THETA1, THETA2 = 1.0, 1.5
+E_SOURCE = 15.0
+ALPHA = 2.0
+KP = 10.0
+KAPPA = 15.0
+RECOVERY_FLOOR = 1e-3
+
+THETA = np.array([THETA1, THETA2])
+X_STAR = np.array([THETA2 * KAPPA ** 2 / E_SOURCE, KAPPA])
+
+
+@njit(cache=True)
+def f(x, theta):
+    """Drift of eq. (circuit) solved for ``x'``."""
+    return np.array([0.0, -theta[1] * x[1] / theta[0] ** ALPHA])
+
+
+@njit(cache=True)
+def g(x, theta):
+    """Input matrix for ``u_p = (u, E)``."""
+    out = np.empty((2, 2))
+    out[0, 0] = -x[1] / theta[0]
+    out[0, 1] = 1.0 / theta[0]
+    out[1, 0] = x[0] / theta[0] ** ALPHA
+    out[1, 1] = 0.0
+    return out
+
+
+@njit(cache=True)
+def h(x, theta):
+    """Port outputs conjugate to ``(u, E)``: the ideal transformer absorbs no power."""
+    return np.array([0.0, x[0]])
+
+
+@njit(cache=True)
+def G(theta):
+    """``G(theta) = (theta1, theta1^alpha, theta2)``, eq. (calg)."""
+    return np.array([theta[0], theta[0] ** ALPHA, theta[1]])
+
+
+@njit(cache=True)
+def G_jacobian(theta):
+    J = np.zeros((3, 2))
+    J[0, 0] = 1.0
+    J[1, 0] = ALPHA * theta[0] ** (ALPHA - 1.0)
+    J[2, 1] = 1.0
+    return J
+
+
+@njit(cache=True)
+def C(theta):
+    """Overparameterisation ``Theta = (1/theta1, 1/theta1^alpha, theta2/theta1^alpha)``."""
+    return np.array([1.0 / theta[0], 1.0 / theta[0] ** ALPHA, theta[1] / theta[0] ** ALPHA])
+
+
+@njit(cache=True)
+def beta(x, theta, t):
+    """Eq. (beta2): ``u = -kp (theta2 kappa^2 / E x2 - kappa x1) + E / kappa``."""
+    return np.array([-KP * (theta[1] * KAPPA ** 2 / E_SOURCE * x[1] - KAPPA * x[0]) + E_SOURCE / KAPPA])
+
+
+@njit(cache=True)
+def recover(Theta):
+    """``theta`` from ``Theta_hat``: ``theta1 = 1/Theta1``, ``theta2 = Theta3 theta1^alpha``."""
+    c = max(Theta[0], RECOVERY_FLOOR)
+    return np.array([1.0 / c, Theta[2] / c ** ALPHA])
+
+
+# power balance pieces
+@njit(cache=True)
+def b_s(x, u_p, y_p):
+    """Supply rate ``s = E x1`` (known part)."""
+    return u_p[1] * y_p[1]
+
+
+@njit(cache=True)
+def phi_S(x):
+    return np.array([0.5 * x[0] ** 2, 0.5 * x[1] ** 2])
+
+
+@njit(cache=True)
+def G_S(theta):
+    return np.array([theta[0], theta[0] ** ALPHA])
+
+
+@njit(cache=True)
+def phi_d(x):
+    return np.array([x[1] ** 2])
+
+
+@njit(cache=True)
+def G_d(theta):
+    return np.array([theta[1]])
+
+
+# standard LRE pieces (A6)
+@njit(cache=True)
+def w_f(x):
+    out = np.zeros((2, 3))
+    out[1, 2] = -x[1]
+    return out
+
+
+@njit(cache=True)
+def phi_g(x):
+    out = np.zeros((2, 2, 3))
+    out[0, 0, 0] = -x[1]
+    out[0, 1, 0] = 1.0
+    out[1, 0, 1] = x[0]
+    return out
+
+
+plant = Plant(f, g, h=h, n=2, m=1, n_p=2, q=2, theta=THETA)
+power_balance = PowerBalance(q=2, n=2, n_p=2, b_s=b_s, phi_S=phi_S, G_S=G_S, phi_d=phi_d, G_d=G_d, theta=THETA)
+
+
+def pbep(lam=10.0) -> PBEP:
+    """The PBEP of Proposition 1 for the circuit: ``Y = E F[x1]``, ``Omega = (pF[phi_S], F[x2^2])``."""
+    return PBEP(power_balance, lam)
+
+
+def standard_lre(lam=10.0) -> StandardLRE:
+    """The standard LRE of Proposition 2 for the circuit."""
+    return StandardLRE(w_f=w_f, phi_g=phi_g, C=C, n=2, n_p=2, n_w=3, q=2, filter=lam, theta=THETA)
+
+
+EXAMPLE = Example(
+    name="circuit", plant=plant, theta=THETA, beta=beta, G=G, G_jacobian=G_jacobian, C=C,
+    pbep=pbep, standard_lre=standard_lre, recover=recover,
+    x0=np.zeros(2), t_final=20.0, lam=10.0,
+    gd=dict(T=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), P=np.eye(2), gamma_g=100.0, gamma=50.0,
+            theta0=np.array([0.5, 0.5]), theta_g0=np.zeros(3)),
+    gradient=dict(gamma=30.0, theta0=np.zeros(3)),
+    sources=np.array([E_SOURCE]), x_star=X_STAR,
+    notes=dict(E=E_SOURCE, alpha=ALPHA, kp=KP, kappa=KAPPA,
+               recovery="theta2_hat = Theta3_hat / max(Theta1_hat, 1e-3)**alpha"),
+)
+
+
+def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta_g0=None, lam=None,
+             engine: str = "scipy", **kwargs):
+    """Closed-loop run of the circuit with the G+D (``"gd"``) or the gradient (``"gradient"``) scheme.
+
+    Defaults reproduce the paper's Figs. 2-5 (see the module docstring).
+
+    Parameters
+    ----------
+    estimator : {"gd", "gradient"}
+    t_final : float, default 20
+    x0 : array_like (2,), default (0, 0)
+    theta0 : array_like
+        ``theta_hat(0)`` (2,) for G+D, default (0.5, 0.5); ``Theta_hat(0)`` (3,)
+        for the gradient, default 0.
+    theta_g0 : array_like (3,), default 0 (G+D only)
+    lam : float or filter, default 10
+    engine : {"scipy", "fast"}
+    **kwargs
+        Gains (``gamma``, ``gamma_g``, ``T``, ``P``) and integrator options
+        (``method``, ``rtol``, ``atol``, ``n_points``).
+
+    Returns
+    -------
+    SimulationResult
+    """
+    return EXAMPLE.simulate(estimator, t_final=t_final, x0=x0, theta0=theta0, theta_g0=theta_g0, lam=lam,
+                            engine=engine, **kwargs)

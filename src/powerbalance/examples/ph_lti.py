@@ -1,0 +1,170 @@
+"""LTI port-Hamiltonian system of §5.1, eq. (phsys).
+
+::
+
+    x' = [[0, -a], [a, 0]] x + [theta, theta^2]^T u,     y_p = [theta, theta^2] x
+
+with ``a`` known and ``theta`` unknown. Storage ``S = |x|^2 / 2`` (no
+parameter, ``b_S = S``), no dissipation, supply ``s = u y_p = (u x)^T G_s``
+with ``G_s(theta) = (theta, theta^2)``. Hence the PBEP ``Y = -pF[|x|^2/2]``,
+``Omega = -F[u x]``; ``T = [1, 0]``, ``P = 1`` make ``T G = theta`` monotone
+with ``rho = 1``. Controller ``beta(x, theta) = -x1 / theta - x2``.
+
+Standard LRE: ``Y = pF[x] - F[(-a x2, a x1)]``, ``Omega = F[u] I_2``,
+``Theta = (theta, theta^2)``; the gradient converges iff ``F[u]`` is not
+square integrable, which regulation prevents.
+
+Defaults and why
+----------------
+The paper gives no values and shows no simulation. Chosen here:
+``a = 5``, ``theta = 2``, ``x(0) = (0, 1)``, ``theta_hat(0) = 4`` (gradient:
+``Theta_hat(0) = G(4) = (4, 16)``), ``theta_g0 = 0``, ``lam = 10``,
+``gamma_g = 1000`` and the same ``gamma = 10`` for both schemes,
+``t_final = 20`` s. Measured with LSODA at tolerance 1e-10: G+D reaches
+``|theta_hat - theta| < 1e-6`` by t = 2.1 s (``Delta -> 0.91``); the
+gradient freezes at ``theta_hat = 3.0014`` once ``u -> 0``
+(``int F[u]^2 dt = 0.069``, so the error limit is
+``e0 exp(-gamma * 0.069)``). The contrast is visible only for moderate
+gradient gains (gamma <~ 25): at gamma = 100 the leftover error is ~1e-3.
+From ``x(0) = (1, 0)`` G+D is less robust (``Delta`` settles at 0.48 and
+it stalls for some starts). ``theta_hat`` stays between 2 and 4 in both
+schemes, away from the singularity of ``beta`` at 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ..model import Plant, PowerBalance
+from ..regression import PBEP, StandardLRE
+from ._common import Example
+
+A_ROT = 5.0
+THETA_TRUE = 2.0
+THETA = np.array([THETA_TRUE])
+
+
+@njit(cache=True)
+def f(x, theta):
+    return np.array([-A_ROT * x[1], A_ROT * x[0]])
+
+
+@njit(cache=True)
+def g(x, theta):
+    out = np.empty((2, 1))
+    out[0, 0] = theta[0]
+    out[1, 0] = theta[0] ** 2
+    return out
+
+
+@njit(cache=True)
+def h(x, theta):
+    return np.array([theta[0] * x[0] + theta[0] ** 2 * x[1]])
+
+
+@njit(cache=True)
+def G(theta):
+    """``G(theta) = G_s(theta) = (theta, theta^2)``."""
+    return np.array([theta[0], theta[0] ** 2])
+
+
+@njit(cache=True)
+def G_jacobian(theta):
+    J = np.empty((2, 1))
+    J[0, 0] = 1.0
+    J[1, 0] = 2.0 * theta[0]
+    return J
+
+
+@njit(cache=True)
+def beta(x, theta, t):
+    """``beta(x, theta) = -x1 / theta - x2`` (k = (1, theta))."""
+    return np.array([-x[0] / theta[0] - x[1]])
+
+
+@njit(cache=True)
+def recover(Theta):
+    """``theta_hat = Theta1_hat``."""
+    return np.array([Theta[0]])
+
+
+@njit(cache=True)
+def phi_s(x, u_p, y_p):
+    """``s = u y_p = (u x)^T G_s``: ``phi_s = u x``."""
+    return np.array([u_p[0] * x[0], u_p[0] * x[1]])
+
+
+@njit(cache=True)
+def b_S(x):
+    return 0.5 * (x[0] ** 2 + x[1] ** 2)
+
+
+@njit(cache=True)
+def w_f(x):
+    return np.zeros((2, 2))
+
+
+@njit(cache=True)
+def b_f(x):
+    return np.array([-A_ROT * x[1], A_ROT * x[0]])
+
+
+@njit(cache=True)
+def phi_g(x):
+    out = np.zeros((2, 1, 2))
+    out[0, 0, 0] = 1.0
+    out[1, 0, 1] = 1.0
+    return out
+
+
+plant = Plant(f, g, h=h, n=2, m=1, n_p=1, q=1, theta=THETA)
+power_balance = PowerBalance(q=1, n=2, n_p=1, phi_s=phi_s, G_s=G, b_S=b_S, theta=THETA)
+
+
+def pbep(lam=10.0) -> PBEP:
+    """PBEP of Proposition 1: ``Y = -pF[|x|^2/2]``, ``Omega = -F[u x]``."""
+    return PBEP(power_balance, lam)
+
+
+def standard_lre(lam=10.0) -> StandardLRE:
+    """Standard LRE of Proposition 2: ``Y = pF[x] - F[b_f]``, ``Omega = F[u] I``."""
+    return StandardLRE(w_f=w_f, b_f=b_f, phi_g=phi_g, C=G, n=2, n_p=1, n_w=2, q=1, filter=lam, theta=THETA)
+
+
+EXAMPLE = Example(
+    name="ph", plant=plant, theta=THETA, beta=beta, G=G, G_jacobian=G_jacobian, C=G,
+    pbep=pbep, standard_lre=standard_lre, recover=recover,
+    x0=np.array([0.0, 1.0]), t_final=20.0, lam=10.0,
+    gd=dict(T=np.array([[1.0, 0.0]]), P=np.eye(1), gamma_g=1000.0, gamma=10.0,
+            theta0=np.array([4.0]), theta_g0=np.zeros(2)),
+    gradient=dict(gamma=10.0, theta0=np.array([4.0, 16.0])),
+    x_star=np.zeros(2),
+    notes=dict(a=A_ROT, recovery="theta_hat = Theta1_hat"),
+)
+
+
+def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta_g0=None, lam=None,
+             engine: str = "scipy", **kwargs):
+    """Closed-loop run of §5.1 with the G+D (``"gd"``) or gradient (``"gradient"``) scheme.
+
+    Parameters
+    ----------
+    estimator : {"gd", "gradient"}
+    t_final : float, default 20
+    x0 : array_like (2,), default (0, 1)
+    theta0 : array_like
+        ``theta_hat(0)`` (1,) for G+D, default 4; ``Theta_hat(0)`` (2,) for the
+        gradient, default (4, 16).
+    theta_g0 : array_like (2,), default 0 (G+D only)
+    lam : float or filter, default 10
+    engine : {"scipy", "fast"}
+    **kwargs
+        Gains and integrator options, as for :func:`powerbalance.examples.circuit.simulate`.
+
+    Returns
+    -------
+    SimulationResult
+    """
+    return EXAMPLE.simulate(estimator, t_final=t_final, x0=x0, theta0=theta0, theta_g0=theta_g0, lam=lam,
+                            engine=engine, **kwargs)

@@ -1,0 +1,201 @@
+"""Small-matrix kernels: adjugate, determinant, exact gradient steps, small expm.
+
+Everything here is compiled with numba and works on the small dense matrices
+of the estimators (p, q of a few units). The kernels are shared by the
+continuous-time dynamics and the sampled-data ``update`` of every estimator,
+so both faces run the same arithmetic.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = [
+    "adjugate",
+    "det_adj",
+    "exact_gradient_step",
+    "expm_small",
+    "phi1_times",
+]
+
+
+@njit(cache=True)
+def det_adj(A):
+    """Determinant and adjugate of a square matrix, finite when ``A`` is singular.
+
+    Cofactor formulas for size <= 3; for larger sizes an SVD
+    ``A = U diag(s) V^T`` gives ``adj(A) = det(U) det(V) V diag(prod_{j!=i} s_j) U^T``,
+    which stays finite (and exact up to rounding) at rank deficiency, where
+    ``det(A) * inv(A)`` or a solve would return NaN or raise.
+
+    Parameters
+    ----------
+    A : ndarray, shape (p, p)
+
+    Returns
+    -------
+    det : float
+    adj : ndarray, shape (p, p)
+        ``adj(A) @ A == A @ adj(A) == det(A) * I``.
+    """
+    p = A.shape[0]
+    adj = np.empty((p, p))
+    if p == 1:
+        adj[0, 0] = 1.0
+        return A[0, 0], adj
+    if p == 2:
+        adj[0, 0] = A[1, 1]
+        adj[0, 1] = -A[0, 1]
+        adj[1, 0] = -A[1, 0]
+        adj[1, 1] = A[0, 0]
+        return A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0], adj
+    if p == 3:
+        a, b, c = A[0, 0], A[0, 1], A[0, 2]
+        d, e, f = A[1, 0], A[1, 1], A[1, 2]
+        g, h, i = A[2, 0], A[2, 1], A[2, 2]
+        adj[0, 0] = e * i - f * h
+        adj[0, 1] = c * h - b * i
+        adj[0, 2] = b * f - c * e
+        adj[1, 0] = f * g - d * i
+        adj[1, 1] = a * i - c * g
+        adj[1, 2] = c * d - a * f
+        adj[2, 0] = d * h - e * g
+        adj[2, 1] = b * g - a * h
+        adj[2, 2] = a * e - b * d
+        return a * adj[0, 0] + b * adj[1, 0] + c * adj[2, 0], adj
+    U, s, Vt = np.linalg.svd(A)
+    sign = np.linalg.det(U) * np.linalg.det(Vt)
+    cof = np.empty(p)
+    for k in range(p):
+        prod = 1.0
+        for j in range(p):
+            if j != k:
+                prod *= s[j]
+        cof[k] = prod
+    det = sign
+    for j in range(p):
+        det *= s[j]
+    adj[:, :] = sign * (Vt.T * cof) @ U.T
+    return det, adj
+
+
+def adjugate(A) -> np.ndarray:
+    """Adjugate of a square matrix (finite when singular); see :func:`det_adj`."""
+    A = np.ascontiguousarray(A, dtype=float)
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"A: expected a square matrix, got shape {A.shape}")
+    return det_adj(A)[1]
+
+
+@njit(cache=True)
+def exact_gradient_step(theta, Phi, y, omega, gamma_h):
+    """Advance ``theta' = g Omega (y - Omega^T theta)`` and ``Phi' = -g Omega Omega^T Phi`` exactly.
+
+    With ``y`` and ``Omega`` held over a step, both equations share the
+    transition matrix ``M = exp(-g h Omega Omega^T)`` (eqs. (thegt), (phit) of
+    Lemma 1 and the gradient (graest)). Writing ``Omega = U S V^T`` (thin SVD),
+    ``c_i = -expm1(-g h s_i^2)``::
+
+        theta+ = theta - sum_i c_i u_i (u_i^T theta - v_i^T y / s_i)
+        Phi+   = Phi   - sum_i c_i u_i (u_i^T Phi)
+
+    For a single column (scalar regression) this is the rank-one closed form,
+    computed without an SVD. Directions with ``s_i == 0`` are left untouched.
+    The step is unconditionally stable and preserves
+    ``theta - Phi theta_0 = (I - Phi) G`` whenever ``y = Omega^T G``.
+
+    Parameters
+    ----------
+    theta : ndarray (p,)      updated in place
+    Phi : ndarray (p, p)      updated in place (pass a (p, 0) array to skip)
+    y : ndarray (m,)
+    omega : ndarray (p, m)
+    gamma_h : float           gain times step length, ``g * h``
+    """
+    p, m = omega.shape
+    nphi = Phi.shape[1]
+    if m == 1:
+        nrm2 = 0.0
+        for i in range(p):
+            nrm2 += omega[i, 0] * omega[i, 0]
+        if nrm2 == 0.0:
+            return
+        c = -np.expm1(-gamma_h * nrm2) / nrm2
+        r = -y[0]
+        for i in range(p):
+            r += omega[i, 0] * theta[i]
+        for i in range(p):
+            theta[i] -= c * omega[i, 0] * r
+        for j in range(nphi):
+            s = 0.0
+            for i in range(p):
+                s += omega[i, 0] * Phi[i, j]
+            for i in range(p):
+                Phi[i, j] -= c * omega[i, 0] * s
+        return
+    U, s, Vt = np.linalg.svd(omega, full_matrices=False)
+    for k in range(s.shape[0]):
+        sk = s[k]
+        if sk == 0.0:
+            continue
+        ck = -np.expm1(-gamma_h * sk * sk)
+        r = 0.0
+        for i in range(p):
+            r += U[i, k] * theta[i]
+        vy = 0.0
+        for i in range(m):
+            vy += Vt[k, i] * y[i]
+        r -= vy / sk
+        for i in range(p):
+            theta[i] -= ck * U[i, k] * r
+        for j in range(nphi):
+            t = 0.0
+            for i in range(p):
+                t += U[i, k] * Phi[i, j]
+            for i in range(p):
+                Phi[i, j] -= ck * U[i, k] * t
+
+
+@njit(cache=True)
+def expm_small(A):
+    """Matrix exponential of a small dense matrix (scaling and squaring, Taylor degree 18).
+
+    After scaling to ``||A / 2^s||_1 <= 1/2`` the truncated series has relative
+    error below ``0.5^19 / 19! < 1e-22``; squaring restores the scale.
+    """
+    n = A.shape[0]
+    norm = 0.0
+    for j in range(n):
+        col = 0.0
+        for i in range(n):
+            col += abs(A[i, j])
+        norm = max(norm, col)
+    s = 0
+    if norm > 0.5:
+        s = int(np.ceil(np.log2(norm / 0.5)))
+    B = A / (2.0 ** s)
+    E = np.eye(n)
+    term = np.eye(n)
+    for k in range(1, 19):
+        term = term @ B / k
+        E += term
+    for _ in range(s):
+        E = E @ E
+    return E
+
+
+@njit(cache=True)
+def phi1_times(J, v, h):
+    """Return ``h * phi_1(h J) v`` with ``phi_1(z) = (e^z - 1) / z``.
+
+    Computed as the last column of ``expm([[h J, h v], [0, 0]])``, which is exact
+    for singular ``J``. This is the exponential-Euler increment used for the
+    second stage of the estimators: exact when the vector field is affine.
+    """
+    q = J.shape[0]
+    A = np.zeros((q + 1, q + 1))
+    A[:q, :q] = h * J
+    A[:q, q] = h * v
+    E = expm_small(A)
+    return E[:q, q].copy()

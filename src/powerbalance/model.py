@@ -1,0 +1,277 @@
+"""Plant (eq. (sys)) and its separable power balance (assumption A3).
+
+The plant is input affine, ``x' = f(x, theta) + g(x, theta) u_p``,
+``y_p = h(x, theta) + j(x, theta) u_p``, with ports ``u_p = col(u, E)``:
+``m`` controls followed by ``n_p - m`` external sources.
+
+Its power balance ``dS/dt = -d + s`` (eq. (powbal)) is described by the
+known maps of eq. (linpar),
+
+* ``s = phi_s(u_p, y_p)^T G_s(theta) + b_s(u_p, y_p)``
+* ``S = phi_S(x)^T G_S(theta) + b_S(x)``
+* ``d = phi_d(x)^T G_d(theta) + b_d(x)``
+
+stacked into ``G = col(G_s, G_S, G_d)`` (eq. (calg)), or by the combined
+form of remark P10 in which the net supplied power is parameterised at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ._validation import as_vector, call_checked, reject_unknown
+
+__all__ = ["Plant", "PowerBalance"]
+
+
+class Plant:
+    """Input-affine plant of eq. (sys).
+
+    Parameters
+    ----------
+    f : callable ``f(x, theta) -> (n,)``
+    g : callable ``g(x, theta) -> (n, n_p)``
+    n : int
+        State dimension.
+    m : int
+        Number of controls ``u`` (the first ``m`` ports).
+    q : int
+        Number of unknown parameters ``theta``.
+    n_p : int, optional
+        Number of ports ``u_p = col(u, E)``; default ``m`` (no sources).
+    h : callable ``h(x, theta) -> (n_p,)``, optional
+        Output map; default ``y_p = 0`` (a plant whose supply rate needs no output).
+    j : callable ``j(x, theta) -> (n_p, n_p)``, optional
+        Feed-through; default zero.
+    theta : array_like (q,), optional
+        A parameter value at which shapes are checked at construction
+        (default ones). Shapes are checked at ``x = 0``.
+    """
+
+    def __init__(self, f: Callable, g: Callable, *, n: int, m: int, q: int, n_p: int | None = None,
+                 h: Callable | None = None, j: Callable | None = None, theta=None, **kwargs):
+        reject_unknown("Plant", kwargs)
+        self.n = _positive_int("n", n)
+        self.m = _positive_int("m", m)
+        self.q = _positive_int("q", q)
+        self.n_p = self.m if n_p is None else _positive_int("n_p", n_p)
+        if self.n_p < self.m:
+            raise ValueError(f"n_p: expected n_p >= m = {self.m}, got {self.n_p}")
+        self.f, self.g, self.h, self.j = f, g, h, j
+        th = np.ones(self.q) if theta is None else as_vector("theta", theta, self.q)
+        x0 = np.zeros(self.n)
+        call_checked("f", f, (x0, th), (self.n,))
+        call_checked("g", g, (x0, th), (self.n, self.n_p))
+        if h is not None:
+            call_checked("h", h, (x0, th), (self.n_p,))
+        if j is not None:
+            call_checked("j", j, (x0, th), (self.n_p, self.n_p))
+
+    @property
+    def n_sources(self) -> int:
+        """Number of external sources ``E`` (ports after the controls)."""
+        return self.n_p - self.m
+
+    def dynamics(self, x, u_p, theta) -> np.ndarray:
+        """``f(x, theta) + g(x, theta) u_p`` (eq. (sys))."""
+        return np.asarray(self.f(x, theta), dtype=float) + np.asarray(self.g(x, theta), dtype=float) @ u_p
+
+    def output(self, x, u_p, theta) -> np.ndarray:
+        """``y_p = h(x, theta) + j(x, theta) u_p`` (eq. (sys))."""
+        y = np.zeros(self.n_p) if self.h is None else np.asarray(self.h(x, theta), dtype=float).reshape(self.n_p)
+        if self.j is not None:
+            y = y + np.asarray(self.j(x, theta), dtype=float) @ u_p
+        return y
+
+
+def _positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name}: expected a positive integer, got {value!r}")
+    return int(value)
+
+
+def _zero_vec(*_):
+    return np.zeros(0)
+
+
+def _zero(*_):
+    return 0.0
+
+
+@dataclass(frozen=True)
+class _Term:
+    """One block of the stacked regressor: its callable, size and the filter action."""
+
+    name: str
+    phi: Callable
+    G: Callable
+    size: int
+    sign: float        # +1 or -1: sign of the filtered phi in Omega
+    highpass: bool     # True: pF[phi(x)], False: F[phi(.)]
+    args: str          # "x" (phi(x)) or "all" (phi(x, u_p, y_p))
+
+
+class PowerBalance:
+    """Separable power balance of assumption A3, eq. (linpar), stacked as in eq. (calg).
+
+    Each of the three terms is optional (``None`` means that term is absent,
+    ``p_. = 0`` and ``b_. = 0``).
+
+    Parameters
+    ----------
+    q : int
+        Number of parameters.
+    phi_s, b_s : callable ``(x, u_p, y_p) -> (p_s,)`` and ``-> float``
+        Supply rate ``s = phi_s^T G_s(theta) + b_s`` (eq. (linpars)). Eq. (linpars)
+        writes ``phi_s(u_p, y_p)``; the state is passed too because the paper's
+        own §5.1 uses ``phi_s = u x`` (the output ``y_p`` depends on ``theta``).
+    G_s : callable ``theta -> (p_s,)``
+    phi_S, b_S : callable ``x -> (p_S,)`` and ``-> float``
+        Storage ``S = phi_S^T G_S(theta) + b_S`` (eq. (linparS)).
+    G_S : callable ``theta -> (p_S,)``
+    phi_d, b_d : callable ``x -> (p_d,)`` and ``-> float``
+        Dissipation ``d = phi_d^T G_d(theta) + b_d`` (eq. (linpard)).
+    G_d : callable ``theta -> (p_d,)``
+    n, n_p : int
+        State and port dimensions, used to probe the maps' shapes at construction.
+    theta : array_like (q,), optional
+        Probe value of the parameter for the shape checks (default ones).
+
+    Notes
+    -----
+    Use :meth:`combined` for the form of remark P10. The sign convention of
+    the regression is that of Proposition 1, eq. (dynext):
+    ``Y = F[b_s - b_d] - pF[b_S]``, ``Omega = col(-F[phi_s], pF[phi_S], F[phi_d])``.
+    """
+
+    def __init__(self, *, q: int, n: int, n_p: int,
+                 phi_s=None, b_s=None, G_s=None,
+                 phi_S=None, b_S=None, G_S=None,
+                 phi_d=None, b_d=None, G_d=None,
+                 theta=None, **kwargs):
+        reject_unknown("PowerBalance", kwargs)
+        self.q = _positive_int("q", q)
+        self.n = _positive_int("n", n)
+        self.n_p = _positive_int("n_p", n_p)
+        terms = [
+            self._term("s", phi_s, G_s, sign=-1.0, highpass=False, args="all"),
+            self._term("S", phi_S, G_S, sign=+1.0, highpass=True, args="x"),
+            self._term("d", phi_d, G_d, sign=+1.0, highpass=False, args="x"),
+        ]
+        b_low = [(+1.0, b_s, "all", "b_s"), (-1.0, b_d, "x", "b_d")]
+        self._init(terms, b_low, b_S, theta)
+        self.combined_form = False
+
+    @classmethod
+    def combined(cls, *, q: int, n: int, n_p: int, phi_sd=None, b_sd=None, G_sd=None,
+                 phi_S=None, b_S=None, G_S=None, theta=None, **kwargs):
+        """Combined form of remark P10: net supplied power parameterised at once.
+
+        ``s - d = phi_sd(x, u_p, y_p)^T G_sd(theta) + b_sd(x, u_p, y_p)`` and
+        ``S = phi_S(x)^T G_S(theta) + b_S(x)``; ``G = col(G_sd, G_S)``.
+
+        Remark P10 writes the left-hand side as ``s + d``; since the power balance
+        is ``dS/dt = s - d`` (eq. (powbal)), the quantity that enters the
+        regression is the net supply ``s - d``, which is what is asked for here.
+        """
+        reject_unknown("PowerBalance.combined", kwargs)
+        self = cls.__new__(cls)
+        self.q = _positive_int("q", q)
+        self.n = _positive_int("n", n)
+        self.n_p = _positive_int("n_p", n_p)
+        terms = [
+            self._term("sd", phi_sd, G_sd, sign=-1.0, highpass=False, args="all"),
+            self._term("S", phi_S, G_S, sign=+1.0, highpass=True, args="x"),
+        ]
+        self._init(terms, [(+1.0, b_sd, "all", "b_sd")], b_S, theta)
+        self.combined_form = True
+        return self
+
+    @staticmethod
+    def _term(name, phi, G, *, sign, highpass, args):
+        if (phi is None) != (G is None):
+            missing = f"G_{name}" if G is None else f"phi_{name}"
+            raise ValueError(f"{missing}: expected a callable since the other half of term '{name}' was given, got None")
+        return _Term(name, phi, G, 0, sign, highpass, args)
+
+    def _probe_args(self, args):
+        x, up, yp = np.zeros(self.n), np.zeros(self.n_p), np.zeros(self.n_p)
+        return (x,) if args == "x" else (x, up, yp)
+
+    def _init(self, terms, b_low, b_S, theta):
+        th = np.ones(self.q) if theta is None else as_vector("theta", theta, self.q)
+        sized = []
+        for t in terms:
+            if t.phi is None:
+                continue
+            G_val = call_checked(f"G_{t.name}", t.G, (th,), None)
+            if G_val.ndim == 0:
+                G_val = G_val.reshape(1)
+            if G_val.ndim != 1:
+                raise ValueError(f"G_{t.name}: expected it to return a vector, got shape {G_val.shape}")
+            size = G_val.shape[0]
+            call_checked(f"phi_{t.name}", t.phi, self._probe_args(t.args), (size,))
+            sized.append(_Term(t.name, t.phi, t.G, size, t.sign, t.highpass, t.args))
+        if not sized:
+            raise ValueError("PowerBalance: expected at least one parameterised term (phi with its G), got none")
+        for sign, b, args, name in b_low:
+            if b is not None:
+                call_checked(name, b, self._probe_args(args), ())
+        if b_S is not None:
+            call_checked("b_S", b_S, (np.zeros(self.n),), ())
+        self.terms = tuple(sized)
+        self._b_low = tuple((s, b, a) for s, b, a, _ in b_low if b is not None)
+        self.b_S = b_S
+        self.sizes = {t.name: t.size for t in sized}
+        self.p = sum(t.size for t in sized)
+        offsets = np.cumsum([0] + [t.size for t in sized])
+        self.slices = {t.name: slice(int(offsets[k]), int(offsets[k + 1])) for k, t in enumerate(sized)}
+        if self.p < self.q:
+            raise ValueError(f"PowerBalance: A3 needs p >= q, got p = {self.p} < q = {self.q}")
+
+    def G(self, theta) -> np.ndarray:
+        """Stacked map ``G(theta) = col(G_s, G_S, G_d)`` of eq. (calg)."""
+        return np.concatenate([np.atleast_1d(np.asarray(t.G(theta), dtype=float)) for t in self.terms])
+
+    def _call(self, func, args, x, u_p, y_p):
+        return func(x) if args == "x" else func(x, u_p, y_p)
+
+    def lowpass_inputs(self, x, u_p, y_p) -> np.ndarray:
+        """Signals filtered by ``F``: signed low-pass regressor blocks then the known part of ``Y``."""
+        parts = [t.sign * np.atleast_1d(np.asarray(self._call(t.phi, t.args, x, u_p, y_p), dtype=float))
+                 for t in self.terms if not t.highpass]
+        b = 0.0
+        for sign, func, args in self._b_low:
+            b += sign * float(self._call(func, args, x, u_p, y_p))
+        parts.append(np.array([b]))
+        return np.concatenate(parts)
+
+    def highpass_inputs(self, x) -> np.ndarray:
+        """Signals filtered by ``pF``: high-pass regressor blocks then ``b_S``."""
+        parts = [t.sign * np.atleast_1d(np.asarray(t.phi(x), dtype=float)) for t in self.terms if t.highpass]
+        parts.append(np.array([0.0 if self.b_S is None else float(self.b_S(x))]))
+        return np.concatenate(parts)
+
+    def evaluate(self, x, u_p, y_p, theta) -> dict:
+        """Values of ``s - d`` (net supply) and ``S`` at a point, from the parameterisation."""
+        G = self.G(theta)
+        out = {}
+        low = self.lowpass_inputs(x, u_p, y_p)
+        high = self.highpass_inputs(x)
+        li = hi = 0
+        net = low[-1]
+        S = high[-1]
+        for t in self.terms:
+            blk = G[self.slices[t.name]]
+            if t.highpass:
+                S += high[hi:hi + t.size] @ blk
+                hi += t.size
+            else:
+                net -= low[li:li + t.size] @ blk
+                li += t.size
+        out["net_supply"] = float(net)
+        out["storage"] = float(S)
+        return out

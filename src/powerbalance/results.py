@@ -1,0 +1,83 @@
+"""Result of a closed-loop simulation."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["SimulationResult"]
+
+
+@dataclass
+class SimulationResult:
+    """Time response of plant, regression and estimator (cf. python-control's ``TimeResponseData``).
+
+    Attributes
+    ----------
+    t : ndarray (N,)
+    x : ndarray (N, n)             plant state
+    u : ndarray (N, m)             control
+    theta_hat : ndarray (N, k)     estimator output (theta_hat for G+D, Theta_hat for the gradient)
+    theta_used : ndarray (N, q)    parameter passed to beta (after any recovery map)
+    delta : ndarray (N,) or None   Delta = det(I - Phi) (G+D only)
+    y : ndarray (N, m_y)           regression output Y
+    omega : ndarray (N, p, m_y)    regressor Omega
+    x_star : ndarray (N, n) or None
+    theta_true : ndarray or None   true value of what theta_hat estimates
+    status : int                   0 success, negative on solver failure
+    message : str
+    nfev, njev, nlu, nsteps : int  counters of the integrator
+    engine : str                   which integrator produced it
+    settings : dict                everything needed to reproduce the run
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    theta_hat: np.ndarray
+    theta_used: np.ndarray
+    delta: np.ndarray | None
+    y: np.ndarray
+    omega: np.ndarray
+    x_star: np.ndarray | None = None
+    theta_true: np.ndarray | None = None
+    status: int = 0
+    message: str = ""
+    nfev: int = 0
+    njev: int = 0
+    nlu: int = 0
+    nsteps: int = 0
+    engine: str = ""
+    settings: dict = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.status >= 0
+
+    def regression_residual(self, G_true) -> np.ndarray:
+        """``Y - Omega^T G_true`` along the run (zero up to integration error)."""
+        return self.y - np.einsum("kpm,p->km", self.omega, np.asarray(G_true, dtype=float))
+
+    def to_pandas(self):
+        """A ``pandas.DataFrame`` indexed by ``t`` with one column per scalar signal."""
+        import pandas as pd
+
+        cols = {}
+        for name, arr in (("x", self.x), ("u", self.u), ("theta_hat", self.theta_hat), ("y", self.y)):
+            for i in range(arr.shape[1]):
+                cols[f"{name}{i + 1}"] = arr[:, i]
+        if self.delta is not None:
+            cols["delta"] = self.delta
+        om = self.omega.reshape(self.omega.shape[0], -1)
+        p, m = self.omega.shape[1:]
+        for i in range(p):
+            for j in range(m):
+                cols[f"omega{i + 1}" + (f"_{j + 1}" if m > 1 else "")] = om[:, i * m + j]
+        return pd.DataFrame(cols, index=pd.Index(self.t, name="t"))
+
+    def plot(self, **kwargs):
+        """Estimates and states against time; see :func:`powerbalance.plotting.plot_result`."""
+        from .plotting import plot_result
+
+        return plot_result(self, **kwargs)

@@ -1,0 +1,189 @@
+"""Closed-loop simulation: plant + regression filters + estimator + certainty-equivalent control.
+
+This is the only module that knows every layer. Data flows one way:
+plant state -> regression signals ``(Y, Omega)`` -> estimator -> estimate ->
+controller -> plant input.
+
+The loop is stiff with the paper's gains (closed-loop plant modes of a few
+10^3 1/s, estimator modes ``gamma_g |Omega|^2`` up to ~5e6 1/s), so the
+default integrator is scipy's LSODA, which switches to BDF when it detects
+stiffness; ``Radau`` or ``BDF`` can be selected too. Explicit methods are
+refused for that reason unless asked for with ``allow_explicit=True``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from ._validation import as_vector, positive_scalar, reject_unknown
+from .control import CertaintyEquivalentController
+from .estimators.base import AbstractEstimator
+from .model import Plant
+from .regression import FilteredRegression
+from .results import SimulationResult
+
+__all__ = ["ClosedLoop", "simulate"]
+
+_EXPLICIT = {"RK45", "RK23", "DOP853"}
+
+
+class ClosedLoop:
+    """Plant, regression, estimator and controller wired together (Proposition 3).
+
+    The flat state is ``[x (n), filter states, estimator state]``.
+
+    Parameters
+    ----------
+    plant : Plant
+    regression : FilteredRegression  (PBEP or StandardLRE)
+    estimator : AbstractEstimator    started from its current state
+    controller : CertaintyEquivalentController
+    theta : array_like (q,)          true plant parameters
+    sources : callable ``t -> (n_p - m,)`` or array_like, optional
+        External sources ``E`` (remark on ports ``u_p = col(u, E)``).
+    """
+
+    def __init__(self, plant: Plant, regression: FilteredRegression, estimator: AbstractEstimator,
+                 controller: CertaintyEquivalentController, *, theta, sources=None, **kwargs):
+        reject_unknown("ClosedLoop", kwargs)
+        for name, obj, cls in (("plant", plant, Plant), ("regression", regression, FilteredRegression),
+                               ("estimator", estimator, AbstractEstimator),
+                               ("controller", controller, CertaintyEquivalentController)):
+            if not isinstance(obj, cls):
+                raise TypeError(f"{name}: expected a {cls.__name__}, got {type(obj).__name__}")
+        if estimator.p != regression.p:
+            raise ValueError(f"estimator: expected a regressor of length p = {regression.p} "
+                             f"(from the regression), got an estimator for p = {estimator.p}")
+        if controller.m != plant.m:
+            raise ValueError(f"controller: expected m = {plant.m} controls, got m = {controller.m}")
+        self.plant, self.regression, self.estimator, self.controller = plant, regression, estimator, controller
+        self.theta = as_vector("theta", theta, plant.q)
+        nE = plant.n_sources
+        if sources is None:
+            if nE:
+                raise ValueError(f"sources: the plant has {nE} external source(s); expected a callable t -> ({nE},) or an array")
+            self._sources = lambda t: np.zeros(0)
+        elif callable(sources):
+            self._sources = sources
+        else:
+            E = as_vector("sources", sources, nE)
+            self._sources = lambda t: E
+        self.n, self.nz = plant.n, regression.n_states
+        self.ne = estimator.n_states
+
+    def sources(self, t) -> np.ndarray:
+        return np.atleast_1d(np.asarray(self._sources(t), dtype=float))
+
+    def _split(self, s):
+        n, nz = self.n, self.nz
+        return s[:n], s[n:n + nz], s[n + nz:]
+
+    def ports(self, t, x, e):
+        u = self.controller(x, self.estimator.output(e), t)
+        if u.shape != (self.plant.m,):
+            raise ValueError(f"beta: expected it to return shape ({self.plant.m},), got {u.shape}")
+        return u, np.concatenate([u, self.sources(t)])
+
+    def initial_state(self, x0) -> np.ndarray:
+        """Flat state at t = 0, with the filters started so that the regression is exact."""
+        x0 = as_vector("x0", x0, self.n)
+        e0 = self.estimator.state
+        u, u_p = self.ports(0.0, x0, e0)
+        y_p = self.plant.output(x0, u_p, self.theta)
+        z0 = self.regression.initial_state(x0, u_p, y_p)
+        return np.concatenate([x0, z0, e0])
+
+    def rhs(self, t, s) -> np.ndarray:
+        """Closed-loop vector field."""
+        x, z, e = self._split(s)
+        u, u_p = self.ports(t, x, e)
+        y_p = self.plant.output(x, u_p, self.theta)
+        dx = self.plant.dynamics(x, u_p, self.theta)
+        dz, Y, Om = self.regression.evaluate(z, x, u_p, y_p)
+        de = self.estimator.rhs(e, Y, Om)
+        return np.concatenate([dx, dz, de])
+
+    def signals(self, t, s):
+        """``u, theta_used, Y, Omega, Delta`` at one instant."""
+        x, z, e = self._split(s)
+        u, u_p = self.ports(t, x, e)
+        y_p = self.plant.output(x, u_p, self.theta)
+        Y, Om = self.regression.signals(z, x, u_p, y_p)
+        return u, self.controller.parameters(self.estimator.output(e)), Y, Om, self.estimator.delta_of(e)
+
+
+def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEstimator,
+             controller: CertaintyEquivalentController, *, theta, x0, t_final: float, sources=None,
+             t_eval=None, n_points: int = 2001, method: str = "LSODA", rtol: float = 1e-9, atol: float = 1e-11,
+             max_step: float = np.inf, allow_explicit: bool = False, theta_true_estimate=None,
+             settings: dict | None = None, **kwargs) -> SimulationResult:
+    """Simulate the adaptive closed loop of Proposition 3 in continuous time.
+
+    Parameters
+    ----------
+    plant, regression, estimator, controller
+        The layers; the estimator starts from its current state and is not modified.
+    theta : array_like (q,)
+        True plant parameters.
+    x0 : array_like (n,)
+        Initial plant state.
+    t_final : float > 0
+    sources : callable or array_like, optional
+        External sources ``E``.
+    t_eval : array_like, optional
+        Output times (default ``n_points`` equally spaced points).
+    method : {"LSODA", "Radau", "BDF"}
+        scipy integrator; stiff-capable methods only unless ``allow_explicit``.
+    rtol, atol : float
+        Tolerances of the integrator.
+    theta_true_estimate : array_like, optional
+        The true value of what the estimator estimates (``theta`` for G+D,
+        ``C(theta)`` for the gradient on the standard LRE), for the result.
+
+    Returns
+    -------
+    SimulationResult
+    """
+    reject_unknown("simulate", kwargs)
+    t_final = positive_scalar("t_final", t_final)
+    if method in _EXPLICIT and not allow_explicit:
+        raise ValueError(f"method: {method!r} is explicit and the adaptive loop is stiff (estimator modes up to "
+                         "gamma_g*|Omega|^2); expected 'LSODA', 'Radau' or 'BDF', or pass allow_explicit=True")
+    loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources)
+    s0 = loop.initial_state(x0)
+    if t_eval is None:
+        t_eval = np.linspace(0.0, t_final, int(n_points))
+    t_eval = np.asarray(t_eval, dtype=float)
+    sol = solve_ivp(loop.rhs, (0.0, t_final), s0, method=method, t_eval=t_eval, rtol=rtol, atol=atol,
+                    max_step=max_step)
+    return _collect(loop, sol.t, sol.y.T, status=int(sol.status), message=str(sol.message),
+                    counters=dict(nfev=int(sol.nfev), njev=int(sol.njev), nlu=int(sol.nlu), nsteps=0),
+                    engine=f"scipy-{method}", theta_true_estimate=theta_true_estimate,
+                    settings=dict(settings or {}, method=method, rtol=rtol, atol=atol))
+
+
+def _collect(loop: ClosedLoop, t, S, *, status, message, counters, engine, theta_true_estimate, settings):
+    """Assemble a SimulationResult from states sampled at times ``t``."""
+    N = t.shape[0]
+    n = loop.n
+    us, thu, Ys, Oms, ds = [], [], [], [], []
+    for k in range(N):
+        u, th, Y, Om, d = loop.signals(t[k], S[k])
+        us.append(u)
+        thu.append(th)
+        Ys.append(Y)
+        Oms.append(Om)
+        ds.append(d)
+    est = np.array([loop.estimator.output(S[k, n + loop.nz:]) for k in range(N)])
+    delta = np.array(ds)
+    xs = None
+    if loop.controller.x_star(0.0) is not None:
+        xs = np.array([loop.controller.x_star(tk) for tk in t])
+    return SimulationResult(
+        t=t, x=S[:, :n].copy(), u=np.array(us), theta_hat=est, theta_used=np.array(thu),
+        delta=None if np.all(np.isnan(delta)) else delta, y=np.array(Ys), omega=np.array(Oms), x_star=xs,
+        theta_true=None if theta_true_estimate is None else np.asarray(theta_true_estimate, dtype=float),
+        status=status, message=message, engine=engine, settings=settings, **counters)
