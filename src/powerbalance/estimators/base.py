@@ -104,6 +104,8 @@ class AbstractEstimator:
     @staticmethod
     def _check_dt(dt) -> float:
         if type(dt) is not float:
+            if isinstance(dt, (str, bytes)):
+                raise TypeError(f"dt: expected a positive float, got {type(dt).__name__} {dt!r}")
             try:
                 dt = float(dt)
             except (TypeError, ValueError):

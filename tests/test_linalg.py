@@ -1,0 +1,80 @@
+"""Adjugate, exact gradient step and small expm against independent references."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from powerbalance.linalg import adjugate, det_adj, exact_gradient_step, expm_small, phi1_times
+
+
+@pytest.mark.parametrize("p", [1, 2, 3, 4, 6])
+def test_adjugate_matches_det_inv_when_regular(rng, p):
+    A = rng.normal(size=(p, p)) + p * np.eye(p)
+    d, adj = det_adj(A)
+    assert d == pytest.approx(np.linalg.det(A), rel=1e-12)
+    np.testing.assert_allclose(adj, np.linalg.det(A) * np.linalg.inv(A), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("p", [2, 3, 4, 5])
+def test_adjugate_finite_and_exact_when_singular(rng, p):
+    B = rng.normal(size=(p, p - 1))
+    A = B @ rng.normal(size=(p - 1, p))  # rank p - 1
+    d, adj = det_adj(A)
+    assert np.all(np.isfinite(adj))
+    assert abs(d) < 1e-10
+    np.testing.assert_allclose(adj @ A, d * np.eye(p), atol=1e-9)
+    assert np.linalg.norm(adj) > 1e-6  # rank p-1: adjugate is rank one, not zero
+
+
+def test_adjugate_of_half_excited_two_by_two():
+    # I - Phi with Phi = diag(1, 0.61): one direction unexcited
+    A = np.eye(2) - np.diag([1.0, 0.61])
+    np.testing.assert_allclose(adjugate(A), np.diag([0.39, 0.0]), atol=1e-15)
+    assert det_adj(A)[0] == 0.0
+
+
+def test_adjugate_rejects_non_square():
+    with pytest.raises(ValueError, match="square"):
+        adjugate(np.ones((2, 3)))
+
+
+def _reference_step(theta, Phi, y, omega, gh):
+    """Solve the held-signal linear ODE by the exponential of its augmented matrix."""
+    p, m = omega.shape
+    M = -gh * omega @ omega.T
+    aug = np.zeros((p + 1, p + 1))
+    aug[:p, :p] = M
+    aug[:p, p] = gh * omega @ y
+    E = scipy.linalg.expm(aug)
+    return E[:p, :p] @ theta + E[:p, p], E[:p, :p] @ Phi
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+@pytest.mark.parametrize("gh", [1e-6, 0.3, 50.0])
+def test_exact_gradient_step_matches_expm(rng, m, gh):
+    p = 4
+    theta, Phi = rng.normal(size=p), rng.normal(size=(p, p))
+    y, omega = rng.normal(size=m), rng.normal(size=(p, m))
+    ref_t, ref_P = _reference_step(theta, Phi, y, omega, gh)
+    exact_gradient_step(theta, Phi, y, omega, gh)
+    np.testing.assert_allclose(theta, ref_t, rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(Phi, ref_P, rtol=1e-9, atol=1e-11)
+
+
+def test_exact_gradient_step_zero_regressor_is_identity():
+    theta, Phi = np.array([1.0, -2.0]), np.eye(2)
+    exact_gradient_step(theta, Phi, np.array([3.0]), np.zeros((2, 1)), 10.0)
+    assert theta.tolist() == [1.0, -2.0] and Phi.tolist() == np.eye(2).tolist()
+
+
+def test_expm_small_and_phi1(rng):
+    for scale in (1e-3, 1.0, 40.0):
+        A = scale * rng.normal(size=(3, 3))
+        np.testing.assert_allclose(expm_small(A), scipy.linalg.expm(A), rtol=1e-11, atol=1e-13)
+    J = np.array([[-2.0, 1.0], [0.0, -5.0]])
+    v = np.array([1.0, 2.0])
+    h = 0.7
+    ref = np.linalg.solve(J, (scipy.linalg.expm(h * J) - np.eye(2)) @ v)
+    np.testing.assert_allclose(phi1_times(J, v, h), ref, rtol=1e-12)
+    # singular J: phi1(0) = 1
+    np.testing.assert_allclose(phi1_times(np.zeros((2, 2)), v, h), h * v, rtol=1e-15)
