@@ -153,16 +153,13 @@ class PowerBalance:
                  phi_d=None, b_d=None, G_d=None,
                  theta=None, **kwargs):
         reject_unknown("PowerBalance", kwargs)
-        self.q = _positive_int("q", q)
-        self.n = _positive_int("n", n)
-        self.n_p = _positive_int("n_p", n_p)
         terms = [
             self._term("s", phi_s, G_s, sign=-1.0, highpass=False, args="all"),
             self._term("S", phi_S, G_S, sign=+1.0, highpass=True, args="x"),
             self._term("d", phi_d, G_d, sign=+1.0, highpass=False, args="x"),
         ]
         b_low = [(+1.0, b_s, "all", "b_s"), (-1.0, b_d, "x", "b_d")]
-        self._init(terms, b_low, b_S, theta)
+        self._init(q, n, n_p, terms, b_low, b_S, theta)
         self.combined_form = False
 
     @classmethod
@@ -179,14 +176,11 @@ class PowerBalance:
         """
         reject_unknown("PowerBalance.combined", kwargs)
         self = cls.__new__(cls)
-        self.q = _positive_int("q", q)
-        self.n = _positive_int("n", n)
-        self.n_p = _positive_int("n_p", n_p)
         terms = [
             self._term("sd", phi_sd, G_sd, sign=-1.0, highpass=False, args="all"),
             self._term("S", phi_S, G_S, sign=+1.0, highpass=True, args="x"),
         ]
-        self._init(terms, [(+1.0, b_sd, "all", "b_sd")], b_S, theta)
+        self._init(q, n, n_p, terms, [(+1.0, b_sd, "all", "b_sd")], b_S, theta)
         self.combined_form = True
         return self
 
@@ -201,7 +195,10 @@ class PowerBalance:
         x, up, yp = np.zeros(self.n), np.zeros(self.n_p), np.zeros(self.n_p)
         return (x,) if args == "x" else (x, up, yp)
 
-    def _init(self, terms, b_low, b_S, theta):
+    def _init(self, q, n, n_p, terms, b_low, b_S, theta):
+        self.q = _positive_int("q", q)
+        self.n = _positive_int("n", n)
+        self.n_p = _positive_int("n_p", n_p)
         th = np.ones(self.q) if theta is None else as_vector("theta", theta, self.q)
         sized = []
         for t in terms:
