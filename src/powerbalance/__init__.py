@@ -16,7 +16,7 @@ from .estimators import AbstractEstimator, GDEstimator, GradientEstimator
 from .filters import LTIFilter, first_order
 from .linalg import adjugate
 from .model import Plant, PowerBalance
-from .regression import PBEP, StandardLRE
+from .regression import PBEP, SampledRegression, StandardLRE
 from .results import SimulationResult
 from .simulate import ClosedLoop, simulate
 
@@ -24,6 +24,6 @@ __version__ = "0.1.0"
 
 __all__ = [
     "AbstractEstimator", "CertaintyEquivalentController", "ClosedLoop", "GDEstimator", "GradientEstimator",
-    "LTIFilter", "PBEP", "Plant", "PowerBalance", "SimulationResult", "StandardLRE", "adjugate",
+    "LTIFilter", "PBEP", "Plant", "PowerBalance", "SampledRegression", "SimulationResult", "StandardLRE", "adjugate",
     "first_order", "simulate",
 ]

@@ -24,7 +24,7 @@ from ._validation import as_vector, call_checked, reject_unknown
 from .filters import LTIFilter, as_filter
 from .model import PowerBalance
 
-__all__ = ["FilteredRegression", "PBEP", "StandardLRE"]
+__all__ = ["FilteredRegression", "PBEP", "SampledRegression", "StandardLRE"]
 
 
 class FilteredRegression:
@@ -86,12 +86,17 @@ class FilteredRegression:
         _, Y, Omega = self.evaluate(z, x, u_p, y_p)
         return Y, Omega
 
+    def sampled(self) -> "SampledRegression":
+        """An online, sample-by-sample version of this regression (see :class:`SampledRegression`)."""
+        return SampledRegression(self)
+
     def from_data(self, t, x, u_p, y_p=None):
         """Regression signals from sampled records (a rig's logs).
 
-        The filters are advanced exactly for inputs that are piecewise linear
-        between samples (first-order hold), so for smooth signals the result
-        approaches the continuous-time regression as the sampling gets finer.
+        A loop over :meth:`SampledRegression.step`: the filters are advanced
+        exactly for inputs that are piecewise linear between samples
+        (first-order hold), so for smooth signals the result approaches the
+        continuous-time regression as the sampling gets finer.
 
         Parameters
         ----------
@@ -111,31 +116,74 @@ class FilteredRegression:
         N = t.shape[0]
         if t.ndim != 1 or N < 2 or np.any(np.diff(t) <= 0) or not np.all(np.isfinite(t)):
             raise ValueError(f"t: expected a strictly increasing finite vector of >= 2 samples, got shape {t.shape}")
-        for name, arr in (("x", x), ("u_p", u_p)):
+        y_p = np.zeros_like(u_p) if y_p is None else np.asarray(y_p, dtype=float)
+        for name, arr in (("x", x), ("u_p", u_p), ("y_p", y_p)):
             if arr.ndim != 2 or arr.shape[0] != N or not np.all(np.isfinite(arr)):
                 raise ValueError(f"{name}: expected a finite array with {N} rows, got shape {arr.shape}")
-        if y_p is None:
-            y_p = np.zeros_like(u_p)
-        y_p = np.asarray(y_p, dtype=float)
-        V = np.array([np.concatenate(self.inputs(x[k], u_p[k], y_p[k])) for k in range(N)])
-        r = self.filter.order
-        A, B, C = self.filter.A, self.filter.B, self.filter.C
-        z = self.initial_state(x[0], u_p[0], y_p[0]).reshape(r, -1)
+        online = self.sampled()
         Ys = np.empty((N, self.m))
         Oms = np.empty((N, self.p, self.m))
-        cache = {}
-        for k in range(N):
-            if k > 0:
-                h = t[k] - t[k - 1]
-                key = round(h, 15)
-                if key not in cache:
-                    cache[key] = _foh_matrices(A, B, h)
-                Ad, B0, B1 = cache[key]
-                z = Ad @ z + np.outer(B0, V[k - 1]) + np.outer(B1, V[k])
-            dz = A @ z + np.outer(B, V[k])
-            Y, Om = self.assemble(C @ z[:, : self.n_low], C @ dz[:, self.n_low:])
-            Ys[k], Oms[k] = Y, Om
+        Ys[0], Oms[0] = online.start(x[0], u_p[0], y_p[0])
+        for k in range(1, N):
+            Ys[k], Oms[k] = online.step(t[k] - t[k - 1], x[k], u_p[k], y_p[k])
         return Ys, Oms
+
+
+class SampledRegression:
+    """Sample-by-sample regression filter for sampled-data loops.
+
+    Holds the filter-bank state of a :class:`FilteredRegression` and advances
+    it exactly between samples for inputs that vary linearly over the
+    interval (first-order hold); call :meth:`start` with the first sample,
+    then :meth:`step` with each new one. Pairs with an estimator's
+    ``update(y, omega, dt)``.
+
+    Examples
+    --------
+    >>> online = regression.sampled()                      # doctest: +SKIP
+    >>> Y, Om = online.start(x0, u_p0, y_p0)               # doctest: +SKIP
+    >>> Y, Om = online.step(dt, x, u_p, y_p)               # doctest: +SKIP
+    """
+
+    def __init__(self, regression: FilteredRegression):
+        self.regression = regression
+        self._z = None
+        self._v = None
+        self._cache = {}
+
+    def _inputs(self, x, u_p, y_p):
+        reg = self.regression
+        return np.concatenate(reg.inputs(np.asarray(x, float), np.asarray(u_p, float), np.asarray(y_p, float)))
+
+    def _signals(self, v):
+        reg = self.regression
+        F = reg.filter
+        dz = F.A @ self._z + np.outer(F.B, v)
+        return reg.assemble(F.C @ self._z[:, : reg.n_low], F.C @ dz[:, reg.n_low:])
+
+    def start(self, x0, u_p0, y_p0):
+        """Initialise at the first sample (exact start-up); return ``(Y, Omega)`` there."""
+        reg = self.regression
+        self._z = reg.initial_state(x0, u_p0, y_p0).reshape(reg.filter.order, -1)
+        self._v = self._inputs(x0, u_p0, y_p0)
+        return self._signals(self._v)
+
+    def step(self, dt, x, u_p, y_p):
+        """Advance by ``dt`` to the new sample; return ``(Y, Omega)`` there."""
+        if self._z is None:
+            raise RuntimeError("step: call start(x0, u_p0, y_p0) with the first sample before step")
+        if not dt > 0.0:
+            raise ValueError(f"dt: expected a step length > 0, got {dt!r}")
+        key = round(float(dt), 15)
+        if key not in self._cache:
+            self._cache[key] = _foh_matrices(self.regression.filter.A, self.regression.filter.B, float(dt))
+        Ad, B0, B1 = self._cache[key]
+        v = self._inputs(x, u_p, y_p)
+        if not np.all(np.isfinite(v)):
+            raise ValueError("x, u_p, y_p: expected finite samples, got NaN or inf in the filter inputs")
+        self._z = Ad @ self._z + np.outer(B0, self._v) + np.outer(B1, v)
+        self._v = v
+        return self._signals(v)
 
 
 def _foh_matrices(A, B, h):
