@@ -1,0 +1,316 @@
+"""Command line: ``powerbalance reproduce circuit|ph`` runs both schemes of a paper example.
+
+::
+
+    powerbalance reproduce circuit [--out DIR] [--json] [--engine scipy|fast] [--t-final T]
+    powerbalance --version
+
+``reproduce`` simulates the G+D scheme (PBEP, Lemma 1) and the gradient scheme (standard
+LRE, eq. (graest)) with the example's defaults, writes the figures of
+:func:`powerbalance.plotting.example_figures` as PNG and ``summary.json`` into ``DIR``
+(default ``./out/<example>``), and prints a short table, or with ``--json`` the summary.
+Every file is written to a temporary file in ``DIR`` and renamed into place, so an
+interrupted run never leaves a truncated file.
+
+Exit codes: 0 success; 1 an integration failed (outputs are still written, with its
+status and message); 2 bad arguments (unknown example, ``--out`` not a writable directory,
+engine not available). Comparisons with the paper are reported under ``checks`` and do
+not change the exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy
+
+from . import __version__
+
+__all__ = ["main", "summarize"]
+
+# §5.2 as reported: Theta_hat -> (1.00, 0.17, 0.25) while Theta = (1, 1, 1.5); G+D x2 -> kappa = 15.
+PAPER = {
+    "circuit": {
+        "section": "5.2",
+        "gradient.Theta_hat_final": [1.00, 0.17, 0.25],
+        "gradient.Theta_true": [1.0, 1.0, 1.5],
+        "gd.x2_final": 15.0,
+        "claims": "G+D estimates converge to theta = (1, 1.5) and x2 -> kappa = 15 (Figs. 2-3); the gradient "
+                  "estimate Theta_hat -> (1.00, 0.17, 0.25) != Theta and x2 is not driven to kappa (Figs. 4-5)",
+    },
+    "ph": {
+        "section": "5.1",
+        "claims": "G+D converges for all x(0) != 0; the gradient on the overparameterised LRE converges iff "
+                  "F[u] is not square integrable, which regulation (u -> 0) prevents. No values or figure given.",
+    },
+}
+TOL_PAPER_THETA = 0.02  # the paper prints two decimals
+TOL_GD_THETA = 1e-3
+TOL_GD_X2 = 0.05
+TOL_PH_GD = 1e-6
+MIN_PH_GRADIENT_ERROR = 0.1
+
+
+class UsageError(Exception):
+    """A bad command-line argument; the message names it."""
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    from .examples import EXAMPLES
+
+    parser = argparse.ArgumentParser(prog="powerbalance", description=__doc__.split("\n")[0])
+    parser.add_argument("--version", action="version", version=f"powerbalance {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    rep = sub.add_parser("reproduce", help="run both schemes of a paper example; write figures and summary.json",
+                         description="Run the G+D and the gradient scheme of one example of §5 and write the "
+                                     "figures and summary.json.")
+    rep.add_argument("example", choices=sorted(EXAMPLES), help="circuit (§5.2, Figs. 2-5) or ph (§5.1)")
+    rep.add_argument("--out", type=Path, default=None, metavar="DIR", help="output directory (default ./out/<example>)")
+    rep.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    rep.add_argument("--engine", choices=("scipy", "fast"), default="scipy",
+                     help="integrator: scipy LSODA (default) or the compiled loop")
+    rep.add_argument("--t-final", type=_positive_float, default=None, metavar="T",
+                     help="simulated time in seconds (default: the example's, 20 s)")
+    return parser
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``powerbalance`` console script; returns the exit code."""
+    parser = _parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse has printed usage/error (code 2) or --help/--version (code 0)
+        return 0 if exc.code is None else int(exc.code)
+    if args.command is None:
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return _reproduce(args)
+    except UsageError as exc:
+        print(f"powerbalance: error: {exc}", file=sys.stderr)
+        return 2
+
+
+# ---------------------------------------------------------------------------- reproduce
+
+def _output_dir(out: Path | None, example: str) -> Path:
+    """Create ``out`` if needed and check a file can be written there."""
+    out = Path("out", example) if out is None else out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise UsageError(f"argument --out: {str(out)!r} exists and is not a directory") from None
+    except OSError as exc:
+        raise UsageError(f"argument --out: cannot create directory {str(out)!r}: {exc.strerror}") from None
+    if not out.is_dir():
+        raise UsageError(f"argument --out: {str(out)!r} is not a directory")
+    try:
+        fd, probe = tempfile.mkstemp(dir=out, prefix=".powerbalance-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise UsageError(f"argument --out: cannot write in {str(out)!r}: {exc.strerror}") from None
+    return out
+
+
+def _write_atomic(path: Path, write) -> None:
+    """Call ``write(binary_file)`` on a temporary file next to ``path``, then rename it to ``path``."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def _run(module, scheme: str, engine: str, t_final):
+    start = time.perf_counter()
+    try:
+        result = module.simulate(scheme, engine=engine, t_final=t_final)
+    except ImportError as exc:
+        if engine == "fast":
+            raise UsageError(f"argument --engine: 'fast' is not available ({exc})") from None
+        raise
+    return result, time.perf_counter() - start
+
+
+def _reproduce(args) -> int:
+    from .examples import EXAMPLES
+
+    start = time.perf_counter()
+    out = _output_dir(args.out, args.example)
+    module = EXAMPLES[args.example]
+    results, walls = {}, {}
+    for scheme in ("gd", "gradient"):
+        results[scheme], walls[scheme] = _run(module, scheme, args.engine, args.t_final)
+
+    from .plotting import example_figures  # matplotlib only now, and only through plotting
+
+    figures = example_figures(args.example, results)
+    try:
+        for stem, fig in figures.items():
+            _write_atomic(out / f"{stem}.png", lambda fh, fig=fig: fig.savefig(fh, format="png", dpi=120))
+        summary = summarize(args.example, results, engine=args.engine, wall_time=walls,
+                            figures=[f"{stem}.png" for stem in figures])
+        summary["wall_time_s"]["total"] = time.perf_counter() - start
+        text = json.dumps(_json_safe(summary), indent=2, allow_nan=False)
+        _write_atomic(out / "summary.json", lambda fh: fh.write((text + "\n").encode()))
+    except OSError as exc:
+        raise UsageError(f"argument --out: cannot write in {str(out)!r}: {exc.strerror or exc}") from None
+    if args.json:
+        print(text)
+    else:
+        print(_table(summary, out))
+    return 0 if all(r.status >= 0 for r in results.values()) else 1
+
+
+# ---------------------------------------------------------------------------- summary
+
+def _json_safe(obj):
+    """Arrays -> lists, numpy scalars -> Python numbers, NaN/inf -> None, recursively."""
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, np.ndarray)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+def _norm(v) -> float:
+    return float(np.linalg.norm(np.asarray(v, dtype=float)))
+
+
+def _run_summary(r) -> dict:
+    return {"status": r.status, "message": r.message, "success": r.success, "engine": r.engine,
+            "nfev": r.nfev, "njev": r.njev, "nlu": r.nlu, "nsteps": r.nsteps, "n_samples": len(r.t),
+            "t_final": r.t[-1], "x_final": r.x[-1], "u_final": r.u[-1]}
+
+
+def _check(value: float, tol: float, *, at_most: bool = True, what: str) -> dict:
+    ok = bool(value <= tol) if at_most else bool(value > tol)
+    if not math.isfinite(value):
+        ok = False
+    return {"what": what, "value": value, ("tol" if at_most else "min"): tol, "ok": ok}
+
+
+def summarize(example: str, results: dict, *, engine: str, wall_time: dict | None = None,
+              figures: list | None = None) -> dict:
+    """The ``summary.json`` content of a ``reproduce`` run (not yet JSON-safe; see ``_json_safe``).
+
+    ``results`` maps ``"gd"`` and ``"gradient"`` to their :class:`SimulationResult`.
+    """
+    gd, gr = results["gd"], results["gradient"]
+    theta = np.asarray(gd.theta_true, dtype=float)
+    gd_err = gd.theta_hat[-1] - theta
+    gr_err = gr.theta_hat[-1] - gr.theta_true
+    return {
+        "example": example,
+        "version": __version__,
+        "engine": engine,
+        "versions": {"python": platform.python_version(), "numpy": np.__version__,
+                     "scipy": scipy.__version__},
+        "x_star": None if gd.x_star is None else gd.x_star[-1],
+        "gd": dict(_run_summary(gd), theta_hat_final=gd.theta_hat[-1], theta_true=theta,
+                   theta_used_final=gd.theta_used[-1], error_final=_norm(gd_err),
+                   delta_final=None if gd.delta is None else gd.delta[-1]),
+        "gradient": dict(_run_summary(gr), Theta_hat_final=gr.theta_hat[-1], Theta_true=gr.theta_true,
+                         error_final=_norm(gr_err), theta_used_final=gr.theta_used[-1], theta_true=theta,
+                         theta_used_error_final=_norm(gr.theta_used[-1] - theta)),
+        "settings": {"gd": gd.settings, "gradient": gr.settings},
+        "paper": PAPER.get(example),
+        "checks": _checks(example, gd, gr),
+        "figures": figures or [],
+        "wall_time_s": dict(wall_time or {}),
+    }
+
+
+def _checks(example: str, gd, gr) -> dict:
+    gd_err = float(np.max(np.abs(gd.theta_hat[-1] - gd.theta_true)))
+    if example == "circuit":
+        kappa = float(gd.settings.get("kappa", PAPER["circuit"]["gd.x2_final"]))
+        paper = np.asarray(PAPER["circuit"]["gradient.Theta_hat_final"])
+        return {
+            "gradient_Theta_hat_vs_paper": _check(float(np.max(np.abs(gr.theta_hat[-1] - paper))), TOL_PAPER_THETA,
+                                                  what="max |Theta_hat_final - (1.00, 0.17, 0.25)|"),
+            "gradient_Theta_hat_not_Theta": _check(float(np.max(np.abs(gr.theta_hat[-1] - gr.theta_true))), 0.5,
+                                                   at_most=False, what="max |Theta_hat_final - Theta| (paper: 1.25)"),
+            "gd_theta_hat_vs_truth": _check(gd_err, TOL_GD_THETA, what="max |theta_hat_final - theta|"),
+            "gd_x2_vs_kappa": _check(abs(float(gd.x[-1, 1]) - kappa), TOL_GD_X2, what="|x2_final - kappa| (G+D)"),
+            "gradient_x2_not_regulated": _check(abs(float(gr.x[-1, 1]) - kappa), 1.0, at_most=False,
+                                                what="|x2_final - kappa| (gradient)"),
+        }
+    return {
+        "gd_theta_hat_vs_truth": _check(gd_err, TOL_PH_GD, what="max |theta_hat_final - theta|"),
+        "gradient_theta_not_converged": _check(float(np.max(np.abs(gr.theta_used[-1] - gd.theta_true))),
+                                               MIN_PH_GRADIENT_ERROR, at_most=False,
+                                               what="max |theta_hat_final - theta| (gradient, recovered)"),
+    }
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, (list, tuple)):
+        return "(" + ", ".join(_fmt(x) for x in v) + ")"
+    return f"{v:.4g}"
+
+
+def _table(summary: dict, out: Path) -> str:
+    s = _json_safe(summary)
+    gd, gr = s["gd"], s["gradient"]
+    rows = [
+        ("", "G+D (PBEP)", "gradient (standard LRE)"),
+        ("estimate, final", _fmt(gd["theta_hat_final"]), _fmt(gr["Theta_hat_final"])),
+        ("true value", _fmt(gd["theta_true"]), _fmt(gr["Theta_true"])),
+        ("|error|", _fmt(gd["error_final"]), _fmt(gr["error_final"])),
+        ("theta used, final", _fmt(gd["theta_used_final"]), _fmt(gr["theta_used_final"])),
+        ("x final", _fmt(gd["x_final"]), _fmt(gr["x_final"])),
+        ("Delta final", _fmt(gd["delta_final"]), "-"),
+        ("status", f"{gd['status']} ({gd['engine']})", f"{gr['status']} ({gr['engine']})"),
+        ("wall time [s]", _fmt(s["wall_time_s"].get("gd")), _fmt(s["wall_time_s"].get("gradient"))),
+    ]
+    w = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines = [f"powerbalance {s['version']}: reproduce {s['example']} (engine {s['engine']}), "
+             f"x_star = {_fmt(s['x_star'])}"]
+    lines += ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)).rstrip() for r in rows]
+    lines.append("checks:")
+    for name, c in s["checks"].items():
+        bound = f"<= {c['tol']:g}" if "tol" in c else f"> {c['min']:g}"
+        lines.append(f"  [{'ok' if c['ok'] else 'FAIL'}] {c['what']} = {_fmt(c['value'])} {bound}")
+    lines.append(f"wrote {len(s['figures'])} figures and summary.json to {out} "
+                 f"({s['wall_time_s'].get('total', 0.0):.1f} s)")
+    return "\n".join(lines)
