@@ -27,3 +27,18 @@ __all__ = [
     "LTIFilter", "PBEP", "Plant", "PowerBalance", "SampledRegression", "SimulationResult", "StandardLRE", "adjugate",
     "first_order", "simulate",
 ]
+
+# Symbolic front-end (issue 3, powerbalance.symbolic). sympy is imported on first use of these names.
+_SYMBOLIC = ("DissipativeModel", "check_monotone", "euler_lagrange", "port_hamiltonian", "MonotoneResult",
+             "Separation", "CombinedSeparation")
+
+
+def __getattr__(name):
+    if name in _SYMBOLIC:
+        from . import symbolic
+
+        return getattr(symbolic, name)
+    raise AttributeError(f"module 'powerbalance' has no attribute {name!r}")
+
+
+__all__ += list(_SYMBOLIC)

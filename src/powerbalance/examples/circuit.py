@@ -220,3 +220,30 @@ def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta
     """
     return EXAMPLE.simulate(estimator, t_final=t_final, x0=x0, theta0=theta0, theta_g0=theta_g0, lam=lam,
                             engine=engine, **kwargs)
+
+
+def symbolic_model(*, numba: bool = True):
+    """The circuit of eq. (circuit) built with the symbolic front-end (:class:`powerbalance.DissipativeModel`).
+
+    Storage, dissipation, supply and dynamics are written as in §5.2; the
+    separation ``G = (theta1, theta1^alpha, theta2)``, the PBEP and the
+    standard LRE with ``Theta = (1/theta1, 1/theta1^alpha, theta2/theta1^alpha)``
+    are derived from them (a test checks that they equal the hand-written
+    functions of this module along a simulation).
+
+    Returns
+    -------
+    DissipativeModel
+    """
+    import sympy as sp
+
+    from ..symbolic import DissipativeModel
+
+    x1, x2, u, E = sp.symbols("x1 x2 u E")
+    t1, t2 = sp.symbols("theta1 theta2", positive=True)
+    a = sp.Symbol("alpha")
+    return DissipativeModel(
+        states=[x1, x2], controls=[u], sources=[E], params=[t1, t2], constants={a: ALPHA},
+        storage=(t1 * x1 ** 2 + t1 ** a * x2 ** 2) / 2, dissipation=t2 * x2 ** 2, supply=E * x1,
+        dynamics=[(-x2 * u + E) / t1, (-t2 * x2 + x1 * u) / t1 ** a], outputs=[0, x1],
+        domain={x1: (0.0, 30.0), x2: (0.0, 20.0), E: (10.0, 20.0)}, numba=numba, name="circuit")

@@ -168,3 +168,26 @@ def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta
     """
     return EXAMPLE.simulate(estimator, t_final=t_final, x0=x0, theta0=theta0, theta_g0=theta_g0, lam=lam,
                             engine=engine, **kwargs)
+
+
+def symbolic_model(*, numba: bool = True):
+    """§5.1 built with the port-Hamiltonian front-end (remark P7): ``J = [[0, -a], [a, 0]]``, ``R = 0``,
+    ``H = |x|^2 / 2``, ``g = (theta, theta^2)``.
+
+    Derives ``s = u y_p = (u x)^T (theta, theta^2)``, so ``G = G_s = (theta, theta^2)``
+    and the PBEP ``Y = -pF[|x|^2/2]``, ``Omega = -F[u x]`` of this module.
+
+    Returns
+    -------
+    PortHamiltonianModel
+    """
+    import sympy as sp
+
+    from ..symbolic import port_hamiltonian
+
+    x1, x2, u = sp.symbols("x1 x2 u")
+    th = sp.Symbol("theta", positive=True)
+    a = sp.Symbol("a")
+    return port_hamiltonian(states=[x1, x2], J=[[0, -a], [a, 0]], R=sp.zeros(2, 2), H=(x1 ** 2 + x2 ** 2) / 2,
+                            g=[[th], [th ** 2]], controls=[u], params=[th], constants={a: A_ROT},
+                            domain={th: (1.0, 4.0)}, numba=numba, name="ph_lti")
