@@ -69,3 +69,10 @@ def test_arm_long_run_fast_engine():
     r = manipulator.simulate(t_final=15.0, engine="fast", n_points=301)
     assert r.success
     np.testing.assert_allclose(r.theta_hat[-1], manipulator.THETA, atol=1e-5)
+
+
+def test_manipulator_has_no_standard_scheme_and_says_why():
+    from powerbalance.examples import manipulator
+
+    with pytest.raises(ValueError, match=r"'gradient' is not available for the manipulator example: assumption A6"):
+        manipulator.simulate("gradient")

@@ -19,7 +19,9 @@ class Example:
     """Everything an example module needs to run either scheme of the paper.
 
     ``gd`` and ``gradient`` hold the default settings of each scheme:
-    the regression factory, initial estimates and gains.
+    initial estimates and gains. The standard scheme (``C``, ``standard_lre``,
+    ``recover``, ``gradient``) is optional: where assumption A6 fails it is left
+    out and ``no_standard_reason`` says why.
     """
 
     name: str
@@ -28,15 +30,16 @@ class Example:
     beta: Callable
     G: Callable
     G_jacobian: Callable | None
-    C: Callable
     pbep: Callable
-    standard_lre: Callable
-    recover: Callable
     x0: np.ndarray
     t_final: float
     lam: float
     gd: dict
-    gradient: dict
+    C: Callable | None = None
+    standard_lre: Callable | None = None
+    recover: Callable | None = None
+    gradient: dict | None = None
+    no_standard_reason: str = "no standard LRE (Proposition 2) is defined for this example"
     sources: object = None
     x_star: object = None
     notes: dict = field(default_factory=dict)
@@ -57,6 +60,9 @@ class Example:
             ctrl = CertaintyEquivalentController(self.beta, m=self.plant.m, x_star=self.x_star)
             truth = self.theta
         else:
+            if self.standard_lre is None:
+                raise ValueError(f"estimator: 'gradient' is not available for the {self.name} example: "
+                                 f"{self.no_standard_reason}; use 'gd'")
             if theta_g0 is not None:
                 raise ValueError("theta_g0: only the G+D estimator has a first stage; got a value for 'gradient'")
             cfg = dict(self.gradient, **gains)

@@ -115,11 +115,6 @@ def reference():
     return [sp.pi / 4 + sp.Rational(1, 2) * sp.sin(t), sp.pi / 6 + sp.Rational(3, 5) * sp.sin(sp.Rational(17, 10) * t)], t
 
 
-def _not_a6(*_):
-    raise ValueError("two-link arm: assumption A6 fails (M(q, theta)^-1 mixes states and parameters), so the "
-                     "standard LRE of Proposition 2 and the gradient scheme do not exist for this model; use 'gd'")
-
-
 @lru_cache(maxsize=None)
 def example() -> Example:
     """The :class:`~powerbalance.examples._common.Example` of this module (built and compiled on first use)."""
@@ -130,10 +125,12 @@ def example() -> Example:
     mono = model.check_monotone(T=[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     x0 = np.asarray(x_star(0.0), dtype=float)
     return Example(
-        name="manipulator", plant=model.plant(), theta=THETA.copy(), beta=beta, G=G, G_jacobian=G_jac, C=_not_a6,
-        pbep=lambda lam: model.pbep(lam), standard_lre=_not_a6, recover=_not_a6, x0=x0, t_final=15.0, lam=10.0,
+        name="manipulator", plant=model.plant(), theta=THETA.copy(), beta=beta, G=G, G_jacobian=G_jac,
+        pbep=lambda lam: model.pbep(lam), x0=x0, t_final=15.0, lam=10.0,
         gd=dict(T=mono.T, P=mono.P, gamma_g=200.0, gamma=50.0, theta0=np.array([0.3, 0.1]), theta_g0=np.zeros(3)),
-        gradient=dict(gamma=1.0, theta0=np.zeros(3)), x_star=x_star,
+        no_standard_reason="assumption A6 fails (M(q, theta)^-1 mixes states and parameters), so the standard LRE "
+                           "of Proposition 2 and the gradient scheme do not exist for this model",
+        x_star=x_star,
         notes=dict(A4=mono.message, payload="theta = (m_p, r)"))
 
 
