@@ -3,6 +3,7 @@
 ::
 
     powerbalance reproduce circuit [--out DIR] [--json] [--engine scipy|fast] [--t-final T]
+    powerbalance robustness circuit|ph [--out DIR] [--quick] [--json]
     powerbalance --version
 
 ``reproduce`` simulates the G+D scheme (PBEP, Lemma 1) and the gradient scheme (standard
@@ -11,6 +12,18 @@ LRE, eq. (graest)) with the example's defaults, writes the figures of
 (default ``./out/<example>``), and prints a short table, or with ``--json`` the summary.
 Every file is written to a temporary file in ``DIR`` and renamed into place, so an
 interrupted run never leaves a truncated file.
+
+Each scheme's entry in ``summary.json`` has a ``stall`` record (the stall detector of
+:mod:`powerbalance.diagnostics`: ``stalled``, ``since``, ``rate_final``, ``budget``,
+``criterion``); a stalled run is listed under the table (the gradient scheme of the
+paper stalls by design).
+
+``robustness`` runs :func:`powerbalance.robustness.robustness_study` (convergence region
+over grids of starts, measurement noise with two filters, every estimator) and writes
+``robustness.json``, the figures ``convergence_theta.png``, ``convergence_x0.png``,
+``noise.png`` and prints the Markdown tables; ``--quick`` is the 3 x 3 smoke test
+(minutes for the circuit, well under one for ``ph``). The full study takes about an hour
+per example on one core (see BENCHMARKS.md).
 
 Exit codes: 0 success; 1 an integration failed (outputs are still written, with its
 status and message); 2 bad arguments (unknown example, ``--out`` not a writable directory,
@@ -28,6 +41,7 @@ import platform
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -90,6 +104,15 @@ def _parser() -> argparse.ArgumentParser:
                      help="integrator: scipy LSODA (default) or the compiled loop")
     rep.add_argument("--t-final", type=_positive_float, default=None, metavar="T",
                      help="simulated time in seconds (default: the example's, 20 s)")
+    rob = sub.add_parser("robustness", help="convergence region and noise study of every estimator",
+                         description="Convergence region (grids of starts) and measurement-noise study of the "
+                                     "estimators gd, lsd, drem, ngd and gradient on one example; writes "
+                                     "robustness.json and figures.")
+    rob.add_argument("example", choices=sorted(EXAMPLES), help="circuit (§5.2) or ph (§5.1)")
+    rob.add_argument("--out", type=Path, default=None, metavar="DIR",
+                     help="output directory (default ./out/robustness-<example>)")
+    rob.add_argument("--quick", action="store_true", help="3 x 3 grids, one SNR, one seed, 5 s noise runs")
+    rob.add_argument("--json", action="store_true", help="print robustness.json on stdout instead of the tables")
     return parser
 
 
@@ -104,7 +127,7 @@ def main(argv=None) -> int:
         parser.print_help(sys.stderr)
         return 2
     try:
-        return _reproduce(args)
+        return _robustness(args) if args.command == "robustness" else _reproduce(args)
     except UsageError as exc:
         print(f"powerbalance: error: {exc}", file=sys.stderr)
         return 2
@@ -153,9 +176,13 @@ def _write_atomic(path: Path, write) -> None:
 
 
 def _run(module, scheme: str, engine: str, t_final):
+    from .diagnostics import StalledEstimatorWarning
+
     start = time.perf_counter()
     try:
-        result = module.simulate(scheme, engine=engine, t_final=t_final)
+        with warnings.catch_warnings():  # recorded in result.stall and reported in the summary
+            warnings.simplefilter("ignore", StalledEstimatorWarning)
+            result = module.simulate(scheme, engine=engine, t_final=t_final)
     except ImportError as exc:
         if engine == "fast":
             raise UsageError(f"argument --engine: 'fast' is not available ({exc})") from None
@@ -217,7 +244,8 @@ def _norm(v) -> float:
 def _run_summary(r) -> dict:
     return {"status": r.status, "message": r.message, "success": r.success, "engine": r.engine,
             "nfev": r.nfev, "njev": r.njev, "nlu": r.nlu, "nsteps": r.nsteps, "n_samples": len(r.t),
-            "t_final": r.t[-1], "x_final": r.x[-1], "u_final": r.u[-1]}
+            "t_final": r.t[-1], "x_final": r.x[-1], "u_final": r.u[-1],
+            "stall": None if r.stall is None else r.stall.to_dict()}
 
 
 def _check(value: float, tol: float, *, at_most: bool = True, what: str) -> dict:
@@ -311,6 +339,39 @@ def _table(summary: dict, out: Path) -> str:
     for name, c in s["checks"].items():
         bound = f"<= {c['tol']:g}" if "tol" in c else f"> {c['min']:g}"
         lines.append(f"  [{'ok' if c['ok'] else 'FAIL'}] {c['what']} = {_fmt(c['value'])} {bound}")
+    for key, name in (("gd", "G+D"), ("gradient", "gradient")):
+        st = s[key].get("stall")
+        if st and st["stalled"]:
+            lines.append(f"stalled: {name}: {st['message']}")
     lines.append(f"wrote {len(s['figures'])} figures and summary.json to {out} "
                  f"({s['wall_time_s'].get('total', 0.0):.1f} s)")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- robustness
+
+def _robustness(args) -> int:
+    from .robustness import StudyConfig, markdown, robustness_study
+
+    start = time.perf_counter()
+    out = _output_dir(Path("out", f"robustness-{args.example}") if args.out is None else args.out, args.example)
+    cfg = StudyConfig.quick() if args.quick else StudyConfig()
+    study = robustness_study(args.example, cfg)
+    from .plotting import robustness_figures
+
+    figures = robustness_figures(study)
+    study["figures"] = [f"{stem}.png" for stem in figures]
+    study["version"] = __version__
+    study["machine"] = {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
+                        "cpus": os.cpu_count()}
+    study["wall_time_s_total"] = time.perf_counter() - start
+    text = json.dumps(_json_safe(study), indent=1, allow_nan=False)
+    try:
+        for stem, fig in figures.items():
+            _write_atomic(out / f"{stem}.png", lambda fh, fig=fig: fig.savefig(fh, format="png", dpi=110))
+        _write_atomic(out / "robustness.json", lambda fh: fh.write((text + "\n").encode()))
+    except OSError as exc:
+        raise UsageError(f"argument --out: cannot write in {str(out)!r}: {exc.strerror or exc}") from None
+    print(text if args.json else markdown(study) + f"\nwrote {len(figures)} figures and robustness.json to {out} "
+          f"({study['wall_time_s_total']:.0f} s)")
+    return 0

@@ -14,9 +14,12 @@ from numba import njit
 __all__ = [
     "adjugate",
     "det_adj",
+    "det_adj_into",
     "exact_gradient_step",
     "expm_small",
     "phi1_times",
+    "lu_factor_inplace",
+    "lu_solve_inplace",
 ]
 
 
@@ -39,17 +42,23 @@ def det_adj(A):
     adj : ndarray, shape (p, p)
         ``adj(A) @ A == A @ adj(A) == det(A) * I``.
     """
+    adj = np.empty((A.shape[0], A.shape[0]))
+    return det_adj_into(A, adj), adj
+
+
+@njit(cache=True)
+def det_adj_into(A, adj):
+    """:func:`det_adj` writing the adjugate into ``adj`` (p, p); returns the determinant."""
     p = A.shape[0]
-    adj = np.empty((p, p))
     if p == 1:
         adj[0, 0] = 1.0
-        return A[0, 0], adj
+        return A[0, 0]
     if p == 2:
         adj[0, 0] = A[1, 1]
         adj[0, 1] = -A[0, 1]
         adj[1, 0] = -A[1, 0]
         adj[1, 1] = A[0, 0]
-        return A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0], adj
+        return A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
     if p == 3:
         a, b, c = A[0, 0], A[0, 1], A[0, 2]
         d, e, f = A[1, 0], A[1, 1], A[1, 2]
@@ -63,7 +72,7 @@ def det_adj(A):
         adj[2, 0] = d * h - e * g
         adj[2, 1] = b * g - a * h
         adj[2, 2] = a * e - b * d
-        return a * adj[0, 0] + b * adj[1, 0] + c * adj[2, 0], adj
+        return a * adj[0, 0] + b * adj[1, 0] + c * adj[2, 0]
     U, s, Vt = np.linalg.svd(A)
     sign = np.linalg.det(U) * np.linalg.det(Vt)
     cof = np.empty(p)
@@ -77,7 +86,7 @@ def det_adj(A):
     for j in range(p):
         det *= s[j]
     adj[:, :] = sign * (Vt.T * cof) @ U.T
-    return det, adj
+    return det
 
 
 def adjugate(A) -> np.ndarray:
@@ -199,3 +208,60 @@ def phi1_times(J, v, h):
     A[:q, q] = h * v
     E = expm_small(A)
     return E[:q, q].copy()
+
+
+@njit(cache=True)
+def lu_factor_inplace(A, piv):
+    """LU factorisation with partial pivoting of a small dense matrix, in place.
+
+    On return ``A`` holds ``L`` (unit lower, below the diagonal) and ``U``;
+    ``piv[k]`` is the row swapped with row ``k``. Returns False when a pivot is
+    exactly zero (singular matrix). Meant for the few-unit sizes of the
+    compiled loop, where a LAPACK call costs more than the arithmetic.
+    """
+    n = A.shape[0]
+    for k in range(n):
+        pk = k
+        amax = abs(A[k, k])
+        for i in range(k + 1, n):
+            if abs(A[i, k]) > amax:
+                amax = abs(A[i, k])
+                pk = i
+        piv[k] = pk
+        if amax == 0.0:
+            return False
+        if pk != k:
+            for j in range(n):
+                tmp = A[k, j]
+                A[k, j] = A[pk, j]
+                A[pk, j] = tmp
+        inv = 1.0 / A[k, k]
+        for i in range(k + 1, n):
+            A[i, k] *= inv
+            lik = A[i, k]
+            if lik != 0.0:
+                for j in range(k + 1, n):
+                    A[i, j] -= lik * A[k, j]
+    return True
+
+
+@njit(cache=True)
+def lu_solve_inplace(LU, piv, b):
+    """Solve ``A x = b`` in place with the factors of :func:`lu_factor_inplace`."""
+    n = LU.shape[0]
+    for k in range(n):
+        pk = piv[k]
+        if pk != k:
+            tmp = b[k]
+            b[k] = b[pk]
+            b[pk] = tmp
+    for i in range(n):
+        s = b[i]
+        for j in range(i):
+            s -= LU[i, j] * b[j]
+        b[i] = s
+    for i in range(n - 1, -1, -1):
+        s = b[i]
+        for j in range(i + 1, n):
+            s -= LU[i, j] * b[j]
+        b[i] = s / LU[i, i]

@@ -7,6 +7,8 @@
 * :func:`example_figures` -- for the circuit of §5.2 the paper's Figs. 2-5 (G+D estimates,
   G+D ``x2`` against ``kappa``, gradient ``Theta_hat``, gradient ``x2``), plus ``Delta(t)``
   and the parameter error of both schemes on a log scale; the same set for §5.1.
+* :func:`robustness_figures` -- convergence-region maps and the noise study of
+  :mod:`powerbalance.robustness`.
 
 Estimates are solid with their true values dashed in the same colour; states are solid with
 the set-point ``x_star`` dashed. Figures made here without an ``ax`` come from pyplot in
@@ -24,7 +26,7 @@ import numpy as np
 from .results import SimulationResult
 
 __all__ = ["plot_result", "plot_estimates", "plot_states", "plot_control", "plot_delta", "plot_error",
-           "example_figures", "PANELS"]
+           "example_figures", "robustness_figures", "PANELS"]
 
 PANELS = ("estimates", "states", "control", "delta", "error")
 ERROR_FLOOR = 1e-16  # errors below this are drawn at it: a log axis cannot show 0
@@ -52,11 +54,18 @@ _SYMBOLS = {
         u=r"$u$",
     ),
 }
-_SCHEME = {"gd": "G+D on the PBEP", "gradient": "gradient on the standard LRE"}
+_SCHEME = {"gd": "G+D on the PBEP", "gradient": "gradient on the standard LRE", "lsd": "LS+D on the PBEP",
+           "drem": "DREM on the PBEP", "ngd": "normalised G+D on the PBEP"}
+_ESTIMATES_THETA = ("lsd", "drem", "ngd")  # estimate theta like G+D: same symbols
 
 
 def _scheme(result: SimulationResult) -> str:
     return result.settings.get("estimator", "")
+
+
+def _symbol_scheme(result: SimulationResult) -> str:
+    scheme = _scheme(result)
+    return "gd" if scheme in _ESTIMATES_THETA else scheme
 
 
 def _symbols(result: SimulationResult) -> dict:
@@ -65,7 +74,7 @@ def _symbols(result: SimulationResult) -> dict:
 
 def _estimate_labels(result: SimulationResult):
     k = result.theta_hat.shape[1]
-    labels = _symbols(result).get(_scheme(result))
+    labels = _symbols(result).get(_symbol_scheme(result))
     if labels is None or len(labels) != k:
         labels = [(rf"$\hat\vartheta_{{{i + 1}}}$", rf"$\vartheta_{{{i + 1}}}$") for i in range(k)]
     return labels
@@ -129,7 +138,7 @@ def plot_estimates(result: SimulationResult, ax, *, title: str | None = None):
         if result.theta_true is not None:
             ax.axhline(result.theta_true[i], ls="--", color=line.get_color(), zorder=1.5,
                        label=f"{true} = {result.theta_true[i]:.4g}")
-    ylabel = _symbols(result).get(f"{_scheme(result)}_axis", "estimate")
+    ylabel = _symbols(result).get(f"{_symbol_scheme(result)}_axis", "estimate")
     _finish(ax, ylabel, _title(result, "parameter estimates") if title is None else title)
     return ax
 
@@ -163,9 +172,10 @@ def plot_control(result: SimulationResult, ax, *, title: str | None = None):
 
 
 def plot_delta(result: SimulationResult, ax, *, title: str | None = None):
-    """``Delta(t) = det(I - Phi(t))`` of the G+D estimator: it rises from 0 as the regressor is excited."""
+    """``Delta(t)`` of a mixing estimator (G+D: ``det(I - Phi(t))``): it rises from 0 as the regressor is excited."""
     if result.delta is None:
-        raise ValueError("result: expected a G+D run (it has Delta = det(I - Phi)); this run has no Delta")
+        raise ValueError("result: expected a run of a mixing estimator (G+D, LS+D, DREM: it has Delta); "
+                         "this run has no Delta")
     ax.plot(result.t, result.delta, color="C3", label=rf"$\Delta$ → {result.delta[-1]:.3g}")
     _finish(ax, r"$\Delta = \det(I - \Phi)$", _title(result, r"excitation $\Delta(t)$") if title is None else title)
     return ax
@@ -298,4 +308,73 @@ def example_figures(example: str, results: Mapping[str, SimulationResult]) -> di
     one("gd_delta", plot_delta, gd, title=r"G+D estimator: $\Delta(t) = \det(I - \Phi(t))$")
     one("error_log", plot_error, {"G+D": gd, "gradient": gr},
         title="parameter error of both schemes (log scale)")
+    return figs
+
+
+def robustness_figures(study: Mapping) -> dict:
+    """Figures of a :func:`powerbalance.robustness.robustness_study` (Agg canvases).
+
+    * ``convergence_<grid>``: one map per estimator of the time to 1% over the grid of
+      starts (grey cross: not converged within ``t_final``);
+    * ``noise``: bias (solid) and spread (dashed) of the final estimate, 1-norm, against the
+      SNR, one panel per filter.
+
+    Returns
+    -------
+    dict of file stem -> matplotlib.figure.Figure
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.colors import LogNorm
+    from matplotlib.figure import Figure
+
+    figs = {}
+    for grid, res in study["grids"].items():
+        names = list(res["runs"])
+        fig = Figure(figsize=(3.0 * len(names) + 1.0, 3.4), layout="constrained")
+        FigureCanvasAgg(fig)
+        axes = fig.subplots(1, len(names), squeeze=False)[0]
+        at = np.array(res["starts"], dtype=float)
+        t_final = res["t_final"]
+        norm = LogNorm(vmin=0.05, vmax=t_final)
+        sc = None
+        for ax, name in zip(axes, names):
+            t1 = np.array([r["t1"] for r in res["runs"][name]], dtype=float)
+            ok = np.isfinite(t1)
+            sc = ax.scatter(at[ok, 0], at[ok, 1], c=np.clip(t1[ok], 0.05, t_final), norm=norm, cmap="viridis",
+                            s=36, marker="s")
+            ax.scatter(at[~ok, 0], at[~ok, 1], color="0.55", marker="x", s=30)
+            s = res["summary"][name]
+            ax.set_title(f"{name}: {s['converged']}/{s['n']}", fontsize="medium")
+            ax.set_xlabel(res["axes"][0][0])
+            ax.set_ylabel(res["axes"][1][0])
+        if sc is not None:
+            fig.colorbar(sc, ax=list(axes), label="time to 1% [s] (x: not converged)")
+        fig.suptitle(f"{study['example']}: convergence region, {res['what']}", fontsize="small")
+        figs[f"convergence_{grid}"] = fig
+    noise = study.get("noise")
+    if noise:
+        filters = noise["filters"]
+        fig = Figure(figsize=(5.0 * len(filters), 3.8), layout="constrained")
+        FigureCanvasAgg(fig)
+        axes = fig.subplots(1, len(filters), squeeze=False, sharey=True)[0]
+        names = sorted({r["estimator"] for r in noise["rows"]}, key=[r["estimator"] for r in noise["rows"]].index)
+        for ax, fname in zip(axes, filters):
+            for i, name in enumerate(names):
+                rows = [r for r in noise["rows"] if r["filter"] == fname and r["estimator"] == name and r["bias"]]
+                if not rows:
+                    continue
+                snr = [r["snr_db"] for r in rows]
+                bias = [max(float(np.abs(r["bias"]).sum()), ERROR_FLOOR) for r in rows]
+                ax.semilogy(snr, bias, "o-", color=f"C{i}", label=f"{name}: |bias|")
+                sd = [(r["snr_db"], max(float(np.abs(r["sd"]).sum()), ERROR_FLOOR)) for r in rows if r["sd"]]
+                if sd:
+                    ax.semilogy(*zip(*sd), "s--", color=f"C{i}", alpha=0.7, label=f"{name}: sd")
+            ax.set_title(f"filter {fname}")
+            ax.set_xlabel("SNR [dB]")
+            ax.grid(True, alpha=0.3)
+        axes[0].set_ylabel(r"final error, 1-norm over components")
+        _legend(axes[-1])
+        fig.suptitle(f"{study['example']}: measurement noise, theta_hat({noise['t_final']:g} s) over "
+                     f"{len(noise['seeds'])} seeds", fontsize="small")
+        figs["noise"] = fig
     return figs

@@ -30,6 +30,7 @@ class SimulationResult:
     nfev, njev, nlu, nsteps : int  counters of the integrator
     engine : str                   which integrator produced it
     settings : dict                everything needed to reproduce the run
+    stall : StallReport or None    outcome of the stall detector (:mod:`powerbalance.diagnostics`)
     """
 
     t: np.ndarray
@@ -50,10 +51,22 @@ class SimulationResult:
     nsteps: int = 0
     engine: str = ""
     settings: dict = field(default_factory=dict)
+    stall: object = None
 
     @property
     def success(self) -> bool:
         return self.status >= 0
+
+    @property
+    def stalled(self) -> bool:
+        """True when the stall detector flagged this run (see :attr:`stall`)."""
+        return bool(self.stall is not None and self.stall.stalled)
+
+    def excitation(self, *, window: float = 1.0, level: float | None = None, gamma=None):
+        """Excitation diagnostics of this run (A7); see :func:`powerbalance.diagnostics.excitation`."""
+        from .diagnostics import excitation
+
+        return excitation(self, window=window, level=level, gamma=gamma)
 
     def regression_residual(self, G_true) -> np.ndarray:
         """``Y - Omega^T G_true`` along the run (zero up to integration error)."""

@@ -1,7 +1,23 @@
-"""Parameter estimators: G+D (Lemma 1) and the gradient estimator (eq. (graest))."""
+"""Parameter estimators.
+
+* :class:`GDEstimator` -- G+D of Lemma 1 (the paper's);
+* :class:`LSDEstimator` -- least-squares first stage + the same mixing and second stage;
+* :class:`DREMEstimator` -- DREM with the Kreisselmeier extension + the same second stage;
+* :class:`NormalizedGDEstimator` -- G+D with a normalised-gradient first stage;
+* :class:`GradientEstimator` -- gradient on a linear regression, eq. (graest).
+
+The mixing estimators share :class:`MixingEstimator` (second stage, projection
+onto a :class:`Box` or any :class:`ConvexSet`); every estimator offers the
+compiled-step protocol of :mod:`.base`.
+"""
 
 from .base import AbstractEstimator, BatchResult
-from .gd import GDEstimator
+from .drem import DREMEstimator
+from .gd import GDEstimator, NormalizedGDEstimator
 from .gradient import GradientEstimator
+from .lsd import LSDEstimator
+from .mixing import MixingEstimator
+from .projection import Box, ConvexSet
 
-__all__ = ["AbstractEstimator", "BatchResult", "GDEstimator", "GradientEstimator"]
+__all__ = ["AbstractEstimator", "BatchResult", "Box", "ConvexSet", "DREMEstimator", "GDEstimator",
+           "GradientEstimator", "LSDEstimator", "MixingEstimator", "NormalizedGDEstimator"]

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..linalg import det_adj, exact_gradient_step, phi1_times
+from ..linalg import det_adj, det_adj_into, exact_gradient_step, phi1_times
 
 OK, BAD_INPUT, BAD_RESULT = 0, 1, 2
 
@@ -34,16 +34,79 @@ def all_finite(a):
 def mixing(theta_g, Phi, theta_g0):
     """``Delta = det(I - Phi)`` and ``calY = adj(I - Phi)(theta_g - Phi theta_g0)`` (eq. (aydelt))."""
     p = Phi.shape[0]
-    I_Phi = np.eye(p) - Phi
-    delta, adj = det_adj(I_Phi)
-    calY = adj @ (theta_g - Phi @ theta_g0)
+    calY = np.empty(p)
+    delta = mixing_into(theta_g, Phi, theta_g0, np.empty((2, p, p)), calY)
     return delta, calY
+
+
+@njit(cache=True)
+def mixing_into(theta_g, Phi, theta_g0, work, calY):
+    """:func:`mixing` without allocation: ``work`` is a (2, p, p) scratch array; returns ``Delta``."""
+    p = Phi.shape[0]
+    I_Phi = work[0]
+    adj = work[1]
+    for i in range(p):
+        for j in range(p):
+            I_Phi[i, j] = -Phi[i, j]
+        I_Phi[i, i] += 1.0
+    delta = det_adj_into(I_Phi, adj)
+    for i in range(p):
+        s = 0.0
+        for j in range(p):
+            w = theta_g[j]
+            for k in range(p):
+                w -= Phi[j, k] * theta_g0[k]
+            s += adj[i, j] * w
+        calY[i] = s
+    return delta
 
 
 @njit(cache=True)
 def second_stage_field(delta, calY, G_hat, PT, gamma):
     """Right-hand side of eq. (thet): ``gamma P T Delta (calY - Delta G(theta_hat))``."""
-    return gamma * delta * (PT @ (calY - delta * G_hat))
+    out = np.empty(PT.shape[0])
+    second_stage_field_into(delta, calY, G_hat, PT, gamma, out)
+    return out
+
+
+@njit(cache=True)
+def second_stage_field_into(delta, calY, G_hat, PT, gamma, out):
+    """:func:`second_stage_field` writing into ``out`` (q,)."""
+    q, p = PT.shape
+    for i in range(q):
+        s = 0.0
+        for j in range(p):
+            s += PT[i, j] * (calY[j] - delta * G_hat[j])
+        out[i] = gamma * delta * s
+
+
+@njit(cache=True)
+def first_stage_field(theta_g, Phi, y, omega, gamma_g, d_theta_g, d_Phi):
+    """Right-hand sides of eqs. (thegt), (phit): ``gamma_g Omega (y - Omega^T theta_g)``, ``-gamma_g Omega Omega^T Phi``.
+
+    ``omega`` has shape (p, m), ``y`` shape (m,); ``d_Phi`` may have any
+    number of columns (it is ``Omega Omega^T`` applied column by column).
+    The gradient estimator of eq. (graest) is the same field without ``Phi``.
+    """
+    p, m = omega.shape
+    for i in range(p):
+        d_theta_g[i] = 0.0
+    for k in range(m):
+        r = y[k]
+        for i in range(p):
+            r -= omega[i, k] * theta_g[i]
+        for i in range(p):
+            d_theta_g[i] += gamma_g * omega[i, k] * r
+    nphi = Phi.shape[1]
+    for j in range(nphi):
+        for i in range(p):
+            d_Phi[i, j] = 0.0
+        for k in range(m):
+            s = 0.0
+            for i in range(p):
+                s += omega[i, k] * Phi[i, j]
+            for i in range(p):
+                d_Phi[i, j] -= gamma_g * omega[i, k] * s
 
 
 @njit(cache=True)

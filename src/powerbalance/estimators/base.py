@@ -9,6 +9,26 @@ share one implementation of its equations:
 * :meth:`AbstractEstimator.update` -- an exact step for signals held over
   ``dt``, for sampled-data loops and logs. :meth:`AbstractEstimator.batch`
   is a loop over ``update``.
+
+Compiled-step protocol (for compiled engines that drive any estimator)
+----------------------------------------------------------------------
+:meth:`AbstractEstimator.compiled_step` returns ``(kernel, params, aux)``:
+
+* ``kernel(work, params, y, omega, dt, aux) -> int`` is a numba ``@njit``
+  function: the same exact held-signal step as :meth:`update`. ``work`` is the
+  flat state (float64, shape ``(n_states,)``), advanced in place; ``y`` (m,),
+  ``omega`` (p, m) float64 C-contiguous; ``dt > 0``. It returns 0 (ok),
+  1 (non-finite ``y``/``omega``) or 2 (non-finite result); on a non-zero
+  status ``work`` may be partly advanced, so pass a copy and keep it only
+  on 0 (this is what :meth:`update` does).
+* ``params`` (float64, 1-D) holds every gain and constant the kernel reads;
+  it is a copy and the kernel never writes it.
+* ``aux`` (float64, 1-D) is scratch the kernel writes; for the mixing
+  estimators ``aux[0] = Delta`` and ``aux[1:1 + p] = calY`` after a step.
+
+The estimate is ``estimator.output(work)`` (a slice: the last ``q`` entries for
+the mixing estimators, the whole state for the gradient). Kernels are cached
+per (equations, sizes, ``G``), so the engine compiles them once.
 """
 
 from __future__ import annotations
@@ -39,11 +59,14 @@ class BatchResult:
 class AbstractEstimator:
     """Abstract base of all estimators.
 
-    Subclasses set ``p`` (regressor length), ``_state`` (flat state) and
-    implement :meth:`rhs`, :meth:`_step`, :meth:`output` and :meth:`initial_state`.
+    Subclasses set ``p`` (regressor length), ``gamma`` (the adaptation gain
+    of the estimate, read by the stall detector), ``_state`` (flat state) and
+    implement :meth:`rhs`, :meth:`_step`, :meth:`output`, :meth:`initial_state`
+    and :meth:`compiled_step`.
     """
 
     p: int
+    gamma: float
     _state: np.ndarray
 
     # -- state ---------------------------------------------------------
@@ -147,6 +170,16 @@ class AbstractEstimator:
         return self.output(self._state).copy()
 
     def _step(self, y, omega, dt) -> int:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def compiled_step(self):  # pragma: no cover - abstract
+        """``(kernel, params, aux)``: the compiled step of the protocol described in :mod:`.base`.
+
+        Raises
+        ------
+        TypeError
+            When the estimator cannot run compiled (e.g. a plain-Python ``G``).
+        """
         raise NotImplementedError
 
     def batch(self, t, Y, Omega) -> BatchResult:

@@ -1,34 +1,54 @@
-"""The G+D interlaced estimator of Lemma 1, eqs. (intestt) and (aydelt)."""
+"""The G+D interlaced estimator of Lemma 1, eqs. (intestt) and (aydelt), and its normalised-gradient variant."""
 
 from __future__ import annotations
 
 from typing import Callable
 
 import numpy as np
-from numba.core.registry import CPUDispatcher
 
-from .._validation import as_matrix, as_vector, call_checked, positive_definite, positive_scalar, reject_unknown
+from .._validation import as_vector, nonnegative_scalar, positive_scalar, reject_unknown
 from . import _kernels as K
-from .base import AbstractEstimator
+from . import _kernels_ext as KX
+from .mixing import MixingEstimator
 
-__all__ = ["GDEstimator"]
-
-_FUSED_CACHE: dict = {}
-
-
-def _fd_jacobian_py(G, theta, G0):
-    q = theta.size
-    J = np.empty((G0.size, q))
-    for k in range(q):
-        hk = np.finfo(float).eps ** (1 / 3) * max(1.0, abs(theta[k]))
-        tp, tm = theta.copy(), theta.copy()
-        tp[k] += hk
-        tm[k] -= hk
-        J[:, k] = (np.asarray(G(tp), dtype=float) - np.asarray(G(tm), dtype=float)) / (2 * hk)
-    return J
+__all__ = ["GDEstimator", "NormalizedGDEstimator"]
 
 
-class GDEstimator(AbstractEstimator):
+class _GradientFirstStage(MixingEstimator):
+    """First stage ``theta_g' = g Omega (Y - Omega^T theta_g)``, ``Phi' = -g Omega Omega^T Phi`` with gain ``g = _gain(omega)``.
+
+    State ``[theta_g (p), Phi (p*p)]``; mixing eq. (aydelt):
+    ``Delta = det(I - Phi)``, ``calY = adj(I - Phi)(theta_g - Phi theta_g0)``.
+    """
+
+    _mix_kernel = staticmethod(KX.gd_mix)
+
+    def _gain(self, omega) -> float:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _first_initial(self) -> np.ndarray:
+        return np.concatenate([self.theta_g0, np.eye(self.p).ravel()])
+
+    def _first_field(self, first, y, omega) -> np.ndarray:
+        p = self.p
+        d = np.empty(p + p * p)
+        K.first_stage_field(first[:p], first[p:].reshape(p, p), y, omega, self._gain(omega), d[:p],
+                            d[p:].reshape(p, p))
+        return d
+
+    @property
+    def theta_g(self) -> np.ndarray:
+        """First-stage gradient estimate of ``G(theta)`` (eq. (thegt))."""
+        return self._state[:self.p].copy()
+
+    @property
+    def Phi(self) -> np.ndarray:
+        """Transition matrix of the first stage (eq. (phit))."""
+        p = self.p
+        return self._state[p:p + p * p].reshape(p, p).copy()
+
+
+class GDEstimator(_GradientFirstStage):
     """G+D estimator (Lemma 1): gradient first stage, DREM-like mixing, monotone second stage.
 
     Continuous-time equations (eqs. (thegt), (phit), (thet), (delt), (yt))::
@@ -46,7 +66,9 @@ class GDEstimator(AbstractEstimator):
     ``exp(-gamma_g dt Omega Omega^T)``), so ``theta_g - Phi theta_g0 =
     (I - Phi) G(theta)`` holds to rounding at every step; the second stage is
     an exponential-Euler step with ``Delta``, ``calY`` held at their new values
-    (exact when ``T G`` is affine, stable at any ``dt``).
+    (exact when ``T G`` is affine, stable at any ``dt``). The second stage and
+    the projection are shared with the other mixing estimators
+    (:class:`~powerbalance.estimators.mixing.MixingEstimator`).
 
     Parameters
     ----------
@@ -63,10 +85,18 @@ class GDEstimator(AbstractEstimator):
     theta0 : array_like (q,)
     G_jacobian : callable ``theta -> (p, q)``, optional
         Jacobian of ``G``; central differences when omitted.
+    projection : Box, ConvexSet or (lower, upper), optional
+        Keep ``theta_hat`` in this convex set (see :mod:`powerbalance.estimators.projection`).
 
     Attributes
     ----------
-    theta_hat, theta_g, Phi, delta, calY
+    theta_hat, theta_g, Phi, delta, calY, effective_rate
+
+    References
+    ----------
+    Wang L, Ortega R, Bobtsov A, Romero J, Yi B. Identifiability implies robust, globally
+    exponentially convergent on-line parameter estimation. arXiv:2108.08436 (the paper's
+    [WANetal], Proposition 7: the G+D estimator).
 
     Examples
     --------
@@ -78,117 +108,75 @@ class GDEstimator(AbstractEstimator):
     array([1., 1.])
     """
 
+    _first_stage_kernel = staticmethod(K.gd_first_stage)
+
     def __init__(self, *, G: Callable, T, P, gamma_g, gamma, theta_g0, theta0, G_jacobian: Callable | None = None,
-                 **kwargs):
+                 projection=None, **kwargs):
         reject_unknown("GDEstimator", kwargs)
         if not callable(G):
             raise TypeError(f"G: expected a callable theta -> (p,), got {type(G).__name__}")
-        theta0 = as_vector("theta0", theta0)
-        q = theta0.size
         theta_g0 = as_vector("theta_g0", theta_g0)
-        p = theta_g0.size
-        call_checked("G", G, (theta0.copy(),), (p,))
-        if p < q:
-            raise ValueError(f"theta_g0: A3 needs p >= q = {q}, got p = {p}")
-        T = as_matrix("T", T, (q, p))
-        P = positive_definite("P", P, q)
+        self._init_second_stage(G=G, T=T, P=P, gamma=gamma, theta0=theta0, p=theta_g0.size, p_name="theta_g0",
+                                G_jacobian=G_jacobian)
         self.gamma_g = positive_scalar("gamma_g", gamma_g)
-        self.gamma = positive_scalar("gamma", gamma)
-        if G_jacobian is not None:
-            call_checked("G_jacobian", G_jacobian, (theta0.copy(),), (p, q))
-        self.G, self.G_jacobian, self.T, self.P = G, G_jacobian, T, P
-        self.p, self.q = p, q
-        self.theta_g0, self.theta0 = theta_g0, theta0
-        self._params = np.concatenate([[self.gamma_g, self.gamma], (P @ T).ravel(), theta_g0])
-        self._aux = np.zeros(1 + p)
-        self._state = self.initial_state()
-        self._fused = None
-        self.backend = "numba" if isinstance(G, CPUDispatcher) and (
-            G_jacobian is None or isinstance(G_jacobian, CPUDispatcher)) else "python"
+        self.theta_g0 = theta_g0
+        self._n1 = self.p + self.p * self.p
+        self._params = np.concatenate([[self.gamma_g, self.gamma], self._PT.ravel(), theta_g0])
+        self._finish_init(projection)
 
-    # -- layout --------------------------------------------------------
-    def initial_state(self) -> np.ndarray:
-        p = self.p
-        return np.concatenate([self.theta_g0, np.eye(p).ravel(), self.theta0])
+    def _gain(self, omega) -> float:
+        return self.gamma_g
 
-    def _parts(self, state):
-        p, q = self.p, self.q
-        return state[:p], state[p:p + p * p].reshape(p, p), state[p + p * p:]
 
-    @property
-    def theta_hat(self) -> np.ndarray:
-        """Current estimate of ``theta`` (eq. (thet))."""
-        return self._parts(self._state)[2].copy()
+class NormalizedGDEstimator(_GradientFirstStage):
+    """G+D with a normalised-gradient first stage: gain ``gamma_g / (1 + mu |Omega|^2)``.
 
-    @property
-    def theta_g(self) -> np.ndarray:
-        """First-stage gradient estimate of ``G(theta)`` (eq. (thegt))."""
-        return self._parts(self._state)[0].copy()
+    ::
 
-    @property
-    def Phi(self) -> np.ndarray:
-        """Transition matrix of the first stage (eq. (phit))."""
-        return self._parts(self._state)[1].copy()
+        theta_g' = gamma_g Omega (Y - Omega^T theta_g) / (1 + mu |Omega|^2)
+        Phi'     = -gamma_g Omega Omega^T Phi / (1 + mu |Omega|^2),     Phi(0) = I_p
 
-    @property
-    def delta(self) -> float:
-        """``Delta = det(I - Phi)`` (eq. (delt))."""
-        return self.delta_of(self._state)
+    with the mixing and second stage of :class:`GDEstimator` (``|Omega|`` is
+    the Frobenius norm when ``Y`` is a vector). Normalisation bounds the
+    first-stage rates by ``gamma_g / mu`` whatever the size of ``Omega`` (the
+    circuit's ``Omega_3 = F[x2^2]`` reaches 225, so G+D's rates reach
+    ``5e6 1/s``), which makes the loop far less stiff, and makes the first
+    stage invariant to a rescaling of ``(Y, Omega)`` for ``mu |Omega|^2 >> 1``.
+    It does not change which directions get excited: a direction carrying a
+    small share of ``|Omega|^2`` is excited *more slowly* than by G+D at the
+    same ``gamma_g``. For held signals the normalised gain is constant, so the
+    sampled step is G+D's exact step with ``dt / (1 + mu |Omega|^2)`` in the
+    first stage.
 
-    @property
-    def calY(self) -> np.ndarray:
-        """``adj(I - Phi)(theta_g - Phi theta_g0)`` (eq. (yt))."""
-        tg, Phi, _ = self._parts(self._state)
-        return K.mixing(tg.copy(), Phi.copy(), self.theta_g0)[1]
+    Parameters
+    ----------
+    G, T, P, gamma, theta_g0, theta0, G_jacobian, projection
+        As for :class:`GDEstimator`.
+    gamma_g : float > 0
+    mu : float >= 0
+        Normalisation weight (``mu = 0`` is G+D).
 
-    def output(self, state) -> np.ndarray:
-        return self._parts(state)[2]
+    References
+    ----------
+    Ioannou, P. A. and Sun, J., *Robust Adaptive Control*, 1996, §4.3 (normalised gradient).
+    """
 
-    def delta_of(self, state) -> float:
-        tg, Phi, _ = self._parts(state)
-        return float(K.det_adj(np.eye(self.p) - Phi)[0])
+    _first_stage_kernel = staticmethod(KX.ngd_first_stage)
 
-    def jacobian_G(self, theta) -> np.ndarray:
-        """``dG/dtheta`` at ``theta``: the user's Jacobian or central differences."""
-        if self.G_jacobian is not None:
-            return np.asarray(self.G_jacobian(theta), dtype=float)
-        return _fd_jacobian_py(self.G, theta, np.asarray(self.G(theta), dtype=float))
+    def __init__(self, *, G: Callable, T, P, gamma_g, gamma, mu, theta_g0, theta0,
+                 G_jacobian: Callable | None = None, projection=None, **kwargs):
+        reject_unknown("NormalizedGDEstimator", kwargs)
+        if not callable(G):
+            raise TypeError(f"G: expected a callable theta -> (p,), got {type(G).__name__}")
+        theta_g0 = as_vector("theta_g0", theta_g0)
+        self._init_second_stage(G=G, T=T, P=P, gamma=gamma, theta0=theta0, p=theta_g0.size, p_name="theta_g0",
+                                G_jacobian=G_jacobian)
+        self.gamma_g = positive_scalar("gamma_g", gamma_g)
+        self.mu = nonnegative_scalar("mu", mu)
+        self.theta_g0 = theta_g0
+        self._n1 = self.p + self.p * self.p
+        self._params = np.concatenate([[self.gamma_g, self.gamma], self._PT.ravel(), theta_g0, [self.mu]])
+        self._finish_init(projection)
 
-    # -- continuous-time face ------------------------------------------
-    def rhs(self, state, y, omega) -> np.ndarray:
-        """Vector field of eqs. (thegt), (phit), (thet) at a flat state.
-
-        ``y`` has shape (m,), ``omega`` shape (p, m).
-        """
-        tg, Phi, th = self._parts(state)
-        d_tg = self.gamma_g * (omega @ (y - omega.T @ tg))
-        d_Phi = -self.gamma_g * (omega @ (omega.T @ Phi))
-        delta, calY = K.mixing(np.ascontiguousarray(tg), np.ascontiguousarray(Phi), self.theta_g0)
-        G_hat = np.asarray(self.G(th), dtype=float)
-        d_th = K.second_stage_field(delta, calY, G_hat, self._params[2:2 + self.q * self.p].reshape(self.q, self.p),
-                                    self.gamma)
-        return np.concatenate([d_tg, d_Phi.ravel(), d_th])
-
-    # -- sampled-data face ---------------------------------------------
-    def _step(self, y, omega, dt) -> int:
-        work = self._state.copy()
-        p, q = self.p, self.q
-        if self.backend == "numba":
-            if self._fused is None:
-                key = (self.G, self.G_jacobian)
-                if key not in _FUSED_CACHE:
-                    _FUSED_CACHE[key] = K.make_fused_update(self.G, self.G_jacobian)
-                self._fused = _FUSED_CACHE[key]
-            status = self._fused(work, self._params, y, omega, dt, p, q, self._aux)
-        else:
-            status = K.gd_first_stage(work, self._params, y, omega, dt, p, q, self._aux)
-            if status == K.OK:
-                th = work[p + p * p:].copy()
-                G_hat = np.asarray(self.G(th), dtype=float)
-                J_G = self.jacobian_G(th)
-                if G_hat.shape != (p,) or J_G.shape != (p, q):
-                    raise ValueError(f"G: expected shapes ({p},) and Jacobian ({p}, {q}), got {G_hat.shape} and {J_G.shape}")
-                status = K.gd_second_stage(work, self._params, G_hat, J_G, dt, p, q, self._aux)
-        if status == K.OK:
-            self._state = work
-        return status
+    def _gain(self, omega) -> float:
+        return self.gamma_g / (1.0 + self.mu * float(np.sum(np.square(omega))))

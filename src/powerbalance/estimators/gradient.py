@@ -6,6 +6,7 @@ import numpy as np
 
 from .._validation import as_vector, positive_scalar, reject_unknown
 from . import _kernels as K
+from . import _kernels_ext as KX
 from .base import AbstractEstimator
 
 __all__ = ["GradientEstimator"]
@@ -52,6 +53,10 @@ class GradientEstimator(AbstractEstimator):
     def rhs(self, state, y, omega) -> np.ndarray:
         """Vector field of eq. (graest); ``y`` (m,), ``omega`` (p, m)."""
         return self.gamma * (omega @ (y - omega.T @ state))
+
+    def compiled_step(self):
+        """``(kernel, params, aux)`` of the compiled-step protocol; ``params = [gamma]``."""
+        return KX.gradient_step, np.array([self.gamma]), np.zeros(1)
 
     def _step(self, y, omega, dt) -> int:
         work = self._state.copy()

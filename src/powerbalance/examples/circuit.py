@@ -43,6 +43,25 @@ so the unexcited error direction is (1, 1.5) and the ratio of the estimates
 goes to 1.5 whatever happens, and the loop then regulates. G+D from
 ``x(0) = 0`` converges for ``theta2_hat(0) <= 1`` and stalls (Delta ~ 1e-3)
 from larger starts; this is the paper's estimator, not a numerical artefact.
+
+Example settings of the other estimators (``simulate("lsd" | "drem" | "ngd" | "default")``)
+-----------------------------------------------------------------------------------------
+Same ``T``, ``P``, ``theta_hat(0)`` and second-stage gain ``gamma = 50`` as G+D;
+chosen on six corner starts, then measured on the grids of BENCHMARKS.md
+("Robustness (issue 4)"):
+
+* ``"lsd"`` (the recommended ``"default"``): ``f0 = 1e4``, no forgetting. Then
+  ``1 / f0 = 1e-4`` is far below the transient's excitation (``Omega_3 ~ 225``)
+  and far above the rounding floor of ``M = int Omega Omega^T``
+  (``eps |M| ~ 1e-10``, so ``f0`` up to ~1e7 is safe); converges from every
+  start of both grids.
+* ``"drem"``: ``a = 0`` (pure integral: with forgetting ``a > 0`` the
+  transient's excitation is forgotten and it stalls from every start),
+  ``mu = 1``, ``scale = 30``; ``Delta`` then grows without bound
+  (~1e5 at 20 s), which a stiff integrator and the exact sampled step absorb.
+* ``"ngd"``: ``gamma_g = 1e4``, ``mu = 1`` (first-stage rates at most 1e4 1/s
+  instead of G+D's 5e6); it stalls where G+D stalls: a faster gradient first
+  stage makes ``Phi`` follow the turning regressor instead of decaying.
 """
 
 from __future__ import annotations
@@ -187,6 +206,12 @@ EXAMPLE = Example(
     gd=dict(T=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), P=np.eye(2), gamma_g=100.0, gamma=50.0,
             theta0=np.array([0.5, 0.5]), theta_g0=np.zeros(3)),
     gradient=dict(gamma=30.0, theta0=np.zeros(3)),
+    lsd=dict(T=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), P=np.eye(2), f0=1e4, gamma=50.0,
+             theta0=np.array([0.5, 0.5])),
+    drem=dict(T=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), P=np.eye(2), a=0.0, mu=1.0, scale=30.0, gamma=50.0,
+              theta0=np.array([0.5, 0.5])),
+    ngd=dict(T=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), P=np.eye(2), gamma_g=1e4, mu=1.0, gamma=50.0,
+             theta0=np.array([0.5, 0.5]), theta_g0=np.zeros(3)),
     sources=np.array([E_SOURCE]), x_star=X_STAR,
     notes=dict(E=E_SOURCE, alpha=ALPHA, kp=KP, kappa=KAPPA,
                recovery="theta2_hat = Theta3_hat / max(Theta1_hat, 1e-3)**alpha"),
@@ -201,18 +226,21 @@ def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta
 
     Parameters
     ----------
-    estimator : {"gd", "gradient"}
+    estimator : {"gd", "gradient", "lsd", "drem", "ngd", "default"}
+        ``"default"`` is the recommended estimator (``"lsd"``).
     t_final : float, default 20
     x0 : array_like (2,), default (0, 0)
     theta0 : array_like
         ``theta_hat(0)`` (2,) for G+D, default (0.5, 0.5); ``Theta_hat(0)`` (3,)
         for the gradient, default 0.
-    theta_g0 : array_like (3,), default 0 (G+D only)
+    theta_g0 : array_like (3,), default 0 (G+D, normalised G+D, LS+D)
     lam : float or filter, default 10
     engine : {"scipy", "fast"}
     **kwargs
-        Gains (``gamma``, ``gamma_g``, ``T``, ``P``) and integrator options
-        (``method``, ``rtol``, ``atol``, ``n_points``).
+        Gains (``gamma``, ``gamma_g``, ``T``, ``P``, ``f0``, ``beta``, ``a``, ``mu``,
+        ``scale``, ``projection`` as the estimator takes them), integrator options
+        (``method``, ``rtol``, ``atol``, ``n_points``) and ``measurement_noise``,
+        ``noisy_control``, ``stall``, ``x_bound`` (see :func:`powerbalance.simulate`).
 
     Returns
     -------

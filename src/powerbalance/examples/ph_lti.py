@@ -29,6 +29,24 @@ gradient gains (gamma <~ 25): at gamma = 100 the leftover error is ~1e-3.
 From ``x(0) = (1, 0)`` G+D is less robust (``Delta`` settles at 0.48 and
 it stalls for some starts). ``theta_hat`` stays between 2 and 4 in both
 schemes, away from the singularity of ``beta`` at 0.
+
+Example settings of the other estimators (``simulate("lsd" | "drem" | "ngd" | "default")``)
+-----------------------------------------------------------------------------------------
+Same ``T``, ``P``, ``theta_hat(0) = 4`` and ``gamma = 10`` as G+D, and a projection
+onto ``theta_hat >= 0.1`` (:class:`~powerbalance.estimators.Box`) that keeps
+``beta = -x1 / theta_hat - x2`` defined whatever the noise does; chosen on a
+5 x 5 grid, measured in BENCHMARKS.md ("Robustness (issue 4)"):
+
+* ``"lsd"`` (the recommended ``"default"``): ``f0 = 1e6``. The excitation
+  scales as ``|x(0)|^4`` (``Omega = -F[u x]``); ``1 / f0 = 1e-6`` lets starts
+  with smaller ``|x(0)|`` converge (with ``f0 = 1e4`` it stalls from ``|x(0)| = 0.1``);
+* ``"drem"``: ``a = 0``, ``mu = 1``, ``scale = 1000`` (``Delta = det(1000 Omega_e)``:
+  the transient's ``int Omega Omega^T`` is ~1e-3..1);
+* ``"ngd"``: ``gamma_g = 1000`` (G+D's), ``mu = 1``.
+
+A wrong ``theta_hat`` can make the certainty-equivalent loop unstable
+(``theta_hat(0) = 0.25`` from ``x(0) = (cos phi, sin phi)``, ``phi = 3 pi / 5``: ``|x|`` grows like
+``e^{3 t}`` while G+D's ``Delta`` stays at 0.015); pass ``x_bound`` to stop such runs.
 """
 
 from __future__ import annotations
@@ -37,12 +55,14 @@ import numpy as np
 from numba import njit
 
 from ..model import Plant, PowerBalance
+from ..estimators import Box
 from ..regression import PBEP, StandardLRE
 from ._common import Example
 
 A_ROT = 5.0
 THETA_TRUE = 2.0
 THETA = np.array([THETA_TRUE])
+THETA_MIN = 0.1  # lower bound of the projection of lsd/drem/ngd: beta = -x1/theta_hat - x2 stays defined
 
 
 @njit(cache=True)
@@ -139,6 +159,12 @@ EXAMPLE = Example(
     gd=dict(T=np.array([[1.0, 0.0]]), P=np.eye(1), gamma_g=1000.0, gamma=10.0,
             theta0=np.array([4.0]), theta_g0=np.zeros(2)),
     gradient=dict(gamma=10.0, theta0=np.array([4.0, 16.0])),
+    lsd=dict(T=np.array([[1.0, 0.0]]), P=np.eye(1), f0=1e6, gamma=10.0, theta0=np.array([4.0]),
+             projection=Box([THETA_MIN], [np.inf])),
+    drem=dict(T=np.array([[1.0, 0.0]]), P=np.eye(1), a=0.0, mu=1.0, scale=1000.0, gamma=10.0, theta0=np.array([4.0]),
+              projection=Box([THETA_MIN], [np.inf])),
+    ngd=dict(T=np.array([[1.0, 0.0]]), P=np.eye(1), gamma_g=1000.0, mu=1.0, gamma=10.0, theta0=np.array([4.0]),
+             theta_g0=np.zeros(2), projection=Box([THETA_MIN], [np.inf])),
     x_star=np.zeros(2),
     notes=dict(a=A_ROT, recovery="theta_hat = Theta1_hat"),
 )
@@ -150,7 +176,8 @@ def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta
 
     Parameters
     ----------
-    estimator : {"gd", "gradient"}
+    estimator : {"gd", "gradient", "lsd", "drem", "ngd", "default"}
+        ``"default"`` is the recommended estimator (``"lsd"``).
     t_final : float, default 20
     x0 : array_like (2,), default (0, 1)
     theta0 : array_like

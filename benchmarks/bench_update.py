@@ -1,0 +1,146 @@
+"""``GDEstimator.update`` (p = 3, the circuit's ``G``) from a Python loop vs a plain numpy version of the same step.
+
+The numpy version is what a user would write for the exact sampled-data G+D
+step with ``(y, Omega)`` held over ``dt`` (module docstring of
+:mod:`powerbalance.estimators.gd`):
+
+* first stage: ``c = -expm1(-gamma_g dt |Omega|^2) / |Omega|^2``,
+  ``theta_g -= c Omega (Omega^T theta_g - y)``, ``Phi -= c Omega (Omega^T Phi)``;
+* mixing: ``Delta = det(I - Phi)``, ``calY = adj(I - Phi)(theta_g - Phi theta_g0)``
+  (adjugate by cofactors);
+* second stage, exponential Euler with ``Delta``, ``calY`` held:
+  ``theta += [expm([[dt J, dt F], [0, 0]])]_{:q, q}``, ``F = gamma Delta PT (calY - Delta G)``,
+  ``J = -gamma Delta^2 PT dG/dtheta`` (``scipy.linalg.expm``).
+
+Both are fed the same sequence of ``(y, Omega)`` (the circuit's regression
+signals along a closed-loop run) and must give the same estimates to 1e-12.
+Reported: calls per second (median of repeats), ratio in the same run.
+
+Usage::
+
+    python benchmarks/bench_update.py [--calls 2000] [--repeat 7]
+"""
+
+from __future__ import annotations
+
+import os
+
+# Single-threaded BLAS/LAPACK for both contenders: on a shared 2-core machine OpenBLAS's thread pool turns
+# each tiny LAPACK call (det, solve inside expm) into milliseconds of wake-ups, which would flatter the
+# compiled code. Set before numpy is imported; override from the environment if wanted.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import sys
+import time
+
+import numpy as np
+import scipy.linalg
+
+
+def cofactor_adjugate(A):
+    """Adjugate of a square matrix from its cofactors (numpy determinants of the minors)."""
+    p = A.shape[0]
+    C = np.empty_like(A)
+    for i in range(p):
+        for j in range(p):
+            minor = np.delete(np.delete(A, i, axis=0), j, axis=1)
+            C[i, j] = (-1.0) ** (i + j) * np.linalg.det(minor)
+    return C.T
+
+
+class NumpyGD:
+    """The exact G+D step written with numpy and scipy, as a user would."""
+
+    def __init__(self, G, G_jacobian, T, P, gamma_g, gamma, theta_g0, theta0):
+        self.G, self.G_jacobian = G, G_jacobian
+        self.PT = np.asarray(P, float) @ np.asarray(T, float)
+        self.gamma_g, self.gamma = float(gamma_g), float(gamma)
+        self.theta_g0 = np.array(theta_g0, float)
+        self.theta_g = self.theta_g0.copy()
+        self.Phi = np.eye(self.theta_g0.size)
+        self.theta = np.array(theta0, float)
+
+    def update(self, y, omega, dt):
+        omega = np.asarray(omega, float).reshape(-1)
+        n2 = omega @ omega
+        if n2 > 0.0:
+            c = -np.expm1(-self.gamma_g * dt * n2) / n2
+            self.theta_g = self.theta_g - c * omega * (omega @ self.theta_g - y)
+            self.Phi = self.Phi - c * np.outer(omega, omega @ self.Phi)
+        A = np.eye(self.Phi.shape[0]) - self.Phi
+        delta = np.linalg.det(A)
+        calY = cofactor_adjugate(A) @ (self.theta_g - self.Phi @ self.theta_g0)
+        G_hat = np.asarray(self.G(self.theta), float)
+        F = self.gamma * delta * self.PT @ (calY - delta * G_hat)
+        J = -self.gamma * delta ** 2 * self.PT @ np.asarray(self.G_jacobian(self.theta), float)
+        q = self.theta.size
+        M = np.zeros((q + 1, q + 1))
+        M[:q, :q] = dt * J
+        M[:q, q] = dt * F
+        self.theta = self.theta + scipy.linalg.expm(M)[:q, q]
+        return self.theta.copy()
+
+
+def signals(n_calls, dt):
+    """(Y, Omega) of the circuit along the first n_calls * dt seconds of a closed-loop run."""
+    from powerbalance.examples import circuit
+
+    t_final = n_calls * dt
+    r = circuit.simulate("gd", t_final=t_final, n_points=n_calls + 1, stall=None)
+    return r.y[:-1, 0].copy(), r.omega[:-1, :, 0].copy()
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--calls", type=int, default=2000, help="updates per timed run")
+    ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--dt", type=float, default=1e-3)
+    args = ap.parse_args(argv)
+
+    from powerbalance.estimators import GDEstimator
+    from powerbalance.examples import circuit
+
+    cfg = circuit.EXAMPLE.gd
+    kw = dict(G=circuit.G, G_jacobian=circuit.G_jacobian, T=cfg["T"], P=cfg["P"], gamma_g=cfg["gamma_g"],
+              gamma=cfg["gamma"], theta_g0=cfg["theta_g0"], theta0=cfg["theta0"])
+    Ys, Oms = signals(args.calls, args.dt)
+    dt = args.dt
+
+    def run_lib():
+        est = GDEstimator(**kw)
+        out = np.empty((args.calls, 2))
+        t0 = time.perf_counter()
+        for k in range(args.calls):
+            out[k] = est.update(Ys[k], Oms[k], dt)
+        return time.perf_counter() - t0, out
+
+    def run_np():
+        est = NumpyGD(**kw)
+        out = np.empty((args.calls, 2))
+        t0 = time.perf_counter()
+        for k in range(args.calls):
+            out[k] = est.update(Ys[k], Oms[k], dt)
+        return time.perf_counter() - t0, out
+
+    _, ref = run_lib()                     # compile
+    _, base = run_np()
+    diff = np.abs(ref - base).max()
+    print(f"same numbers: max |library - numpy| over {args.calls} updates = {diff:.2e} (must be <= 1e-12)")
+    if not diff <= 1e-12:
+        raise SystemExit("the numpy baseline does not reproduce the library")
+
+    t_lib, t_np = [], []
+    for _ in range(args.repeat):
+        t_lib.append(run_lib()[0])
+        t_np.append(run_np()[0])
+    ml, mn = float(np.median(t_lib)), float(np.median(t_np))
+    print(f"GDEstimator.update (numba kernel):  {args.calls / ml:10.0f} calls/s  ({ml / args.calls * 1e6:6.2f} us/call)")
+    print(f"numpy + scipy.linalg.expm baseline: {args.calls / mn:10.0f} calls/s  ({mn / args.calls * 1e6:6.2f} us/call)")
+    print(f"ratio: {mn / ml:.1f}x (target >= 10x); medians of {args.repeat} runs of {args.calls} calls, same process")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

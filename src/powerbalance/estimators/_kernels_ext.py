@@ -1,0 +1,339 @@
+"""Compiled kernels of the mixing estimators beyond G+D (issue 4), and the compiled-step factory.
+
+Everything builds on :mod:`powerbalance.estimators._kernels` (G+D first stage,
+mixing, second stage) and :mod:`powerbalance.linalg`; nothing here changes them.
+
+State layouts (flat, ``n1`` first-stage entries, then ``theta_hat`` (q)):
+
+* G+D, normalised G+D: ``[theta_g (p), Phi (p*p)]``,                 ``n1 = p + p*p``
+* LS+D:                ``[M (p*p), N (p), psi (1)]``,                ``n1 = p*p + p + 1``
+* DREM:                ``[Omega_e (p*p), Y_e (p)]``,                 ``n1 = p*p + p``
+
+``params`` always start ``[rate, gamma, PT (q*p, row major), ...]`` (``rate``
+is ``gamma_g``, ``beta`` or ``a``): the layout of G+D, so that the
+exponential-Euler second stage :func:`powerbalance.estimators._kernels.gd_second_stage`
+is reused unchanged on the view ``work[n1 - p - p*p:]`` (whose last ``q``
+entries are ``theta_hat``). An optional projection tail
+``[lower (q), upper (q), W (q*q)]`` (``W = P^{-1}``) ends the params of
+:meth:`~powerbalance.estimators.mixing.MixingEstimator.compiled_step`.
+
+Every first-stage kernel has the signature
+``first_stage(work, params, y, omega, dt, p, q, aux) -> status`` and leaves
+``aux = [Delta, calY (p)]`` for the new first-stage state; statuses are those
+of :mod:`._kernels` (0 ok, 1 non-finite input, 2 non-finite result).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ._kernels import (BAD_INPUT, BAD_RESULT, OK, all_finite, fd_jacobian, gd_first_stage, gd_second_stage,
+                       gradient_update, mixing)
+
+# ----------------------------------------------------------------------------- second stage + projection
+
+
+@njit(cache=True)
+def second_stage(work, params, n1, G_hat, J_G, dt, p, q, aux):
+    """Exponential-Euler step of eq. (thet) on ``work[n1:]`` (see :func:`._kernels.gd_second_stage`)."""
+    return gd_second_stage(work[n1 - p - p * p:], params, G_hat, J_G, dt, p, q, aux)
+
+
+@njit(cache=True)
+def box_project(z, lower, upper, W):
+    """``z <- argmin_{lower <= th <= upper} (th - z)^T W (th - z)`` in place (metric projection onto a box).
+
+    Cyclic coordinate descent on the strictly convex quadratic (exact in one
+    sweep when ``W`` is diagonal); bounds may be infinite. Projection in the
+    metric ``W = P^{-1}`` of the Lyapunov function ``V = e^T P^{-1} e / 2`` is
+    non-expansive towards any point of the box, so it never increases ``V``.
+    """
+    q = z.shape[0]
+    z0 = z.copy()
+    diagonal = True
+    for i in range(q):
+        for j in range(q):
+            if i != j and W[i, j] != 0.0:
+                diagonal = False
+    for i in range(q):
+        z[i] = min(max(z0[i], lower[i]), upper[i])
+    if diagonal:
+        return
+    for _ in range(200):
+        change = 0.0
+        scale = 1.0
+        for i in range(q):
+            g = 0.0
+            for j in range(q):
+                g += W[i, j] * (z[j] - z0[j])
+            new = min(max(z[i] - g / W[i, i], lower[i]), upper[i])
+            change = max(change, abs(new - z[i]))
+            scale = max(scale, abs(new))
+            z[i] = new
+        if change <= 1e-15 * scale:
+            return
+
+
+@njit(cache=True)
+def box_tangent(theta, v, lower, upper, W):
+    """``v <-`` its ``W``-metric projection onto the tangent cone of the box at ``theta`` (in place).
+
+    Components with ``theta_i <= lower_i`` may only grow, those with
+    ``theta_i >= upper_i`` only shrink: the continuous-time projection operator
+    whose field never increases ``V = e^T W e / 2`` more than the unprojected one.
+    """
+    q = theta.shape[0]
+    lo = np.empty(q)
+    hi = np.empty(q)
+    active = False
+    for i in range(q):
+        lo[i] = -np.inf
+        hi[i] = np.inf
+        if theta[i] <= lower[i]:
+            lo[i] = 0.0
+            active = True
+        if theta[i] >= upper[i]:
+            hi[i] = 0.0
+            active = True
+    if active:
+        box_project(v, lo, hi, W)
+
+
+# ----------------------------------------------------------------------------- information accumulation
+
+
+@njit(cache=True)
+def information_step(M, N, y, omega, beta, h, w):
+    """Exact step of ``M' = -beta M + w Omega Omega^T``, ``N' = -beta N + w Omega y`` for held signals.
+
+    ``M+ = e^{-beta h} M + c w Omega Omega^T`` and ``N+ = e^{-beta h} N + c w Omega y`` with
+    ``c = (1 - e^{-beta h}) / beta`` (``c = h`` for ``beta = 0``). Returns ``e^{-beta h}``.
+    """
+    p, m = omega.shape
+    if beta > 0.0:
+        decay = np.exp(-beta * h)
+        c = -np.expm1(-beta * h) / beta
+    else:
+        decay = 1.0
+        c = h
+    cw = c * w
+    for i in range(p):
+        s = 0.0
+        for k in range(m):
+            s += omega[i, k] * y[k]
+        N[i] = decay * N[i] + cw * s
+        for j in range(p):
+            s = 0.0
+            for k in range(m):
+                s += omega[i, k] * omega[j, k]
+            M[i, j] = decay * M[i, j] + cw * s
+    return decay
+
+
+@njit(cache=True)
+def information_field(M, N, y, omega, beta, w, dM, dN):
+    """``dM = -beta M + w Omega Omega^T``, ``dN = -beta N + w Omega y`` (continuous face of :func:`information_step`)."""
+    p, m = omega.shape
+    for i in range(p):
+        s = 0.0
+        for k in range(m):
+            s += omega[i, k] * y[k]
+        dN[i] = -beta * N[i] + w * s
+        for j in range(p):
+            s = 0.0
+            for k in range(m):
+                s += omega[i, k] * omega[j, k]
+            dM[i, j] = -beta * M[i, j] + w * s
+
+
+@njit(cache=True)
+def frob2(omega):
+    s = 0.0
+    for v in omega.ravel():
+        s += v * v
+    return s
+
+
+@njit(cache=True)
+def spectral_mixing(M, N, s, psi, saturate, calY):
+    """Mixing of a symmetric positive semidefinite information pair ``(M, N)``; returns ``Delta``.
+
+    With ``M = sum_i lambda_i v_i v_i^T`` (``lambda_i`` clipped at 0) and ``mu_i = s lambda_i``:
+
+    * ``saturate`` (LS+D): ``Delta = prod_i mu_i / (mu_i + psi) = det(M) / det(M + psi I)``,
+      ``calY = adj(M) N / det(M + psi I)``;
+    * otherwise (DREM): ``Delta = prod_i mu_i = det(s M)``, ``calY = adj(s M) s N``.
+
+    Both are ``calY = sum_i c_i v_i v_i^T N`` with ``c_i lambda_i = Delta``, so
+    ``N = M G`` gives ``calY = Delta G`` to rounding. The eigen-decomposition is
+    accurate to ``eps ||M||`` in each eigenvalue, where cofactors of an
+    ill-conditioned ``M`` would lose ``Delta`` entirely (error ``eps ||M||^p``).
+    A vanishing denominator (``psi`` underflowed with ``M`` singular) gives
+    ``Delta = 0``, ``calY = 0``: no update, never NaN.
+    """
+    p = M.shape[0]
+    lam, V = np.linalg.eigh(M)
+    r = np.empty(p)
+    d = np.empty(p)
+    for i in range(p):
+        mu = s * lam[i]
+        if mu < 0.0:
+            mu = 0.0
+        if saturate:
+            d[i] = mu + psi
+            r[i] = mu / d[i] if d[i] > 0.0 else 0.0
+        else:
+            d[i] = 1.0
+            r[i] = mu
+    delta = 1.0
+    for i in range(p):
+        delta *= r[i]
+    for i in range(p):
+        calY[i] = 0.0
+    for i in range(p):
+        if not d[i] > 0.0:
+            continue
+        c = s / d[i]
+        for j in range(p):
+            if j != i:
+                c *= r[j]
+        vN = 0.0
+        for k in range(p):
+            vN += V[k, i] * N[k]
+        for k in range(p):
+            calY[k] += c * vN * V[k, i]
+    return delta
+
+
+# ----------------------------------------------------------------------------- first stages
+
+
+@njit(cache=True)
+def ngd_first_stage(work, params, y, omega, dt, p, q, aux):
+    """Normalised G+D: the G+D first stage with gain ``gamma_g / (1 + mu |Omega|_F^2)``.
+
+    ``params = [gamma_g, gamma, PT, theta_g0 (p), mu]``. For held signals the
+    normalised gain is a constant, so the step is the exact G+D step with
+    ``dt / (1 + mu |Omega|_F^2)`` in the first stage.
+    """
+    if not (all_finite(y) and all_finite(omega)):
+        return BAD_INPUT
+    mu = params[2 + q * p + p]
+    return gd_first_stage(work, params, y, omega, dt / (1.0 + mu * frob2(omega)), p, q, aux)
+
+
+@njit(cache=True)
+def gd_mix(work, params, p, q, calY):
+    """``Delta``, ``calY`` of the G+D layout ``[theta_g, Phi]`` (eq. (aydelt)) into ``calY``; returns ``Delta``."""
+    theta_g = work[:p]
+    Phi = work[p:p + p * p].reshape(p, p)
+    delta, c = mixing(theta_g, Phi, params[2 + q * p:2 + q * p + p])
+    calY[:] = c
+    return delta
+
+
+@njit(cache=True)
+def lsd_unpack(work, p):
+    M = work[:p * p].reshape(p, p)
+    N = work[p * p:p * p + p]
+    return M, N
+
+
+@njit(cache=True)
+def lsd_first_stage(work, params, y, omega, dt, p, q, aux):
+    """LS+D: exact step of ``M' = -beta M + Omega Omega^T``, ``N' = -beta N + Omega Y``, ``psi' = -beta psi``.
+
+    ``params = [beta, gamma, PT, theta_g0 (p), f0]``.
+    """
+    if not (all_finite(y) and all_finite(omega)):
+        return BAD_INPUT
+    beta = params[0]
+    M, N = lsd_unpack(work, p)
+    decay = information_step(M, N, y, omega, beta, dt, 1.0)
+    work[p * p + p] *= decay
+    aux[0] = spectral_mixing(M, N, 1.0, work[p * p + p], True, aux[1:1 + p])
+    if not all_finite(aux[:1 + p]):
+        return BAD_RESULT
+    return OK
+
+
+@njit(cache=True)
+def lsd_mix(work, params, p, q, calY):
+    M, N = lsd_unpack(work, p)
+    return spectral_mixing(M, N, 1.0, work[p * p + p], True, calY)
+
+
+@njit(cache=True)
+def drem_first_stage(work, params, y, omega, dt, p, q, aux):
+    """DREM (Kreisselmeier extension): exact step of ``Omega_e' = -a Omega_e + w Omega Omega^T``,
+    ``Y_e' = -a Y_e + w Omega Y``, ``w = 1 / (1 + mu |Omega|_F^2)``.
+
+    ``params = [a, gamma, PT, mu, s]``; ``Delta = det(s Omega_e)``.
+    """
+    if not (all_finite(y) and all_finite(omega)):
+        return BAD_INPUT
+    a = params[0]
+    mu = params[2 + q * p]
+    s = params[3 + q * p]
+    M, N = lsd_unpack(work, p)
+    information_step(M, N, y, omega, a, dt, 1.0 / (1.0 + mu * frob2(omega)))
+    aux[0] = spectral_mixing(M, N, s, 0.0, False, aux[1:1 + p])
+    if not all_finite(aux[:1 + p]):
+        return BAD_RESULT
+    return OK
+
+
+@njit(cache=True)
+def drem_mix(work, params, p, q, calY):
+    M, N = lsd_unpack(work, p)
+    return spectral_mixing(M, N, params[3 + q * p], 0.0, False, calY)
+
+
+# ----------------------------------------------------------------------------- compiled steps (protocol)
+
+
+def make_mixing_step(first_stage, n1: int, p: int, q: int, G, G_jacobian=None, box_offset: int = -1):
+    """Compile ``kernel(work, params, y, omega, dt, aux) -> status`` of a mixing estimator.
+
+    One call does the exact first-stage step, the mixing, the exponential-Euler
+    second stage and, when ``box_offset >= 0``, the projection onto the box whose
+    ``[lower, upper, W]`` start at ``params[box_offset]``. ``G`` (and
+    ``G_jacobian``) must be numba dispatchers. On a non-zero status ``work``
+    may be partly advanced: callers pass a copy and keep it only on status 0.
+    """
+    if G_jacobian is None:
+        @njit
+        def jac(theta, G0):
+            return fd_jacobian(G, theta, G0)
+    else:
+        @njit
+        def jac(theta, G0):
+            return G_jacobian(theta)
+
+    box = box_offset >= 0
+    o_lo, o_hi, o_W = box_offset, box_offset + q, box_offset + 2 * q
+
+    @njit
+    def kernel(work, params, y, omega, dt, aux):
+        status = first_stage(work, params, y, omega, dt, p, q, aux)
+        if status != OK:
+            return status
+        th = work[n1:n1 + q].copy()
+        G_hat = np.asarray(G(th), dtype=np.float64)
+        J_G = np.asarray(jac(th, G_hat), dtype=np.float64)
+        status = second_stage(work, params, n1, G_hat, J_G, dt, p, q, aux)
+        if status != OK:
+            return status
+        if box:
+            box_project(work[n1:n1 + q], params[o_lo:o_lo + q], params[o_hi:o_hi + q],
+                        params[o_W:o_W + q * q].reshape(q, q))
+        return OK
+
+    return kernel
+
+
+@njit(cache=True)
+def gradient_step(work, params, y, omega, dt, aux):
+    """The gradient estimator's step (eq. (graest)) in the compiled-step protocol; ``params = [gamma]``."""
+    return gradient_update(work, params[0], y, omega, dt)

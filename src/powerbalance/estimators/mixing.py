@@ -1,0 +1,248 @@
+"""Shared mixing and monotone second stage of the G+D family (Lemma 1, eqs. (thet), (aydelt)).
+
+Every estimator here has a *first stage* driven by the regression
+``Y = Omega^T G(theta)`` that produces a scalar ``Delta(t)`` and a vector
+``calY(t)`` with the property
+
+    calY = Delta G(theta)          whenever  Y = Omega^T G(theta)          (mixing)
+
+and the same *second stage* (eq. (thet)):
+
+    theta_hat' = gamma P T Delta (calY - Delta G(theta_hat))
+               = -gamma Delta^2 P T (G(theta_hat) - G(theta)),
+
+which converges when ``T G`` is strongly P-monotone (A4) and ``Delta`` is
+not square integrable (interval excitation, A7, for G+D). The effective rate
+of the second stage is ``gamma Delta^2``: how the first stage makes ``Delta``
+is what distinguishes the estimators:
+
+================================  ===========================================  =====================
+class                             first stage                                  ``Delta``
+================================  ===========================================  =====================
+:class:`~.gd.GDEstimator`         gradient, ``Phi' = -gamma_g Omega Omega^T Phi``  ``det(I - Phi)``
+:class:`~.gd.NormalizedGDEstimator`  gradient, gain ``gamma_g / (1 + mu |Omega|^2)``  ``det(I - Phi)``
+:class:`~.lsd.LSDEstimator`       least squares, ``F(0) = f0 I``, forgetting   ``det M / det(M + psi I)``
+:class:`~.drem.DREMEstimator`     Kreisselmeier extension                      ``det(s Omega_e)``
+================================  ===========================================  =====================
+
+Flat state: ``[first stage (n1), theta_hat (q)]``. An optional projection
+(:mod:`.projection`) keeps ``theta_hat`` in a convex set.
+
+Compiled-step protocol (see :meth:`AbstractEstimator.compiled_step`): the
+kernel of a mixing estimator does first stage, mixing, second stage and
+projection in one call and leaves ``aux = [Delta, calY (p)]``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from numba.core.registry import CPUDispatcher
+
+from .._validation import as_matrix, as_vector, call_checked, positive_definite, positive_scalar
+from . import _kernels as K
+from . import _kernels_ext as KX
+from .base import AbstractEstimator
+from .projection import Box, _check_inside, as_projection
+
+__all__ = ["MixingEstimator"]
+
+_STEP_CACHE: dict = {}
+
+
+def _fd_jacobian_py(G, theta, G0):
+    q = theta.size
+    J = np.empty((G0.size, q))
+    for k in range(q):
+        hk = np.finfo(float).eps ** (1 / 3) * max(1.0, abs(theta[k]))
+        tp, tm = theta.copy(), theta.copy()
+        tp[k] += hk
+        tm[k] -= hk
+        J[:, k] = (np.asarray(G(tp), dtype=float) - np.asarray(G(tm), dtype=float)) / (2 * hk)
+    return J
+
+
+class MixingEstimator(AbstractEstimator):
+    """Abstract base: a first stage producing ``(Delta, calY)``, then eq. (thet) and an optional projection.
+
+    Subclasses call :meth:`_init_second_stage` and :meth:`_finish_init`, and define
+
+    * ``_n1`` (first-stage size), ``_params`` (``[rate, gamma, PT, ...]``, see
+      :mod:`._kernels_ext`), ``_first_stage_kernel`` (compiled exact held-signal
+      step of the first stage, which also writes ``aux = [Delta, calY]``) and
+      ``_mix_kernel`` (compiled ``(work, params, p, q, calY) -> Delta``);
+    * :meth:`_first_initial` (first-stage state at t = 0) and
+      :meth:`_first_field` (its continuous-time vector field).
+
+    Attributes
+    ----------
+    theta_hat : ndarray (q,)
+    delta : float               ``Delta`` of the current state
+    calY : ndarray (p,)
+    effective_rate : float      ``gamma Delta^2``, the rate of the second stage (times rho of A4)
+    projection : ConvexSet or None
+    backend : {"numba", "python"}
+    """
+
+    _n1: int
+    _params: np.ndarray
+    _first_stage_kernel: Callable
+    _mix_kernel: Callable
+
+    # -- construction --------------------------------------------------
+    def _init_second_stage(self, *, G, T, P, gamma, theta0, p=None, p_name="G", G_jacobian=None):
+        """Validate and store ``G, T, P, gamma, theta0, G_jacobian``; ``p`` from the caller or from ``G(theta0)``."""
+        if not callable(G):
+            raise TypeError(f"G: expected a callable theta -> (p,), got {type(G).__name__}")
+        theta0 = as_vector("theta0", theta0)
+        q = theta0.size
+        if p is None:
+            p = np.atleast_1d(call_checked("G", G, (theta0.copy(),), None)).size
+        call_checked("G", G, (theta0.copy(),), (p,))
+        if p < q:
+            raise ValueError(f"{p_name}: A3 needs p >= q = {q}, got p = {p}")
+        T = as_matrix("T", T, (q, p))
+        P = positive_definite("P", P, q)
+        self.gamma = positive_scalar("gamma", gamma)
+        if G_jacobian is not None:
+            call_checked("G_jacobian", G_jacobian, (theta0.copy(),), (p, q))
+        self.G, self.G_jacobian, self.T, self.P = G, G_jacobian, T, P
+        self.p, self.q = p, q
+        self.theta0 = theta0
+        self._PT = P @ T
+        self._W = np.linalg.inv(P)
+        self._W = 0.5 * (self._W + self._W.T)
+
+    def _finish_init(self, projection):
+        """Set the projection, the state and the backend (after ``_params`` is set)."""
+        self.projection = as_projection(projection, self.q)
+        if self.projection is not None:
+            _check_inside(self.projection, self.theta0)
+        self._aux = np.zeros(1 + self.p)
+        self._state = self.initial_state()
+        compiled_G = isinstance(self.G, CPUDispatcher) and (
+            self.G_jacobian is None or isinstance(self.G_jacobian, CPUDispatcher))
+        compiled_set = self.projection is None or type(self.projection) is Box
+        self.backend = "numba" if compiled_G and compiled_set else "python"
+        self._compiled = None
+
+    # -- layout --------------------------------------------------------
+    def initial_state(self) -> np.ndarray:
+        return np.concatenate([self._first_initial(), self.theta0])
+
+    def _first_initial(self) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _first_field(self, first, y, omega) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def output(self, state) -> np.ndarray:
+        return state[self._n1:]
+
+    @property
+    def theta_hat(self) -> np.ndarray:
+        """Current estimate of ``theta`` (eq. (thet))."""
+        return self._state[self._n1:].copy()
+
+    def _mix(self, state):
+        calY = np.empty(self.p)
+        delta = self._mix_kernel(np.ascontiguousarray(state, dtype=float), self._params, self.p, self.q, calY)
+        return float(delta), calY
+
+    def delta_of(self, state) -> float:
+        return self._mix(state)[0]
+
+    @property
+    def delta(self) -> float:
+        """``Delta`` of the current state."""
+        return self.delta_of(self._state)
+
+    @property
+    def calY(self) -> np.ndarray:
+        """``calY`` of the current state (``= Delta G(theta)`` for exact regression data)."""
+        return self._mix(self._state)[1]
+
+    @property
+    def effective_rate(self) -> float:
+        """``gamma Delta^2``: the rate of the second stage (eq. (thet)); the error decays like ``exp(-rho int gamma Delta^2)``."""
+        return self.gamma * self.delta ** 2
+
+    def jacobian_G(self, theta) -> np.ndarray:
+        """``dG/dtheta`` at ``theta``: the user's Jacobian or central differences."""
+        if self.G_jacobian is not None:
+            return np.asarray(self.G_jacobian(theta), dtype=float)
+        return _fd_jacobian_py(self.G, theta, np.asarray(self.G(theta), dtype=float))
+
+    # -- continuous-time face ------------------------------------------
+    def rhs(self, state, y, omega) -> np.ndarray:
+        """Vector field of the first stage and of eq. (thet) (projected when a set is given).
+
+        ``y`` has shape (m,), ``omega`` shape (p, m).
+        """
+        state = np.ascontiguousarray(state, dtype=float)
+        n1 = self._n1
+        d_first = self._first_field(state[:n1], y, omega)
+        delta, calY = self._mix(state)
+        th = state[n1:]
+        G_hat = np.asarray(self.G(th), dtype=float)
+        d_th = K.second_stage_field(delta, calY, G_hat, self._PT, self.gamma)
+        if self.projection is not None:
+            d_th = np.asarray(self.projection.tangent(th, d_th, self._W), dtype=float)
+        return np.concatenate([d_first, d_th])
+
+    # -- sampled-data face ---------------------------------------------
+    def _box_offset(self) -> int:
+        return self._params.size if type(self.projection) is Box else -1
+
+    def compiled_step(self):
+        """``(kernel, params, aux)`` of the compiled-step protocol (see :meth:`AbstractEstimator.compiled_step`).
+
+        ``kernel`` does first stage, mixing, second stage and projection; after
+        a call ``aux[0] = Delta`` and ``aux[1:1 + p] = calY``. ``params`` is
+        ``_params`` followed by the projection tail ``[lower, upper, P^{-1}]``
+        when the projection is a :class:`Box`.
+
+        Raises
+        ------
+        TypeError
+            ``G`` (or ``G_jacobian``) is not a numba ``@njit`` function, or the
+            projection is a Python :class:`ConvexSet`: the step then runs from Python.
+        """
+        if self.backend != "numba":
+            raise TypeError(f"compiled_step: {type(self).__name__} needs G (and G_jacobian) compiled with numba "
+                            "@njit and no projection or a Box; this one runs from Python (backend 'python')")
+        if self._compiled is None:
+            box_offset = self._box_offset()
+            key = (self._first_stage_kernel, self._n1, self.p, self.q, self.G, self.G_jacobian, box_offset)
+            if key not in _STEP_CACHE:
+                _STEP_CACHE[key] = KX.make_mixing_step(self._first_stage_kernel, self._n1, self.p, self.q, self.G,
+                                                       self.G_jacobian, box_offset)
+            params = self._params if box_offset < 0 else np.concatenate([self._params, self.projection.tail(self._W)])
+            self._compiled = (_STEP_CACHE[key], np.ascontiguousarray(params))
+        kernel, params = self._compiled
+        return kernel, params.copy(), np.zeros(1 + self.p)
+
+    def _step(self, y, omega, dt) -> int:
+        work = self._state.copy()
+        p, q, n1 = self.p, self.q, self._n1
+        if self.backend == "numba":
+            self.compiled_step()
+            kernel, params = self._compiled
+            status = kernel(work, params, y, omega, dt, self._aux)
+        else:
+            status = self._first_stage_kernel(work, self._params, y, omega, dt, p, q, self._aux)
+            if status == K.OK:
+                th = work[n1:].copy()
+                G_hat = np.asarray(self.G(th), dtype=float)
+                J_G = self.jacobian_G(th)
+                if G_hat.shape != (p,) or J_G.shape != (p, q):
+                    raise ValueError(f"G: expected shapes ({p},) and Jacobian ({p}, {q}), got {G_hat.shape} and {J_G.shape}")
+                status = KX.second_stage(work, self._params, n1, G_hat, J_G, dt, p, q, self._aux)
+            if status == K.OK and self.projection is not None:
+                work[n1:] = np.asarray(self.projection.project(work[n1:], self._W), dtype=float)
+                if not np.all(np.isfinite(work[n1:])):
+                    status = K.BAD_RESULT
+        if status == K.OK:
+            self._state = work
+        return status

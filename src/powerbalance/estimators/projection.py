@@ -1,0 +1,147 @@
+"""Parameter projection for the second stage: keep ``theta_hat`` in a convex set where ``beta`` is defined.
+
+Certainty equivalence evaluates ``beta(x, theta_hat, t)``, which may be undefined
+for some estimates (§5.1: ``beta = -x1 / theta_hat - x2`` at ``theta_hat = 0``).
+A mixing estimator (G+D, LS+D, DREM, normalised G+D) accepts
+``projection=K`` with ``K`` a closed convex set that contains the true
+``theta``; then ``theta_hat(t)`` stays in ``K`` and convergence is kept:
+
+* continuous face: ``theta_hat' = Pr_K(theta_hat, f)``, the projection of the
+  field ``f = gamma P T Delta (calY - Delta G(theta_hat))`` of eq. (thet) onto
+  the tangent cone of ``K`` at ``theta_hat``, in the metric ``W = P^{-1}``;
+* sampled face: ``theta_hat+ = argmin_{th in K} |th - z|_W`` of the unprojected
+  exponential-Euler step ``z``.
+
+Why convergence is kept: with ``e = theta_hat - theta`` and the Lyapunov
+function ``V = e^T P^{-1} e / 2`` of Lemma 1, ``theta in K`` makes ``-e`` a
+tangent direction, so the ``W``-projection onto the tangent cone only removes
+a part of ``f`` with ``(f - Pr f)^T W (-e) <= 0``: ``V' = e^T W Pr f <= e^T W f
+<= -gamma rho Delta^2 |e|^2`` (A4). In the sampled face the ``W``-metric
+projection onto a convex set is non-expansive towards ``theta``, so
+``|theta_hat+ - theta|_W <= |z - theta|_W``. Both need the metric ``W = P^{-1}``;
+the Euclidean projection is the same only when ``P`` is diagonal (for a box).
+
+Convex-set hook: subclass :class:`ConvexSet` and implement
+:meth:`ConvexSet.project` (and, for a sharper continuous face,
+:meth:`ConvexSet.tangent`); such a set runs from Python (the estimator's
+``backend`` is then ``"python"``). :class:`Box` is compiled.
+
+References
+----------
+Ioannou, P. A. and Sun, J., *Robust Adaptive Control*, Prentice Hall, 1996,
+§4.4.2 (gradient projection) and §8.5.5 (parameter projection in robust adaptive laws).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._validation import reject_unknown
+from . import _kernels_ext as KX
+
+__all__ = ["ConvexSet", "Box"]
+
+
+class ConvexSet:
+    """Abstract closed convex set ``K`` of parameter values (the projection hook).
+
+    Subclasses implement :meth:`project` and :meth:`contains`; :meth:`tangent`
+    has a default built from :meth:`project`.
+    """
+
+    q: int | None = None  # dimension, when the set knows it (checked against the estimator's q)
+
+    def project(self, z, W) -> np.ndarray:  # pragma: no cover - abstract
+        """``argmin_{th in K} (th - z)^T W (th - z)`` for a symmetric positive definite ``W`` (q, q)."""
+        raise NotImplementedError
+
+    def contains(self, theta) -> bool:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def tangent(self, theta, v, W) -> np.ndarray:
+        """Projection of ``v`` onto the tangent cone of ``K`` at ``theta`` (metric ``W``).
+
+        Default: the one-sided difference ``(project(theta + h v) - theta) / h`` with
+        ``h = 1e-7 / max(1, |v|)``, exact for polyhedral sets once ``h`` is small.
+        Returns ``v`` unchanged in the interior.
+        """
+        theta = np.asarray(theta, dtype=float)
+        v = np.asarray(v, dtype=float)
+        h = 1e-7 / max(1.0, float(np.max(np.abs(v), initial=0.0)))
+        if self.contains(theta + h * v):
+            return v.copy()
+        return (np.asarray(self.project(theta + h * v, W), dtype=float) - theta) / h
+
+
+class Box(ConvexSet):
+    """The box ``lower <= theta <= upper`` (bounds may be ``-inf``/``inf``), projected in the metric ``P^{-1}``.
+
+    Parameters
+    ----------
+    lower, upper : array_like (q,)
+        ``lower < upper`` componentwise. ``theta_hat(0)`` and the true ``theta``
+        must lie in the box.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> Box([0.1], [10.0]).project(np.array([-1.0]), np.eye(1))
+    array([0.1])
+    """
+
+    def __init__(self, lower, upper, **kwargs):
+        reject_unknown("Box", kwargs)
+        lo = np.atleast_1d(np.asarray(lower, dtype=float)).copy()
+        hi = np.atleast_1d(np.asarray(upper, dtype=float)).copy()
+        if lo.ndim != 1 or hi.shape != lo.shape:
+            raise ValueError(f"lower, upper: expected vectors of the same shape (q,), got {lo.shape} and {hi.shape}")
+        if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+            raise ValueError("lower, upper: expected numbers or +-inf, got NaN")
+        if not np.all(lo < hi):
+            raise ValueError(f"lower, upper: expected lower < upper componentwise, got {lo.tolist()} and {hi.tolist()}")
+        self.lower, self.upper, self.q = lo, hi, lo.size
+
+    def contains(self, theta) -> bool:
+        theta = np.asarray(theta, dtype=float)
+        return bool(np.all(theta >= self.lower) and np.all(theta <= self.upper))
+
+    def project(self, z, W) -> np.ndarray:
+        out = np.array(z, dtype=float)
+        KX.box_project(out, self.lower, self.upper, np.ascontiguousarray(W, dtype=float))
+        return out
+
+    def tangent(self, theta, v, W) -> np.ndarray:
+        out = np.array(v, dtype=float)
+        KX.box_tangent(np.asarray(theta, dtype=float), out, self.lower, self.upper,
+                       np.ascontiguousarray(W, dtype=float))
+        return out
+
+    def tail(self, W) -> np.ndarray:
+        """``[lower, upper, W]``: the projection tail of a compiled step's params."""
+        return np.concatenate([self.lower, self.upper, np.asarray(W, dtype=float).ravel()])
+
+    def __repr__(self) -> str:
+        return f"Box(lower={self.lower.tolist()}, upper={self.upper.tolist()})"
+
+
+def as_projection(value, q: int):
+    """``None``, a :class:`ConvexSet`, or a ``(lower, upper)`` pair -> ``None`` or a ConvexSet of dimension ``q``."""
+    if value is None:
+        return None
+    if isinstance(value, ConvexSet):
+        K = value
+    elif isinstance(value, (tuple, list)) and len(value) == 2:
+        K = Box(*value)
+    else:
+        raise TypeError(f"projection: expected None, a Box, a ConvexSet or a (lower, upper) pair, "
+                        f"got {type(value).__name__}")
+    if K.q is not None and K.q != q:
+        raise ValueError(f"projection: expected a set in R^{q} (q = len(theta0)), got one in R^{K.q}")
+    return K
+
+
+def _check_inside(K, theta0):
+    if not K.contains(theta0):
+        raise ValueError(f"theta0: expected a point of the projection set {K!r}, got {np.asarray(theta0).tolist()}; "
+                         "start the estimate inside the set")
+

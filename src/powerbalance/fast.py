@@ -1,0 +1,1940 @@
+"""Compiled closed-loop simulation that exploits the loop's structure (``engine="fast"``).
+
+The adaptive loop of Proposition 3 splits into two blocks:
+
+* the *smooth block* ``a = (x, z, theta_hat)``: plant, regression filters and
+  the second stage of G+D (eq. (thet)). It is stiff with the paper's gains
+  (closed-loop plant modes near -7.3e3 1/s next to -0.46 1/s), but small;
+* the *first stage* ``b = (theta_g, Phi)`` of G+D (eqs. (thegt), (phit)): a
+  linear ODE ``b' = A(t) b + f(t)`` with ``A = -gamma_g Omega Omega^T``,
+  ``f = gamma_g Omega Y``, rates ``gamma_g |Omega|^2`` up to ~5e6 1/s, whose
+  stiff direction turns with ``Omega``.
+
+Each step of :func:`simulate_fast` (G+D) does
+
+1. a step of ``a`` with an L-stable, stiffly accurate Rosenbrock method
+   (default Rodas5P, order 5 with an embedded order-4 estimate; Rodas4 and the
+   W-method ROS34PW2 are available). ``theta_hat``'s field needs ``Delta`` and
+   ``calY`` inside the step: they are extrapolated from the first stage's
+   collocation polynomial of the previous step, and the step is redone with
+   the new polynomial when the prediction error, measured on ``theta_hat``'s
+   field at the end of the step, exceeds ``corr_tol`` times the tolerance
+   (predictor-corrector coupling);
+2. a step of ``b`` with the 3-stage Radau IIA collocation method (order 5,
+   stiffly accurate), reduced to a ``3m x 3m`` solve because ``A`` has rank
+   ``m``, with the RADAU5 error estimate. ``(Y, Omega)`` at the collocation
+   nodes come from the quintic Hermite interpolant of the *signals* through
+   the last three accepted points (values and exact time derivatives), never
+   from interpolated states: the interpolation is linear in the signals, so
+   ``Y = Omega^T G(theta)`` holds at the nodes as well as at the points, and
+   Radau IIA -- a linear method applied alike to ``theta_g`` and to the columns
+   of ``Phi`` -- keeps ``theta_g - Phi theta_g0 = (I - Phi) G(theta)``, the
+   identity that makes G+D converge, while following the turning stiff
+   direction to high order.
+
+Outputs between steps come from the Rosenbrock method's continuous extension
+(``x``, ``theta_hat``, and ``u`` recomputed from them), the signals' Hermite
+interpolant (``Y``, ``Omega``) and the collocation polynomial (``Delta``).
+For the gradient estimator (eq. (graest)) the estimate is part of ``a`` and
+each step is a single Rosenbrock step of the whole loop.
+
+Why not the held-``(Y, Omega)`` exact step of :mod:`powerbalance.linalg`? It is
+exact for a sampled-data loop, but as an integrator of the continuous-time
+G+D it is only first-order accurate where ``gamma_g |Omega|^2 h >> 1`` and
+``Omega`` turns: each step projects out the current ``Omega`` direction, which
+shrinks the transported part of ``Phi`` by ``cos(angle turned)`` per step, an
+error ``~ h * int |d(Omega/|Omega|)/dt|^2 dt / 2`` (measured on the paper's
+circuit: 5e-4 in ``Delta`` at ``h = 1e-3``, first order). Those kernels remain
+the sampled-data face (:meth:`AbstractEstimator.update`); here the
+continuous-time fields of :mod:`powerbalance.estimators._kernels`
+(``mixing``, ``second_stage_field``, ``first_stage_field``) are shared with ``rhs``.
+
+Structure exploited: the filters are linear and nothing upstream depends on
+their state, so only the ``n + q`` columns of ``(x, theta_hat)`` (and, for a
+time-varying model, of time) of the smooth block's Jacobian are taken by
+finite differences, the filter block is exact and, for G+D, the linear
+systems are solved block-wise (``(n + q) x (n + q)`` core, ``r x r`` per
+filter channel); the first stage's Jacobian is known exactly; structurally
+zero or unused filter channels are not integrated.
+
+Compilation: the code that evaluates the model, the filter bank and the
+assembly of ``(Y, Omega)`` is generated from the objects' term lists (sizes,
+channels and assembly coefficients as literals; gains, filter coefficients
+and parameters in a constant array, so changing them does not recompile) and
+compiled per model; the driver receives it as first-class functions and is
+compiled once and kept in numba's on-disk cache. The plant, power balance or
+standard LRE, controller and ``G`` must be numba-compilable (``@njit``
+dispatchers, or plain functions numba can compile); one that cannot raises
+:class:`FastCompileError` naming it -- use ``engine="scipy"`` for such models.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from typing import Callable
+
+import numpy as np
+from numba import njit, types
+from numba.core.errors import NumbaError, NumbaExperimentalFeatureWarning
+from numba.core.registry import CPUDispatcher
+
+from ._validation import nonnegative_scalar, positive_scalar, reject_unknown
+from .control import CertaintyEquivalentController
+from .estimators import _kernels as K
+from .estimators.base import AbstractEstimator
+from .estimators.gd import GDEstimator
+from .estimators.gradient import GradientEstimator
+from .linalg import det_adj_into, lu_factor_inplace, lu_solve_inplace
+from .model import Plant
+from .regression import PBEP, FilteredRegression, StandardLRE
+from .results import SimulationResult
+from .simulate import ClosedLoop
+
+__all__ = ["FastCompileError", "simulate_fast", "ROS34PW2", "RODAS4", "RODAS5P"]
+
+# status codes written by the compiled loop
+_OK, _NONFINITE, _STEP_TOO_SMALL, _KERNEL_INPUT, _SINGULAR, _MAX_STEPS = 0, -1, -2, -3, -4, -5
+_MESSAGES = {
+    _OK: "The solver successfully reached the end of the integration interval.",
+    _NONFINITE: "stopped: the state became non-finite (NaN or inf) near t = {t:.6g}; outputs end at the last finite point",
+    _STEP_TOO_SMALL: "stopped: the step size fell below min_step = {hmin:.3g} at t = {t:.6g} (error control cannot be met)",
+    _KERNEL_INPUT: "stopped: the regression signals (Y, Omega) became non-finite near t = {t:.6g}",
+    _SINGULAR: "stopped: singular iteration matrix at t = {t:.6g}",
+    _MAX_STEPS: "stopped: max_steps = {max_steps} steps taken before t_final (last t = {t:.6g})",
+}
+
+
+#: Decorator of the generic compiled kernels (no user code inside): cached on disk; numpy's error
+#: model (a division by zero gives inf/NaN, caught by the finiteness checks, instead of a branch
+#: raising ZeroDivisionError at every division).
+_kernel = njit(cache=True, error_model="numpy")
+
+
+class FastCompileError(TypeError):
+    """A user function (or object) cannot be compiled for ``engine="fast"``."""
+
+
+# ----------------------------------------------------------------------------
+# Methods
+# ----------------------------------------------------------------------------
+class _RosenbrockTableau:
+    """Coefficients of a Rosenbrock(-W) method in the transformed form of Hairer & Wanner (IV.7, (7.4')).
+
+    ``(I/(h gamma) - J) u_i = f(t + c_i h, y + sum_j a_ij u_j) + sum_j (C_ij / h) u_j + d_i h f_t``,
+    ``y1 = y + sum_i m_i u_i``; the local error estimate is ``sum_i e_i u_i``
+    (of order ``order_err + 1``).
+    """
+
+    def __init__(self, name, order, order_err, gamma, a, C, m, e, c, d, w_method=False, H=None):
+        self.name, self.order, self.order_err, self.gamma = name, order, order_err, float(gamma)
+        # dense output y(s) = (1-s) y0 + s (y1 + (1-s)(k_1 + s (k_2 + s k_3 ...))), k_j = sum_i H[j, i] u_i;
+        # no H: cubic Hermite from y0, y1 and the fields at both ends
+        self.H = np.zeros((0, len(m))) if H is None else np.asarray(H, dtype=float)
+        self.a, self.C = np.asarray(a, dtype=float), np.asarray(C, dtype=float)
+        self.m, self.e = np.asarray(m, dtype=float), np.asarray(e, dtype=float)
+        self.c, self.d = np.asarray(c, dtype=float), np.asarray(d, dtype=float)
+        self.stages = self.m.size
+        self.w_method = w_method
+
+    @classmethod
+    def from_standard(cls, name, order, order_err, gamma, alpha, Gamma_lower, b, b_hat, w_method=False):
+        """From ``(alpha_ij, gamma_ij, b, b_hat)`` of ``(I - h gamma J) k_i = h f(y + sum alpha_ij k_j) + h J sum gamma_ij k_j``."""
+        s = len(b)
+        Gam = np.diag(np.full(s, gamma)) + np.asarray(Gamma_lower, dtype=float)
+        al = np.asarray(alpha, dtype=float)
+        Ginv = np.linalg.inv(Gam)
+        b, b_hat = np.asarray(b, dtype=float), np.asarray(b_hat, dtype=float)
+        return cls(name, order, order_err, gamma, al @ Ginv, np.diag(1.0 / np.diag(Gam)) - Ginv, b @ Ginv,
+                   (b - b_hat) @ Ginv, al.sum(axis=1), Gam.sum(axis=1), w_method=w_method)
+
+    def arrays(self):
+        return (self.a, self.C, self.m, self.e, self.c, self.d, self.H)
+
+
+_G34 = np.zeros((4, 4))
+_G34[1, 0] = -0.87173304301691801
+_G34[2, 0] = -0.90338057013044082
+_G34[2, 1] = 0.054180672388095326
+_G34[3, 0] = 0.24212380706095346
+_G34[3, 1] = -1.2232505839045147
+_G34[3, 2] = 0.54526025533510214
+_A34 = np.zeros((4, 4))
+_A34[1, 0] = 0.87173304301691801
+_A34[2, 0] = 0.84457060015369423
+_A34[2, 1] = -0.11299064236484185
+_A34[3, 2] = 1.0
+#: ROS34PW2 (Rang & Angermann, BIT 45 (2005) 761-787): Rosenbrock-W, 4 stages, order 3(2),
+#: L-stable, stiffly accurate; any Jacobian approximation keeps the order.
+ROS34PW2 = _RosenbrockTableau.from_standard(
+    "ROS34PW2", 3, 2, 0.43586652150845900, _A34, _G34,
+    b=[0.24212380706095346, -1.2232505839045147, 1.5452602553351020, 0.43586652150845900],
+    b_hat=[0.37810903145819369, -0.096042292212423178, 0.5, 0.21793326075422950], w_method=True,
+)
+
+
+def _rodas4():
+    a = np.zeros((6, 6))
+    a5 = [1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950]
+    a[1, 0] = 1.544000000000000
+    a[2, :2] = [0.9466785280815826, 0.2557011698983284]
+    a[3, :3] = [3.314825187068521, 2.896124015972201, 0.9986419139977817]
+    a[4, :4] = a5
+    a[5, :5] = a5 + [1.0]
+    C = np.zeros((6, 6))
+    C[1, 0] = -5.668800000000000
+    C[2, :2] = [-2.430093356833875, -0.2063599157091915]
+    C[3, :3] = [-0.1073529058151375, -9.594562251023355, -20.47028614809616]
+    C[4, :4] = [7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160]
+    C[5, :5] = [8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136, -6.058818238834054]
+    H = [[10.12623508344586, -7.487995877610167, -34.80091861555747, -7.992771707568823, 1.025137723295662, 0.0],
+         [-0.6762803392801253, 6.087714651680015, 16.43084320892478, 24.76722511418386, -6.594389125716872, 0.0]]
+    return _RosenbrockTableau("Rodas4", 4, 3, 0.25, a, C, a5 + [1.0, 1.0], [0, 0, 0, 0, 0, 1.0],
+                              [0, 0.386, 0.21, 0.63, 1.0, 1.0], [0.25, -0.1043, 0.1035, -0.03620000000000023, 0, 0],
+                              H=H)
+
+
+def _rodas5p():
+    a = np.zeros((8, 8))
+    a6 = [-7.502846399306121, 2.561846144803919, -11.627539656261098, -0.18268767659942256, 0.030198172008377946]
+    a[1, 0] = 3.0
+    a[2, :2] = [2.849394379747939, 0.45842242204463923]
+    a[3, :3] = [-6.954028509809101, 2.489845061869568, -10.358996098473584]
+    a[4, :4] = [2.8029986275628964, 0.5072464736228206, -0.3988312541770524, -0.04721187230404641]
+    a[5, :5] = a6
+    a[6, :6] = a6 + [1.0]
+    a[7, :7] = a6 + [1.0, 1.0]
+    C = np.zeros((8, 8))
+    C[1, 0] = -14.155112264123755
+    C[2, :2] = [-17.97296035885952, -2.859693295451294]
+    C[3, :3] = [147.12150275711716, -1.41221402718213, 71.68940251302358]
+    C[4, :4] = [165.43517024871676, -0.4592823456491126, 42.90938336958603, -5.961986721573306]
+    C[5, :5] = [24.854864614690072, -3.0009227002832186, 47.4931110020768, 5.5814197821558125, -0.6610691825249471]
+    C[6, :6] = [30.91273214028599, -3.1208243349937974, 77.79954646070892, 34.28646028294783, -19.097331116725623,
+                -28.087943162872662]
+    C[7, :7] = [37.80277123390563, -3.2571969029072276, 112.26918849496327, 66.9347231244047, -40.06618937091002,
+                -54.66780262877968, -9.48861652309627]
+    return _RosenbrockTableau(
+        "Rodas5P", 5, 4, 0.21193756319429014, a, C, a6 + [1.0, 1.0, 1.0], [0, 0, 0, 0, 0, 0, 0, 1.0],
+        [0, 0.6358126895828704, 0.4095798393397535, 0.9769306725060716, 0.4288403609558664, 1.0, 1.0, 1.0],
+        [0.21193756319429014, -0.42387512638858027, -0.3384627126235924, 1.8046452872882734, 2.325825639765069, 0, 0, 0],
+        H=[[25.948786856663858, -2.5579724845846235, 10.433815404888879, -2.3679251022685204, 0.524948541321073,
+            1.1241088310450404, 0.4272876194431874, -0.17202221070155493],
+           [-9.91568850695171, -0.9689944594115154, 3.0438037242978453, -24.495224566215796, 20.176138334709044,
+            15.98066361424651, -6.789040303419874, -6.710236069923372],
+           [11.419903575922262, 2.8879645146136994, 72.92137995996029, 80.12511834622643, -52.072871366152654,
+            -59.78993625266729, -0.15582684282751913, 4.883087185713722]])
+
+
+#: Rodas4 (Hairer & Wanner, rodas.f): 6 stages, order 4(3), L-stable, stiffly accurate.
+RODAS4 = _rodas4()
+#: Rodas5P (Steinebach 2023): 8 stages, order 5(4), L-stable, stiffly accurate.
+RODAS5P = _rodas5p()
+_METHODS = {"ros34pw2": ROS34PW2, "rodas4": RODAS4, "rodas5p": RODAS5P}
+
+# Radau IIA, 3 stages (order 5), and the error estimate of Hairer & Wanner's RADAU5.
+_S6 = np.sqrt(6.0)
+_RADAU_C = np.array([(4.0 - _S6) / 10.0, (4.0 + _S6) / 10.0, 1.0])
+_RADAU_A = np.array([
+    [(88.0 - 7.0 * _S6) / 360.0, (296.0 - 169.0 * _S6) / 1800.0, (-2.0 + 3.0 * _S6) / 225.0],
+    [(296.0 + 169.0 * _S6) / 1800.0, (88.0 + 7.0 * _S6) / 360.0, (-2.0 - 3.0 * _S6) / 225.0],
+    [(16.0 - _S6) / 36.0, (16.0 + _S6) / 36.0, 1.0 / 9.0],
+])
+_RADAU_DD = np.array([-(13.0 + 7.0 * _S6) / 3.0, (-13.0 + 7.0 * _S6) / 3.0, -1.0 / 3.0])
+_RADAU_U1 = 30.0 / (6.0 + 81.0 ** (1.0 / 3.0) - 9.0 ** (1.0 / 3.0))
+
+
+# ----------------------------------------------------------------------------
+# Build time: compile and probe the user's functions, generate the model code
+# ----------------------------------------------------------------------------
+def _label(func) -> str:
+    py = getattr(func, "py_func", func)
+    mod = getattr(py, "__module__", None)
+    qn = getattr(py, "__qualname__", None) or type(py).__name__
+    return f"{mod}.{qn}" if mod else qn
+
+
+def _compile_error(name, func, exc) -> FastCompileError:
+    lines = [ln.strip() for ln in str(exc).strip().splitlines()]
+    detail = next((ln for ln in lines if ln and not ln.startswith("Failed in")), type(exc).__name__)
+    return FastCompileError(
+        f"engine='fast': {name} ({_label(func)}) cannot be compiled with numba: {detail} "
+        f"Make it numba-compilable (e.g. decorate it with @numba.njit and use numpy only), "
+        f"or run this model with engine='scipy' (powerbalance.simulate)."
+    )
+
+
+def _as_dispatcher(name: str, func: Callable):
+    if isinstance(func, CPUDispatcher):
+        return func
+    if not callable(func):
+        raise FastCompileError(f"engine='fast': {name}: expected a callable, got {type(func).__name__}")
+    try:
+        return njit(func)
+    except Exception as exc:  # njit refuses some callables outright (classes, builtins)
+        raise _compile_error(name, func, exc) from exc
+
+
+def _probe(name: str, disp, args) -> np.ndarray:
+    """Compile ``disp`` for ``args`` by calling it; return its value as an array."""
+    try:
+        out = disp(*args)
+    except NumbaError as exc:
+        raise _compile_error(name, disp, exc) from exc
+    except Exception as exc:
+        raise FastCompileError(
+            f"engine='fast': {name} ({_label(disp)}) raised {type(exc).__name__} at the initial point: {exc}"
+        ) from exc
+    arr = np.asarray(out)
+    if not np.issubdtype(arr.dtype, np.number) or np.iscomplexobj(arr):
+        raise FastCompileError(f"engine='fast': {name} ({_label(disp)}) returned {arr.dtype}; expected real numbers")
+    return arr
+
+
+class _Codegen:
+    """Source lines of generated functions and the dispatchers they call (as globals)."""
+
+    def __init__(self):
+        self.lines: list[str] = []
+        self.globals: dict = {"np": np}
+        self._names: dict = {}
+
+    def fn(self, label: str, disp) -> str:
+        key = id(disp)
+        if key not in self._names:
+            nm = f"_f{len(self._names)}_{label}"
+            self._names[key] = nm
+            self.globals[nm] = disp
+        return self._names[key]
+
+    def const(self, name: str, value):
+        self.globals[name] = value
+        return name
+
+    def emit(self, line: str, indent: int = 1):
+        self.lines.append("    " * indent + line)
+
+    def copy(self, dst: str, offset, var: str, arr: np.ndarray, sign: float = 1.0, indent: int = 1):
+        """``dst[offset + i] = sign * var.ravel()[i]`` for a value shaped like ``arr``."""
+        sg = "" if sign == 1.0 else f"{sign!r} * "
+        if arr.ndim == 0:
+            self.emit(f"{dst}[{offset}] = {sg}{var}", indent)
+        elif arr.ndim == 1:
+            self.emit(f"for _i in range({arr.shape[0]}):", indent)
+            self.emit(f"{dst}[{offset} + _i] = {sg}{var}[_i]", indent + 1)
+        elif arr.ndim == 2:
+            self.emit(f"for _i in range({arr.shape[0]}):", indent)
+            self.emit(f"for _j in range({arr.shape[1]}):", indent + 1)
+            self.emit(f"{dst}[{offset} + _i * {arr.shape[1]} + _j] = {sg}{var}[_i, _j]", indent + 2)
+        else:
+            raise FastCompileError(f"engine='fast': cannot use a {arr.ndim}-d value here")
+
+    @staticmethod
+    def scalar(var: str, arr: np.ndarray) -> str:
+        if arr.size != 1:
+            raise FastCompileError(f"engine='fast': expected a scalar, got shape {arr.shape}")
+        return var if arr.ndim == 0 else f"{var}[{', '.join('0' * arr.ndim)}]"
+
+    def compile(self, names, inline=(), signatures=None):
+        """Exec the source; njit the functions in ``names`` (dependency order), eagerly for ``signatures``."""
+        src = "\n".join(self.lines)
+        ns = dict(self.globals)
+        exec(compile(src, "<powerbalance.fast generated>", "exec"), ns)
+        signatures = signatures or {}
+        out = {}
+        for nm in names:  # the functions share ``ns`` as globals: each sees the others' dispatchers
+            if nm in inline:
+                out[nm] = njit(inline="always")(ns[nm])
+            elif nm in signatures:
+                out[nm] = njit(signatures[nm])(ns[nm])
+            else:
+                out[nm] = njit(ns[nm])
+            ns[nm] = out[nm]
+        return out, src
+
+
+def _b_name(pb, func) -> str:
+    for sign, b, args in pb._b_low:
+        if b is func:
+            return "b_sd" if pb.combined_form else ("b_s" if args == "all" else "b_d")
+    return "b"
+
+
+def _emit_inputs(cg: _Codegen, plant: Plant, regression, x0, up0, yp0, high_only: bool, indent=1):
+    """Code filling the filter inputs ``v`` (all channels, or the high-pass ones only).
+
+    The compiled counterpart of ``regression.inputs``; returns the list of
+    channels that are structurally zero (absent ``b`` terms).
+    """
+    n, n_p = plant.n, plant.n_p
+    zero: list[int] = []
+    if isinstance(regression, PBEP):
+        pb = regression.power_balance
+        k = 0
+        for term in (tm for tm in pb.terms if not tm.highpass):
+            if not high_only:
+                d = _as_dispatcher(f"phi_{term.name}", term.phi)
+                args = (x0.copy(),) if term.args == "x" else (x0.copy(), up0.copy(), yp0.copy())
+                val = _probe(f"phi_{term.name}", d, args)
+                call = "(x)" if term.args == "x" else "(x, up, yp)"
+                cg.emit(f"_p = {cg.fn('phi_' + term.name, d)}{call}", indent)
+                cg.copy("v", k, "_p", val.reshape(term.size), sign=term.sign, indent=indent)
+            k += term.size
+        if pb._b_low:
+            if not high_only:
+                cg.emit("_acc = 0.0", indent)
+                for sign, func, args in pb._b_low:
+                    name = _b_name(pb, func)
+                    d = _as_dispatcher(name, func)
+                    pargs = (x0.copy(),) if args == "x" else (x0.copy(), up0.copy(), yp0.copy())
+                    val = _probe(name, d, pargs)
+                    call = "(x)" if args == "x" else "(x, up, yp)"
+                    cg.emit(f"_bv = {cg.fn(name, d)}{call}", indent)
+                    cg.emit(f"_acc += {sign!r} * {cg.scalar('_bv', val)}", indent)
+                cg.emit(f"v[{k}] = _acc", indent)
+        else:
+            zero.append(k)
+            if not high_only:
+                cg.emit(f"v[{k}] = 0.0", indent)
+        k += 1
+        for term in (tm for tm in pb.terms if tm.highpass):
+            d = _as_dispatcher(f"phi_{term.name}", term.phi)
+            val = _probe(f"phi_{term.name}", d, (x0.copy(),))
+            cg.emit(f"_p = {cg.fn('phi_' + term.name, d)}(x)", indent)
+            cg.copy("v", k, "_p", val.reshape(term.size), sign=term.sign, indent=indent)
+            k += term.size
+        if pb.b_S is not None:
+            d = _as_dispatcher("b_S", pb.b_S)
+            val = _probe("b_S", d, (x0.copy(),))
+            cg.emit(f"_bv = {cg.fn('b_S', d)}(x)", indent)
+            cg.emit(f"v[{k}] = {cg.scalar('_bv', val)}", indent)
+        else:
+            zero.append(k)
+            cg.emit(f"v[{k}] = 0.0", indent)
+    elif isinstance(regression, StandardLRE):
+        nw = regression.n_w
+        nW = n * nw
+        if not high_only:
+            d = _as_dispatcher("w_f", regression.w_f)
+            val = _probe("w_f", d, (x0.copy(),))
+            cg.emit(f"_w = {cg.fn('w_f', d)}(x)", indent)
+            cg.copy("v", 0, "_w", val.reshape(n, nw), indent=indent)
+            if regression.phi_g is not None:
+                d = _as_dispatcher("phi_g", regression.phi_g)
+                _probe("phi_g", d, (x0.copy(),))
+                cg.emit(f"_pg = {cg.fn('phi_g', d)}(x)", indent)
+                cg.emit(f"for _i in range({n}):", indent)
+                cg.emit(f"for _k in range({nw}):", indent + 1)
+                cg.emit("_s = 0.0", indent + 2)
+                cg.emit(f"for _j in range({n_p}):", indent + 2)
+                cg.emit("_s += _pg[_i, _j, _k] * up[_j]", indent + 3)
+                cg.emit(f"v[_i * {nw} + _k] += _s", indent + 2)
+            if regression.b_f is not None:
+                d = _as_dispatcher("b_f", regression.b_f)
+                val = _probe("b_f", d, (x0.copy(),))
+                cg.emit(f"_bf = {cg.fn('b_f', d)}(x)", indent)
+                cg.copy("v", nW, "_bf", val.reshape(n), indent=indent)
+            else:
+                cg.emit(f"for _i in range({n}):", indent)
+                cg.emit(f"v[{nW} + _i] = 0.0", indent + 1)
+            if regression.B_g is not None:
+                d = _as_dispatcher("B_g", regression.B_g)
+                _probe("B_g", d, (x0.copy(),))
+                cg.emit(f"_Bg = {cg.fn('B_g', d)}(x)", indent)
+                cg.emit(f"for _i in range({n}):", indent)
+                cg.emit(f"for _j in range({n_p}):", indent + 1)
+                cg.emit(f"v[{nW} + _i] += _Bg[_i, _j] * up[_j]", indent + 2)
+        if regression.b_f is None and regression.B_g is None:
+            zero.extend(range(nW, nW + n))
+        cg.emit(f"for _i in range({n}):", indent)
+        cg.emit(f"v[{nW + n} + _i] = x[_i]", indent + 1)
+    else:
+        raise FastCompileError(
+            f"engine='fast': regression of type {type(regression).__name__} is not supported (PBEP and StandardLRE "
+            "are); use engine='scipy'"
+        )
+    return zero
+
+
+def _assembly_maps(regression: FilteredRegression):
+    """Linear maps ``Omega = A_low F_low + A_high pF_high``, ``Y = B_low F_low + B_high pF_high``.
+
+    Obtained by probing ``regression.assemble`` with unit vectors (it is linear
+    by construction), so any assembly the regression defines is reproduced.
+    Returns dense matrices over the full channel list ``(low..., high...)``.
+    """
+    nl, nh = regression.n_low, regression.n_high
+    p, my = regression.p, regression.m
+    nch = nl + nh
+    Om_map = np.zeros((p * my, nch))
+    Y_map = np.zeros((my, nch))
+    for c in range(nch):
+        Fl, Fh = np.zeros(nl), np.zeros(nh)
+        if c < nl:
+            Fl[c] = 1.0
+        else:
+            Fh[c - nl] = 1.0
+        Y, Om = regression.assemble(Fl, Fh)
+        Om_map[:, c] = np.asarray(Om, dtype=float).reshape(p * my)
+        Y_map[:, c] = np.asarray(Y, dtype=float).reshape(my)
+    rng = np.random.default_rng(0)
+    Fl, Fh = rng.standard_normal(nl), rng.standard_normal(nh)
+    Y, Om = regression.assemble(Fl, Fh)
+    vv = np.concatenate([Fl, Fh])
+    if not (np.allclose(np.asarray(Om).reshape(-1), Om_map @ vv, atol=1e-12)
+            and np.allclose(np.asarray(Y).reshape(-1), Y_map @ vv, atol=1e-12)):
+        raise FastCompileError("engine='fast': regression.assemble is not linear in the filtered signals; "
+                               "use engine='scipy'")
+    return Om_map, Y_map
+
+
+class _Layout:
+    """Sizes and offsets of the state ``a``, the constants ``P`` and the work array ``W``."""
+
+    def __init__(self, plant, regression, estimator, gd, q_used, ch_src, ch_high):
+        self.n, self.m, self.n_p, self.nE = plant.n, plant.m, plant.n_p, plant.n_sources
+        self.q_pl = plant.q
+        self.r = regression.filter.order
+        self.p, self.my = regression.p, regression.m
+        self.nch_full = regression.n_low + regression.n_high
+        self.ch_src, self.ch_high = ch_src, ch_high
+        self.nch = ch_src.size
+        self.nz = self.nch * self.r
+        self.gd = gd
+        self.q = estimator.q if gd else 0
+        self.ne = estimator.q if gd else estimator.p      # estimate held in a
+        self.nb = estimator.p + estimator.p ** 2 if gd else 0
+        self.na = self.n + self.nz + self.ne
+        self.q_used = q_used
+        o = 0
+        self.o_theta = o; o += self.q_pl
+        self.o_E = o; o += self.nE
+        self.o_A = o; o += self.r * self.r
+        self.o_B = o; o += self.r
+        self.o_C = o; o += self.r
+        self.o_est = o
+        o += (2 + self.q * self.p + self.p) if gd else 2
+        self.nP = o
+        w = 0
+        self.o_u = w; w += self.m
+        self.o_up = w; w += self.n_p
+        self.o_yp = w; w += self.n_p
+        self.o_dx = w; w += self.n
+        self.o_v = w; w += self.nch_full
+        self.o_thu = w; w += q_used
+        self.o_Y = w; w += self.my
+        self.o_Om = w; w += self.p * self.my
+        self.o_F = w; w += self.nch
+        self.nW = w
+
+    def key(self):
+        return (self.n, self.m, self.n_p, self.nE, self.q_pl, self.r, self.p, self.my, self.nch_full,
+                tuple(self.ch_src.tolist()), self.gd, self.q, self.ne, self.q_used)
+
+
+def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map):
+    """Generate and compile the model, filter and assembly code for these objects.
+
+    Functions (structure as literals, numbers in the constant array ``P``):
+
+    * ``model_eval(t, x, est, theta, E, u, up, yp, dx, v, th_used)`` -- control,
+      ports, outputs, plant field and filter inputs (``ClosedLoop.rhs`` up to the filters);
+    * ``high_inputs(x, v)`` -- the high-pass filter inputs only;
+    * ``plant_rows(t, y, P, W, out)`` -- rows of ``x`` and ``z`` of the smooth block;
+    * ``signals(y, out, P, W)`` -- ``F[.]``, ``pF[.]`` and the assembly of ``(Y, Omega)``;
+    * ``signals_rate(y, F, P, sd)`` -- ``d/dt (Y, Omega)`` along the field ``F``;
+    * ``est_rows(y, P, bd, W, out)`` -- the estimate rows (eq. (thet) with
+      ``bd = (Delta, calY)``, or eq. (graest));
+    * ``model(op, t, y, P, bd, W, out)`` -- the single entry the driver calls,
+      dispatching on ``op`` to the functions above (compiled with an explicit
+      signature; the others are inlined into it).
+    """
+    cg = _Codegen()
+    n, m, n_p, nE = plant.n, plant.m, plant.n_p, plant.n_sources
+    x0 = np.ascontiguousarray(x0, dtype=float)
+    est0 = np.ascontiguousarray(est0, dtype=float)
+    theta = np.ascontiguousarray(theta, dtype=float)
+
+    cg.emit("def model_eval(t, x, est, theta, E, u, up, yp, dx, v, th_used):", 0)
+    # controller: th_used = recover(est); u = beta(x, th_used, t)
+    if controller.recover is not None:
+        rec = _as_dispatcher("recover", controller.recover)
+        r0 = _probe("recover", rec, (est0.copy(),))
+        th_used0 = np.asarray(r0, dtype=float).ravel()
+        cg.emit(f"_r = {cg.fn('recover', rec)}(est)")
+        cg.copy("th_used", 0, "_r", r0 if r0.ndim <= 1 else r0.ravel())
+    else:
+        th_used0 = est0.copy()
+        cg.emit(f"for _i in range({est0.size}):")
+        cg.emit("th_used[_i] = est[_i]", 2)
+    beta = _as_dispatcher("beta", controller.beta)
+    u0 = _probe("beta", beta, (x0.copy(), th_used0.copy(), 0.0))
+    if u0.size != m:
+        raise FastCompileError(f"engine='fast': beta returned shape {u0.shape}; expected ({m},)")
+    cg.emit(f"_b = {cg.fn('beta', beta)}(x, th_used, t)")
+    u0_shape = u0 if u0.ndim <= 1 else u0.reshape(m)
+    cg.copy("u", 0, "_b", u0_shape)
+    u0 = np.asarray(u0, dtype=float).reshape(m)
+    cg.emit(f"for _i in range({m}):")
+    cg.emit("up[_i] = u[_i]", 2)
+    # sources E(t): constant (in P) or compiled callable
+    if nE:
+        if callable(sources):
+            src_fn = _as_dispatcher("sources", sources)
+            E0 = _probe("sources", src_fn, (0.0,))
+            if E0.size != nE:
+                raise FastCompileError(f"engine='fast': sources returned shape {E0.shape}; expected ({nE},)")
+            cg.emit(f"_E = {cg.fn('sources', src_fn)}(t)")
+            cg.copy("up", m, "_E", E0 if E0.ndim <= 1 else E0.reshape(nE))
+            E0 = np.asarray(E0, dtype=float).reshape(nE)
+        else:
+            E0 = np.asarray(sources, dtype=float).reshape(nE)
+            cg.emit(f"for _i in range({nE}):")
+            cg.emit(f"up[{m} + _i] = E[_i]", 2)
+    else:
+        E0 = np.zeros(0)
+    up0 = np.concatenate([u0, E0])
+    # outputs y_p = h(x, theta) + j(x, theta) u_p
+    if plant.h is not None:
+        h = _as_dispatcher("h", plant.h)
+        yp0 = _probe("h", h, (x0.copy(), theta.copy()))
+        cg.emit(f"_h = {cg.fn('h', h)}(x, theta)")
+        cg.copy("yp", 0, "_h", yp0.reshape(n_p))
+        yp0 = np.asarray(yp0, dtype=float).reshape(n_p)
+    else:
+        yp0 = np.zeros(n_p)
+        cg.emit(f"for _i in range({n_p}):")
+        cg.emit("yp[_i] = 0.0", 2)
+    if plant.j is not None:
+        j = _as_dispatcher("j", plant.j)
+        j0 = _probe("j", j, (x0.copy(), theta.copy()))
+        cg.emit(f"_jm = {cg.fn('j', j)}(x, theta)")
+        cg.emit(f"for _i in range({n_p}):")
+        cg.emit("_s = 0.0", 2)
+        cg.emit(f"for _k in range({n_p}):", 2)
+        cg.emit("_s += _jm[_i, _k] * up[_k]", 3)
+        cg.emit("yp[_i] += _s", 2)
+        yp0 = yp0 + np.asarray(j0, dtype=float).reshape(n_p, n_p) @ up0
+    # plant dx = f(x, theta) + g(x, theta) u_p
+    f = _as_dispatcher("f", plant.f)
+    g = _as_dispatcher("g", plant.g)
+    _probe("f", f, (x0.copy(), theta.copy()))
+    _probe("g", g, (x0.copy(), theta.copy()))
+    cg.emit(f"_fx = {cg.fn('f', f)}(x, theta)")
+    cg.emit(f"_gx = {cg.fn('g', g)}(x, theta)")
+    cg.emit(f"for _i in range({n}):")
+    cg.emit("_s = _fx[_i]", 2)
+    cg.emit(f"for _k in range({n_p}):", 2)
+    cg.emit("_s += _gx[_i, _k] * up[_k]", 3)
+    cg.emit("dx[_i] = _s", 2)
+    zero = _emit_inputs(cg, plant, regression, x0, up0, yp0, high_only=False)
+    cg.emit("return")
+    cg.emit("", 0)
+    cg.emit("def control(t, x, est, u, th_used):", 0)
+    if controller.recover is not None:
+        cg.emit(f"_r = {cg.fn('recover', rec)}(est)")
+        cg.copy("th_used", 0, "_r", r0 if r0.ndim <= 1 else r0.ravel())
+    else:
+        cg.emit(f"for _i in range({est0.size}):")
+        cg.emit("th_used[_i] = est[_i]", 2)
+    cg.emit(f"_b = {cg.fn('beta', beta)}(x, th_used, t)")
+    cg.copy("u", 0, "_b", u0_shape)
+    cg.emit("return")
+    cg.emit("", 0)
+    cg.emit("def high_inputs(x, v):", 0)
+    _emit_inputs(cg, plant, regression, x0, up0, yp0, high_only=True)
+    cg.emit("return")
+
+    # channels that are integrated: used by the assembly and not structurally zero
+    used = (np.any(Om_map != 0.0, axis=0) | np.any(Y_map != 0.0, axis=0))
+    used[zero] = False
+    ch_src = np.flatnonzero(used).astype(np.int64)
+    ch_high = ch_src >= regression.n_low
+    est_size = est0.size
+    L = _Layout(plant, regression, _EstimatorShape(gd, est_size, regression.p), gd, th_used0.size, ch_src, ch_high)
+    r, nz, ne = L.r, L.nz, L.ne
+
+    def sl(name, o, k):
+        return f"{name}[{o}:{o + k}]"
+
+    # plant_rows
+    cg.emit("", 0)
+    cg.emit("def plant_rows(t, y, P, W, out):", 0)
+    cg.emit(f"model_eval(t, y[0:{n}], y[{n + nz}:{n + nz + ne}], {sl('P', L.o_theta, L.q_pl)}, {sl('P', L.o_E, nE)}, "
+            f"{sl('W', L.o_u, m)}, {sl('W', L.o_up, n_p)}, {sl('W', L.o_yp, n_p)}, {sl('W', L.o_dx, n)}, "
+            f"{sl('W', L.o_v, L.nch_full)}, {sl('W', L.o_thu, L.q_used)})")
+    cg.emit(f"for _i in range({n}):")
+    cg.emit(f"out[_i] = W[{L.o_dx} + _i]", 2)
+    for c, src in enumerate(ch_src):
+        base = n + c * r
+        cg.emit(f"_vc = W[{L.o_v + int(src)}]")
+        cg.emit(f"for _i in range({r}):")
+        cg.emit(f"_s = P[{L.o_B} + _i] * _vc", 2)
+        cg.emit(f"for _k in range({r}):", 2)
+        cg.emit(f"_s += P[{L.o_A} + _i * {r} + _k] * y[{base} + _k]", 3)
+        cg.emit(f"out[{base} + _i] = _s", 2)
+    cg.emit("return")
+
+    cg.emit("", 0)
+    cg.emit("def control_at(t, y, P, W):", 0)
+    cg.emit(f"control(t, y[0:{n}], y[{n + nz}:{n + nz + ne}], {sl('W', L.o_u, m)}, {sl('W', L.o_thu, L.q_used)})")
+    cg.emit("return")
+
+    # signals: filtered values and assembly
+    cg.emit("", 0)
+    cg.emit("def signals(y, out, P, W):", 0)
+    for c in range(L.nch):
+        base = n + c * r
+        srcarr = "out" if ch_high[c] else "y"
+        cg.emit("_s = 0.0")
+        cg.emit(f"for _i in range({r}):")
+        cg.emit(f"_s += P[{L.o_C} + _i] * {srcarr}[{base} + _i]", 2)
+        cg.emit(f"W[{L.o_F + c}] = _s")
+    Om_u, Y_u = Om_map[:, ch_src], Y_map[:, ch_src]
+    for dst in range(L.p * L.my):
+        terms = [f"{Om_u[dst, c]!r} * W[{L.o_F + c}]" for c in range(L.nch) if Om_u[dst, c] != 0.0]
+        cg.emit(f"W[{L.o_Om + dst}] = {' + '.join(terms) if terms else '0.0'}")
+    for dst in range(L.my):
+        terms = [f"{Y_u[dst, c]!r} * W[{L.o_F + c}]" for c in range(L.nch) if Y_u[dst, c] != 0.0]
+        cg.emit(f"W[{L.o_Y + dst}] = {' + '.join(terms) if terms else '0.0'}")
+    cg.emit("return")
+
+    # signals_rate: d/dt (Y, Omega) along the flow, from the filter rows (exact) and the
+    # high-pass inputs' rate (central difference of high_inputs along dx/dt)
+    nsig = L.my + L.p * L.my
+    cg.emit("", 0)
+    cg.emit("def signals_rate(y, F, P, sd):", 0)
+    cg.emit(f"_vp = np.empty({L.nch_full})")
+    cg.emit(f"_vm = np.empty({L.nch_full})")
+    cg.emit(f"_xp = np.empty({n})")
+    cg.emit(f"_xm = np.empty({n})")
+    cg.emit("_fm = 0.0")
+    cg.emit("_xa = 1.0")
+    cg.emit(f"for _i in range({n}):")
+    cg.emit("_fm = max(_fm, abs(F[_i]))", 2)
+    cg.emit("_xa = max(_xa, abs(y[_i]))", 2)
+    cg.emit("_dl = 6.0554544523933395e-06 * _xa / _fm if _fm > 0.0 else 1.0")
+    cg.emit(f"for _i in range({n}):")
+    cg.emit("_xp[_i] = y[_i] + _dl * F[_i]", 2)
+    cg.emit("_xm[_i] = y[_i] - _dl * F[_i]", 2)
+    cg.emit("high_inputs(_xp, _vp)")
+    cg.emit("high_inputs(_xm, _vm)")
+    for c, src in enumerate(ch_src):
+        base = n + c * r
+        cg.emit(f"_r{c} = 0.0")
+        if ch_high[c]:
+            cg.emit(f"_vd = (_vp[{int(src)}] - _vm[{int(src)}]) / (2.0 * _dl)")
+            cg.emit(f"for _i in range({r}):")
+            cg.emit(f"_d = P[{L.o_B} + _i] * _vd", 2)
+            cg.emit(f"for _k in range({r}):", 2)
+            cg.emit(f"_d += P[{L.o_A} + _i * {r} + _k] * F[{base} + _k]", 3)
+            cg.emit(f"_r{c} += P[{L.o_C} + _i] * _d", 2)
+        else:
+            cg.emit(f"for _i in range({r}):")
+            cg.emit(f"_r{c} += P[{L.o_C} + _i] * F[{base} + _i]", 2)
+    for dst in range(L.my):
+        terms = [f"{Y_u[dst, c]!r} * _r{c}" for c in range(L.nch) if Y_u[dst, c] != 0.0]
+        cg.emit(f"sd[{dst}] = {' + '.join(terms) if terms else '0.0'}")
+    for dst in range(L.p * L.my):
+        terms = [f"{Om_u[dst, c]!r} * _r{c}" for c in range(L.nch) if Om_u[dst, c] != 0.0]
+        cg.emit(f"sd[{L.my + dst}] = {' + '.join(terms) if terms else '0.0'}")
+    cg.emit("return")
+
+    # est_rows
+    cg.emit("", 0)
+    cg.emit("def est_rows(y, P, bd, W, out):", 0)
+    p, my, q = L.p, L.my, L.q
+    if gd:
+        cg.const("_second_stage_field_into", K.second_stage_field_into)
+        cg.emit(f"_Gh = np.asarray({cg.fn('G', G_disp)}(y[{n + nz}:{n + nz + ne}]), dtype=np.float64)")
+        cg.emit(f"_second_stage_field_into(bd[0], bd[1:{1 + p}], _Gh, P[{L.o_est + 2}:{L.o_est + 2 + q * p}]"
+                f".reshape({q}, {p}), P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
+    else:
+        cg.const("_first_stage_field", K.first_stage_field)
+        cg.emit(f"_e = np.empty(({p}, 0))")
+        cg.emit(f"_first_stage_field(y[{n + nz}:{n + nz + ne}], _e, W[{L.o_Y}:{L.o_Y + my}], "
+                f"W[{L.o_Om}:{L.o_Om + p * my}].reshape({p}, {my}), P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}], _e)")
+    cg.emit("return")
+
+    # the one function the driver calls: model(op, t, y, P, bd, W, out)
+    cg.emit("", 0)
+    cg.emit("def model(op, t, y, P, bd, W, out):", 0)
+    cg.emit("if op == 0:        # field of the smooth block; u, th_used, v, Y, Omega left in W")
+    cg.emit("plant_rows(t, y, P, W, out)", 2)
+    cg.emit("signals(y, out, P, W)", 2)
+    cg.emit("est_rows(y, P, bd, W, out)", 2)
+    cg.emit("elif op == 1:      # plant and filter rows only")
+    cg.emit("plant_rows(t, y, P, W, out)", 2)
+    cg.emit("elif op == 2:      # (Y, Omega) from the filter states in y and their rates in out")
+    cg.emit("signals(y, out, P, W)", 2)
+    cg.emit("elif op == 3:      # estimate rows, with (Delta, calY) = bd")
+    cg.emit("est_rows(y, P, bd, W, out)", 2)
+    cg.emit("elif op == 4:      # d/dt (Y, Omega) into out, along the field passed as bd")
+    cg.emit("signals_rate(y, bd, P, out)", 2)
+    cg.emit("else:              # control and th_used into W")
+    cg.emit("control_at(t, y, P, W)", 2)
+    cg.emit("return")
+    _, model_t = _driver_signature()
+    names = ["model_eval", "control", "high_inputs", "plant_rows", "control_at", "signals", "signals_rate", "est_rows",
+             "model"]
+    funcs, src = cg.compile(names, inline=("model_eval", "control", "high_inputs", "plant_rows", "control_at",
+                                           "signals", "signals_rate", "est_rows"),
+                            signatures={"model": model_t.signature})
+    info = dict(zero_channels=zero, E0=E0, source=src, th_used0=th_used0,
+                autonomous=_time_invariant(beta, x0, th_used0, sources if callable(sources) and nE else None))
+    return funcs, L, info
+
+
+def _time_invariant(beta, x0, th0, sources) -> bool:
+    """Whether ``beta`` (and compiled ``sources``) take the same value at a few unrelated times.
+
+    Used only to skip the time column of the Jacobian (``d/dt`` of the model's
+    rows is then taken as zero); a model whose explicit time dependence escapes
+    this probe keeps full accuracy, the step control just works a little harder.
+    """
+    times = (0.0, 0.3183098861837907, 1.7071067811865475, 7.38905609893065, 23.140692632779267)
+    try:
+        ref = np.asarray(beta(x0.copy(), th0.copy(), times[0]), dtype=float)
+        same = all(np.array_equal(np.asarray(beta(x0.copy(), th0.copy(), t), dtype=float), ref) for t in times[1:])
+        if same and sources is not None:
+            e0 = np.asarray(sources(times[0]), dtype=float)
+            same = all(np.array_equal(np.asarray(sources(t), dtype=float), e0) for t in times[1:])
+    except Exception:
+        return False
+    return bool(same)
+
+
+class _EstimatorShape:
+    """Minimal view of an estimator's sizes for :class:`_Layout`."""
+
+    def __init__(self, gd, est_size, p):
+        self.q = est_size if gd else 0
+        self.p = p
+
+
+# ----------------------------------------------------------------------------
+# Generic compiled pieces (no user code)
+# ----------------------------------------------------------------------------
+@_kernel
+def _all_finite(a):
+    for i in range(a.shape[0]):
+        if not np.isfinite(a[i]):
+            return False
+    return True
+
+
+@_kernel
+def _dense_prepare(H, U, na, Kd):
+    """Vectors ``k_j = sum_i H[j, i] u_i`` of a Rosenbrock step's continuous extension."""
+    for j in range(H.shape[0]):
+        for i in range(na):
+            Kd[j, i] = 0.0
+        for st in range(U.shape[0]):
+            w = H[j, st]
+            if w != 0.0:
+                for i in range(na):
+                    Kd[j, i] += w * U[st, i]
+
+
+@_kernel
+def _dense(nk, Kd, y0, y1, F0, F1, h, sN, nout, out):
+    """Continuous extension of a Rosenbrock step at ``t0 + sN h`` (first ``nout`` components).
+
+    ``y(s) = (1-s) y0 + s (y1 + (1-s)(k_1 + s (k_2 + s k_3 ...)))`` with the
+    vectors of :func:`_dense_prepare`; a cubic Hermite from the end values and
+    fields when the method has no dense output (``nk = 0``).
+    """
+    if nk == 0:
+        h00 = (1.0 + 2.0 * sN) * (1.0 - sN) ** 2
+        h10 = sN * (1.0 - sN) ** 2
+        h01 = sN * sN * (3.0 - 2.0 * sN)
+        h11 = sN * sN * (sN - 1.0)
+        for i in range(nout):
+            out[i] = h00 * y0[i] + h10 * h * F0[i] + h01 * y1[i] + h11 * h * F1[i]
+        return
+    s1 = 1.0 - sN
+    for i in range(nout):
+        acc = Kd[nk - 1, i]
+        for j in range(nk - 2, -1, -1):
+            acc = Kd[j, i] + sN * acc
+        out[i] = s1 * y0[i] + sN * (y1[i] + s1 * acc)
+
+
+@_kernel
+def _hermite_newton(ts, vals, ders, npts, z, coef):
+    """Newton form of the Hermite interpolant of vector data (values and derivatives at ``npts`` times).
+
+    Fills the nodes ``z`` (2 npts,) and coefficients ``coef`` (2 npts, nv);
+    evaluate with :func:`_newton_eval`. Linear in the data, so signals
+    interpolated this way keep any linear relation they satisfy at the data
+    points (here ``Y = Omega^T G``).
+    """
+    mm = 2 * npts
+    nv = vals.shape[1]
+    for i in range(npts):
+        z[2 * i] = ts[i]
+        z[2 * i + 1] = ts[i]
+    Q = np.empty(mm)
+    for c in range(nv):
+        for i in range(mm):
+            Q[i] = vals[i // 2, c]
+        coef[0, c] = Q[0]
+        # column j of the divided-difference table overwrites Q from the bottom up
+        for j in range(1, mm):
+            for i in range(mm - 1, j - 1, -1):
+                if j == 1 and i % 2 == 1:
+                    Q[i] = ders[i // 2, c]
+                else:
+                    Q[i] = (Q[i] - Q[i - 1]) / (z[i] - z[i - j])
+            coef[j, c] = Q[j]
+
+
+@_kernel
+def _newton_eval(z, coef, mm, tau, out):
+    nv = coef.shape[1]
+    for c in range(nv):
+        acc = coef[mm - 1, c]
+        for j in range(mm - 2, -1, -1):
+            acc = acc * (tau - z[j]) + coef[j, c]
+        out[c] = acc
+
+
+@_kernel
+def _lagrange(ts, vals, tau, out):
+    """Value at ``tau`` of the polynomial through ``(ts[i], vals[i])`` (rows of ``vals``)."""
+    k = ts.shape[0]
+    nv = vals.shape[1]
+    for j in range(nv):
+        out[j] = 0.0
+    for i in range(k):
+        w = 1.0
+        for j in range(k):
+            if j != i:
+                w *= (tau - ts[j]) / (ts[i] - ts[j])
+        for j in range(nv):
+            out[j] += w * vals[i, j]
+
+
+@_kernel
+def _delta_calY(b, p, theta_g0, bd, work):
+    """``bd = (Delta, calY)`` of a first-stage state ``b = (theta_g, Phi)`` (eq. (aydelt)); ``work`` (2p, p).
+
+    The arithmetic of :func:`powerbalance.estimators._kernels.mixing`, on the flat layout.
+    """
+    I_Phi = work[:p]
+    adj = work[p:]
+    for i in range(p):
+        for j in range(p):
+            I_Phi[i, j] = -b[p + i * p + j]
+        I_Phi[i, i] += 1.0
+    bd[0] = det_adj_into(I_Phi, adj)
+    for i in range(p):
+        s = 0.0
+        for j in range(p):
+            w = b[j]
+            for k in range(p):
+                w -= b[p + j * p + k] * theta_g0[k]
+            s += adj[i, j] * w
+        bd[1 + i] = s
+
+
+@_kernel
+def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B, M, piv, rhs, tmp, err):
+    """One Radau IIA step of ``b' = -gamma_g Omega Omega^T b + gamma_g Omega Y`` for ``b = (theta_g, Phi)``.
+
+    ``Om_nodes[i]`` (p, m) and ``Y_nodes[i]`` (m,) are the data at the three
+    collocation nodes; ``Om0``, ``Y0`` at the start (for the error estimate).
+    ``theta_g`` and every column of ``Phi`` share the collocation matrix, so
+    the step is one linear map of ``b`` plus a term from ``Y``: with data
+    ``Y = Omega^T G`` it keeps ``theta_g - Phi theta_g0 = (I - Phi) G``.
+
+    The field has rank ``m``: with ``s_j = Omega_j^T B_j`` the collocation
+    equations ``B_i = w + h sum_j a_ij gamma_g Omega_j (c Y_j - s_j)`` reduce
+    to a ``3m x 3m`` system for the ``s_j`` (``M``), solved once per column
+    ``w`` (``c = 1`` for ``theta_g``, 0 for ``Phi``'s columns).
+    Fills ``B`` (3, nb) with the stage values and ``err`` (nb,) with the
+    RADAU5 error estimate; returns False if a matrix is singular.
+    """
+    p, m = Om0.shape
+    ncol = p + 1
+    hg = h * gamma_g
+    # Gram blocks Omega_k^T Omega_j (m x m) and K = I + h gamma_g [a_kj Omega_k^T Omega_j] (3m x 3m)
+    Gr = np.empty((3, 3, m, m))
+    for k in range(3):
+        for j in range(k, 3):
+            for al in range(m):
+                for be in range(m):
+                    g = 0.0
+                    for i in range(p):
+                        g += Om_nodes[k, i, al] * Om_nodes[j, i, be]
+                    Gr[k, j, al, be] = g
+                    Gr[j, k, be, al] = g
+    nK = 3 * m
+    K = M[:nK, :nK]
+    pv = piv[:nK]
+    for k in range(3):
+        for j in range(3):
+            for al in range(m):
+                for be in range(m):
+                    K[k * m + al, j * m + be] = hg * RA[k, j] * Gr[k, j, al, be]
+    for i in range(nK):
+        K[i, i] += 1.0
+    if not lu_factor_inplace(K, pv):
+        return False
+    # forcing of the theta_g column in the reduced system: h gamma_g sum_j a_kj (Omega_k^T Omega_j) Y_j
+    fY = np.empty(nK)
+    for k in range(3):
+        for al in range(m):
+            acc = 0.0
+            for j in range(3):
+                for be in range(m):
+                    acc += hg * RA[k, j] * Gr[k, j, al, be] * Y_nodes[j, be]
+            fY[k * m + al] = acc
+    sv = rhs[:nK]
+    for c in range(ncol):
+        # w = column c of b: theta_g (c = 0) or Phi[:, c - 1]; s_k = Omega_k^T B_k
+        for k in range(3):
+            for al in range(m):
+                acc = fY[k * m + al] if c == 0 else 0.0
+                for i in range(p):
+                    acc += Om_nodes[k, i, al] * (b0[i] if c == 0 else b0[p + i * p + (c - 1)])
+                sv[k * m + al] = acc
+        lu_solve_inplace(K, pv, sv)
+        for j in range(3):
+            for be in range(m):
+                sv[j * m + be] = (Y_nodes[j, be] if c == 0 else 0.0) - sv[j * m + be]
+        for i3 in range(3):
+            for i in range(p):
+                acc = b0[i] if c == 0 else b0[p + i * p + (c - 1)]
+                for j in range(3):
+                    w = hg * RA[i3, j]
+                    for be in range(m):
+                        acc += w * Om_nodes[j, i, be] * sv[j * m + be]
+                if c == 0:
+                    B[i3, i] = acc
+                else:
+                    B[i3, p + i * p + (c - 1)] = acc
+    # error estimate (Hairer & Wanner, RADAU5, with the refinement at y0 + err):
+    # err = (U1/h - J)^-1 (f(y0 [+ err]) + sum_i DD_i (B_i - y0) / h), J = A(t0) = -gamma_g Om0 Om0^T;
+    # (U1/h I + gamma_g Om0 Om0^T)^-1 by Sherman-Morrison-Woodbury through the m x m matrix
+    # I + gamma_g h/U1 Om0^T Om0
+    al = U1 / h
+    Wm = M[:m, :m]
+    pw = piv[:m]
+    for k in range(m):
+        for l in range(m):
+            g = 0.0
+            for i in range(p):
+                g += Om0[i, k] * Om0[i, l]
+            Wm[k, l] = gamma_g / al * g
+        Wm[k, k] += 1.0
+    if not lu_factor_inplace(Wm, pw):
+        return False
+    cw = np.empty(m)
+    for sweep in range(2):
+        for c in range(ncol):
+            for r1 in range(p):
+                idx = r1 if c == 0 else p + r1 * p + (c - 1)
+                acc = 0.0
+                for i in range(3):
+                    acc += DD[i] * (B[i, idx] - b0[idx]) / h
+                tmp[r1] = acc
+            for k in range(m):
+                s = 0.0
+                for r2 in range(p):
+                    idx2 = r2 if c == 0 else p + r2 * p + (c - 1)
+                    s += Om0[r2, k] * (b0[idx2] + (err[idx2] if sweep == 1 else 0.0))
+                cw[k] = gamma_g * ((Y0[k] if c == 0 else 0.0) - s)
+            for r1 in range(p):
+                acc = tmp[r1]
+                for k in range(m):
+                    acc += Om0[r1, k] * cw[k]
+                tmp[r1] = acc
+            # solve (al I + gamma_g Om0 Om0^T) e = tmp
+            for k in range(m):
+                s = 0.0
+                for r1 in range(p):
+                    s += Om0[r1, k] * tmp[r1]
+                cw[k] = s / al
+            lu_solve_inplace(Wm, pw, cw)
+            for r1 in range(p):
+                acc = tmp[r1]
+                for k in range(m):
+                    acc -= gamma_g * Om0[r1, k] * cw[k]
+                idx = r1 if c == 0 else p + r1 * p + (c - 1)
+                rhs[idx] = acc / al
+        for i in range(b0.shape[0]):
+            err[i] = rhs[i]
+    return True
+
+
+@_kernel
+def _stage_bd(tau, src, pts, pdc, cts, cdc, bd_held, bd_out):
+    """``(Delta, calY)`` at ``tau``: interpolated from the current (src 2) or previous (src 1) first-stage
+    collocation polynomial's nodes, or held (src 0)."""
+    if src == 0:
+        for i in range(bd_out.shape[0]):
+            bd_out[i] = bd_held[i]
+    elif src == 2:
+        _lagrange(cts, cdc, tau, bd_out)
+    else:
+        _lagrange(pts, pdc, tau, bd_out)
+
+
+@_kernel
+def _iteration_matrix(S, J, core, nc, n, nz, ne, nch, r, P, o_A, Jz, gd, ig, piv):
+    """Factors of ``I/(h gamma) - J`` for the smooth block; False if singular.
+
+    G+D: neither the plant rows nor the estimate's rows depend on the filter
+    states, so the matrix is block lower triangular ``[[W_cc, 0], [W_zc, I (x) W_F]]``:
+    ``S[:nc, :nc]`` gets the LU of the core block ``(x, theta_hat)`` and
+    ``S[nc:nc + r, :r]`` that of the filter's ``W_F = I/(h gamma) - A_F``.
+    Gradient: the estimate's rows depend on ``z`` (through ``(Y, Omega)``);
+    ``S`` is the dense matrix (core and filter columns from ``J``, ``Jz``).
+    """
+    na = S.shape[0]
+    if gd:
+        for i in range(nc):
+            for k in range(nc):
+                S[i, k] = -J[core[i], k]
+            S[i, i] += ig
+        for i in range(r):
+            for k in range(r):
+                S[nc + i, k] = -P[o_A + i * r + k]
+            S[nc + i, i] += ig
+        return lu_factor_inplace(S[:nc, :nc], piv[:nc]) and lu_factor_inplace(S[nc:nc + r, :r], piv[nc:nc + r])
+    for i in range(na):
+        for k in range(na):
+            S[i, k] = 0.0
+    for i in range(na):
+        for k in range(nc):
+            S[i, core[k]] = -J[i, k]
+    for c in range(nch):
+        base = n + c * r
+        for i in range(r):
+            for k in range(r):
+                S[base + i, base + k] = -P[o_A + i * r + k]
+    for i in range(ne):
+        for j in range(nz):
+            S[n + nz + i, n + j] = -Jz[i, j]
+    for i in range(na):
+        S[i, i] += ig
+    return lu_factor_inplace(S, piv)
+
+
+@_kernel
+def _stage_argument(a, ta, s, U, Ys):
+    for i in range(a.shape[0]):
+        acc = a[i]
+        for j in range(s):
+            acc += ta[s, j] * U[j, i]
+        Ys[i] = acc
+
+
+@_kernel
+def _stage_solve(Fs, d_s, h, J, nc, tc, s, U, S, piv, R, gd, core, n, nch, r):
+    """``U[s] = (I/(h gamma) - J)^-1 (F_s + d_s h f_t + sum_j C_sj/h U_j)``, ``f_t = J[:, nc]``.
+
+    With the factors of :func:`_iteration_matrix` (block forward substitution for G+D).
+    """
+    na = Fs.shape[0]
+    for i in range(na):
+        acc = Fs[i] + d_s * h * J[i, nc]
+        for j in range(s):
+            acc += tc[s, j] / h * U[j, i]
+        R[i] = acc
+    if not gd:
+        lu_solve_inplace(S, piv, R)
+        for i in range(na):
+            U[s, i] = R[i]
+        return
+    # core block, then each filter channel: W_F u_z = R_z + J_zc u_c
+    uc = S[nc + r, :nc]       # scratch row (S has nc + r + 1 rows at least)
+    for k in range(nc):
+        uc[k] = R[core[k]]
+    lu_solve_inplace(S[:nc, :nc], piv[:nc], uc)
+    for k in range(nc):
+        U[s, core[k]] = uc[k]
+    uz = np.empty(r)
+    for c in range(nch):
+        base = n + c * r
+        for i in range(r):
+            acc = R[base + i]
+            for k in range(nc):
+                acc += J[base + i, k] * uc[k]
+            uz[i] = acc
+        lu_solve_inplace(S[nc:nc + r, :r], piv[nc:nc + r], uz)
+        for i in range(r):
+            U[s, base + i] = uz[i]
+
+
+@_kernel
+def _combine(a, U, tm, tme, a1, err):
+    for i in range(a.shape[0]):
+        acc = a[i]
+        e = 0.0
+        for s in range(U.shape[0]):
+            acc += tm[s] * U[s, i]
+            e += tme[s] * U[s, i]
+        a1[i] = acc
+        err[i] = e
+
+
+@_kernel
+def _err_norm(err, y0, y1, atol, rtol, lo, hi):
+    """RMS of ``err / (atol + rtol max(|y0|, |y1|))`` over components ``lo:hi``."""
+    acc = 0.0
+    for i in range(lo, hi):
+        sc = atol + rtol * max(abs(y0[i]), abs(y1[i]))
+        acc += (err[i] / sc) ** 2
+    return np.sqrt(acc / max(hi - lo, 1))
+
+
+@_kernel
+def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g, Om0, Y0, Om_nodes,
+                      Y_nodes, p, my, hz, hcoef, sgbuf, Bst, Mr, pivr, rhs_r, tmp_r, err_b, cts, cvals, cdc, theta_g0,
+                      mwork, atol, rtol):
+    """Radau IIA step of the first stage with ``(Y, Omega)`` interpolated (Hermite) from the signal history.
+
+    ``hist_*[2]`` holds the end of the step. Fills the collocation polynomial
+    ``(cts, cvals)`` and ``(Delta, calY)`` at its nodes (``cdc``, the start ``bd``
+    given); returns the scaled error estimate (1e300 on failure).
+    """
+    nb = b.shape[0]
+    k0 = 2 - n_hist
+    _hermite_newton(hist_t[k0:] - t, hist_v[k0:], hist_d[k0:], n_hist + 1, hz, hcoef)
+    mm = 2 * (n_hist + 1)
+    for node in range(2):
+        _newton_eval(hz, hcoef, mm, RC[node] * h, sgbuf)
+        for i in range(my):
+            Y_nodes[node, i] = sgbuf[i]
+        for i in range(p * my):
+            Om_nodes[node, i // my, i % my] = sgbuf[my + i]
+    for i in range(my):
+        Y_nodes[2, i] = hist_v[2, i]
+    for i in range(p * my):
+        Om_nodes[2, i // my, i % my] = hist_v[2, my + i]
+    if not _radau_first_stage(b, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, RDD, U1, Bst, Mr, pivr, rhs_r, tmp_r,
+                              err_b):
+        return 1e300
+    if not _all_finite(Bst[2]):
+        return 1e300
+    cts[0] = t
+    for i in range(nb):
+        cvals[0, i] = b[i]
+    for i in range(bd.shape[0]):
+        cdc[0, i] = bd[i]
+    for node in range(3):
+        cts[1 + node] = t + RC[node] * h
+        for i in range(nb):
+            cvals[1 + node, i] = Bst[node, i]
+        _delta_calY(Bst[node], p, theta_g0, cdc[1 + node], mwork)
+    return _err_norm(err_b, b, Bst[2], atol, rtol, 0, nb)
+
+
+# ----------------------------------------------------------------------------
+# The compiled loop: small closures over the generated model code, generic
+# numerics in the cached kernels above
+# ----------------------------------------------------------------------------
+@_kernel
+def _jacobian(model, gd, t, a, F0, P, bd, W, J, Jz, core, v_cur, dims, autonomous, src, pts, pdc,
+              cts, cdc, bd_t, Ys, Ft):
+    """Finite-difference columns of the core ``(x, estimate)`` and of time; ``d(estimate)/dz`` (gradient)."""
+    n, nz, ne, p, nch, r, o_A = dims[0], dims[1], dims[2], dims[4], dims[9], dims[10], dims[19]
+    na = a.shape[0]
+    nc = core.shape[0]
+    nfev = 0
+    for i in range(na):
+        Ys[i] = a[i]
+    for k in range(nc):
+        jj = core[k]
+        dl = 1.4901161193847656e-08 * max(abs(a[jj]), 1e-3)
+        Ys[jj] = a[jj] + dl
+        dl = Ys[jj] - a[jj]
+        model(0, t, Ys, P, bd, W, Ft)
+        nfev += 1
+        Ys[jj] = a[jj]
+        for i in range(na):
+            J[i, k] = (Ft[i] - F0[i]) / dl
+    dl = 1.4901161193847656e-08 * max(abs(t), 1e-3)
+    if gd:
+        _stage_bd(t + dl, src, pts, pdc, cts, cdc, bd, bd_t)
+    else:
+        for i in range(bd.shape[0]):
+            bd_t[i] = bd[i]
+    if autonomous:
+        # the model does not depend on t: only the estimate's rows move, through (Delta, calY)(t)
+        for i in range(na):
+            Ft[i] = F0[i]
+        if gd:
+            model(3, 0.0, a, P, bd_t, W, Ft)
+    else:
+        model(0, t + dl, a, P, bd_t, W, Ft)
+        nfev += 1
+    for i in range(na):
+        J[i, nc] = (Ft[i] - F0[i]) / dl
+    if not gd:
+        # the gradient estimate's rows depend on z through (Y, Omega): differences of the assembly
+        for j in range(nz):
+            jj = n + j
+            dl = 1.4901161193847656e-08 * max(abs(a[jj]), 1e-3)
+            Ys[jj] = a[jj] + dl
+            dl = Ys[jj] - a[jj]
+            for i in range(na):
+                Ft[i] = F0[i]
+            for c in range(nch):
+                base = n + c * r
+                vc = v_cur[dims[21 + c]]
+                for i in range(r):
+                    s_ = P[o_A + r * r + i] * vc
+                    for k in range(r):
+                        s_ += P[o_A + i * r + k] * Ys[base + k]
+                    Ft[base + i] = s_
+            model(2, 0.0, Ys, P, W, W, Ft)
+            model(3, 0.0, Ys, P, bd, W, Ft)
+            Ys[jj] = a[jj]
+            for i in range(ne):
+                Jz[i, j] = (Ft[n + nz + i] - F0[n + nz + i]) / dl
+    return nfev
+
+@_kernel
+def _ros_pass(model, gd, t, h, a, F0, P, W, ta, tc, tm, tme, tct, tgs, S, piv, J, U, Ys, Fs, a1, err, F1, src, pts,
+              pdc, cts, cdc, bd, bd_s, core, n, nch, r):
+    """One Rosenbrock step of the smooth block, first stage from ``src``; ``F1`` = field at the end."""
+    ns = tm.shape[0]
+    nc = J.shape[1] - 1
+    nfev = 0
+    for s in range(ns):
+        ts_ = t + tct[s] * h
+        if s == 0 and src != 2:
+            for i in range(a.shape[0]):
+                Fs[i] = F0[i]
+        else:
+            _stage_argument(a, ta, s, U, Ys)
+            if gd:
+                _stage_bd(ts_, src, pts, pdc, cts, cdc, bd, bd_s)
+                model(0, ts_, Ys, P, bd_s, W, Fs)
+            else:
+                model(0, ts_, Ys, P, bd, W, Fs)
+            nfev += 1
+        _stage_solve(Fs, tgs[s], h, J, nc, tc, s, U, S, piv, err, gd, core, n, nch, r)
+    _combine(a, U, tm, tme, a1, err)
+    if not _all_finite(a1):
+        return nfev, False
+    if gd:
+        _stage_bd(t + h, src, pts, pdc, cts, cdc, bd, bd_s)
+        model(0, t + h, a1, P, bd_s, W, F1)
+    else:
+        model(0, t + h, a1, P, bd, W, F1)
+    nfev += 1
+    return nfev, _all_finite(F1)
+
+@_kernel
+def _write_outputs(model, gd, t, h, t_new, k_out, t_eval, a, a1, F0, F1, U, Hd, Kd, P, W,
+                   dims, n_hist, hz, hcoef, sgbuf, cts, cdc, bd_o, bd, u_end, thu_end, sig_end, Ys, Ft,
+                   out_t, out_x, out_u, out_est, out_thu, out_delta, out_y, out_om):
+    """Outputs in ``(t, t_new]``: continuous extension of a, Hermite signals, collocation polynomial of b."""
+    n, nz, ne, p, m, my, q_used = dims[0], dims[1], dims[2], dims[4], dims[6], dims[7], dims[8]
+    o_u, o_thu = dims[12], dims[13]
+    na = a.shape[0]
+    nsg = my + p * my
+    N = t_eval.shape[0]
+    nk = Hd.shape[0]
+    prepared = False
+    tol = 1e-12 * max(1.0, abs(t_new))
+    while k_out < N and t_eval[k_out] <= t_new + tol:
+        to = t_eval[k_out]
+        if to >= t_new - 0.1 * tol:
+            for i in range(na):
+                Ys[i] = a1[i]
+            for i in range(m):
+                out_u[k_out, i] = u_end[i]
+            for i in range(q_used):
+                out_thu[k_out, i] = thu_end[i]
+            for i in range(nsg):
+                sgbuf[i] = sig_end[i]
+            out_delta[k_out] = bd[0]
+        else:
+            if not prepared:
+                _dense_prepare(Hd, U, na, Kd)
+                prepared = True
+            _dense(nk, Kd, a, a1, F0, F1, h, (to - t) / h, na, Ys)
+            model(5, to, Ys, P, W, W, W)
+            for i in range(m):
+                out_u[k_out, i] = W[o_u + i]
+            for i in range(q_used):
+                out_thu[k_out, i] = W[o_thu + i]
+            if gd:
+                _newton_eval(hz, hcoef, 2 * (n_hist + 1), to - t, sgbuf)
+                _stage_bd(to, 2, cts, cdc, cts, cdc, bd, bd_o)
+                out_delta[k_out] = bd_o[0]
+            else:
+                model(1, to, Ys, P, W, W, Ft)
+                model(2, 0.0, Ys, P, W, W, Ft)
+                for i in range(nsg):
+                    sgbuf[i] = W[dims[14] + i]
+        out_t[k_out] = to
+        for i in range(n):
+            out_x[k_out, i] = Ys[i]
+        for i in range(ne):
+            out_est[k_out, i] = Ys[n + nz + i]
+        for i in range(my):
+            out_y[k_out, i] = sgbuf[i]
+        for i in range(p * my):
+            out_om[k_out, i] = sgbuf[my + i]
+        k_out += 1
+    return k_out
+
+def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, out_x, out_u, out_est, out_thu,
+         out_delta, out_y, out_om, counters, fstate, model):
+    n, nz, ne, nb, p, q = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]
+    m, my, q_used, nch = dims[6], dims[7], dims[8], dims[9]
+    max_steps = dims[11]
+    o_u, o_thu, o_Y, o_Om, o_v, nv = dims[12], dims[13], dims[14], dims[15], dims[16], dims[17]
+    o_est, o_A = dims[18], dims[19]
+    r = dims[10]
+    gd = dims[20] != 0
+    tm, tme, tct, tgs = tv[0], tv[1], tv[2], tv[3]
+    gam = opts[0]
+    rtol, atol, h_first, h_max, h_min, dt_fixed = opts[1], opts[2], opts[3], opts[4], opts[5], opts[6]
+    corr_tol = opts[8]
+    U1 = opts[9]
+    expo = opts[10]
+    autonomous = opts[11] != 0.0
+    ns = tm.shape[0]
+    na = n + nz + ne
+    nc = n + ne
+    N = t_eval.shape[0]
+    gamma_g = P[o_est]
+    theta_g0 = P[o_est + 2 + q * p:o_est + 2 + q * p + p].copy() if gd else np.zeros(p)
+    nsg = my + p * my
+
+    core = np.empty(nc, dtype=np.int64)
+    for i in range(n):
+        core[i] = i
+    for i in range(ne):
+        core[n + i] = n + nz + i
+    a = y0.copy()
+    b = b0.copy()
+    F0 = np.empty(na)
+    F1 = np.empty(na)
+    Fs = np.empty(na)
+    Ft = np.empty(na)
+    Ys = np.empty(na)
+    U = np.empty((ns, na))
+    a1 = np.empty(na)
+    err = np.empty(na)
+    J = np.zeros((na, nc + 1))
+    Jz = np.zeros((max(ne, 1), max(nz, 1)))
+    S = np.empty((max(na, nc + r + 1), max(na, nc)))
+    piv = np.empty(max(na, nc + r), dtype=np.int64)
+    v_cur = np.empty(nv)
+    bd = np.zeros(1 + p)
+    bd_s = np.zeros(1 + p)
+    bd_t = np.zeros(1 + p)
+    mwork = np.empty((2 * p, p))
+    Kd = np.empty((max(Hd.shape[0], 1), na))
+    n_pred_max = int(opts[12])
+    pts_all = np.zeros(n_pred_max + 3)    # times and (Delta, calY) of the last first-stage nodes: the predictor
+    pdc_all = np.zeros((n_pred_max + 3, 1 + p))
+    n_pred = 0
+    pts = pts_all[:4]
+    pdc = pdc_all[:4]
+    cts = np.zeros(4)
+    cvals = np.zeros((4, max(nb, 1)))
+    cdc = np.zeros((4, 1 + p))
+    Om0 = np.zeros((p, my))
+    Y0 = np.zeros(my)
+    Om_nodes = np.zeros((3, p, my))
+    Y_nodes = np.zeros((3, my))
+    Bst = np.zeros((3, max(nb, 1)))
+    Mr = np.empty((max(3 * my, p), max(3 * my, p)))
+    pivr = np.empty(max(3 * my, p), dtype=np.int64)
+    rhs_r = np.empty(max(3 * p, 3 * my, nb))
+    tmp_r = np.empty(p)
+    err_b = np.zeros(max(nb, 1))
+    hist_t = np.zeros(3)
+    hist_v = np.zeros((3, nsg))
+    hist_d = np.zeros((3, nsg))
+    hz = np.empty(6)
+    hcoef = np.empty((6, nsg))
+    sgbuf = np.empty(nsg)
+    sig_end = np.empty(nsg)
+    u_end = np.empty(m)
+    thu_end = np.empty(q_used)
+    v_end = np.empty(nv)
+    n_hist = 1
+    have_poly = False
+    nfev = 0
+    njev = 0
+    nlu = 0
+    nsteps = 0
+    nrej = 0
+    ncorr = 0
+    status = 0
+    hmin_used = np.inf
+    hmax_used = 0.0
+
+    t = t_eval[0]
+    if gd:
+        _delta_calY(b, p, theta_g0, bd, mwork)
+    model(0, t, a, P, bd, W, F0)
+    nfev += 1
+    for i in range(nv):
+        v_cur[i] = W[o_v + i]
+    for i in range(nsg):
+        hist_v[1, i] = W[o_Y + i]
+    model(4, 0.0, a, P, F0, P, hist_d[1])
+    hist_t[1] = t
+    for i in range(my):
+        Y0[i] = W[o_Y + i]
+    for i in range(p * my):
+        Om0[i // my, i % my] = W[o_Om + i]
+    out_t[0] = t
+    for i in range(n):
+        out_x[0, i] = a[i]
+    for i in range(m):
+        out_u[0, i] = W[o_u + i]
+    for i in range(q_used):
+        out_thu[0, i] = W[o_thu + i]
+    for i in range(ne):
+        out_est[0, i] = a[n + nz + i]
+    out_delta[0] = bd[0]
+    for i in range(nsg):
+        if i < my:
+            out_y[0, i] = W[o_Y + i]
+        else:
+            out_om[0, i - my] = W[o_Y + i]
+    k_out = 1
+    counters[5] = 1
+
+    h = dt_fixed if dt_fixed > 0.0 else h_first
+    h_lu = -1.0
+    jac_valid = False
+    reject_streak = 0
+    t_end = t_eval[N - 1]
+    while k_out < N:
+        h_try = min(h, h_max)
+        landing = False
+        if t + h_try >= t_end - 1e-12 * max(1.0, abs(t_end)):
+            h_try = t_end - t
+            landing = True
+        elif t + 1.5 * h_try > t_end and dt_fixed <= 0.0:
+            h_try = 0.5 * (t_end - t)   # avoid a sliver step at the end
+        if h_try < h_min and not landing:
+            status = -2
+            break
+        src = 1 if (gd and have_poly) else 0
+        if not jac_valid:
+            nfev += _jacobian(model, gd, t, a, F0, P, bd, W, J, Jz, core, v_cur, dims, autonomous,
+                              src, pts, pdc, cts, cdc, bd_t, Ys, Ft)
+            njev += 1
+            jac_valid = True
+            h_lu = -1.0
+        if h_try != h_lu:
+            if not _iteration_matrix(S, J, core, nc, n, nz, ne, nch, r, P, o_A, Jz, gd, 1.0 / (h_try * gam),
+                                     piv):
+                status = -4
+                break
+            nlu += 1
+            h_lu = h_try
+        # ---- smooth block, then first stage; redo the smooth step if the prediction was poor --------
+        errn = 0.0
+        n_pass = 0
+        while True:
+            n_pass += 1
+            k, ok = _ros_pass(model, gd, t, h_try, a, F0, P, W, ta, tc, tm, tme, tct, tgs, S, piv, J, U, Ys, Fs, a1,
+                              err, F1, src, pts, pdc, cts, cdc, bd, bd_s, core, n, nch, r)
+            nfev += k
+            if not ok:
+                errn = 1e300
+                break
+            errn = _err_norm(err, a, a1, atol, rtol, 0, na)
+            for i in range(m):
+                u_end[i] = W[o_u + i]
+            for i in range(q_used):
+                thu_end[i] = W[o_thu + i]
+            for i in range(nv):
+                v_end[i] = W[o_v + i]
+            for i in range(nsg):
+                sig_end[i] = W[o_Y + i]
+            if not gd:
+                break
+            for i in range(nsg):
+                hist_v[2, i] = sig_end[i]
+            model(4, 0.0, a1, P, F1, P, hist_d[2])
+            hist_t[2] = t + h_try
+            eb = _first_stage_step(b, bd, t, h_try, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g,
+                                   Om0, Y0, Om_nodes, Y_nodes, p, my, hz, hcoef, sgbuf, Bst, Mr, pivr, rhs_r,
+                                   tmp_r, err_b, cts, cvals, cdc, theta_g0, mwork, atol, rtol)
+            errn = max(errn, eb)
+            if eb >= 1e300:
+                break
+            # the estimate's rows at the end, with the new first stage
+            for i in range(1 + p):
+                bd_s[i] = cdc[3, i]
+            for i in range(na):
+                Ft[i] = F1[i]
+            model(3, 0.0, a1, P, bd_s, W, Ft)
+            if n_pass == 1:
+                ec = 0.0
+                for i in range(ne):
+                    ii = n + nz + i
+                    sc = atol + rtol * max(abs(a[ii]), abs(a1[ii]))
+                    ec += (0.5 * h_try * (Ft[ii] - F1[ii]) / sc) ** 2
+                ec = np.sqrt(ec / ne)
+                if ec > corr_tol:
+                    src = 2          # redo with this step's first-stage polynomial
+                    ncorr += 1
+                    continue
+            for i in range(ne):
+                F1[n + nz + i] = Ft[n + nz + i]
+            break
+        if dt_fixed > 0.0:
+            if errn >= 1e300:
+                status = -1
+                break
+            errn = 0.0
+        if errn > 1.0:
+            nrej += 1
+            reject_streak += 1
+            jac_valid = reject_streak < 2   # re-evaluate the Jacobian after two rejections in a row
+            fac = 0.2 if errn >= 1e300 else max(0.2, 0.9 * errn ** (-expo))
+            h = h_try * fac
+            if h < h_min:
+                status = -2
+                break
+            continue
+        reject_streak = 0
+        # ---- accept -----------------------------------------------------------------------------
+        t_new = t + h_try if not landing else t_end
+        if gd:
+            for i in range(nb):
+                b[i] = Bst[2, i]
+            for i in range(1 + p):
+                bd[i] = cdc[3, i]
+            # predictor history: append this step's nodes, keep the last n_pred_max points
+            k0 = 0 if n_pred == 0 else 1
+            for k in range(k0, 4):
+                pts_all[n_pred] = cts[k]
+                for i in range(1 + p):
+                    pdc_all[n_pred, i] = cdc[k, i]
+                n_pred += 1
+            if n_pred > n_pred_max:
+                sh = n_pred - n_pred_max
+                for k in range(n_pred_max):
+                    pts_all[k] = pts_all[k + sh]
+                    for i in range(1 + p):
+                        pdc_all[k, i] = pdc_all[k + sh, i]
+                n_pred = n_pred_max
+            pts = pts_all[:n_pred]
+            pdc = pdc_all[:n_pred]
+            have_poly = True
+        k_out = _write_outputs(model, gd, t, h_try, t_new, k_out, t_eval, a, a1, F0, F1, U,
+                               Hd, Kd, P, W, dims, n_hist, hz,
+                              hcoef, sgbuf, cts, cdc, bd_s, bd, u_end, thu_end, sig_end,
+                              Ys, Ft, out_t, out_x, out_u, out_est, out_thu, out_delta, out_y, out_om)
+        counters[5] = k_out
+        for i in range(na):
+            a[i] = a1[i]
+            F0[i] = F1[i]
+        for i in range(nv):
+            v_cur[i] = v_end[i]
+        for i in range(my):
+            Y0[i] = sig_end[i]
+        for i in range(p * my):
+            Om0[i // my, i % my] = sig_end[my + i]
+        if gd:
+            for k in range(2):
+                hist_t[k] = hist_t[k + 1]
+                for i in range(nsg):
+                    hist_v[k, i] = hist_v[k + 1, i]
+                    hist_d[k, i] = hist_d[k + 1, i]
+            n_hist = 2
+        t = t_new
+        nsteps += 1
+        jac_valid = False
+        hmin_used = min(hmin_used, h_try)
+        hmax_used = max(hmax_used, h_try)
+        if nsteps >= max_steps and k_out < N:
+            status = -5
+            break
+        if dt_fixed > 0.0:
+            h = dt_fixed
+        else:
+            fac = 5.0 if errn == 0.0 else min(5.0, max(0.2, 0.9 * errn ** (-expo)))
+            if gd:
+                fac = min(fac, 3.0)   # the first-stage prediction extrapolates over the next step
+            h = h_try * fac
+    counters[0] = nsteps
+    counters[1] = nrej
+    counters[2] = nfev
+    counters[3] = njev
+    counters[4] = nlu
+    counters[6] = status
+    counters[7] = ncorr
+    fstate[0] = t
+    fstate[1] = hmin_used
+    fstate[2] = hmax_used
+    return status
+
+
+def _driver_signature():
+    """Explicit signature of :func:`_run`. The model is one first-class function argument
+    ``model(op, t, y, P, bd, W, out)`` (see :func:`_generate`), so the driver is compiled
+    once and kept in numba's on-disk cache for every model."""
+    f8, i8, vd = types.float64, types.int64, types.void
+    v1, v2 = types.float64[::1], types.float64[:, ::1]
+    model_t = types.FunctionType(vd(i8, f8, v1, v1, v1, v1, v1))
+    args = (v1, v1, v1, v1, v1, types.int64[::1], v1, v2, v2, v2, v2, v1, v2, v1,
+            v1, v2, v2, v2, v2, v1, v2, v2, types.int64[::1], v1, model_t)
+    return i8(*args), model_t
+
+
+_RUN_DISPATCHER = []
+
+
+def _driver():
+    """The compiled driver (compiled, or loaded from numba's cache, on first use)."""
+    if not _RUN_DISPATCHER:
+        sig, _ = _driver_signature()
+        with warnings.catch_warnings():
+            # numba flags first-class function types as experimental; they are what lets the driver be cached
+            warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
+            _RUN_DISPATCHER.append(njit(sig, cache=True, error_model="numpy")(_run))
+    return _RUN_DISPATCHER[0]
+
+
+
+_DRIVER_CACHE: dict = {}
+_PREDICTOR_POINTS = 4  # points of the first-stage predictor (the last collocation polynomial; more extrapolate worse)
+
+
+def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: AbstractEstimator,
+                  controller: CertaintyEquivalentController, *, theta, x0, t_final: float, sources=None,
+                  t_eval=None, n_points: int = 2001, rtol: float = 3e-7, atol: float = 3e-9, dt: float | None = None,
+                  first_step: float = 1e-5, max_step: float = np.inf, min_step: float = 1e-12,
+                  corr_tol: float = 0.3, method: str = "rodas5p", max_steps: int = 10_000_000,
+                  theta_true_estimate=None, settings: dict | None = None, **kwargs) -> SimulationResult:
+    """Simulate the adaptive closed loop with the compiled partitioned scheme (see the module docstring).
+
+    Same inputs and result as :func:`powerbalance.simulate`; the integrator
+    options differ.
+
+    Parameters
+    ----------
+    plant, regression, estimator, controller
+        The layers (``PBEP`` or ``StandardLRE``; ``GDEstimator`` or
+        ``GradientEstimator``); their functions must be numba-compilable.
+        The estimator starts from its current state and is not modified.
+    theta : array_like (q,)
+        True plant parameters.
+    x0 : array_like (n,)
+    t_final : float > 0
+    sources : callable ``t -> (n_p - m,)`` (compilable) or array_like, optional
+    t_eval : array_like, optional
+        Output times (strictly increasing, from 0); default ``n_points`` equally spaced.
+    rtol, atol : float
+        Tolerances of the local error estimates (smooth block, first stage and
+        the prediction of the first stage inside a step), on every state
+        component. The defaults give ``|theta_hat - ref| < 5e-7`` and
+        ``|x - ref| < 1e-5`` on the paper's circuit (BENCHMARKS.md).
+    dt : float, optional
+        Fixed step instead of error control (the outputs are interpolated as
+        in the adaptive mode). Both methods are L-stable, so any ``dt`` is
+        stable; the coupling of the two blocks makes the error third order in ``dt``.
+    first_step, max_step, min_step : float
+        Step-size bounds of the adaptive mode.
+    corr_tol : float
+        Redo a smooth step with the new first-stage polynomial when the
+        prediction error exceeds ``corr_tol`` times the tolerance.
+    method : {"rodas5p", "rodas4", "ros34pw2"}
+        Rosenbrock method of the smooth block.
+    max_steps : int
+    theta_true_estimate : array_like, optional
+        True value of what the estimator estimates, stored in the result.
+    settings : dict, optional
+        Merged into ``result.settings``.
+
+    Returns
+    -------
+    SimulationResult
+        ``engine="fast"``; ``nsteps`` accepted steps, ``nfev`` evaluations of the
+        smooth block's field (finite-difference columns included), ``njev``
+        Jacobians, ``nlu`` factorisations; ``settings`` records the method,
+        tolerances, step sizes used, rejected and corrected steps, build and run
+        times. ``status < 0`` with a message if the run stopped early (state or
+        signals non-finite, step size too small, ``max_steps``, an exception in
+        a user function); the outputs then end at the last output time reached
+        and never contain NaN.
+
+    Raises
+    ------
+    FastCompileError
+        A user function cannot be compiled by numba (the message names it), or
+        an estimator / regression type is not supported.
+    """
+    reject_unknown("simulate_fast", kwargs)
+    t_final = positive_scalar("t_final", t_final)
+    rtol = positive_scalar("rtol", rtol)
+    atol = positive_scalar("atol", atol)
+    first_step = positive_scalar("first_step", first_step)
+    max_step = float(max_step) if max_step == np.inf else positive_scalar("max_step", max_step)
+    min_step = nonnegative_scalar("min_step", min_step)
+    corr_tol = positive_scalar("corr_tol", corr_tol)
+    if dt is not None:
+        dt = positive_scalar("dt", dt)
+    for name, val in (("max_steps", max_steps),):
+        if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < 1:
+            raise ValueError(f"{name}: expected a positive integer, got {val!r}")
+    if method not in _METHODS:
+        raise ValueError(f"method: expected one of {sorted(_METHODS)}, got {method!r}")
+    tab = _METHODS[method]
+    if getattr(estimator, "projection", None) is not None:
+        raise FastCompileError("engine='fast': the estimator's parameter projection is not implemented in the "
+                               "compiled loop; use engine='scipy' or projection=None")
+    if isinstance(estimator, GDEstimator):
+        gd = True
+    elif isinstance(estimator, GradientEstimator):
+        gd = False
+    else:
+        raise FastCompileError(f"engine='fast': estimator of type {type(estimator).__name__} is not supported "
+                               "(GDEstimator and GradientEstimator are); use engine='scipy'")
+    loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources)
+    s0 = loop.initial_state(x0)
+    n = plant.n
+    x0 = s0[:n]
+    if t_eval is None:
+        t_eval = np.linspace(0.0, t_final, int(n_points))
+    t_eval = np.ascontiguousarray(t_eval, dtype=float)
+    if (t_eval.ndim != 1 or t_eval.size < 1 or t_eval[0] != 0.0 or np.any(np.diff(t_eval) <= 0)
+            or not np.all(np.isfinite(t_eval))):
+        raise ValueError(f"t_eval: expected a strictly increasing finite vector starting at 0, got shape {t_eval.shape}")
+    e0 = estimator.state
+    est0 = estimator.output(e0).copy()
+
+    t_build = time.perf_counter()
+    funcs, L, info = _build(plant, regression, estimator, controller, sources, est0, x0, loop.theta, gd)
+    t_build = time.perf_counter() - t_build
+
+    p, my, r = L.p, L.my, L.r
+    Z0 = s0[n:n + regression.n_states].reshape(r, L.nch_full)
+    z0 = np.ascontiguousarray(Z0[:, L.ch_src].T).ravel()          # channel-major
+    if gd:
+        b0 = e0[:L.nb].copy()
+        y0 = np.concatenate([x0, z0, est0])
+    else:
+        b0 = np.zeros(1)
+        y0 = np.concatenate([x0, z0, e0])
+    F = regression.filter
+    P = np.zeros(L.nP)
+    P[L.o_theta:L.o_theta + L.q_pl] = loop.theta
+    if L.nE:
+        P[L.o_E:L.o_E + L.nE] = info["E0"] if not callable(sources) else 0.0
+    P[L.o_A:L.o_A + r * r] = np.asarray(F.A, dtype=float).ravel()
+    P[L.o_B:L.o_B + r] = F.B
+    P[L.o_C:L.o_C + r] = F.C
+    if gd:
+        P[L.o_est:L.o_est + estimator._params.size] = estimator._params
+    else:
+        P[L.o_est:L.o_est + 2] = (0.0, estimator.gamma)
+    W = np.zeros(L.nW)
+    dims = np.array([n, L.nz, L.ne, L.nb, p, L.q, L.m, my, L.q_used, L.nch, r, max_steps,
+                     L.o_u, L.o_thu, L.o_Y, L.o_Om, L.o_v, L.nch_full, L.o_est, L.o_A, int(gd)]
+                    + L.ch_src.tolist(), dtype=np.int64)
+    opts = np.array([tab.gamma, rtol, atol, first_step, min(max_step, t_final), min_step,
+                     0.0 if dt is None else dt, 0.0, corr_tol, _RADAU_U1, 1.0 / (tab.order_err + 1),
+                     1.0 if info["autonomous"] else 0.0, float(_PREDICTOR_POINTS)])
+    N = t_eval.size
+    out = dict(t=np.zeros(N), x=np.zeros((N, n)), u=np.zeros((N, L.m)), est=np.zeros((N, est0.size if gd else L.ne)),
+               thu=np.zeros((N, L.q_used)), delta=np.zeros(N), y=np.zeros((N, my)), om=np.zeros((N, p * my)))
+    counters = np.zeros(8, dtype=np.int64)
+    fstate = np.zeros(3)
+    t_run = time.perf_counter()
+    error = None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)  # first-class functions, see _driver
+            _driver()(t_eval, y0, b0, P, W, dims, opts, tab.a, tab.C, np.vstack([tab.m, tab.e, tab.c, tab.d]),
+                      np.ascontiguousarray(tab.H), _RADAU_C, _RADAU_A, _RADAU_DD, out["t"], out["x"], out["u"],
+                      out["est"], out["thu"], out["delta"], out["y"], out["om"], counters, fstate, funcs["model"])
+        status = int(counters[6])
+    except (ArithmeticError, ValueError) as exc:  # e.g. ZeroDivisionError raised in a user function
+        error = exc
+        status = _NONFINITE
+    t_run = time.perf_counter() - t_run
+    k = int(counters[5])
+    if error is not None:
+        message = (f"stopped: {type(error).__name__} raised inside the compiled loop ({error}); "
+                   f"outputs end at t = {out['t'][max(k - 1, 0)]:.6g}")
+    else:
+        message = _MESSAGES[status].format(t=fstate[0], hmin=min_step, max_steps=max_steps)
+    sl = {key: val[:k] for key, val in out.items()}
+    finite = np.ones(k, dtype=bool)
+    for key in ("x", "u", "est", "thu", "y", "om"):
+        finite &= np.all(np.isfinite(sl[key]), axis=1)
+    finite &= np.isfinite(sl["delta"])
+    if not np.all(finite):
+        k = int(np.argmin(finite))
+        sl = {key: val[:k] for key, val in sl.items()}
+        status = min(status, _NONFINITE)
+        if error is None and status == _NONFINITE:
+            message = _MESSAGES[_NONFINITE].format(t=sl["t"][-1] if k else 0.0)
+    xs = _x_star_on(controller, sl["t"], n)
+    settings = dict(settings or {}, engine="fast",
+                    method=f"{tab.name} (x, z, estimate) + Radau IIA (first stage)" if gd else tab.name,
+                    rtol=rtol, atol=atol, dt=dt, first_step=first_step, max_step=max_step, min_step=min_step,
+                    corr_tol=corr_tol,
+                    h_min_used=float(fstate[1]) if np.isfinite(fstate[1]) else None, h_max_used=float(fstate[2]),
+                    n_rejected=int(counters[1]), n_corrected=int(counters[7]),
+                    build_seconds=t_build, run_seconds=t_run)
+    return SimulationResult(
+        t=sl["t"], x=sl["x"], u=sl["u"], theta_hat=sl["est"], theta_used=sl["thu"],
+        delta=sl["delta"] if gd else None, y=sl["y"], omega=sl["om"].reshape(-1, p, my), x_star=xs,
+        theta_true=None if theta_true_estimate is None else np.asarray(theta_true_estimate, dtype=float),
+        status=status, message=message, nfev=int(counters[2]), njev=int(counters[3]), nlu=int(counters[4]),
+        nsteps=int(counters[0]), engine="fast", settings=settings)
+
+
+def _x_star_on(controller: CertaintyEquivalentController, t: np.ndarray, n: int):
+    """Desired state at the output times (None without one); a constant set point is broadcast."""
+    x0 = controller.x_star(0.0 if t.size == 0 else float(t[0]))
+    if x0 is None:
+        return None
+    if not callable(controller._x_star):
+        return np.broadcast_to(np.asarray(x0, dtype=float).reshape(n), (t.size, n)).copy()
+    return np.array([controller.x_star(tk) for tk in t]).reshape(t.size, n)
+
+
+def _regression_key(regression):
+    if isinstance(regression, PBEP):
+        pb = regression.power_balance
+        return ("pbep", tuple((t.name, t.phi, t.G, t.size, t.sign, t.highpass, t.args) for t in pb.terms),
+                tuple(pb._b_low), pb.b_S, pb.combined_form)
+    if isinstance(regression, StandardLRE):
+        return ("lre", regression.w_f, regression.b_f, regression.phi_g, regression.B_g, regression.n,
+                regression.n_p, regression.n_w)
+    return ("other", id(regression))
+
+
+def _build(plant, regression, estimator, controller, sources, est0, x0, theta, gd):
+    """Generated and compiled model code, cached on the identity of the user's functions and the structure."""
+    G = estimator.G if gd else None
+    src_key = sources if callable(sources) else ("const", None if sources is None else np.size(sources))
+    key = (plant.f, plant.g, plant.h, plant.j, plant.n, plant.m, plant.n_p, plant.q, controller.beta,
+           controller.recover, src_key, _regression_key(regression), regression.filter.order,
+           regression.n_low, regression.n_high, regression.p, regression.m, G, gd, est0.size, estimator.p)
+    hit = _DRIVER_CACHE.get(key)
+    if hit is None:
+        Om_map, Y_map = _assembly_maps(regression)
+        G_disp = None
+        if gd:
+            G_disp = _as_dispatcher("G", G)
+            _probe("G", G_disp, (est0.copy(),))
+        hit = _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map)
+        _DRIVER_CACHE[key] = hit
+    funcs, L, info = hit
+    info = dict(info)
+    if plant.n_sources and not callable(sources):
+        info["E0"] = np.asarray(sources, dtype=float).reshape(plant.n_sources)
+    return funcs, L, info

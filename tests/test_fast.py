@@ -1,0 +1,238 @@
+"""engine="fast": the compiled closed loop against tight scipy references, its methods, and bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numba import njit
+
+from powerbalance import CertaintyEquivalentController
+from powerbalance.estimators.base import AbstractEstimator
+from powerbalance.examples import circuit, ph_lti
+from powerbalance.fast import RODAS4, RODAS5P, ROS34PW2, FastCompileError, simulate_fast
+
+EXAMPLES = {"circuit": circuit, "ph": ph_lti}
+
+# (max |theta_hat - ref|, max |x - ref|) over the whole 2001-point output grid
+TOLERANCES = {
+    ("circuit", "gd"): (1e-6, 1e-3),       # the issue's target
+    ("circuit", "gradient"): (1e-5, 1e-4),
+    ("ph", "gd"): (1e-5, 1e-4),
+    ("ph", "gradient"): (1e-4, 1e-4),      # Theta_hat ~ 10 there
+}
+
+
+@pytest.fixture(scope="module")
+def references():
+    """Tight scipy runs (LSODA, rtol = atol = 1e-12), computed once."""
+    cache = {}
+
+    def get(example, estimator):
+        key = (example, estimator)
+        if key not in cache:
+            cache[key] = EXAMPLES[example].simulate(estimator, rtol=1e-12, atol=1e-12, stall=None)
+        return cache[key]
+
+    return get
+
+
+@pytest.mark.parametrize("example, estimator", list(TOLERANCES))
+def test_fast_matches_tight_scipy_reference(references, example, estimator):
+    ref = references(example, estimator)
+    res = EXAMPLES[example].simulate(estimator, engine="fast", stall=None)
+    tol_theta, tol_x = TOLERANCES[(example, estimator)]
+    assert res.status == 0, res.message
+    assert res.engine == "fast"
+    np.testing.assert_array_equal(res.t, ref.t)
+    assert res.x.shape == ref.x.shape and res.theta_hat.shape == ref.theta_hat.shape
+    assert res.y.shape == ref.y.shape and res.omega.shape == ref.omega.shape and res.u.shape == ref.u.shape
+    assert np.abs(res.theta_hat - ref.theta_hat).max() < tol_theta
+    assert np.abs(res.x - ref.x).max() < tol_x
+    assert np.abs(res.u - ref.u).max() < 100 * tol_x
+    if estimator == "gd":
+        assert np.abs(res.delta - ref.delta).max() < 10 * tol_theta
+    else:
+        assert res.delta is None
+    for arr in (res.x, res.u, res.theta_hat, res.theta_used, res.y, res.omega):
+        assert np.all(np.isfinite(arr))
+    assert res.nsteps > 0 and res.nfev > res.nsteps and res.njev > 0
+    assert res.settings["rtol"] > 0 and res.settings["h_max_used"] > 0
+
+
+def test_fast_is_cheap_in_steps_for_the_circuit(references):
+    """Cost cap: the structure-exploiting scheme needs a few hundred steps for 20 s, not tens of thousands."""
+    res = circuit.simulate("gd", engine="fast", stall=None)
+    assert res.nsteps < 600
+    assert res.nfev < 10_000
+
+
+def test_regression_identity_holds_along_the_fast_run():
+    """Y - Omega^T G(theta) stays at integration-error level (the signals are interpolated linearly)."""
+    res = circuit.simulate("gd", engine="fast", stall=None)
+    resid = res.regression_residual(circuit.G(circuit.THETA))
+    assert np.abs(resid).max() < 1e-5 * np.abs(res.y).max()
+
+
+def test_fixed_step_converges_to_the_adaptive_solution(references):
+    ref = references("ph", "gd")
+    errs = []
+    for dt in (4e-3, 2e-3):
+        res = ph_lti.simulate("gd", engine="fast", dt=dt, stall=None)
+        assert res.status == 0
+        errs.append(np.abs(res.theta_hat - ref.theta_hat).max())
+    assert errs[1] < errs[0] / 3          # at least second order (third expected)
+
+
+def test_plain_python_functions_are_compiled():
+    reg, est, _, _, _ = circuit.EXAMPLE.build("gd")
+
+    def beta(x, theta, t):  # not decorated: numba compiles it
+        return np.array([-10.0 * (theta[1] * 225.0 / 15.0 * x[1] - 15.0 * x[0]) + 1.0])
+
+    ref_ctrl = CertaintyEquivalentController(circuit.beta, m=1)
+    ctrl = CertaintyEquivalentController(beta, m=1)
+    kw = dict(theta=circuit.THETA, x0=np.zeros(2), t_final=1.0, sources=circuit.EXAMPLE.sources, n_points=11)
+    a = simulate_fast(circuit.plant, reg, est, ctrl, **kw)
+    b = simulate_fast(circuit.plant, reg, est, ref_ctrl, **kw)
+    np.testing.assert_allclose(a.x, b.x, rtol=1e-12, atol=1e-12)
+
+
+def test_non_compilable_function_raises_a_clear_error():
+    import scipy.linalg
+
+    reg, est, _, _, _ = circuit.EXAMPLE.build("gd")
+
+    def beta_scipy(x, theta, t):
+        return scipy.linalg.expm(np.eye(1)) @ x[:1]
+
+    ctrl = CertaintyEquivalentController(beta_scipy, m=1)
+    with pytest.raises(FastCompileError, match=r"beta .*beta_scipy.*cannot be compiled.*engine='scipy'"):
+        simulate_fast(circuit.plant, reg, est, ctrl, theta=circuit.THETA, x0=np.zeros(2), t_final=1.0,
+                      sources=circuit.EXAMPLE.sources)
+    assert issubclass(FastCompileError, TypeError)
+
+
+def test_unsupported_estimator_raises():
+    reg, _, ctrl, _, _ = circuit.EXAMPLE.build("gd")
+
+    class Frozen(AbstractEstimator):
+        p = 3
+
+        def __init__(self):
+            self._state = np.ones(2)
+
+        def initial_state(self):
+            return np.ones(2)
+
+        def output(self, state):
+            return state
+
+    with pytest.raises(FastCompileError, match="Frozen.*not supported.*engine='scipy'"):
+        simulate_fast(circuit.plant, reg, Frozen(), ctrl, theta=circuit.THETA, x0=np.zeros(2), t_final=1.0,
+                      sources=circuit.EXAMPLE.sources)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(rtol=0.0), "rtol"),
+    (dict(dt=-1.0), "dt"),
+    (dict(method="RK45"), "method"),
+    (dict(t_eval=[0.0, 0.5, 0.4]), "t_eval"),
+    (dict(bogus=1), "bogus"),
+])
+def test_bad_options(kwargs, match):
+    reg, est, ctrl, _, _ = circuit.EXAMPLE.build("gd")
+    with pytest.raises((ValueError, TypeError), match=match):
+        simulate_fast(circuit.plant, reg, est, ctrl, theta=circuit.THETA, x0=np.zeros(2), t_final=1.0,
+                      sources=circuit.EXAMPLE.sources, **kwargs)
+
+
+@njit
+def _beta_exploding(x, theta, t):
+    return np.array([np.exp(10.0 * t) * (1.0 + x[0] * x[0])])
+
+
+def test_blow_up_stops_with_a_status_and_no_nan():
+    reg, est, _, _, _ = circuit.EXAMPLE.build("gd")
+    ctrl = CertaintyEquivalentController(_beta_exploding, m=1)
+    res = simulate_fast(circuit.plant, reg, est, ctrl, theta=circuit.THETA, x0=np.ones(2), t_final=100.0,
+                        sources=circuit.EXAMPLE.sources, dt=0.01)
+    assert res.status < 0
+    assert "non-finite" in res.message
+    assert 0 < res.t.size < 2001 and res.t[-1] < 100.0
+    for arr in (res.x, res.u, res.theta_hat, res.y, res.omega, res.delta):
+        assert np.all(np.isfinite(arr))
+
+
+# --- the methods ------------------------------------------------------------------------------
+def _rosenbrock_solve(tab, f, jac, ft, y0, T, N):
+    """Fixed steps of a Rosenbrock tableau in transformed form (the arithmetic of the compiled loop)."""
+    y = np.array(y0, dtype=float)
+    h = T / N
+    for k in range(N):
+        t = k * h
+        M = np.eye(y.size) / (h * tab.gamma) - jac(t, y)
+        U = []
+        for i in range(tab.stages):
+            Ys = y + sum(tab.a[i, j] * U[j] for j in range(i))
+            R = f(t + tab.c[i] * h, Ys) + tab.d[i] * h * ft(t, y) + sum(tab.C[i, j] / h * U[j] for j in range(i))
+            U.append(np.linalg.solve(M, R))
+        y = y + sum(tab.m[i] * U[i] for i in range(tab.stages))
+    return y
+
+
+@pytest.mark.parametrize("tab", [ROS34PW2, RODAS4, RODAS5P], ids=lambda t: t.name)
+def test_rosenbrock_tableaus_reach_their_order(tab):
+    def f(t, y):
+        return np.array([y[1], -y[0] + 0.1 * np.cos(t) * y[0] ** 2])
+
+    def jac(t, y):
+        return np.array([[0.0, 1.0], [-1.0 + 0.2 * np.cos(t) * y[0], 0.0]])
+
+    def ft(t, y):
+        return np.array([0.0, -0.1 * np.sin(t) * y[0] ** 2])
+
+    from scipy.integrate import solve_ivp
+
+    ref = solve_ivp(f, (0.0, 1.0), [1.0, 0.0], method="DOP853", rtol=1e-13, atol=1e-14).y[:, -1]
+    e1 = np.abs(_rosenbrock_solve(tab, f, jac, ft, [1.0, 0.0], 1.0, 8) - ref).max()
+    e2 = np.abs(_rosenbrock_solve(tab, f, jac, ft, [1.0, 0.0], 1.0, 16) - ref).max()
+    assert np.log2(e1 / e2) > tab.order - 0.4
+
+
+def test_radau_first_stage_keeps_the_gd_identity():
+    """With Y = Omega^T G, theta_g - Phi theta_g0 = (I - Phi) G survives stiff steps (gamma_g |Omega|^2 h ~ 1e4)."""
+    from powerbalance.fast import _RADAU_A, _RADAU_DD, _RADAU_U1, _radau_first_stage
+
+    rng = np.random.default_rng(7)
+    p, m = 3, 1
+    G = np.array([1.0, 1.0, 1.5])
+    tg0 = np.array([0.3, -0.2, 0.1])
+    b = np.concatenate([tg0, np.eye(p).ravel()])
+    B = np.zeros((3, b.size))
+    M = np.empty((3, 3))
+    piv = np.empty(3, dtype=np.int64)
+    rhs = np.empty(b.size)
+    tmp = np.empty(p)
+    err = np.zeros(b.size)
+    for k in range(20):
+        Om = rng.standard_normal((3, p, m)) * 10.0
+        Y = np.einsum("jpm,p->jm", Om, G)
+        assert _radau_first_stage(b, 1.0, Om, Y, Om[0].copy(), Y[0].copy(), 100.0, _RADAU_A, _RADAU_DD, _RADAU_U1,
+                                  B, M, piv, rhs, tmp, err)
+        b = B[2].copy()
+    tg, Phi = b[:p], b[p:].reshape(p, p)
+    np.testing.assert_allclose(tg - Phi @ tg0, (np.eye(p) - Phi) @ G, atol=1e-10)
+
+
+def test_hermite_interpolation_reproduces_quintics():
+    from powerbalance.fast import _hermite_newton, _newton_eval
+
+    c = np.array([0.3, -1.0, 2.0, 0.5, -0.7, 0.2])
+    ts = np.array([-0.5, 0.0, 0.8])
+    vals = np.polyval(c, ts).reshape(3, 1)
+    ders = np.polyval(np.polyder(c), ts).reshape(3, 1)
+    z, coef, out = np.empty(6), np.empty((6, 1)), np.empty(1)
+    _hermite_newton(ts, vals, ders, 3, z, coef)
+    for tau in (-0.3, 0.1, 0.55):
+        _newton_eval(z, coef, 6, tau, out)
+        assert abs(out[0] - np.polyval(c, tau)) < 1e-12
