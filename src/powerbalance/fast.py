@@ -109,6 +109,7 @@ _MESSAGES = {
 #: model (a division by zero gives inf/NaN, caught by the finiteness checks, instead of a branch
 #: raising ZeroDivisionError at every division).
 _kernel = njit(cache=True, error_model="numpy")
+_B_TOL = 1.0
 
 
 class FastCompileError(TypeError):
@@ -1229,7 +1230,7 @@ def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, 
         for i in range(nb):
             cvals[1 + node, i] = Bst[node, i]
         _delta_calY(Bst[node], p, theta_g0, cdc[1 + node], mwork)
-    return _err_norm(err_b, b, Bst[2], atol, rtol, 0, nb)
+    return _err_norm(err_b, b, Bst[2], atol * _B_TOL, rtol * _B_TOL, 0, nb)
 
 
 # ----------------------------------------------------------------------------
