@@ -236,3 +236,21 @@ def test_hermite_interpolation_reproduces_quintics():
     for tau in (-0.3, 0.1, 0.55):
         _newton_eval(z, coef, 6, tau, out)
         assert abs(out[0] - np.polyval(c, tau)) < 1e-12
+
+
+def test_gd_on_a_vector_regression_matches_scipy():
+    """G+D on the standard LRE (vector Y, m = 2): the rank-m Radau reduction and its error estimate."""
+    from powerbalance import GDEstimator, simulate
+
+    reg = circuit.standard_lre(10.0)
+    est = GDEstimator(G=circuit.C, T=np.array([[1.0, 0, 0], [0, 0, 1.0]]), P=np.eye(2), gamma_g=100.0, gamma=5.0,
+                      theta_g0=np.zeros(3), theta0=np.array([0.8, 1.2]))
+    ctrl = CertaintyEquivalentController(circuit.beta, m=1)
+    kw = dict(theta=circuit.THETA, x0=np.zeros(2), t_final=3.0, sources=circuit.EXAMPLE.sources, n_points=301)
+    ref = simulate(circuit.plant, reg, est, ctrl, rtol=1e-12, atol=1e-12, stall=None, **kw)
+    res = simulate_fast(circuit.plant, reg, est, ctrl, **kw)
+    assert res.status == 0
+    assert res.y.shape == ref.y.shape == (301, 2)
+    assert np.abs(res.theta_hat - ref.theta_hat).max() < 1e-6
+    assert np.abs(res.delta - ref.delta).max() < 1e-6
+    assert np.abs(res.x - ref.x).max() < 1e-4

@@ -108,8 +108,8 @@ _MESSAGES = {
 #: Decorator of the generic compiled kernels (no user code inside): cached on disk; numpy's error
 #: model (a division by zero gives inf/NaN, caught by the finiteness checks, instead of a branch
 #: raising ZeroDivisionError at every division).
-_kernel = njit(cache=True, error_model="numpy")
-_B_TOL = 1.0
+_FASTMATH = {"contract", "reassoc", "arcp", "nsz"}   # no 'nnan'/'ninf': the finiteness checks must stay
+_kernel = njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
 
 
 class FastCompileError(TypeError):
@@ -127,7 +127,7 @@ class _RosenbrockTableau:
     (of order ``order_err + 1``).
     """
 
-    def __init__(self, name, order, order_err, gamma, a, C, m, e, c, d, w_method=False, H=None):
+    def __init__(self, name, order, order_err, gamma, a, C, m, e, c, d, H=None, w_method=False):
         self.name, self.order, self.order_err, self.gamma = name, order, order_err, float(gamma)
         # dense output y(s) = (1-s) y0 + s (y1 + (1-s)(k_1 + s (k_2 + s k_3 ...))), k_j = sum_i H[j, i] u_i;
         # no H: cubic Hermite from y0, y1 and the fields at both ends
@@ -136,7 +136,7 @@ class _RosenbrockTableau:
         self.m, self.e = np.asarray(m, dtype=float), np.asarray(e, dtype=float)
         self.c, self.d = np.asarray(c, dtype=float), np.asarray(d, dtype=float)
         self.stages = self.m.size
-        self.w_method = w_method
+        self.w_method = w_method   # any Jacobian approximation keeps the order (informational)
 
     @classmethod
     def from_standard(cls, name, order, order_err, gamma, alpha, Gamma_lower, b, b_hat, w_method=False):
@@ -492,7 +492,8 @@ def _assembly_maps(regression: FilteredRegression):
 class _Layout:
     """Sizes and offsets of the state ``a``, the constants ``P`` and the work array ``W``."""
 
-    def __init__(self, plant, regression, estimator, gd, q_used, ch_src, ch_high):
+    def __init__(self, plant, regression, gd, n_est, q_used, ch_src, ch_high):
+        """``n_est``: size of the estimate carried in ``a`` (``q`` for G+D, ``p`` for the gradient)."""
         self.n, self.m, self.n_p, self.nE = plant.n, plant.m, plant.n_p, plant.n_sources
         self.q_pl = plant.q
         self.r = regression.filter.order
@@ -502,9 +503,9 @@ class _Layout:
         self.nch = ch_src.size
         self.nz = self.nch * self.r
         self.gd = gd
-        self.q = estimator.q if gd else 0
-        self.ne = estimator.q if gd else estimator.p      # estimate held in a
-        self.nb = estimator.p + estimator.p ** 2 if gd else 0
+        self.q = n_est if gd else 0
+        self.ne = n_est                                    # estimate held in a
+        self.nb = self.p + self.p ** 2 if gd else 0        # first stage (theta_g, Phi)
         self.na = self.n + self.nz + self.ne
         self.q_used = q_used
         o = 0
@@ -527,10 +528,6 @@ class _Layout:
         self.o_Om = w; w += self.p * self.my
         self.o_F = w; w += self.nch
         self.nW = w
-
-    def key(self):
-        return (self.n, self.m, self.n_p, self.nE, self.q_pl, self.r, self.p, self.my, self.nch_full,
-                tuple(self.ch_src.tolist()), self.gd, self.q, self.ne, self.q_used)
 
 
 def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map):
@@ -652,7 +649,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     ch_src = np.flatnonzero(used).astype(np.int64)
     ch_high = ch_src >= regression.n_low
     est_size = est0.size
-    L = _Layout(plant, regression, _EstimatorShape(gd, est_size, regression.p), gd, th_used0.size, ch_src, ch_high)
+    L = _Layout(plant, regression, gd, est_size, th_used0.size, ch_src, ch_high)
     r, nz, ne = L.r, L.nz, L.ne
 
     def sl(name, o, k):
@@ -702,7 +699,6 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
 
     # signals_rate: d/dt (Y, Omega) along the flow, from the filter rows (exact) and the
     # high-pass inputs' rate (central difference of high_inputs along dx/dt)
-    nsig = L.my + L.p * L.my
     cg.emit("", 0)
     cg.emit("def signals_rate(y, F, P, sd):", 0)
     cg.emit(f"_vp = np.empty({L.nch_full})")
@@ -803,14 +799,6 @@ def _time_invariant(beta, x0, th0, sources) -> bool:
     except Exception:
         return False
     return bool(same)
-
-
-class _EstimatorShape:
-    """Minimal view of an estimator's sizes for :class:`_Layout`."""
-
-    def __init__(self, gd, est_size, p):
-        self.q = est_size if gd else 0
-        self.p = p
 
 
 # ----------------------------------------------------------------------------
@@ -958,114 +946,135 @@ def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B
     """
     p, m = Om0.shape
     ncol = p + 1
+    nK = 3 * m
     hg = h * gamma_g
-    # Gram blocks Omega_k^T Omega_j (m x m) and K = I + h gamma_g [a_kj Omega_k^T Omega_j] (3m x 3m)
-    Gr = np.empty((3, 3, m, m))
+    # columns of b: W[0] = theta_g, W[c] = Phi[:, c - 1]
+    Wc = np.empty((ncol, p))
+    for i in range(p):
+        Wc[0, i] = b0[i]
+        for c in range(1, ncol):
+            Wc[c, i] = b0[p + i * p + (c - 1)]
+    # K = I + h gamma_g [a_kj Omega_k^T Omega_j]; Gram blocks kept for the forcing
+    Gr = np.empty((nK, nK))
     for k in range(3):
-        for j in range(k, 3):
-            for al in range(m):
+        for al in range(m):
+            for j in range(3):
                 for be in range(m):
                     g = 0.0
                     for i in range(p):
                         g += Om_nodes[k, i, al] * Om_nodes[j, i, be]
-                    Gr[k, j, al, be] = g
-                    Gr[j, k, be, al] = g
-    nK = 3 * m
+                    Gr[k * m + al, j * m + be] = g
     K = M[:nK, :nK]
     pv = piv[:nK]
     for k in range(3):
         for j in range(3):
+            w = hg * RA[k, j]
             for al in range(m):
                 for be in range(m):
-                    K[k * m + al, j * m + be] = hg * RA[k, j] * Gr[k, j, al, be]
+                    K[k * m + al, j * m + be] = w * Gr[k * m + al, j * m + be]
     for i in range(nK):
         K[i, i] += 1.0
     if not lu_factor_inplace(K, pv):
         return False
-    # forcing of the theta_g column in the reduced system: h gamma_g sum_j a_kj (Omega_k^T Omega_j) Y_j
-    fY = np.empty(nK)
-    for k in range(3):
-        for al in range(m):
-            acc = 0.0
-            for j in range(3):
-                for be in range(m):
-                    acc += hg * RA[k, j] * Gr[k, j, al, be] * Y_nodes[j, be]
-            fY[k * m + al] = acc
     sv = rhs[:nK]
+    Bc = np.empty((3, p))
     for c in range(ncol):
-        # w = column c of b: theta_g (c = 0) or Phi[:, c - 1]; s_k = Omega_k^T B_k
         for k in range(3):
             for al in range(m):
-                acc = fY[k * m + al] if c == 0 else 0.0
+                acc = 0.0
                 for i in range(p):
-                    acc += Om_nodes[k, i, al] * (b0[i] if c == 0 else b0[p + i * p + (c - 1)])
+                    acc += Om_nodes[k, i, al] * Wc[c, i]
+                if c == 0:
+                    for j in range(3):
+                        w = hg * RA[k, j]
+                        for be in range(m):
+                            acc += w * Gr[k * m + al, j * m + be] * Y_nodes[j, be]
                 sv[k * m + al] = acc
         lu_solve_inplace(K, pv, sv)
         for j in range(3):
             for be in range(m):
-                sv[j * m + be] = (Y_nodes[j, be] if c == 0 else 0.0) - sv[j * m + be]
+                sv[j * m + be] = -sv[j * m + be] + (Y_nodes[j, be] if c == 0 else 0.0)
         for i3 in range(3):
             for i in range(p):
-                acc = b0[i] if c == 0 else b0[p + i * p + (c - 1)]
+                acc = Wc[c, i]
                 for j in range(3):
                     w = hg * RA[i3, j]
                     for be in range(m):
                         acc += w * Om_nodes[j, i, be] * sv[j * m + be]
-                if c == 0:
-                    B[i3, i] = acc
-                else:
-                    B[i3, p + i * p + (c - 1)] = acc
-    # error estimate (Hairer & Wanner, RADAU5, with the refinement at y0 + err):
-    # err = (U1/h - J)^-1 (f(y0 [+ err]) + sum_i DD_i (B_i - y0) / h), J = A(t0) = -gamma_g Om0 Om0^T;
-    # (U1/h I + gamma_g Om0 Om0^T)^-1 by Sherman-Morrison-Woodbury through the m x m matrix
-    # I + gamma_g h/U1 Om0^T Om0
-    al = U1 / h
-    Wm = M[:m, :m]
-    pw = piv[:m]
-    for k in range(m):
-        for l in range(m):
-            g = 0.0
-            for i in range(p):
-                g += Om0[i, k] * Om0[i, l]
-            Wm[k, l] = gamma_g / al * g
-        Wm[k, k] += 1.0
-    if not lu_factor_inplace(Wm, pw):
-        return False
-    cw = np.empty(m)
-    for sweep in range(2):
-        for c in range(ncol):
-            for r1 in range(p):
-                idx = r1 if c == 0 else p + r1 * p + (c - 1)
-                acc = 0.0
-                for i in range(3):
-                    acc += DD[i] * (B[i, idx] - b0[idx]) / h
-                tmp[r1] = acc
+                Bc[i3, i] = acc
+        for i3 in range(3):
+            if c == 0:
+                for i in range(p):
+                    B[i3, i] = Bc[i3, i]
+            else:
+                for i in range(p):
+                    B[i3, p + i * p + (c - 1)] = Bc[i3, i]
+        # error estimate (Hairer & Wanner, RADAU5, with the refinement at y0 + err):
+        # e = (U1/h I - J)^-1 (f(t0, w [+ e]) + sum_i DD_i (B_i - w) / h), J = -gamma_g Om0 Om0^T,
+        # the inverse by Sherman-Morrison-Woodbury through the m x m matrix I + (gamma_g h / U1) Om0^T Om0
+        if c == 0:
+            al_ = U1 / h
+            Wm = np.empty((m, m))
+            for k in range(m):
+                for l in range(m):
+                    g = 0.0
+                    for i in range(p):
+                        g += Om0[i, k] * Om0[i, l]
+                    Wm[k, l] = gamma_g / al_ * g
+                Wm[k, k] += 1.0
+            pw = np.empty(m, dtype=np.int64)
+            if not lu_factor_inplace(Wm, pw):
+                return False
+            cw = np.empty(m)
+            base = np.empty(p)
+            e = np.empty(p)
+        for i in range(p):
+            acc = 0.0
+            for i3 in range(3):
+                acc += DD[i3] * (Bc[i3, i] - Wc[c, i])
+            base[i] = acc / h
+            e[i] = 0.0
+        for sweep in range(2):
+            if m == 1:
+                s = 0.0
+                for i in range(p):
+                    s += Om0[i, 0] * (Wc[c, i] + e[i])
+                f0 = gamma_g * ((Y0[0] if c == 0 else 0.0) - s)
+                s = 0.0
+                for i in range(p):
+                    tmp[i] = base[i] + Om0[i, 0] * f0
+                    s += Om0[i, 0] * tmp[i]
+                s = gamma_g * s / (al_ * Wm[0, 0])
+                for i in range(p):
+                    e[i] = (tmp[i] - Om0[i, 0] * s) / al_
+                continue
             for k in range(m):
                 s = 0.0
-                for r2 in range(p):
-                    idx2 = r2 if c == 0 else p + r2 * p + (c - 1)
-                    s += Om0[r2, k] * (b0[idx2] + (err[idx2] if sweep == 1 else 0.0))
+                for i in range(p):
+                    s += Om0[i, k] * (Wc[c, i] + e[i])
                 cw[k] = gamma_g * ((Y0[k] if c == 0 else 0.0) - s)
-            for r1 in range(p):
-                acc = tmp[r1]
+            for i in range(p):
+                acc = base[i]
                 for k in range(m):
-                    acc += Om0[r1, k] * cw[k]
-                tmp[r1] = acc
-            # solve (al I + gamma_g Om0 Om0^T) e = tmp
+                    acc += Om0[i, k] * cw[k]
+                tmp[i] = acc
             for k in range(m):
                 s = 0.0
-                for r1 in range(p):
-                    s += Om0[r1, k] * tmp[r1]
-                cw[k] = s / al
+                for i in range(p):
+                    s += Om0[i, k] * tmp[i]
+                cw[k] = s / al_
             lu_solve_inplace(Wm, pw, cw)
-            for r1 in range(p):
-                acc = tmp[r1]
+            for i in range(p):
+                acc = tmp[i]
                 for k in range(m):
-                    acc -= gamma_g * Om0[r1, k] * cw[k]
-                idx = r1 if c == 0 else p + r1 * p + (c - 1)
-                rhs[idx] = acc / al
-        for i in range(b0.shape[0]):
-            err[i] = rhs[i]
+                    acc -= gamma_g * Om0[i, k] * cw[k]
+                e[i] = acc / al_
+        if c == 0:
+            for i in range(p):
+                err[i] = e[i]
+        else:
+            for i in range(p):
+                err[p + i * p + (c - 1)] = e[i]
     return True
 
 
@@ -1230,7 +1239,7 @@ def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, 
         for i in range(nb):
             cvals[1 + node, i] = Bst[node, i]
         _delta_calY(Bst[node], p, theta_g0, cdc[1 + node], mwork)
-    return _err_norm(err_b, b, Bst[2], atol * _B_TOL, rtol * _B_TOL, 0, nb)
+    return _err_norm(err_b, b, Bst[2], atol, rtol, 0, nb)
 
 
 # ----------------------------------------------------------------------------
@@ -1241,7 +1250,7 @@ def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, 
 def _jacobian(model, gd, t, a, F0, P, bd, W, J, Jz, core, v_cur, dims, autonomous, src, pts, pdc,
               cts, cdc, bd_t, Ys, Ft):
     """Finite-difference columns of the core ``(x, estimate)`` and of time; ``d(estimate)/dz`` (gradient)."""
-    n, nz, ne, p, nch, r, o_A = dims[0], dims[1], dims[2], dims[4], dims[9], dims[10], dims[19]
+    n, nz, ne, nch, r, o_A = dims[0], dims[1], dims[2], dims[9], dims[10], dims[19]
     na = a.shape[0]
     nc = core.shape[0]
     nfev = 0
@@ -1702,7 +1711,7 @@ def _driver():
         with warnings.catch_warnings():
             # numba flags first-class function types as experimental; they are what lets the driver be cached
             warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
-            _RUN_DISPATCHER.append(njit(sig, cache=True, error_model="numpy")(_run))
+            _RUN_DISPATCHER.append(njit(sig, cache=True, error_model="numpy", fastmath=_FASTMATH)(_run))
     return _RUN_DISPATCHER[0]
 
 

@@ -110,8 +110,8 @@ def grid_starts(example: str, grid: str, n: int) -> list[dict]:
     """The starts of one grid: dicts with ``x0`` and/or ``theta0`` (and the grid coordinates ``at``)."""
     spec = GRIDS[example][grid]
     (_, a0, a1), (_, b0, b1) = spec["axes"]
-    A = np.linspace(a0, a1, n)
-    B = np.linspace(b0, b1, n, endpoint=not (example == "ph" and grid == "theta"))
+    A = np.round(np.linspace(a0, a1, n), 12)
+    B = np.round(np.linspace(b0, b1, n, endpoint=not (example == "ph" and grid == "theta")), 12)
     starts = []
     for b in B:
         for a in A:

@@ -76,28 +76,54 @@ def box_project(z, lower, upper, W):
 
 
 @njit(cache=True)
-def box_tangent(theta, v, lower, upper, W):
-    """``v <-`` its ``W``-metric projection onto the tangent cone of the box at ``theta`` (in place).
+def box_tangent(theta, v, lower, upper, layer, P):
+    """Smooth projection of the field ``v`` at ``theta`` for the box (continuous face), in place.
 
-    Components with ``theta_i <= lower_i`` may only grow, those with
-    ``theta_i >= upper_i`` only shrink: the continuous-time projection operator
-    whose field never increases ``V = e^T W e / 2`` more than the unprojected one.
+    Inside a boundary layer of width ``layer_i`` along face ``i`` the outward
+    component ``v_i`` is scaled to ``s_i v_i``, ``s_i = dist_i / layer_i``
+    (``s_i = 0`` on the face), by removing a combination of the
+    ``P^{-1}``-metric normals ``P e_i`` of the active faces (Pomet and Praly's
+    smooth projection): ``v <- v - P[:, A] lambda`` with
+    ``P[A, A] lambda = (1 - s_A) v_A``. The field stays Lipschitz (a stiff
+    integrator needs that: the exact tangent-cone projection chatters) and
+    ``theta_hat`` never leaves the box; for one active face the change of
+    ``V' = e^T P^{-1} v`` is ``-lambda e_i <= 0`` when the true ``theta`` lies
+    beyond the layer. A face that the removal turns outward joins the active set.
     """
     q = theta.shape[0]
-    lo = np.empty(q)
-    hi = np.empty(q)
-    active = False
+    f = v.copy()
+    s = np.ones(q)
+    out = np.zeros(q)      # -1: lower face, +1: upper face, 0: inactive
     for i in range(q):
-        lo[i] = -np.inf
-        hi[i] = np.inf
-        if theta[i] <= lower[i]:
-            lo[i] = 0.0
-            active = True
-        if theta[i] >= upper[i]:
-            hi[i] = 0.0
-            active = True
-    if active:
-        box_project(v, lo, hi, W)
+        if theta[i] < lower[i] + layer[i]:
+            s[i] = max(0.0, (theta[i] - lower[i]) / layer[i])
+            out[i] = -1.0
+        elif theta[i] > upper[i] - layer[i]:
+            s[i] = max(0.0, (upper[i] - theta[i]) / layer[i])
+            out[i] = 1.0
+    active = np.zeros(q, dtype=np.bool_)
+    for _ in range(q):
+        added = False
+        for i in range(q):
+            if not active[i] and out[i] * v[i] > 0.0:
+                active[i] = True
+                added = True
+        if not added:
+            return
+        idx = np.nonzero(active)[0]
+        k = idx.size
+        A = np.empty((k, k))
+        r = np.empty(k)
+        for a in range(k):
+            r[a] = (1.0 - s[idx[a]]) * f[idx[a]]
+            for b in range(k):
+                A[a, b] = P[idx[a], idx[b]]
+        lam = np.linalg.solve(A, r)
+        for j in range(q):
+            acc = f[j]
+            for a in range(k):
+                acc -= P[j, idx[a]] * lam[a]
+            v[j] = acc
 
 
 # ----------------------------------------------------------------------------- information accumulation

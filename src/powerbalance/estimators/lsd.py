@@ -54,6 +54,11 @@ class LSDEstimator(MixingEstimator):
     common scale. The first stage has no fast modes (no ``gamma_g |Omega|^2``
     rates), so the closed loop is much less stiff than with G+D.
 
+    Accuracy: ``calY = Delta G`` holds up to ``~ eps f0 ||M|| |G|`` (rounding of
+    ``M`` in a barely excited direction, divided by ``psi``), so ``f0`` should stay
+    well below ``1 / (eps ||M||)`` over the run (circuit: ``||M|| ~ 1e6`` at 20 s,
+    ``f0 <= ~1e7``).
+
     ``theta_g0`` does not enter ``Delta`` or ``calY`` (as for G+D, where
     ``theta_g - Phi theta_g0`` is the forced response); it is kept for the
     reported ``theta_g``.

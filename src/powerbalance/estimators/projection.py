@@ -6,18 +6,22 @@ A mixing estimator (G+D, LS+D, DREM, normalised G+D) accepts
 ``projection=K`` with ``K`` a closed convex set that contains the true
 ``theta``; then ``theta_hat(t)`` stays in ``K`` and convergence is kept:
 
-* continuous face: ``theta_hat' = Pr_K(theta_hat, f)``, the projection of the
-  field ``f = gamma P T Delta (calY - Delta G(theta_hat))`` of eq. (thet) onto
-  the tangent cone of ``K`` at ``theta_hat``, in the metric ``W = P^{-1}``;
+* continuous face: ``theta_hat' = Pr_K(theta_hat, f)``, a projection of the
+  field ``f = gamma P T Delta (calY - Delta G(theta_hat))`` of eq. (thet) that
+  removes its outward part at the boundary, in the metric ``W = P^{-1}``
+  (for a :class:`Box`, the smooth projection of Pomet and Praly over a thin
+  boundary layer, so that the field stays Lipschitz for the integrator);
 * sampled face: ``theta_hat+ = argmin_{th in K} |th - z|_W`` of the unprojected
   exponential-Euler step ``z``.
 
 Why convergence is kept: with ``e = theta_hat - theta`` and the Lyapunov
 function ``V = e^T P^{-1} e / 2`` of Lemma 1, ``theta in K`` makes ``-e`` a
-tangent direction, so the ``W``-projection onto the tangent cone only removes
-a part of ``f`` with ``(f - Pr f)^T W (-e) <= 0``: ``V' = e^T W Pr f <= e^T W f
-<= -gamma rho Delta^2 |e|^2`` (A4). In the sampled face the ``W``-metric
-projection onto a convex set is non-expansive towards ``theta``, so
+tangent direction, so removing the outward part of ``f`` along the
+``W``-normal only removes a part with ``(f - Pr f)^T W (-e) <= 0``:
+``V' = e^T W Pr f <= e^T W f <= -gamma rho Delta^2 |e|^2`` (A4; for the box's
+boundary layer this needs the true ``theta`` beyond the layer, whose width is
+``Box(layer=...)``). In the sampled face the ``W``-metric projection onto a
+convex set is non-expansive towards ``theta``, so
 ``|theta_hat+ - theta|_W <= |z - theta|_W``. Both need the metric ``W = P^{-1}``;
 the Euclidean projection is the same only when ``P`` is diagonal (for a box).
 
@@ -30,6 +34,8 @@ References
 ----------
 Ioannou, P. A. and Sun, J., *Robust Adaptive Control*, Prentice Hall, 1996,
 §4.4.2 (gradient projection) and §8.5.5 (parameter projection in robust adaptive laws).
+Pomet, J.-B. and Praly, L., Adaptive nonlinear regulation: estimation from the Lyapunov
+equation, IEEE TAC 37(6):729-740, 1992 (smooth projection).
 """
 
 from __future__ import annotations
@@ -59,11 +65,13 @@ class ConvexSet:
         raise NotImplementedError
 
     def tangent(self, theta, v, W) -> np.ndarray:
-        """Projection of ``v`` onto the tangent cone of ``K`` at ``theta`` (metric ``W``).
+        """Projection of ``v`` onto the tangent cone of ``K`` at ``theta`` (metric ``W``; continuous face).
 
         Default: the one-sided difference ``(project(theta + h v) - theta) / h`` with
-        ``h = 1e-7 / max(1, |v|)``, exact for polyhedral sets once ``h`` is small.
-        Returns ``v`` unchanged in the interior.
+        ``h = 1e-7 / max(1, |v|)``, exact for polyhedral sets once ``h`` is small;
+        ``v`` unchanged in the interior. This field is discontinuous at the
+        boundary, which makes an implicit integrator crawl there: override it with a
+        smooth version (as :class:`Box` does) for continuous-time simulation.
         """
         theta = np.asarray(theta, dtype=float)
         v = np.asarray(v, dtype=float)
@@ -81,6 +89,10 @@ class Box(ConvexSet):
     lower, upper : array_like (q,)
         ``lower < upper`` componentwise. ``theta_hat(0)`` and the true ``theta``
         must lie in the box.
+    layer : array_like (q,) or float, optional
+        Width of the boundary layer of the continuous-time projection (the
+        true ``theta`` should lie beyond it); default 1% of ``upper - lower``,
+        or of ``max(1, |bound|)`` for a half-infinite side.
 
     Examples
     --------
@@ -89,7 +101,7 @@ class Box(ConvexSet):
     array([0.1])
     """
 
-    def __init__(self, lower, upper, **kwargs):
+    def __init__(self, lower, upper, layer=None, **kwargs):
         reject_unknown("Box", kwargs)
         lo = np.atleast_1d(np.asarray(lower, dtype=float)).copy()
         hi = np.atleast_1d(np.asarray(upper, dtype=float)).copy()
@@ -100,6 +112,15 @@ class Box(ConvexSet):
         if not np.all(lo < hi):
             raise ValueError(f"lower, upper: expected lower < upper componentwise, got {lo.tolist()} and {hi.tolist()}")
         self.lower, self.upper, self.q = lo, hi, lo.size
+        if layer is None:
+            width = np.where(np.isfinite(hi - lo), hi - lo,
+                             np.maximum(1.0, np.where(np.isfinite(lo), np.abs(lo), np.abs(hi))))
+            width = np.where(np.isfinite(width), width, 1.0)
+            self.layer = 0.01 * width
+        else:
+            self.layer = np.broadcast_to(np.asarray(layer, dtype=float), lo.shape).copy()
+            if not np.all(np.isfinite(self.layer) & (self.layer > 0)):
+                raise ValueError(f"layer: expected positive finite widths, got {self.layer.tolist()}")
 
     def contains(self, theta) -> bool:
         theta = np.asarray(theta, dtype=float)
@@ -111,9 +132,10 @@ class Box(ConvexSet):
         return out
 
     def tangent(self, theta, v, W) -> np.ndarray:
+        """The smooth projection of the field ``v`` (see :func:`._kernels_ext.box_tangent`)."""
         out = np.array(v, dtype=float)
-        KX.box_tangent(np.asarray(theta, dtype=float), out, self.lower, self.upper,
-                       np.ascontiguousarray(W, dtype=float))
+        P = np.linalg.inv(np.asarray(W, dtype=float))
+        KX.box_tangent(np.asarray(theta, dtype=float), out, self.lower, self.upper, self.layer, P)
         return out
 
     def tail(self, W) -> np.ndarray:
@@ -121,7 +143,7 @@ class Box(ConvexSet):
         return np.concatenate([self.lower, self.upper, np.asarray(W, dtype=float).ravel()])
 
     def __repr__(self) -> str:
-        return f"Box(lower={self.lower.tolist()}, upper={self.upper.tolist()})"
+        return f"Box(lower={self.lower.tolist()}, upper={self.upper.tolist()}, layer={self.layer.tolist()})"
 
 
 def as_projection(value, q: int):

@@ -207,7 +207,9 @@ def test_lsd_mixing_identity_delta_bounded_and_monotone(rng, dt):
         assert 0.0 <= d <= 1.0
         assert d >= d_prev * (1 - 1e-12)
         d_prev = d
-        np.testing.assert_allclose(est.calY, d * Gt, rtol=1e-9, atol=1e-9 * np.abs(Gt).max())  # eps f0 |N| in unexcited directions
+        # accuracy floor of the mixing: rounding of M in a barely excited direction, divided by psi = 1/f0
+        floor = 1e-13 * est.f0 * np.linalg.norm(est.information, 2) * np.abs(Gt).max()
+        np.testing.assert_allclose(est.calY, d * Gt, rtol=1e-9, atol=floor + 1e-12)
         assert np.all(np.isfinite(est.theta_hat))
 
 
@@ -354,6 +356,9 @@ def test_box_tangent_removes_only_outward_components():
     np.testing.assert_array_equal(box.tangent([0.0, 0.5], [1.0, 2.0], W), [1.0, 2.0])
     np.testing.assert_array_equal(box.tangent([1.0, 1.0], [3.0, 2.0], W), [0.0, 0.0])
     np.testing.assert_array_equal(box.tangent([0.5, 0.5], [3.0, -2.0], W), [3.0, -2.0])
+    np.testing.assert_allclose(box.tangent([0.005, 0.5], [-1.0, 0.0], W), [-0.5, 0.0])  # half-way in the 1% layer
+    P = np.array([[1.0, 0.5], [0.5, 1.0]])  # removal along the P^-1-metric normal P e_1 / P_11
+    np.testing.assert_allclose(box.tangent([0.0, 0.5], [-1.0, 0.0], np.linalg.inv(P)), [0.0, 0.5])
 
 
 @njit(cache=True)
@@ -466,7 +471,7 @@ CONSTRUCTION_CASES = [
     ("lsd theta_g0 wrong length", lambda: lsd(theta_g0=np.zeros(2)), ValueError, r"G: expected it to return shape \(2,\)"),
     ("lsd unknown keyword", lambda: lsd(gamma_g=1.0), TypeError, r"LSDEstimator: unexpected keyword argument\(s\): gamma_g"),
     ("lsd P not positive definite", lambda: lsd(P=-np.eye(2)), ValueError, r"P: .*positive definite"),
-    ("lsd G wrong length", lambda: lsd(G=lambda th: np.ones(2)), ValueError, r"G: A3 needs p >= q"),
+    ("lsd p < q", lambda: lsd(G=lambda th: np.ones(1), T=np.ones((2, 1))), ValueError, r"G: A3 needs p >= q = 2"),
     ("drem negative a", lambda: drem(a=-0.1), ValueError, r"a: expected a non-negative scalar"),
     ("drem zero scale", lambda: drem(scale=0.0), ValueError, r"scale: expected a positive scalar"),
     ("drem negative mu", lambda: drem(mu=-1.0), ValueError, r"mu: expected a non-negative scalar"),
