@@ -179,12 +179,8 @@ def fd_jacobian(G, theta, G0):
     return J
 
 
-def make_fused_update(G, G_jacobian=None):
-    """Compile one G+D ``update`` for a compiled map ``G`` (and optional Jacobian).
-
-    The whole step (first stage, mixing, second stage) runs in one call.
-    """
-
+def make_jacobian(G, G_jacobian=None):
+    """Compiled ``jac(theta, G0) -> dG/dtheta``: the user's Jacobian, or forward differences of ``G``."""
     if G_jacobian is None:
         @njit
         def jac(theta, G0):
@@ -193,6 +189,15 @@ def make_fused_update(G, G_jacobian=None):
         @njit
         def jac(theta, G0):
             return G_jacobian(theta)
+    return jac
+
+
+def make_fused_update(G, G_jacobian=None):
+    """Compile one G+D ``update`` for a compiled map ``G`` (and optional Jacobian).
+
+    The whole step (first stage, mixing, second stage) runs in one call.
+    """
+    jac = make_jacobian(G, G_jacobian)
 
     @njit
     def update(work, params, y, omega, dt, p, q, aux):

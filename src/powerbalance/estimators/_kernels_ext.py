@@ -28,8 +28,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._kernels import (BAD_INPUT, BAD_RESULT, OK, all_finite, fd_jacobian, gd_first_stage, gd_second_stage,
-                       gradient_update, mixing)
+from ._kernels import (BAD_INPUT, BAD_RESULT, OK, all_finite, gd_first_stage, gd_second_stage,
+                       gradient_update, make_jacobian, mixing)
 
 # ----------------------------------------------------------------------------- second stage + projection
 
@@ -328,15 +328,7 @@ def make_mixing_step(first_stage, n1: int, p: int, q: int, G, G_jacobian=None, b
     ``G_jacobian``) must be numba dispatchers. On a non-zero status ``work``
     may be partly advanced: callers pass a copy and keep it only on status 0.
     """
-    if G_jacobian is None:
-        @njit
-        def jac(theta, G0):
-            return fd_jacobian(G, theta, G0)
-    else:
-        @njit
-        def jac(theta, G0):
-            return G_jacobian(theta)
-
+    jac = make_jacobian(G, G_jacobian)
     box = box_offset >= 0
     o_lo, o_hi, o_W = box_offset, box_offset + q, box_offset + 2 * q
 

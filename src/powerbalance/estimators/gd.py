@@ -23,6 +23,17 @@ class _GradientFirstStage(MixingEstimator):
 
     _mix_kernel = staticmethod(KX.gd_mix)
 
+    def _init_gradient(self, G, T, P, gamma_g, gamma, theta_g0, theta0, G_jacobian) -> None:
+        """Validate and store what G+D and its normalised variant share (everything but ``_params``)."""
+        if not callable(G):
+            raise TypeError(f"G: expected a callable theta -> (p,), got {type(G).__name__}")
+        theta_g0 = as_vector("theta_g0", theta_g0)
+        self._init_second_stage(G=G, T=T, P=P, gamma=gamma, theta0=theta0, p=theta_g0.size, p_name="theta_g0",
+                                G_jacobian=G_jacobian)
+        self.gamma_g = positive_scalar("gamma_g", gamma_g)
+        self.theta_g0 = theta_g0
+        self._n1 = self.p + self.p * self.p
+
     def _gain(self, omega) -> float:  # pragma: no cover - abstract
         raise NotImplementedError
 
@@ -113,15 +124,8 @@ class GDEstimator(_GradientFirstStage):
     def __init__(self, *, G: Callable, T, P, gamma_g, gamma, theta_g0, theta0, G_jacobian: Callable | None = None,
                  projection=None, **kwargs):
         reject_unknown("GDEstimator", kwargs)
-        if not callable(G):
-            raise TypeError(f"G: expected a callable theta -> (p,), got {type(G).__name__}")
-        theta_g0 = as_vector("theta_g0", theta_g0)
-        self._init_second_stage(G=G, T=T, P=P, gamma=gamma, theta0=theta0, p=theta_g0.size, p_name="theta_g0",
-                                G_jacobian=G_jacobian)
-        self.gamma_g = positive_scalar("gamma_g", gamma_g)
-        self.theta_g0 = theta_g0
-        self._n1 = self.p + self.p * self.p
-        self._params = np.concatenate([[self.gamma_g, self.gamma], self._PT.ravel(), theta_g0])
+        self._init_gradient(G, T, P, gamma_g, gamma, theta_g0, theta0, G_jacobian)
+        self._params = np.concatenate([[self.gamma_g, self.gamma], self._PT.ravel(), self.theta_g0])
         self._finish_init(projection)
 
     def _gain(self, omega) -> float:
@@ -166,16 +170,9 @@ class NormalizedGDEstimator(_GradientFirstStage):
     def __init__(self, *, G: Callable, T, P, gamma_g, gamma, mu, theta_g0, theta0,
                  G_jacobian: Callable | None = None, projection=None, **kwargs):
         reject_unknown("NormalizedGDEstimator", kwargs)
-        if not callable(G):
-            raise TypeError(f"G: expected a callable theta -> (p,), got {type(G).__name__}")
-        theta_g0 = as_vector("theta_g0", theta_g0)
-        self._init_second_stage(G=G, T=T, P=P, gamma=gamma, theta0=theta0, p=theta_g0.size, p_name="theta_g0",
-                                G_jacobian=G_jacobian)
-        self.gamma_g = positive_scalar("gamma_g", gamma_g)
+        self._init_gradient(G, T, P, gamma_g, gamma, theta_g0, theta0, G_jacobian)
         self.mu = nonnegative_scalar("mu", mu)
-        self.theta_g0 = theta_g0
-        self._n1 = self.p + self.p * self.p
-        self._params = np.concatenate([[self.gamma_g, self.gamma], self._PT.ravel(), theta_g0, [self.mu]])
+        self._params = np.concatenate([[self.gamma_g, self.gamma], self._PT.ravel(), self.theta_g0, [self.mu]])
         self._finish_init(projection)
 
     def _gain(self, omega) -> float:
