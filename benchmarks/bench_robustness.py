@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from powerbalance.cli import _json_safe
+from powerbalance.cli import _json_safe, _write_atomic
 from powerbalance.robustness import StudyConfig, markdown, robustness_study
 
 TITLE = "## Robustness (issue 4)"
@@ -44,6 +44,7 @@ def run(example: str, out: Path, quick: bool) -> dict:
     from powerbalance.plotting import robustness_figures
 
     cfg = StudyConfig.quick() if quick else StudyConfig()
+    (out / example).mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     last = [0.0]
 
@@ -53,15 +54,15 @@ def run(example: str, out: Path, quick: bool) -> dict:
             print(f"[{now - t0:7.0f} s] {msg}", file=sys.stderr, flush=True)
             last[0] = now
 
-    study = robustness_study(example, cfg, progress=progress)
+    study = robustness_study(example, cfg, progress=progress, checkpoint=out / example / "parts")
     study["machine"] = dict(python=platform.python_version(), machine=platform.machine(), numpy=np.__version__)
     d = out / example
-    d.mkdir(parents=True, exist_ok=True)
     figs = robustness_figures(study)
     for stem, fig in figs.items():
         fig.savefig(d / f"{stem}.png", dpi=110)
     study["figures"] = [f"{stem}.png" for stem in figs]
-    (d / "robustness.json").write_text(json.dumps(_json_safe(study), indent=1, allow_nan=False) + "\n")
+    text = json.dumps(_json_safe(study), indent=1, allow_nan=False) + "\n"
+    _write_atomic(d / "robustness.json", lambda fh: fh.write(text.encode()))
     print(markdown(study))
     print(f"wrote {d} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     return study

@@ -23,7 +23,8 @@ over grids of starts, measurement noise with two filters, every estimator) and w
 ``robustness.json``, the figures ``convergence_theta.png``, ``convergence_x0.png``,
 ``noise.png`` and prints the Markdown tables; ``--quick`` is the 3 x 3 smoke test
 (minutes for the circuit, well under one for ``ph``). The full study takes about an hour
-per example on one core (see BENCHMARKS.md).
+per example on one core (see BENCHMARKS.md); each finished part (a grid, the noise study) is
+kept in ``DIR/parts`` and reused when the same command is run again after an interruption.
 
 Exit codes: 0 success; 1 an integration failed (outputs are still written, with its
 status and message); 2 bad arguments (unknown example, ``--out`` not a writable directory,
@@ -356,7 +357,7 @@ def _robustness(args) -> int:
     start = time.perf_counter()
     out = _output_dir(Path("out", f"robustness-{args.example}") if args.out is None else args.out, args.example)
     cfg = StudyConfig.quick() if args.quick else StudyConfig()
-    study = robustness_study(args.example, cfg)
+    study = robustness_study(args.example, cfg, checkpoint=out / "parts")  # finished parts survive an interruption
     from .plotting import robustness_figures
 
     figures = robustness_figures(study)

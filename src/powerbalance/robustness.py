@@ -88,6 +88,8 @@ class StudyConfig:
     noise_rtol: float = 1e-6
     engines: tuple = ("fast", "scipy")
     crosscheck_gd_scipy: bool = True
+    crosscheck_rtol: float = 1e-7
+    crosscheck_atol: float = 1e-9
     grids: tuple = ("theta", "x0")
     n_points: int = 401
     extra: dict = field(default_factory=dict)
@@ -152,8 +154,11 @@ def _error(result, theta):
     return np.abs(est - theta).sum(axis=1)
 
 
-def run_start(module, name: str, start: dict, cfg: StudyConfig, engines=None) -> dict:
-    """One closed-loop run from one start; the outcome as a dict (never raises on an integration failure)."""
+def run_start(module, name: str, start: dict, cfg: StudyConfig, engines=None, **options) -> dict:
+    """One closed-loop run from one start; the outcome as a dict (never raises on an integration failure).
+
+    ``options`` (e.g. ``rtol``, ``atol``) go to the scipy engine.
+    """
     theta = module.EXAMPLE.theta
     out = dict(start={k: (np.asarray(v).tolist() if k != "at" else v) for k, v in start.items()})
     kw = dict(t_final=cfg.t_final, n_points=cfg.n_points, x0=start.get("x0"), theta0=_theta0_for(module, name, start))
@@ -165,7 +170,8 @@ def run_start(module, name: str, start: dict, cfg: StudyConfig, engines=None) ->
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", StalledEstimatorWarning)
-                r = module.simulate(name, engine=engine, **kw, **({"x_bound": bound} if engine == "scipy" else {}))
+                r = module.simulate(name, engine=engine, **kw,
+                                    **(dict(x_bound=bound, **options) if engine == "scipy" else {}))
         except (TypeError, ValueError) as exc:   # FastCompileError or a refused option: try the next engine
             if engine != "scipy":
                 continue
@@ -223,9 +229,11 @@ def convergence_study(example: str, grid: str, cfg: StudyConfig | None = None, p
                 progress(f"{example}/{grid}/{name}: {k + 1}/{len(starts)}")
     if cfg.crosscheck_gd_scipy and "gd" in names and "scipy" in cfg.engines and runs["gd"] and \
             not runs["gd"][0]["engine"].startswith("scipy"):
-        runs["gd (scipy LSODA)"] = []
+        label = f"gd (scipy LSODA, rtol {cfg.crosscheck_rtol:g})"
+        runs[label] = []
         for k, start in enumerate(starts):
-            runs["gd (scipy LSODA)"].append(run_start(module, "gd", start, cfg, engines=("scipy",)))
+            runs[label].append(run_start(module, "gd", start, cfg, engines=("scipy",), rtol=cfg.crosscheck_rtol,
+                                         atol=cfg.crosscheck_atol))
             if progress:
                 progress(f"{example}/{grid}/gd-scipy: {k + 1}/{len(starts)}")
     gd_ok = np.isfinite([r["t1"] for r in runs["gd"]]) if "gd" in runs else None
@@ -288,18 +296,47 @@ def noise_study(example: str, cfg: StudyConfig | None = None, progress=None) -> 
                 seeds=list(cfg.seeds), filters=list(FILTERS), rows=rows)
 
 
-def robustness_study(example: str, cfg: StudyConfig | None = None, progress=None) -> dict:
-    """Both studies of one example."""
+def robustness_study(example: str, cfg: StudyConfig | None = None, progress=None, checkpoint=None) -> dict:
+    """Both studies of one example.
+
+    ``checkpoint``: a directory; each part (one grid, the noise study) is written
+    there as JSON when done and read back instead of recomputed on the next call
+    with the same configuration.
+    """
     cfg = StudyConfig() if cfg is None else cfg
     t0 = time.perf_counter()
-    grids = {g: convergence_study(example, g, cfg, progress) for g in cfg.grids}
-    noise = noise_study(example, cfg, progress) if cfg.snr_db else None
+    grids = {g: _checkpointed(checkpoint, f"{example}_{g}", cfg, lambda g=g: convergence_study(example, g, cfg,
+                                                                                               progress))
+             for g in cfg.grids}
+    noise = _checkpointed(checkpoint, f"{example}_noise", cfg,
+                          lambda: noise_study(example, cfg, progress)) if cfg.snr_db else None
     module = _module(example)
     return dict(example=example, default_estimator=module.EXAMPLE.default_estimator,
                 settings={n: _settings(module, n) for n in cfg.estimators},
                 grids=grids, noise=noise, wall_s=time.perf_counter() - t0,
                 config=dict(n=cfg.n, t_final=cfg.t_final, tol=cfg.tol, snr_db=list(cfg.snr_db), seeds=list(cfg.seeds),
                             noise_t_final=cfg.noise_t_final, noise_rate=cfg.noise_rate, engines=list(cfg.engines)))
+
+
+def _checkpointed(directory, stem, cfg, compute):
+    if directory is None:
+        return compute()
+    import json
+    from pathlib import Path
+
+    from .cli import _json_safe, _write_atomic
+
+    path = Path(directory) / f"{stem}.json"
+    key = repr(cfg)
+    if path.exists():
+        saved = json.loads(path.read_text())
+        if saved.get("config") == key:
+            return saved["part"]
+    part = compute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(_json_safe(dict(config=key, part=part)), allow_nan=False)
+    _write_atomic(path, lambda fh: fh.write(text.encode()))
+    return part
 
 
 def _settings(module, name):
