@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from powerbalance import StalledEstimatorWarning
 from powerbalance.examples import circuit, ph_lti
 
 PAPER_THETA_HAT_GRADIENT = np.array([1.00, 0.17, 0.25])
@@ -15,7 +16,8 @@ def circ_gd():
 
 @pytest.fixture(scope="module")
 def circ_grad():
-    return circuit.simulate("gradient")
+    with pytest.warns(StalledEstimatorWarning):   # the paper's failing scheme is flagged
+        return circuit.simulate("gradient")
 
 
 def test_circuit_gd_converges_and_regulates(circ_gd):
@@ -39,7 +41,8 @@ def test_circuit_gradient_reproduces_paper_numbers(circ_grad):
 
 def test_ph_gd_converges_gradient_stalls():
     gd = ph_lti.simulate("gd")
-    gr = ph_lti.simulate("gradient")
+    with pytest.warns(StalledEstimatorWarning, match="stalled"):
+        gr = ph_lti.simulate("gradient")
     assert abs(gd.theta_hat[-1, 0] - ph_lti.THETA_TRUE) < 1e-6
     assert abs(gr.theta_used[-1, 0] - ph_lti.THETA_TRUE) > 0.1
     assert gd.theta_hat[:, 0].min() > 1.0 and gr.theta_used[:, 0].min() > 1.0  # beta stays defined

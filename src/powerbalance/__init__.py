@@ -5,7 +5,8 @@ Layers, in the order data flows:
 * :mod:`.model`       plant (eq. (sys)) and separable power balance (A3, eq. (calg))
 * :mod:`.filters`     strictly proper stable filters F(p) (eq. (f), remark P8)
 * :mod:`.regression`  PBEP (Proposition 1) and standard LRE (Proposition 2)
-* :mod:`.estimators`  G+D (Lemma 1) and gradient (eq. (graest))
+* :mod:`.estimators`  G+D (Lemma 1), gradient (eq. (graest)), LS+D, DREM, normalised G+D, projection
+* :mod:`.diagnostics` excitation (A7) and stall detection; :mod:`.robustness` convergence/noise study
 * :mod:`.control`     certainty-equivalent control (Proposition 3)
 * :mod:`.simulate`    closed loop in continuous time; :mod:`.fast` compiled loop
 * :mod:`.plotting`    figures (the only module importing matplotlib)

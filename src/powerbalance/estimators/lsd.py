@@ -59,6 +59,14 @@ class LSDEstimator(MixingEstimator):
     well below ``1 / (eps ||M||)`` over the run (circuit: ``||M|| ~ 1e6`` at 20 s,
     ``f0 <= ~1e7``).
 
+    Integrator cost (measured on the circuit, LSODA): where one direction of
+    ``M`` is barely excited (``lambda_min(M) ~ 2e-3`` against ``||M|| ~ 3e5``,
+    e.g. from ``theta_hat(0) = (0.6, 1.5)``) the field of ``theta_hat`` carries
+    rounding at the ``1e-8`` level relative, and the default tolerances
+    (``rtol = 1e-9``, ``atol = 1e-11``) cost ~3e5 evaluations (25 s) instead of
+    ~4e3; ``rtol = 1e-7, atol = 1e-9`` gives ``|theta_hat - theta|_1 < 2e-6`` in
+    1e4 evaluations. The sampled :meth:`update` has no such cost.
+
     ``theta_g0`` does not enter ``Delta`` or ``calY`` (as for G+D, where
     ``theta_g - Phi theta_g0`` is the forced response); it is kept for the
     reported ``theta_g``.
