@@ -22,8 +22,13 @@ with the example's default gains (no per-start tuning):
   theta`` over seeds) and spread (standard deviation) per component; the same
   noise realisations are used for every estimator.
 
-Engine: ``engine="fast"`` (:mod:`powerbalance.fast`) where it supports the
-estimator and succeeds, else scipy's LSODA; noise runs always use LSODA.
+Engine: ``engine="fast"`` (:mod:`powerbalance.fast`, its default tolerances)
+where it supports the estimator and succeeds, else scipy's LSODA at
+``StudyConfig.rtol = 1e-7``, ``atol = 1e-10``: integration errors stay below
+1e-6 in ``theta_hat``, far under the 1% tolerance, while the library's default
+``rtol = 1e-9`` costs up to ~3e5 evaluations on LS+D runs with a barely excited
+direction (see :class:`~powerbalance.estimators.LSDEstimator`). Noise runs
+always use LSODA at ``noise_rtol``.
 The driver of the full study is ``benchmarks/bench_robustness.py``; the CLI
 runs it with ``powerbalance robustness circuit|ph [--quick]``.
 """
@@ -87,9 +92,9 @@ class StudyConfig:
     noise_rate: float = 50.0
     noise_rtol: float = 1e-6
     engines: tuple = ("fast", "scipy")
+    rtol: float = 1e-7
+    atol: float = 1e-10
     crosscheck_gd_scipy: bool = True
-    crosscheck_rtol: float = 1e-7
-    crosscheck_atol: float = 1e-9
     grids: tuple = ("theta", "x0")
     n_points: int = 401
     extra: dict = field(default_factory=dict)
@@ -224,16 +229,15 @@ def convergence_study(example: str, grid: str, cfg: StudyConfig | None = None, p
     for name in names:
         runs[name] = []
         for k, start in enumerate(starts):
-            runs[name].append(run_start(module, name, start, cfg))
+            runs[name].append(run_start(module, name, start, cfg, rtol=cfg.rtol, atol=cfg.atol))
             if progress:
                 progress(f"{example}/{grid}/{name}: {k + 1}/{len(starts)}")
     if cfg.crosscheck_gd_scipy and "gd" in names and "scipy" in cfg.engines and runs["gd"] and \
             not runs["gd"][0]["engine"].startswith("scipy"):
-        label = f"gd (scipy LSODA, rtol {cfg.crosscheck_rtol:g})"
+        label = "gd (scipy LSODA)"
         runs[label] = []
         for k, start in enumerate(starts):
-            runs[label].append(run_start(module, "gd", start, cfg, engines=("scipy",), rtol=cfg.crosscheck_rtol,
-                                         atol=cfg.crosscheck_atol))
+            runs[label].append(run_start(module, "gd", start, cfg, engines=("scipy",), rtol=cfg.rtol, atol=cfg.atol))
             if progress:
                 progress(f"{example}/{grid}/gd-scipy: {k + 1}/{len(starts)}")
     gd_ok = np.isfinite([r["t1"] for r in runs["gd"]]) if "gd" in runs else None
@@ -314,7 +318,7 @@ def robustness_study(example: str, cfg: StudyConfig | None = None, progress=None
     return dict(example=example, default_estimator=module.EXAMPLE.default_estimator,
                 settings={n: _settings(module, n) for n in cfg.estimators},
                 grids=grids, noise=noise, wall_s=time.perf_counter() - t0,
-                config=dict(n=cfg.n, t_final=cfg.t_final, tol=cfg.tol, snr_db=list(cfg.snr_db), seeds=list(cfg.seeds),
+                config=dict(n=cfg.n, t_final=cfg.t_final, tol=cfg.tol, rtol=cfg.rtol, atol=cfg.atol, snr_db=list(cfg.snr_db), seeds=list(cfg.seeds),
                             noise_t_final=cfg.noise_t_final, noise_rate=cfg.noise_rate, engines=list(cfg.engines)))
 
 
