@@ -201,7 +201,7 @@ def test_rosenbrock_tableaus_reach_their_order(tab):
 
 def test_radau_first_stage_keeps_the_gd_identity():
     """With Y = Omega^T G, theta_g - Phi theta_g0 = (I - Phi) G survives stiff steps (gamma_g |Omega|^2 h ~ 1e4)."""
-    from powerbalance.fast import _RADAU_A, _RADAU_DD, _RADAU_U1, _radau_first_stage
+    from powerbalance.fast import _RADAU_A, _RADAU_DD, _RADAU_U1, _radau_first_stage, _radau_work
 
     rng = np.random.default_rng(7)
     p, m = 3, 1
@@ -209,16 +209,13 @@ def test_radau_first_stage_keeps_the_gd_identity():
     tg0 = np.array([0.3, -0.2, 0.1])
     b = np.concatenate([tg0, np.eye(p).ravel()])
     B = np.zeros((3, b.size))
-    M = np.empty((3, 3))
-    piv = np.empty(3, dtype=np.int64)
-    rhs = np.empty(b.size)
-    tmp = np.empty(p)
+    work = _radau_work(p, m)
     err = np.zeros(b.size)
     for k in range(20):
         Om = rng.standard_normal((3, p, m)) * 10.0
         Y = np.einsum("jpm,p->jm", Om, G)
         assert _radau_first_stage(b, 1.0, Om, Y, Om[0].copy(), Y[0].copy(), 100.0, _RADAU_A, _RADAU_DD, _RADAU_U1,
-                                  B, M, piv, rhs, tmp, err)
+                                  B, err, work)
         b = B[2].copy()
     tg, Phi = b[:p], b[p:].reshape(p, p)
     np.testing.assert_allclose(tg - Phi @ tg0, (np.eye(p) - Phi) @ G, atol=1e-10)
@@ -232,7 +229,7 @@ def test_hermite_interpolation_reproduces_quintics():
     vals = np.polyval(c, ts).reshape(3, 1)
     ders = np.polyval(np.polyder(c), ts).reshape(3, 1)
     z, coef, out = np.empty(6), np.empty((6, 1)), np.empty(1)
-    _hermite_newton(ts, vals, ders, 3, z, coef)
+    _hermite_newton(ts + 1.0, 1.0, vals, ders, 0, 3, z, coef, np.empty(6))
     for tau in (-0.3, 0.1, 0.55):
         _newton_eval(z, coef, 6, tau, out)
         assert abs(out[0] - np.polyval(c, tau)) < 1e-12

@@ -85,7 +85,7 @@ from .estimators import _kernels as K
 from .estimators.base import AbstractEstimator
 from .estimators.gd import GDEstimator
 from .estimators.gradient import GradientEstimator
-from .linalg import det_adj_into, lu_factor_inplace, lu_solve_inplace
+from .linalg import det_adj_into
 from .model import Plant
 from .regression import PBEP, FilteredRegression, StandardLRE
 from .results import SimulationResult
@@ -110,6 +110,9 @@ _MESSAGES = {
 #: raising ZeroDivisionError at every division).
 _FASTMATH = {"contract", "reassoc", "arcp", "nsz"}   # no 'nnan'/'ninf': the finiteness checks must stay
 _kernel = njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+#: Decorator of the small helpers called per stage or per output: inlined into their callers at numba IR
+#: level (measured: a call passing array views costs ~0.1 us, more than a 1x1 or 4x4 solve itself).
+_inline = njit(error_model="numpy", fastmath=_FASTMATH, inline="always")
 
 
 class FastCompileError(TypeError):
@@ -777,9 +780,26 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     funcs, src = cg.compile(names, inline=("model_eval", "control", "high_inputs", "plant_rows", "control_at",
                                            "signals", "signals_rate", "est_rows"),
                             signatures={"model": model_t.signature})
+    _cache_wrapper_address(funcs["model"], model_t.signature)
     info = dict(zero_channels=zero, E0=E0, source=src, th_used0=th_used0,
                 autonomous=_time_invariant(beta, x0, th_used0, sources if callable(sources) and nE else None))
     return funcs, L, info
+
+
+def _cache_wrapper_address(disp, sig):
+    """Give ``disp`` the ``__wrapper_address__`` that numba looks up on every call passing it as a first-class function.
+
+    Numba otherwise re-derives that address (a compile-result and symbol
+    lookup, ~0.2 ms) on each call of the driver. The address of the function's
+    jitted body, which carries exceptions, is still obtained the usual way.
+    """
+    from numba.experimental.function_type import _get_wrapper_address
+
+    try:
+        addr = _get_wrapper_address(disp, sig)
+    except Exception:  # numba internals moved: keep numba's own lookup
+        return
+    disp.__wrapper_address__ = lambda: addr
 
 
 def _time_invariant(beta, x0, th0, sources) -> bool:
@@ -804,7 +824,72 @@ def _time_invariant(beta, x0, th0, sources) -> bool:
 # ----------------------------------------------------------------------------
 # Generic compiled pieces (no user code)
 # ----------------------------------------------------------------------------
-@_kernel
+@_inline
+def _lu_factor_at(A, o, nn, piv):
+    """:func:`powerbalance.linalg.lu_factor_inplace` of the block ``A[o:o + nn, :nn]``, pivots in ``piv[o:o + nn]``.
+
+    Addressed by offset rather than through a view, so that it inlines into
+    the per-stage code; returns False when a pivot is exactly zero.
+    """
+    for k in range(nn):
+        pk = k
+        amax = abs(A[o + k, k])
+        for i in range(k + 1, nn):
+            if abs(A[o + i, k]) > amax:
+                amax = abs(A[o + i, k])
+                pk = i
+        piv[o + k] = pk
+        if amax == 0.0:
+            return False
+        if pk != k:
+            for j in range(nn):
+                tmp = A[o + k, j]
+                A[o + k, j] = A[o + pk, j]
+                A[o + pk, j] = tmp
+        inv = 1.0 / A[o + k, k]
+        for i in range(k + 1, nn):
+            A[o + i, k] *= inv
+            lik = A[o + i, k]
+            if lik != 0.0:
+                for j in range(k + 1, nn):
+                    A[o + i, j] -= lik * A[o + k, j]
+    return True
+
+
+@_inline
+def _lu_solve_at(A, o, nn, piv, b, bo):
+    """Solve with the factors of :func:`_lu_factor_at` (block at row ``o``), in place on ``b[bo:bo + nn]``."""
+    for k in range(nn):
+        pk = piv[o + k]
+        if pk != k:
+            tmp = b[bo + k]
+            b[bo + k] = b[bo + pk]
+            b[bo + pk] = tmp
+    for i in range(nn):
+        acc = b[bo + i]
+        for j in range(i):
+            acc -= A[o + i, j] * b[bo + j]
+        b[bo + i] = acc
+    for i in range(nn - 1, -1, -1):
+        acc = b[bo + i]
+        for j in range(i + 1, nn):
+            acc -= A[o + i, j] * b[bo + j]
+        b[bo + i] = acc / A[o + i, i]
+
+
+@_inline
+def _lu_inverse_at(A, o, nn, piv, Ai, oi, x):
+    """``Ai[oi:oi + nn, :nn]`` = inverse of the matrix factored by :func:`_lu_factor_at` at row ``o``; ``x`` scratch."""
+    for j in range(nn):
+        for i in range(nn):
+            x[i] = 0.0
+        x[j] = 1.0
+        _lu_solve_at(A, o, nn, piv, x, 0)
+        for i in range(nn):
+            Ai[oi + i, j] = x[i]
+
+
+@_inline
 def _all_finite(a):
     for i in range(a.shape[0]):
         if not np.isfinite(a[i]):
@@ -825,7 +910,7 @@ def _dense_prepare(H, U, na, Kd):
                     Kd[j, i] += w * U[st, i]
 
 
-@_kernel
+@_inline
 def _dense(nk, Kd, y0, y1, F0, F1, h, sN, nout, out):
     """Continuous extension of a Rosenbrock step at ``t0 + sN h`` (first ``nout`` components).
 
@@ -849,36 +934,37 @@ def _dense(nk, Kd, y0, y1, F0, F1, h, sN, nout, out):
         out[i] = s1 * y0[i] + sN * (y1[i] + s1 * acc)
 
 
-@_kernel
-def _hermite_newton(ts, vals, ders, npts, z, coef):
+@_inline
+def _hermite_newton(ts, t0, vals, ders, k0, npts, z, coef, Q):
     """Newton form of the Hermite interpolant of vector data (values and derivatives at ``npts`` times).
 
-    Fills the nodes ``z`` (2 npts,) and coefficients ``coef`` (2 npts, nv);
-    evaluate with :func:`_newton_eval`. Linear in the data, so signals
-    interpolated this way keep any linear relation they satisfy at the data
-    points (here ``Y = Omega^T G``).
+    The data are rows ``k0 ... k0 + npts - 1`` of ``ts`` (shifted by ``t0``),
+    ``vals`` and ``ders``. Fills the nodes ``z`` (2 npts,) and coefficients
+    ``coef`` (2 npts, nv), ``Q`` (2 npts,) is scratch; evaluate with
+    :func:`_newton_eval`. Linear in the data, so signals interpolated this
+    way keep any linear relation they satisfy at the data points (here
+    ``Y = Omega^T G``).
     """
     mm = 2 * npts
     nv = vals.shape[1]
     for i in range(npts):
-        z[2 * i] = ts[i]
-        z[2 * i + 1] = ts[i]
-    Q = np.empty(mm)
+        z[2 * i] = ts[k0 + i] - t0
+        z[2 * i + 1] = ts[k0 + i] - t0
     for c in range(nv):
         for i in range(mm):
-            Q[i] = vals[i // 2, c]
+            Q[i] = vals[k0 + i // 2, c]
         coef[0, c] = Q[0]
         # column j of the divided-difference table overwrites Q from the bottom up
         for j in range(1, mm):
             for i in range(mm - 1, j - 1, -1):
                 if j == 1 and i % 2 == 1:
-                    Q[i] = ders[i // 2, c]
+                    Q[i] = ders[k0 + i // 2, c]
                 else:
                     Q[i] = (Q[i] - Q[i - 1]) / (z[i] - z[i - j])
             coef[j, c] = Q[j]
 
 
-@_kernel
+@_inline
 def _newton_eval(z, coef, mm, tau, out):
     nv = coef.shape[1]
     for c in range(nv):
@@ -888,7 +974,7 @@ def _newton_eval(z, coef, mm, tau, out):
         out[c] = acc
 
 
-@_kernel
+@_inline
 def _lagrange(ts, vals, tau, out):
     """Value at ``tau`` of the polynomial through ``(ts[i], vals[i])`` (rows of ``vals``)."""
     k = ts.shape[0]
@@ -896,12 +982,31 @@ def _lagrange(ts, vals, tau, out):
     for j in range(nv):
         out[j] = 0.0
     for i in range(k):
-        w = 1.0
+        num = 1.0
+        den = 1.0
         for j in range(k):
             if j != i:
-                w *= (tau - ts[j]) / (ts[i] - ts[j])
+                num *= tau - ts[j]
+                den *= ts[i] - ts[j]
+        w = num / den
         for j in range(nv):
             out[j] += w * vals[i, j]
+
+
+@_inline
+def _lagrange_first(ts, vals, tau):
+    """First component of :func:`_lagrange`."""
+    k = ts.shape[0]
+    acc = 0.0
+    for i in range(k):
+        num = 1.0
+        den = 1.0
+        for j in range(k):
+            if j != i:
+                num *= tau - ts[j]
+                den *= ts[i] - ts[j]
+        acc += num / den * vals[i, 0]
+    return acc
 
 
 @_kernel
@@ -928,7 +1033,17 @@ def _delta_calY(b, p, theta_g0, bd, work):
 
 
 @_kernel
-def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B, M, piv, rhs, tmp, err):
+def _radau_work(p, m):
+    """Work arrays of :func:`_radau_first_stage` for ``p`` parameters and ``m`` outputs (allocated once per run)."""
+    nK, nc = 3 * m, p + 1
+    return (np.empty((p, nc)), np.empty((nK, nK)), np.empty((nK, nK)), np.empty((nK, nK)), np.empty((nK, nc)),
+            np.empty((nK, nc)), np.empty((3, p, nc)), np.empty((m, m)), np.empty((m, m)),
+            np.empty(nK, dtype=np.int64), np.empty(m, dtype=np.int64), np.empty((p, nc)), np.empty((p, nc)),
+            np.empty((p, nc)), np.empty((m, nc)), np.empty(nK))
+
+
+@_kernel
+def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B, err, work):
     """One Radau IIA step of ``b' = -gamma_g Omega Omega^T b + gamma_g Omega Y`` for ``b = (theta_g, Phi)``.
 
     ``Om_nodes[i]`` (p, m) and ``Y_nodes[i]`` (m,) are the data at the three
@@ -939,146 +1054,147 @@ def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B
 
     The field has rank ``m``: with ``s_j = Omega_j^T B_j`` the collocation
     equations ``B_i = w + h sum_j a_ij gamma_g Omega_j (c Y_j - s_j)`` reduce
-    to a ``3m x 3m`` system for the ``s_j`` (``M``), solved once per column
-    ``w`` (``c = 1`` for ``theta_g``, 0 for ``Phi``'s columns).
+    to a ``3m x 3m`` system for the ``s_j`` (``K``), solved for all columns
+    ``w`` at once (``c = 1`` for ``theta_g``, 0 for ``Phi``'s columns).
     Fills ``B`` (3, nb) with the stage values and ``err`` (nb,) with the
-    RADAU5 error estimate; returns False if a matrix is singular.
+    RADAU5 error estimate; returns False if a matrix is singular. ``work``:
+    from :func:`_radau_work`.
     """
+    Wc, Gr, K, Ki, Rv, Sv, Bc, Wm, Wmi, pv, pw, E, base, T, Cw, x = work
     p, m = Om0.shape
     ncol = p + 1
     nK = 3 * m
     hg = h * gamma_g
-    # columns of b: W[0] = theta_g, W[c] = Phi[:, c - 1]
-    Wc = np.empty((ncol, p))
+    # columns of b: 0 = theta_g, c = Phi[:, c - 1]
     for i in range(p):
-        Wc[0, i] = b0[i]
+        Wc[i, 0] = b0[i]
         for c in range(1, ncol):
-            Wc[c, i] = b0[p + i * p + (c - 1)]
+            Wc[i, c] = b0[p + i * p + (c - 1)]
     # K = I + h gamma_g [a_kj Omega_k^T Omega_j]; Gram blocks kept for the forcing
-    Gr = np.empty((nK, nK))
     for k in range(3):
         for al in range(m):
             for j in range(3):
+                w = hg * RA[k, j]
                 for be in range(m):
                     g = 0.0
                     for i in range(p):
                         g += Om_nodes[k, i, al] * Om_nodes[j, i, be]
                     Gr[k * m + al, j * m + be] = g
-    K = M[:nK, :nK]
-    pv = piv[:nK]
-    for k in range(3):
-        for j in range(3):
-            w = hg * RA[k, j]
-            for al in range(m):
-                for be in range(m):
-                    K[k * m + al, j * m + be] = w * Gr[k * m + al, j * m + be]
+                    K[k * m + al, j * m + be] = w * g
     for i in range(nK):
         K[i, i] += 1.0
-    if not lu_factor_inplace(K, pv):
+    if not _lu_factor_at(K, 0, nK, pv):
         return False
-    sv = rhs[:nK]
-    Bc = np.empty((3, p))
-    for c in range(ncol):
-        for k in range(3):
-            for al in range(m):
-                acc = 0.0
-                for i in range(p):
-                    acc += Om_nodes[k, i, al] * Wc[c, i]
-                if c == 0:
-                    for j in range(3):
-                        w = hg * RA[k, j]
-                        for be in range(m):
-                            acc += w * Gr[k * m + al, j * m + be] * Y_nodes[j, be]
-                sv[k * m + al] = acc
-        lu_solve_inplace(K, pv, sv)
-        for j in range(3):
-            for be in range(m):
-                sv[j * m + be] = -sv[j * m + be] + (Y_nodes[j, be] if c == 0 else 0.0)
-        for i3 in range(3):
+    _lu_inverse_at(K, 0, nK, pv, Ki, 0, x)
+    # right-hand sides Omega_k^T w, plus the forcing for theta_g
+    for k in range(3):
+        for al in range(m):
+            row = k * m + al
+            for c in range(ncol):
+                Rv[row, c] = 0.0
             for i in range(p):
-                acc = Wc[c, i]
-                for j in range(3):
-                    w = hg * RA[i3, j]
-                    for be in range(m):
-                        acc += w * Om_nodes[j, i, be] * sv[j * m + be]
-                Bc[i3, i] = acc
-        for i3 in range(3):
-            if c == 0:
-                for i in range(p):
-                    B[i3, i] = Bc[i3, i]
-            else:
-                for i in range(p):
-                    B[i3, p + i * p + (c - 1)] = Bc[i3, i]
-        # error estimate (Hairer & Wanner, RADAU5, with the refinement at y0 + err):
-        # e = (U1/h I - J)^-1 (f(t0, w [+ e]) + sum_i DD_i (B_i - w) / h), J = -gamma_g Om0 Om0^T,
-        # the inverse by Sherman-Morrison-Woodbury through the m x m matrix I + (gamma_g h / U1) Om0^T Om0
-        if c == 0:
-            al_ = U1 / h
-            Wm = np.empty((m, m))
-            for k in range(m):
-                for l in range(m):
-                    g = 0.0
-                    for i in range(p):
-                        g += Om0[i, k] * Om0[i, l]
-                    Wm[k, l] = gamma_g / al_ * g
-                Wm[k, k] += 1.0
-            pw = np.empty(m, dtype=np.int64)
-            if not lu_factor_inplace(Wm, pw):
-                return False
-            cw = np.empty(m)
-            base = np.empty(p)
-            e = np.empty(p)
+                o = Om_nodes[k, i, al]
+                for c in range(ncol):
+                    Rv[row, c] += o * Wc[i, c]
+            f = 0.0
+            for j in range(3):
+                w = hg * RA[k, j]
+                for be in range(m):
+                    f += w * Gr[row, j * m + be] * Y_nodes[j, be]
+            Rv[row, 0] += f
+    # Sv = c Y - s, s = K^-1 Rv
+    for row in range(nK):
+        for c in range(ncol):
+            Sv[row, c] = 0.0
+        for q in range(nK):
+            kq = Ki[row, q]
+            for c in range(ncol):
+                Sv[row, c] -= kq * Rv[q, c]
+    for j in range(3):
+        for be in range(m):
+            Sv[j * m + be, 0] += Y_nodes[j, be]
+    # stage values B_i = w + sum_j h gamma_g a_ij Omega_j (c Y_j - s_j)
+    for i3 in range(3):
         for i in range(p):
+            for c in range(ncol):
+                Bc[i3, i, c] = Wc[i, c]
+            for j in range(3):
+                w = hg * RA[i3, j]
+                for be in range(m):
+                    o = w * Om_nodes[j, i, be]
+                    for c in range(ncol):
+                        Bc[i3, i, c] += o * Sv[j * m + be, c]
+    for i3 in range(3):
+        for i in range(p):
+            B[i3, i] = Bc[i3, i, 0]
+            for c in range(1, ncol):
+                B[i3, p + i * p + (c - 1)] = Bc[i3, i, c]
+    # error estimate (Hairer & Wanner, RADAU5, with the refinement at y0 + err):
+    # e = (U1/h I - J)^-1 (f(t0, w [+ e]) + sum_i DD_i (B_i - w) / h), J = -gamma_g Om0 Om0^T,
+    # the inverse by Sherman-Morrison-Woodbury through the m x m matrix I + (gamma_g h / U1) Om0^T Om0
+    al_ = U1 / h
+    for k in range(m):
+        for l in range(m):
+            g = 0.0
+            for i in range(p):
+                g += Om0[i, k] * Om0[i, l]
+            Wm[k, l] = gamma_g / al_ * g
+        Wm[k, k] += 1.0
+    if not _lu_factor_at(Wm, 0, m, pw):
+        return False
+    _lu_inverse_at(Wm, 0, m, pw, Wmi, 0, x)
+    for i in range(p):
+        for c in range(ncol):
             acc = 0.0
             for i3 in range(3):
-                acc += DD[i3] * (Bc[i3, i] - Wc[c, i])
-            base[i] = acc / h
-            e[i] = 0.0
-        for sweep in range(2):
-            if m == 1:
-                s = 0.0
-                for i in range(p):
-                    s += Om0[i, 0] * (Wc[c, i] + e[i])
-                f0 = gamma_g * ((Y0[0] if c == 0 else 0.0) - s)
-                s = 0.0
-                for i in range(p):
-                    tmp[i] = base[i] + Om0[i, 0] * f0
-                    s += Om0[i, 0] * tmp[i]
-                s = gamma_g * s / (al_ * Wm[0, 0])
-                for i in range(p):
-                    e[i] = (tmp[i] - Om0[i, 0] * s) / al_
-                continue
-            for k in range(m):
-                s = 0.0
-                for i in range(p):
-                    s += Om0[i, k] * (Wc[c, i] + e[i])
-                cw[k] = gamma_g * ((Y0[k] if c == 0 else 0.0) - s)
+                acc += DD[i3] * (Bc[i3, i, c] - Wc[i, c])
+            base[i, c] = acc / h
+            E[i, c] = 0.0
+    for sweep in range(2):
+        # Cw = gamma_g (c Y0 - Om0^T (w + e)), the field at the start
+        for k in range(m):
+            for c in range(ncol):
+                Cw[k, c] = 0.0
             for i in range(p):
-                acc = base[i]
+                o = Om0[i, k]
+                for c in range(ncol):
+                    Cw[k, c] -= o * (Wc[i, c] + E[i, c])
+            Cw[k, 0] += Y0[k]
+            for c in range(ncol):
+                Cw[k, c] *= gamma_g
+        for i in range(p):
+            for c in range(ncol):
+                acc = base[i, c]
                 for k in range(m):
-                    acc += Om0[i, k] * cw[k]
-                tmp[i] = acc
-            for k in range(m):
-                s = 0.0
+                    acc += Om0[i, k] * Cw[k, c]
+                T[i, c] = acc
+        # e = (T - gamma_g Om0 Wm^-1 Om0^T T / al) / al
+        for k in range(m):
+            for c in range(ncol):
+                acc = 0.0
                 for i in range(p):
-                    s += Om0[i, k] * tmp[i]
-                cw[k] = s / al_
-            lu_solve_inplace(Wm, pw, cw)
-            for i in range(p):
-                acc = tmp[i]
+                    acc += Om0[i, k] * T[i, c]
+                Rv[k, c] = acc / al_
+        for k in range(m):
+            for c in range(ncol):
+                acc = 0.0
+                for l in range(m):
+                    acc += Wmi[k, l] * Rv[l, c]
+                Cw[k, c] = acc
+        for i in range(p):
+            for c in range(ncol):
+                acc = T[i, c]
                 for k in range(m):
-                    acc -= gamma_g * Om0[i, k] * cw[k]
-                e[i] = acc / al_
-        if c == 0:
-            for i in range(p):
-                err[i] = e[i]
-        else:
-            for i in range(p):
-                err[p + i * p + (c - 1)] = e[i]
+                    acc -= gamma_g * Om0[i, k] * Cw[k, c]
+                E[i, c] = acc / al_
+    for i in range(p):
+        err[i] = E[i, 0]
+        for c in range(1, ncol):
+            err[p + i * p + (c - 1)] = E[i, c]
     return True
 
 
-@_kernel
+@_inline
 def _stage_bd(tau, src, pts, pdc, cts, cdc, bd_held, bd_out):
     """``(Delta, calY)`` at ``tau``: interpolated from the current (src 2) or previous (src 1) first-stage
     collocation polynomial's nodes, or held (src 0)."""
@@ -1092,17 +1208,20 @@ def _stage_bd(tau, src, pts, pdc, cts, cdc, bd_held, bd_out):
 
 
 @_kernel
-def _iteration_matrix(S, J, core, nc, n, nz, ne, nch, r, P, o_A, Jz, gd, ig, piv):
+def _iteration_matrix(S, J, core, nc, n, nz, ne, nch, r, P, o_A, Jz, gd, ig, piv, wk):
     """Factors of ``I/(h gamma) - J`` for the smooth block; False if singular.
 
     G+D: neither the plant rows nor the estimate's rows depend on the filter
     states, so the matrix is block lower triangular ``[[W_cc, 0], [W_zc, I (x) W_F]]``:
-    ``S[:nc, :nc]`` gets the LU of the core block ``(x, theta_hat)`` and
-    ``S[nc:nc + r, :r]`` that of the filter's ``W_F = I/(h gamma) - A_F``.
+    ``S[:nc, :nc]`` gets the LU of the core block ``(x, theta_hat)``,
+    ``S[nc:nc + r, :r]`` that of the filter's ``W_F = I/(h gamma) - A_F`` and
+    the next ``nc + r`` rows their inverses (a stage then costs two small
+    matrix-vector products instead of two dependent triangular solves).
     Gradient: the estimate's rows depend on ``z`` (through ``(Y, Omega)``);
     ``S`` is the dense matrix (core and filter columns from ``J``, ``Jz``).
+    ``wk`` (nc + r,) is scratch.
     """
-    na = S.shape[0]
+    na = J.shape[0]
     if gd:
         for i in range(nc):
             for k in range(nc):
@@ -1112,7 +1231,11 @@ def _iteration_matrix(S, J, core, nc, n, nz, ne, nch, r, P, o_A, Jz, gd, ig, piv
             for k in range(r):
                 S[nc + i, k] = -P[o_A + i * r + k]
             S[nc + i, i] += ig
-        return lu_factor_inplace(S[:nc, :nc], piv[:nc]) and lu_factor_inplace(S[nc:nc + r, :r], piv[nc:nc + r])
+        if not (_lu_factor_at(S, 0, nc, piv) and _lu_factor_at(S, nc, r, piv)):
+            return False
+        _lu_inverse_at(S, 0, nc, piv, S, nc + r, wk)
+        _lu_inverse_at(S, nc, r, piv, S, 2 * nc + r, wk)
+        return True
     for i in range(na):
         for k in range(na):
             S[i, k] = 0.0
@@ -1129,10 +1252,10 @@ def _iteration_matrix(S, J, core, nc, n, nz, ne, nch, r, P, o_A, Jz, gd, ig, piv
             S[n + nz + i, n + j] = -Jz[i, j]
     for i in range(na):
         S[i, i] += ig
-    return lu_factor_inplace(S, piv)
+    return _lu_factor_at(S, 0, na, piv)
 
 
-@_kernel
+@_inline
 def _stage_argument(a, ta, s, U, Ys):
     for i in range(a.shape[0]):
         acc = a[i]
@@ -1141,44 +1264,49 @@ def _stage_argument(a, ta, s, U, Ys):
         Ys[i] = acc
 
 
-@_kernel
-def _stage_solve(Fs, d_s, h, J, nc, tc, s, U, S, piv, R, gd, core, n, nch, r):
+@_inline
+def _stage_solve(Fs, d_s, h, J, nc, tc, s, U, S, piv, R, gd, core, n, nch, r, wk):
     """``U[s] = (I/(h gamma) - J)^-1 (F_s + d_s h f_t + sum_j C_sj/h U_j)``, ``f_t = J[:, nc]``.
 
-    With the factors of :func:`_iteration_matrix` (block forward substitution for G+D).
+    With the factors of :func:`_iteration_matrix` (for G+D block forward
+    substitution with the blocks' inverses); ``R`` (na,) and ``wk`` (nc + r,)
+    are scratch.
     """
     na = Fs.shape[0]
+    hd = d_s * h
     for i in range(na):
-        acc = Fs[i] + d_s * h * J[i, nc]
+        acc = Fs[i] + hd * J[i, nc]
         for j in range(s):
             acc += tc[s, j] / h * U[j, i]
         R[i] = acc
     if not gd:
-        lu_solve_inplace(S, piv, R)
+        _lu_solve_at(S, 0, na, piv, R, 0)
         for i in range(na):
             U[s, i] = R[i]
         return
-    # core block, then each filter channel: W_F u_z = R_z + J_zc u_c
-    uc = S[nc + r, :nc]       # scratch row (S has nc + r + 1 rows at least)
+    # core block, then each filter channel: W_F u_z = R_z + J_zc u_c (inverses from _iteration_matrix)
+    oc, of = nc + r, 2 * nc + r
     for k in range(nc):
-        uc[k] = R[core[k]]
-    lu_solve_inplace(S[:nc, :nc], piv[:nc], uc)
-    for k in range(nc):
-        U[s, core[k]] = uc[k]
-    uz = np.empty(r)
+        acc = 0.0
+        for j in range(nc):
+            acc += S[oc + k, j] * R[core[j]]
+        wk[k] = acc
+        U[s, core[k]] = acc
     for c in range(nch):
         base = n + c * r
         for i in range(r):
             acc = R[base + i]
             for k in range(nc):
-                acc += J[base + i, k] * uc[k]
-            uz[i] = acc
-        lu_solve_inplace(S[nc:nc + r, :r], piv[nc:nc + r], uz)
+                acc += J[base + i, k] * wk[k]
+            wk[nc + i] = acc
         for i in range(r):
-            U[s, base + i] = uz[i]
+            acc = 0.0
+            for k in range(r):
+                acc += S[of + i, k] * wk[nc + k]
+            U[s, base + i] = acc
 
 
-@_kernel
+@_inline
 def _combine(a, U, tm, tme, a1, err):
     for i in range(a.shape[0]):
         acc = a[i]
@@ -1190,7 +1318,7 @@ def _combine(a, U, tm, tme, a1, err):
         err[i] = e
 
 
-@_kernel
+@_inline
 def _err_norm(err, y0, y1, atol, rtol, lo, hi):
     """RMS of ``err / (atol + rtol max(|y0|, |y1|))`` over components ``lo:hi``."""
     acc = 0.0
@@ -1202,8 +1330,8 @@ def _err_norm(err, y0, y1, atol, rtol, lo, hi):
 
 @_kernel
 def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g, Om0, Y0, Om_nodes,
-                      Y_nodes, p, my, hz, hcoef, sgbuf, Bst, Mr, pivr, rhs_r, tmp_r, err_b, cts, cvals, cdc, theta_g0,
-                      mwork, atol, rtol):
+                      Y_nodes, p, my, hz, hcoef, hQ, sgbuf, Bst, rwork, err_b, cts, cvals, cdc, theta_g0, mwork, atol,
+                      rtol):
     """Radau IIA step of the first stage with ``(Y, Omega)`` interpolated (Hermite) from the signal history.
 
     ``hist_*[2]`` holds the end of the step. Fills the collocation polynomial
@@ -1212,20 +1340,21 @@ def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, 
     """
     nb = b.shape[0]
     k0 = 2 - n_hist
-    _hermite_newton(hist_t[k0:] - t, hist_v[k0:], hist_d[k0:], n_hist + 1, hz, hcoef)
+    _hermite_newton(hist_t, t, hist_v, hist_d, k0, n_hist + 1, hz, hcoef, hQ)
     mm = 2 * (n_hist + 1)
     for node in range(2):
         _newton_eval(hz, hcoef, mm, RC[node] * h, sgbuf)
         for i in range(my):
             Y_nodes[node, i] = sgbuf[i]
-        for i in range(p * my):
-            Om_nodes[node, i // my, i % my] = sgbuf[my + i]
+        for i in range(p):
+            for k in range(my):
+                Om_nodes[node, i, k] = sgbuf[my + i * my + k]
     for i in range(my):
         Y_nodes[2, i] = hist_v[2, i]
-    for i in range(p * my):
-        Om_nodes[2, i // my, i % my] = hist_v[2, my + i]
-    if not _radau_first_stage(b, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, RDD, U1, Bst, Mr, pivr, rhs_r, tmp_r,
-                              err_b):
+    for i in range(p):
+        for k in range(my):
+            Om_nodes[2, i, k] = hist_v[2, my + i * my + k]
+    if not _radau_first_stage(b, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, RDD, U1, Bst, err_b, rwork):
         return 1e300
     if not _all_finite(Bst[2]):
         return 1e300
@@ -1309,14 +1438,14 @@ def _jacobian(model, gd, t, a, F0, P, bd, W, J, Jz, core, v_cur, dims, autonomou
 
 @_kernel
 def _ros_pass(model, gd, t, h, a, F0, P, W, ta, tc, tm, tme, tct, tgs, S, piv, J, U, Ys, Fs, a1, err, F1, src, pts,
-              pdc, cts, cdc, bd, bd_s, core, n, nch, r):
+              pdc, cts, cdc, bd, bd_s, core, n, nch, r, wk):
     """One Rosenbrock step of the smooth block, first stage from ``src``; ``F1`` = field at the end."""
     ns = tm.shape[0]
     nc = J.shape[1] - 1
     nfev = 0
     for s in range(ns):
         ts_ = t + tct[s] * h
-        if s == 0 and src != 2:
+        if s == 0:   # (Delta, calY)(t) is the polynomials' common node value bd, so F0 is the stage field
             for i in range(a.shape[0]):
                 Fs[i] = F0[i]
         else:
@@ -1327,7 +1456,7 @@ def _ros_pass(model, gd, t, h, a, F0, P, W, ta, tc, tm, tme, tct, tgs, S, piv, J
             else:
                 model(0, ts_, Ys, P, bd, W, Fs)
             nfev += 1
-        _stage_solve(Fs, tgs[s], h, J, nc, tc, s, U, S, piv, err, gd, core, n, nch, r)
+        _stage_solve(Fs, tgs[s], h, J, nc, tc, s, U, S, piv, err, gd, core, n, nch, r, wk)
     _combine(a, U, tm, tme, a1, err)
     if not _all_finite(a1):
         return nfev, False
@@ -1341,7 +1470,7 @@ def _ros_pass(model, gd, t, h, a, F0, P, W, ta, tc, tm, tme, tct, tgs, S, piv, J
 
 @_kernel
 def _write_outputs(model, gd, t, h, t_new, k_out, t_eval, a, a1, F0, F1, U, Hd, Kd, P, W,
-                   dims, n_hist, hz, hcoef, sgbuf, cts, cdc, bd_o, bd, u_end, thu_end, sig_end, Ys, Ft,
+                   dims, n_hist, hz, hcoef, sgbuf, cts, cdc, bd, u_end, thu_end, sig_end, Ys, Ft,
                    out_t, out_x, out_u, out_est, out_thu, out_delta, out_y, out_om):
     """Outputs in ``(t, t_new]``: continuous extension of a, Hermite signals, collocation polynomial of b."""
     n, nz, ne, p, m, my, q_used = dims[0], dims[1], dims[2], dims[4], dims[6], dims[7], dims[8]
@@ -1376,8 +1505,7 @@ def _write_outputs(model, gd, t, h, t_new, k_out, t_eval, a, a1, F0, F1, U, Hd, 
                 out_thu[k_out, i] = W[o_thu + i]
             if gd:
                 _newton_eval(hz, hcoef, 2 * (n_hist + 1), to - t, sgbuf)
-                _stage_bd(to, 2, cts, cdc, cts, cdc, bd, bd_o)
-                out_delta[k_out] = bd_o[0]
+                out_delta[k_out] = _lagrange_first(cts, cdc, to)
             else:
                 model(1, to, Ys, P, W, W, Ft)
                 model(2, 0.0, Ys, P, W, W, Ft)
@@ -1436,8 +1564,9 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
     err = np.empty(na)
     J = np.zeros((na, nc + 1))
     Jz = np.zeros((max(ne, 1), max(nz, 1)))
-    S = np.empty((max(na, nc + r + 1), max(na, nc)))
+    S = np.empty((max(na, 2 * (nc + r)), max(na, nc)))
     piv = np.empty(max(na, nc + r), dtype=np.int64)
+    wk = np.empty(nc + r)
     v_cur = np.empty(nv)
     bd = np.zeros(1 + p)
     bd_s = np.zeros(1 + p)
@@ -1458,16 +1587,14 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
     Om_nodes = np.zeros((3, p, my))
     Y_nodes = np.zeros((3, my))
     Bst = np.zeros((3, max(nb, 1)))
-    Mr = np.empty((max(3 * my, p), max(3 * my, p)))
-    pivr = np.empty(max(3 * my, p), dtype=np.int64)
-    rhs_r = np.empty(max(3 * p, 3 * my, nb))
-    tmp_r = np.empty(p)
+    rwork = _radau_work(p, my)
     err_b = np.zeros(max(nb, 1))
     hist_t = np.zeros(3)
     hist_v = np.zeros((3, nsg))
     hist_d = np.zeros((3, nsg))
     hz = np.empty(6)
     hcoef = np.empty((6, nsg))
+    hQ = np.empty(6)
     sgbuf = np.empty(nsg)
     sig_end = np.empty(nsg)
     u_end = np.empty(m)
@@ -1498,8 +1625,9 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
     hist_t[1] = t
     for i in range(my):
         Y0[i] = W[o_Y + i]
-    for i in range(p * my):
-        Om0[i // my, i % my] = W[o_Om + i]
+    for i in range(p):
+        for k in range(my):
+            Om0[i, k] = W[o_Om + i * my + k]
     out_t[0] = t
     for i in range(n):
         out_x[0, i] = a[i]
@@ -1543,7 +1671,7 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
             h_lu = -1.0
         if h_try != h_lu:
             if not _iteration_matrix(S, J, core, nc, n, nz, ne, nch, r, P, o_A, Jz, gd, 1.0 / (h_try * gam),
-                                     piv):
+                                     piv, wk):
                 status = -4
                 break
             nlu += 1
@@ -1554,7 +1682,7 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
         while True:
             n_pass += 1
             k, ok = _ros_pass(model, gd, t, h_try, a, F0, P, W, ta, tc, tm, tme, tct, tgs, S, piv, J, U, Ys, Fs, a1,
-                              err, F1, src, pts, pdc, cts, cdc, bd, bd_s, core, n, nch, r)
+                              err, F1, src, pts, pdc, cts, cdc, bd, bd_s, core, n, nch, r, wk)
             nfev += k
             if not ok:
                 errn = 1e300
@@ -1575,8 +1703,8 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
             model(4, 0.0, a1, P, F1, P, hist_d[2])
             hist_t[2] = t + h_try
             eb = _first_stage_step(b, bd, t, h_try, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g,
-                                   Om0, Y0, Om_nodes, Y_nodes, p, my, hz, hcoef, sgbuf, Bst, Mr, pivr, rhs_r,
-                                   tmp_r, err_b, cts, cvals, cdc, theta_g0, mwork, atol, rtol)
+                                   Om0, Y0, Om_nodes, Y_nodes, p, my, hz, hcoef, hQ, sgbuf, Bst, rwork, err_b, cts,
+                                   cvals, cdc, theta_g0, mwork, atol, rtol)
             errn = max(errn, eb)
             if eb >= 1e300:
                 break
@@ -1642,7 +1770,7 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
             have_poly = True
         k_out = _write_outputs(model, gd, t, h_try, t_new, k_out, t_eval, a, a1, F0, F1, U,
                                Hd, Kd, P, W, dims, n_hist, hz,
-                              hcoef, sgbuf, cts, cdc, bd_s, bd, u_end, thu_end, sig_end,
+                              hcoef, sgbuf, cts, cdc, bd, u_end, thu_end, sig_end,
                               Ys, Ft, out_t, out_x, out_u, out_est, out_thu, out_delta, out_y, out_om)
         counters[5] = k_out
         for i in range(na):
@@ -1652,8 +1780,9 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
             v_cur[i] = v_end[i]
         for i in range(my):
             Y0[i] = sig_end[i]
-        for i in range(p * my):
-            Om0[i // my, i % my] = sig_end[my + i]
+        for i in range(p):
+            for k in range(my):
+                Om0[i, k] = sig_end[my + i * my + k]
         if gd:
             for k in range(2):
                 hist_t[k] = hist_t[k + 1]
@@ -1880,11 +2009,11 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     else:
         message = _MESSAGES[status].format(t=fstate[0], hmin=min_step, max_steps=max_steps)
     sl = {key: val[:k] for key, val in out.items()}
-    finite = np.ones(k, dtype=bool)
-    for key in ("x", "u", "est", "thu", "y", "om"):
-        finite &= np.all(np.isfinite(sl[key]), axis=1)
-    finite &= np.isfinite(sl["delta"])
-    if not np.all(finite):
+    rows = ("x", "u", "est", "thu", "y", "om")
+    if not all(np.isfinite(sl[key]).all() for key in rows + ("delta",)):
+        finite = np.isfinite(sl["delta"])
+        for key in rows:
+            finite &= np.all(np.isfinite(sl[key]), axis=1)
         k = int(np.argmin(finite))
         sl = {key: val[:k] for key, val in sl.items()}
         status = min(status, _NONFINITE)
