@@ -16,10 +16,6 @@ def G_circuit(th):
     return np.array([th[0], th[0] ** 2, th[1]])
 
 
-def G_circuit_py(th):
-    return np.array([th[0], th[0] ** 2, th[1]])
-
-
 def make_gd(G=G_circuit, **kw):
     args = dict(G=G, T=T_CIRCUIT, P=np.eye(2), gamma_g=100.0, gamma=50.0, theta_g0=np.zeros(3),
                 theta0=np.array([0.5, 0.5]))
@@ -147,30 +143,7 @@ def test_zero_delta_gives_exact_zero_update():
     assert np.all(np.isfinite(est.calY))
 
 
-def test_step_equals_batch(rng):
-    t = np.cumsum(rng.uniform(1e-3, 2e-2, size=300))
-    t -= t[0]
-    Om = rng.normal(size=(300, 3))
-    Y = Om @ G_circuit(THETA)
-    a = make_gd()
-    out = [a.theta_hat]
-    for k in range(1, 300):
-        out.append(a.update(Y[k - 1], Om[k - 1], t[k] - t[k - 1]))
-    b = make_gd().batch(t, Y, Om)
-    assert np.array_equal(np.array(out), b.estimate)
-    assert b.delta.shape == (300,)
-
-
-def test_numba_and_python_backends_agree(rng):
-    a, b = make_gd(G=G_circuit), make_gd(G=G_circuit_py)
-    assert (a.backend, b.backend) == ("numba", "python")
-    for _ in range(300):
-        om = rng.normal(size=3)
-        y = float(om @ G_circuit(THETA))
-        a.update(y, om, 0.01)
-        b.update(y, om, 0.01)
-    np.testing.assert_allclose(a.theta_hat, b.theta_hat, rtol=1e-12, atol=1e-13)
-    np.testing.assert_allclose(a.theta_hat, THETA, atol=1e-6)
+# step == batch and numba == python for G+D: tests/test_estimators_ext.py (parametrised over every estimator)
 
 
 def test_sampled_approaches_continuous_as_dt_shrinks():

@@ -289,6 +289,8 @@ def test_numba_and_python_backends_agree(rng, kind):
         a.update(y, om, 0.01)
         b.update(y, om, 0.01)
     np.testing.assert_allclose(a.theta_hat, b.theta_hat, rtol=1e-12, atol=1e-12)
+    if kind == "gd":
+        np.testing.assert_allclose(a.theta_hat, THETA, atol=1e-6)
 
 
 @pytest.mark.parametrize("kind", KINDS)
