@@ -253,10 +253,16 @@ def convergence_study(example: str, grid: str, cfg: StudyConfig | None = None, p
                 starts=[s["at"] for s in starts], runs=runs, summary=summary)
 
 
-def noise_study(example: str, cfg: StudyConfig | None = None, progress=None) -> dict:
-    """Bias and spread of the final estimate under measurement noise, per estimator, filter and SNR."""
+def noise_study(example: str, cfg: StudyConfig | None = None, progress=None, rows_file=None) -> dict:
+    """Bias and spread of the final estimate under measurement noise, per estimator, filter and SNR.
+
+    Runs stop (and count as failed) when ``|x|`` exceeds the example's bound: noise
+    can make a certainty-equivalent loop unstable. ``rows_file``: a JSON file where
+    each finished row is kept (atomically) and from which it is read back on a re-run.
+    """
     cfg = StudyConfig() if cfg is None else cfg
     module = _module(example)
+    done = _load_rows(rows_file, cfg)
     theta = module.EXAMPLE.theta
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", StalledEstimatorWarning)
@@ -268,6 +274,10 @@ def noise_study(example: str, cfg: StudyConfig | None = None, progress=None) -> 
         for snr in cfg.snr_db:
             sigma = rms / 10 ** (snr / 20)
             for name in names:
+                key = f"{fname}|{snr:g}|{name}"
+                if key in done:
+                    rows.append(done[key])
+                    continue
                 finals, walls, fails = [], [], 0
                 for seed in cfg.seeds:
                     noise = BandLimitedNoise(sigma, t_final=cfg.noise_t_final, rate=cfg.noise_rate, seed=seed)
@@ -277,7 +287,7 @@ def noise_study(example: str, cfg: StudyConfig | None = None, progress=None) -> 
                             warnings.simplefilter("ignore", StalledEstimatorWarning)
                             r = module.simulate(name, t_final=cfg.noise_t_final, n_points=cfg.n_points, lam=filt,
                                                 measurement_noise=noise, rtol=cfg.noise_rtol,
-                                                atol=cfg.noise_rtol * 1e-2)
+                                                atol=cfg.noise_rtol * 1e-2, x_bound=X_BOUND[example])
                         ok = r.status >= 0 and r.t[-1] >= cfg.noise_t_final * (1 - 1e-9)
                     except (ValueError, FloatingPointError, ArithmeticError):
                         ok = False
@@ -296,6 +306,8 @@ def noise_study(example: str, cfg: StudyConfig | None = None, progress=None) -> 
                                  sd=F.std(axis=0, ddof=1).tolist() if len(F) > 1 else None,
                                  median_abs_error=float(np.median(np.abs(F).sum(axis=1))) if len(F) else None,
                                  wall_s=float(sum(walls))))
+                done[key] = rows[-1]
+                _save_rows(rows_file, cfg, done)
     return dict(example=example, rms=rms.tolist(), t_final=cfg.noise_t_final, rate=cfg.noise_rate,
                 seeds=list(cfg.seeds), filters=list(FILTERS), rows=rows)
 
@@ -312,14 +324,39 @@ def robustness_study(example: str, cfg: StudyConfig | None = None, progress=None
     grids = {g: _checkpointed(checkpoint, f"{example}_{g}", cfg, lambda g=g: convergence_study(example, g, cfg,
                                                                                                progress))
              for g in cfg.grids}
+    rows_file = None if checkpoint is None else f"{checkpoint}/{example}_noise_rows.json"
     noise = _checkpointed(checkpoint, f"{example}_noise", cfg,
-                          lambda: noise_study(example, cfg, progress)) if cfg.snr_db else None
+                          lambda: noise_study(example, cfg, progress, rows_file)) if cfg.snr_db else None
     module = _module(example)
     return dict(example=example, default_estimator=module.EXAMPLE.default_estimator,
                 settings={n: _settings(module, n) for n in cfg.estimators},
                 grids=grids, noise=noise, wall_s=time.perf_counter() - t0,
                 config=dict(n=cfg.n, t_final=cfg.t_final, tol=cfg.tol, rtol=cfg.rtol, atol=cfg.atol, snr_db=list(cfg.snr_db), seeds=list(cfg.seeds),
                             noise_t_final=cfg.noise_t_final, noise_rate=cfg.noise_rate, engines=list(cfg.engines)))
+
+
+def _load_rows(rows_file, cfg) -> dict:
+    import json
+    from pathlib import Path
+
+    if rows_file is None or not Path(rows_file).exists():
+        return {}
+    saved = json.loads(Path(rows_file).read_text())
+    return saved["rows"] if saved.get("config") == repr(cfg) else {}
+
+
+def _save_rows(rows_file, cfg, done) -> None:
+    if rows_file is None:
+        return
+    import json
+    from pathlib import Path
+
+    from .cli import _json_safe, _write_atomic
+
+    path = Path(rows_file)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(_json_safe(dict(config=repr(cfg), rows=done)), allow_nan=False)
+    _write_atomic(path, lambda fh: fh.write(text.encode()))
 
 
 def _checkpointed(directory, stem, cfg, compute):
