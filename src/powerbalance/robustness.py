@@ -426,6 +426,8 @@ def markdown(study: dict) -> str:
             lines.append(f"| {r['filter']} | {r['snr_db']:g} | {LABELS.get(r['estimator'], r['estimator'])} | "
                          f"{_vec(r['bias'])} | {_vec(r['sd'])} | {_f(r['median_abs_error'])} | {r['failed']}/"
                          f"{r['n'] + r['failed']} |")
+        if nz.get("missing"):
+            lines.append(f"Not run (study stopped before them): {', '.join(nz['missing'])}.")
         lines.append("")
     return "\n".join(lines)
 
