@@ -146,25 +146,7 @@ def test_zero_delta_gives_exact_zero_update():
 # step == batch and numba == python for G+D: tests/test_estimators_ext.py (parametrised over every estimator)
 
 
-def test_sampled_approaches_continuous_as_dt_shrinks():
-    def om_of(t):
-        return np.array([1.0 + 0.5 * np.sin(t), np.cos(3 * t), 0.2 + t])
-
-    Gt = G_circuit(THETA)
-    est = make_gd(gamma_g=10.0, gamma=5.0)
-    sol = solve_ivp(lambda t, s: est.rhs(s, np.array([om_of(t) @ Gt]), om_of(t)[:, None]), (0, 1.0), est.state,
-                    method="Radau", rtol=1e-12, atol=1e-13)
-    ref = sol.y[-2:, -1]
-    errs = []
-    for n in (200, 400, 800):
-        e = make_gd(gamma_g=10.0, gamma=5.0)
-        h = 1.0 / n
-        for k in range(n):
-            om = om_of((k + 0.5) * h)
-            e.update(float(om @ Gt), om, h)
-        errs.append(np.abs(e.theta_hat - ref).max())
-    assert errs[-1] < 1e-3
-    assert errs[0] > errs[1] > errs[2]
+# sampled -> continuous as dt -> 0: tests/test_estimators_ext.py (every estimator, G+D with these gains)
 
 
 def test_gd_state_is_never_corrupted_by_bad_signal():

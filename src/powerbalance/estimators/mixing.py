@@ -181,8 +181,6 @@ class MixingEstimator(AbstractEstimator):
         ``y`` has shape (m,), ``omega`` shape (p, m).
         """
         state = np.ascontiguousarray(state, dtype=float)
-        if not np.isfinite(state).all():  # an implicit solver's trial point: let it reject the step
-            return np.full(state.shape, np.nan)
         n1 = self._n1
         d_first = self._first_field(state[:n1], y, omega)
         delta, calY = self._mix(state)
