@@ -79,6 +79,7 @@ from numba import njit, types
 from numba.core.errors import NumbaError, NumbaExperimentalFeatureWarning
 from numba.core.registry import CPUDispatcher
 
+from ._into import into_variant
 from ._validation import nonnegative_scalar, positive_scalar, reject_unknown
 from .control import CertaintyEquivalentController
 from .estimators import _kernels as K
@@ -110,6 +111,11 @@ _MESSAGES = {
 #: raising ZeroDivisionError at every division).
 _FASTMATH = {"contract", "reassoc", "arcp", "nsz"}   # no 'nnan'/'ninf': the finiteness checks must stay
 _kernel = njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+#: Decorator of the kernels called per step or per stage, which allocate nothing: compiled without numba's
+#: reference counting (``_nrt=False``). With it, every array argument is incref'd on entry and decref'd on
+#: exit wherever numba's pruning pass gives up -- two atomic calls per array per call, measured at ~70 ns for
+#: a call passing five arrays, more than the work of most of these kernels.
+_hot = njit(cache=True, error_model="numpy", fastmath=_FASTMATH, _nrt=False)
 #: Decorator of the small helpers called per stage or per output: inlined into their callers at numba IR
 #: level (measured: a call passing array views costs ~0.1 us, more than a 1x1 or 4x4 solve itself).
 _inline = njit(error_model="numpy", fastmath=_FASTMATH, inline="always")
@@ -295,6 +301,21 @@ def _probe(name: str, disp, args) -> np.ndarray:
     return arr
 
 
+def _probes(args: tuple) -> list[tuple]:
+    """``args`` and three seeded perturbations of it (the points where a rewritten function is checked)."""
+    rng = np.random.default_rng(20261213)
+    out = [args]
+    for _ in range(3):
+        pert = []
+        for a in args:
+            if isinstance(a, np.ndarray):
+                pert.append(a * (1.0 + 0.1 * rng.standard_normal(a.shape)) + 0.5 * rng.standard_normal(a.shape))
+            else:
+                pert.append(float(a) + abs(rng.standard_normal()))
+        out.append(tuple(pert))
+    return out
+
+
 class _Codegen:
     """Source lines of generated functions and the dispatchers they call (as globals)."""
 
@@ -302,6 +323,59 @@ class _Codegen:
         self.lines: list[str] = []
         self.globals: dict = {"np": np}
         self._names: dict = {}
+        self._into: dict = {}
+        self._scratch: dict = {}
+        self._flat: dict = {}
+        self.scratch_size = 0
+        #: a call in the generated code returns a new array (no allocation-free variant): the model then
+        #: needs numba's reference counting to free it
+        self.allocating = False
+
+    def scratch(self, key, size: int) -> int:
+        """Offset (from ``_SCR0``, the end of the work array's fixed layout) of a buffer of ``size`` floats."""
+        if key not in self._scratch:
+            self._scratch[key] = self.scratch_size
+            self.scratch_size += int(size)
+        return self._scratch[key]
+
+    def buffer(self, key, size: int) -> str:
+        """Source of the flat scratch buffer ``key`` of ``size`` floats (a slice of ``_S``, the work array).
+
+        Never reshaped: a ``reshape`` anywhere in the model function costs ~50 ns
+        per call of it (measured), more than the allocation it would save.
+        """
+        o = self.scratch(key, size)
+        return f"_S[_SCR0 + {o}:_SCR0 + {o + int(size)}]"
+
+    def ix(self, var: str, *idx: str) -> str:
+        """Source of ``var[idx]``, row-major flattened when ``var`` holds a flat buffer of a matrix value."""
+        shape = self._flat.get(var)
+        if shape is None or len(idx) == 1:
+            return f"{var}[{', '.join(idx)}]"
+        flat = f"({idx[0]})"
+        for i, nk in zip(idx[1:], shape[1:]):
+            flat = f"({flat} * {int(nk)} + {i})"
+        return f"{var}[{flat}]"
+
+    def value(self, var: str, label: str, disp, args: str, probes, val: np.ndarray, indent: int = 1):
+        """Emit ``var = disp(args)``; allocation-free through :func:`~powerbalance._into.into_variant` when it applies.
+
+        ``probes``: argument tuples at which a rewritten variant must agree with ``disp``;
+        ``val``: ``disp``'s value at the first of them.
+        """
+        key = id(disp)
+        if val.ndim >= 1 and val.size and key not in self._into:
+            self._into[key] = into_variant(disp, probes, val.shape)
+        into = self._into.get(key)
+        self._flat.pop(var, None)
+        if into is None:
+            self.allocating |= val.ndim >= 1
+            self.emit(f"{var} = {self.fn(label, disp)}({args})", indent)
+            return
+        if val.ndim > 1:
+            self._flat[var] = val.shape
+        self.emit(f"{var} = {self.buffer(key, val.size)}", indent)
+        self.emit(f"{self.fn(label + '__into', into)}({args}, {var})", indent)
 
     def fn(self, label: str, disp) -> str:
         key = id(disp)
@@ -329,7 +403,7 @@ class _Codegen:
         elif arr.ndim == 2:
             self.emit(f"for _i in range({arr.shape[0]}):", indent)
             self.emit(f"for _j in range({arr.shape[1]}):", indent + 1)
-            self.emit(f"{dst}[{offset} + _i * {arr.shape[1]} + _j] = {sg}{var}[_i, _j]", indent + 2)
+            self.emit(f"{dst}[{offset} + _i * {arr.shape[1]} + _j] = {sg}{self.ix(var, '_i', '_j')}", indent + 2)
         else:
             raise FastCompileError(f"engine='fast': cannot use a {arr.ndim}-d value here")
 
@@ -340,19 +414,23 @@ class _Codegen:
         return var if arr.ndim == 0 else f"{var}[{', '.join('0' * arr.ndim)}]"
 
     def compile(self, names, inline=(), signatures=None):
-        """Exec the source; njit the functions in ``names`` (dependency order), eagerly for ``signatures``."""
+        """Exec the source; njit the functions in ``names`` (dependency order), eagerly for ``signatures``.
+
+        Without reference counting (see ``_hot``) unless a call in the code returns a new array.
+        """
         src = "\n".join(self.lines)
         ns = dict(self.globals)
         exec(compile(src, "<powerbalance.fast generated>", "exec"), ns)
         signatures = signatures or {}
+        nrt = {} if self.allocating else {"_nrt": False}
         out = {}
         for nm in names:  # the functions share ``ns`` as globals: each sees the others' dispatchers
             if nm in inline:
-                out[nm] = njit(inline="always")(ns[nm])
+                out[nm] = njit(inline="always", **nrt)(ns[nm])
             elif nm in signatures:
-                out[nm] = njit(signatures[nm])(ns[nm])
+                out[nm] = njit(signatures[nm], **nrt)(ns[nm])
             else:
-                out[nm] = njit(ns[nm])
+                out[nm] = njit(**nrt)(ns[nm])
             ns[nm] = out[nm]
         return out, src
 
@@ -380,8 +458,8 @@ def _emit_inputs(cg: _Codegen, plant: Plant, regression, x0, up0, yp0, high_only
                 d = _as_dispatcher(f"phi_{term.name}", term.phi)
                 args = (x0.copy(),) if term.args == "x" else (x0.copy(), up0.copy(), yp0.copy())
                 val = _probe(f"phi_{term.name}", d, args)
-                call = "(x)" if term.args == "x" else "(x, up, yp)"
-                cg.emit(f"_p = {cg.fn('phi_' + term.name, d)}{call}", indent)
+                call = "x" if term.args == "x" else "x, up, yp"
+                cg.value("_p", "phi_" + term.name, d, call, _probes(args), val, indent)
                 cg.copy("v", k, "_p", val.reshape(term.size), sign=term.sign, indent=indent)
             k += term.size
         if pb._b_low:
@@ -392,8 +470,8 @@ def _emit_inputs(cg: _Codegen, plant: Plant, regression, x0, up0, yp0, high_only
                     d = _as_dispatcher(name, func)
                     pargs = (x0.copy(),) if args == "x" else (x0.copy(), up0.copy(), yp0.copy())
                     val = _probe(name, d, pargs)
-                    call = "(x)" if args == "x" else "(x, up, yp)"
-                    cg.emit(f"_bv = {cg.fn(name, d)}{call}", indent)
+                    call = "x" if args == "x" else "x, up, yp"
+                    cg.value("_bv", name, d, call, _probes(pargs), val, indent)
                     cg.emit(f"_acc += {sign!r} * {cg.scalar('_bv', val)}", indent)
                 cg.emit(f"v[{k}] = _acc", indent)
         else:
@@ -404,13 +482,13 @@ def _emit_inputs(cg: _Codegen, plant: Plant, regression, x0, up0, yp0, high_only
         for term in (tm for tm in pb.terms if tm.highpass):
             d = _as_dispatcher(f"phi_{term.name}", term.phi)
             val = _probe(f"phi_{term.name}", d, (x0.copy(),))
-            cg.emit(f"_p = {cg.fn('phi_' + term.name, d)}(x)", indent)
+            cg.value("_p", "phi_" + term.name, d, "x", _probes((x0.copy(),)), val, indent)
             cg.copy("v", k, "_p", val.reshape(term.size), sign=term.sign, indent=indent)
             k += term.size
         if pb.b_S is not None:
             d = _as_dispatcher("b_S", pb.b_S)
             val = _probe("b_S", d, (x0.copy(),))
-            cg.emit(f"_bv = {cg.fn('b_S', d)}(x)", indent)
+            cg.value("_bv", "b_S", d, "x", _probes((x0.copy(),)), val, indent)
             cg.emit(f"v[{k}] = {cg.scalar('_bv', val)}", indent)
         else:
             zero.append(k)
@@ -421,33 +499,33 @@ def _emit_inputs(cg: _Codegen, plant: Plant, regression, x0, up0, yp0, high_only
         if not high_only:
             d = _as_dispatcher("w_f", regression.w_f)
             val = _probe("w_f", d, (x0.copy(),))
-            cg.emit(f"_w = {cg.fn('w_f', d)}(x)", indent)
+            cg.value("_w", "w_f", d, "x", _probes((x0.copy(),)), val, indent)
             cg.copy("v", 0, "_w", val.reshape(n, nw), indent=indent)
             if regression.phi_g is not None:
                 d = _as_dispatcher("phi_g", regression.phi_g)
-                _probe("phi_g", d, (x0.copy(),))
-                cg.emit(f"_pg = {cg.fn('phi_g', d)}(x)", indent)
+                val = _probe("phi_g", d, (x0.copy(),))
+                cg.value("_pg", "phi_g", d, "x", _probes((x0.copy(),)), val, indent)
                 cg.emit(f"for _i in range({n}):", indent)
                 cg.emit(f"for _k in range({nw}):", indent + 1)
                 cg.emit("_s = 0.0", indent + 2)
                 cg.emit(f"for _j in range({n_p}):", indent + 2)
-                cg.emit("_s += _pg[_i, _j, _k] * up[_j]", indent + 3)
+                cg.emit(f"_s += {cg.ix('_pg', '_i', '_j', '_k')} * up[_j]", indent + 3)
                 cg.emit(f"v[_i * {nw} + _k] += _s", indent + 2)
             if regression.b_f is not None:
                 d = _as_dispatcher("b_f", regression.b_f)
                 val = _probe("b_f", d, (x0.copy(),))
-                cg.emit(f"_bf = {cg.fn('b_f', d)}(x)", indent)
+                cg.value("_bf", "b_f", d, "x", _probes((x0.copy(),)), val, indent)
                 cg.copy("v", nW, "_bf", val.reshape(n), indent=indent)
             else:
                 cg.emit(f"for _i in range({n}):", indent)
                 cg.emit(f"v[{nW} + _i] = 0.0", indent + 1)
             if regression.B_g is not None:
                 d = _as_dispatcher("B_g", regression.B_g)
-                _probe("B_g", d, (x0.copy(),))
-                cg.emit(f"_Bg = {cg.fn('B_g', d)}(x)", indent)
+                val = _probe("B_g", d, (x0.copy(),))
+                cg.value("_Bg", "B_g", d, "x", _probes((x0.copy(),)), val, indent)
                 cg.emit(f"for _i in range({n}):", indent)
                 cg.emit(f"for _j in range({n_p}):", indent + 1)
-                cg.emit(f"v[{nW} + _i] += _Bg[_i, _j] * up[_j]", indent + 2)
+                cg.emit(f"v[{nW} + _i] += {cg.ix('_Bg', '_i', '_j')} * up[_j]", indent + 2)
         if regression.b_f is None and regression.B_g is None:
             zero.extend(range(nW, nW + n))
         cg.emit(f"for _i in range({n}):", indent)
@@ -556,13 +634,14 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     est0 = np.ascontiguousarray(est0, dtype=float)
     theta = np.ascontiguousarray(theta, dtype=float)
 
-    cg.emit("def model_eval(t, x, est, theta, E, u, up, yp, dx, v, th_used):", 0)
+    cg.emit("def model_eval(t, x, est, theta, E, u, up, yp, dx, v, th_used, _S):", 0)
     # controller: th_used = recover(est); u = beta(x, th_used, t)
     if controller.recover is not None:
         rec = _as_dispatcher("recover", controller.recover)
         r0 = _probe("recover", rec, (est0.copy(),))
         th_used0 = np.asarray(r0, dtype=float).ravel()
-        cg.emit(f"_r = {cg.fn('recover', rec)}(est)")
+        rec_probes = _probes((est0.copy(),))
+        cg.value("_r", "recover", rec, "est", rec_probes, r0)
         cg.copy("th_used", 0, "_r", r0 if r0.ndim <= 1 else r0.ravel())
     else:
         th_used0 = est0.copy()
@@ -572,8 +651,9 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     u0 = _probe("beta", beta, (x0.copy(), th_used0.copy(), 0.0))
     if u0.size != m:
         raise FastCompileError(f"engine='fast': beta returned shape {u0.shape}; expected ({m},)")
-    cg.emit(f"_b = {cg.fn('beta', beta)}(x, th_used, t)")
     u0_shape = u0 if u0.ndim <= 1 else u0.reshape(m)
+    beta_probes = _probes((x0.copy(), th_used0.copy(), 0.0))
+    cg.value("_b", "beta", beta, "x, th_used, t", beta_probes, u0_shape)
     cg.copy("u", 0, "_b", u0_shape)
     u0 = np.asarray(u0, dtype=float).reshape(m)
     cg.emit(f"for _i in range({m}):")
@@ -585,7 +665,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
             E0 = _probe("sources", src_fn, (0.0,))
             if E0.size != nE:
                 raise FastCompileError(f"engine='fast': sources returned shape {E0.shape}; expected ({nE},)")
-            cg.emit(f"_E = {cg.fn('sources', src_fn)}(t)")
+            cg.value("_E", "sources", src_fn, "t", _probes((0.0,)), E0)
             cg.copy("up", m, "_E", E0 if E0.ndim <= 1 else E0.reshape(nE))
             E0 = np.asarray(E0, dtype=float).reshape(nE)
         else:
@@ -599,7 +679,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     if plant.h is not None:
         h = _as_dispatcher("h", plant.h)
         yp0 = _probe("h", h, (x0.copy(), theta.copy()))
-        cg.emit(f"_h = {cg.fn('h', h)}(x, theta)")
+        cg.value("_h", "h", h, "x, theta", _probes((x0.copy(), theta.copy())), yp0)
         cg.copy("yp", 0, "_h", yp0.reshape(n_p))
         yp0 = np.asarray(yp0, dtype=float).reshape(n_p)
     else:
@@ -609,40 +689,40 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     if plant.j is not None:
         j = _as_dispatcher("j", plant.j)
         j0 = _probe("j", j, (x0.copy(), theta.copy()))
-        cg.emit(f"_jm = {cg.fn('j', j)}(x, theta)")
+        cg.value("_jm", "j", j, "x, theta", _probes((x0.copy(), theta.copy())), j0)
         cg.emit(f"for _i in range({n_p}):")
         cg.emit("_s = 0.0", 2)
         cg.emit(f"for _k in range({n_p}):", 2)
-        cg.emit("_s += _jm[_i, _k] * up[_k]", 3)
+        cg.emit(f"_s += {cg.ix('_jm', '_i', '_k')} * up[_k]", 3)
         cg.emit("yp[_i] += _s", 2)
         yp0 = yp0 + np.asarray(j0, dtype=float).reshape(n_p, n_p) @ up0
     # plant dx = f(x, theta) + g(x, theta) u_p
     f = _as_dispatcher("f", plant.f)
     g = _as_dispatcher("g", plant.g)
-    _probe("f", f, (x0.copy(), theta.copy()))
-    _probe("g", g, (x0.copy(), theta.copy()))
-    cg.emit(f"_fx = {cg.fn('f', f)}(x, theta)")
-    cg.emit(f"_gx = {cg.fn('g', g)}(x, theta)")
+    f0 = _probe("f", f, (x0.copy(), theta.copy()))
+    g0 = _probe("g", g, (x0.copy(), theta.copy()))
+    cg.value("_fx", "f", f, "x, theta", _probes((x0.copy(), theta.copy())), f0)
+    cg.value("_gx", "g", g, "x, theta", _probes((x0.copy(), theta.copy())), g0)
     cg.emit(f"for _i in range({n}):")
     cg.emit("_s = _fx[_i]", 2)
     cg.emit(f"for _k in range({n_p}):", 2)
-    cg.emit("_s += _gx[_i, _k] * up[_k]", 3)
+    cg.emit(f"_s += {cg.ix('_gx', '_i', '_k')} * up[_k]", 3)
     cg.emit("dx[_i] = _s", 2)
     zero = _emit_inputs(cg, plant, regression, x0, up0, yp0, high_only=False)
     cg.emit("return")
     cg.emit("", 0)
-    cg.emit("def control(t, x, est, u, th_used):", 0)
+    cg.emit("def control(t, x, est, u, th_used, _S):", 0)
     if controller.recover is not None:
-        cg.emit(f"_r = {cg.fn('recover', rec)}(est)")
+        cg.value("_r", "recover", rec, "est", rec_probes, r0)
         cg.copy("th_used", 0, "_r", r0 if r0.ndim <= 1 else r0.ravel())
     else:
         cg.emit(f"for _i in range({est0.size}):")
         cg.emit("th_used[_i] = est[_i]", 2)
-    cg.emit(f"_b = {cg.fn('beta', beta)}(x, th_used, t)")
+    cg.value("_b", "beta", beta, "x, th_used, t", beta_probes, u0_shape)
     cg.copy("u", 0, "_b", u0_shape)
     cg.emit("return")
     cg.emit("", 0)
-    cg.emit("def high_inputs(x, v):", 0)
+    cg.emit("def high_inputs(x, v, _S):", 0)
     _emit_inputs(cg, plant, regression, x0, up0, yp0, high_only=True)
     cg.emit("return")
 
@@ -663,7 +743,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     cg.emit("def plant_rows(t, y, P, W, out):", 0)
     cg.emit(f"model_eval(t, y[0:{n}], y[{n + nz}:{n + nz + ne}], {sl('P', L.o_theta, L.q_pl)}, {sl('P', L.o_E, nE)}, "
             f"{sl('W', L.o_u, m)}, {sl('W', L.o_up, n_p)}, {sl('W', L.o_yp, n_p)}, {sl('W', L.o_dx, n)}, "
-            f"{sl('W', L.o_v, L.nch_full)}, {sl('W', L.o_thu, L.q_used)})")
+            f"{sl('W', L.o_v, L.nch_full)}, {sl('W', L.o_thu, L.q_used)}, W)")
     cg.emit(f"for _i in range({n}):")
     cg.emit(f"out[_i] = W[{L.o_dx} + _i]", 2)
     for c, src in enumerate(ch_src):
@@ -678,7 +758,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
 
     cg.emit("", 0)
     cg.emit("def control_at(t, y, P, W):", 0)
-    cg.emit(f"control(t, y[0:{n}], y[{n + nz}:{n + nz + ne}], {sl('W', L.o_u, m)}, {sl('W', L.o_thu, L.q_used)})")
+    cg.emit(f"control(t, y[0:{n}], y[{n + nz}:{n + nz + ne}], {sl('W', L.o_u, m)}, {sl('W', L.o_thu, L.q_used)}, W)")
     cg.emit("return")
 
     # signals: filtered values and assembly
@@ -703,11 +783,11 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     # signals_rate: d/dt (Y, Omega) along the flow, from the filter rows (exact) and the
     # high-pass inputs' rate (central difference of high_inputs along dx/dt)
     cg.emit("", 0)
-    cg.emit("def signals_rate(y, F, P, sd):", 0)
-    cg.emit(f"_vp = np.empty({L.nch_full})")
-    cg.emit(f"_vm = np.empty({L.nch_full})")
-    cg.emit(f"_xp = np.empty({n})")
-    cg.emit(f"_xm = np.empty({n})")
+    cg.emit("def signals_rate(y, F, P, _S, sd):", 0)
+    cg.emit(f"_vp = {cg.buffer('rate_vp', L.nch_full)}")
+    cg.emit(f"_vm = {cg.buffer('rate_vm', L.nch_full)}")
+    cg.emit(f"_xp = {cg.buffer('rate_xp', n)}")
+    cg.emit(f"_xm = {cg.buffer('rate_xm', n)}")
     cg.emit("_fm = 0.0")
     cg.emit("_xa = 1.0")
     cg.emit(f"for _i in range({n}):")
@@ -717,8 +797,8 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     cg.emit(f"for _i in range({n}):")
     cg.emit("_xp[_i] = y[_i] + _dl * F[_i]", 2)
     cg.emit("_xm[_i] = y[_i] - _dl * F[_i]", 2)
-    cg.emit("high_inputs(_xp, _vp)")
-    cg.emit("high_inputs(_xm, _vm)")
+    cg.emit("high_inputs(_xp, _vp, _S)")
+    cg.emit("high_inputs(_xm, _vm, _S)")
     for c, src in enumerate(ch_src):
         base = n + c * r
         cg.emit(f"_r{c} = 0.0")
@@ -746,14 +826,17 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     p, my, q = L.p, L.my, L.q
     if gd:
         cg.const("_second_stage_field_into", K.second_stage_field_into)
-        cg.emit(f"_Gh = np.asarray({cg.fn('G', G_disp)}(y[{n + nz}:{n + nz + ne}]), dtype=np.float64)")
-        cg.emit(f"_second_stage_field_into(bd[0], bd[1:{1 + p}], _Gh, P[{L.o_est + 2}:{L.o_est + 2 + q * p}]"
-                f".reshape({q}, {p}), P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
+        G0 = np.asarray(G_disp(est0.copy()))
+        cg.emit("_S = W")
+        cg.value("_Gh", "G", G_disp, f"y[{n + nz}:{n + nz + ne}]", _probes((est0.copy(),)), G0)
+        if cg._into.get(id(G_disp)) is None:
+            cg.emit("_Gh = np.asarray(_Gh, dtype=np.float64)")
+        cg.emit(f"_second_stage_field_into(bd[0], bd[1:{1 + p}], _Gh, P[{L.o_est + 2}:{L.o_est + 2 + q * p}], "
+                f"{q}, P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
     else:
-        cg.const("_first_stage_field", K.first_stage_field)
-        cg.emit(f"_e = np.empty(({p}, 0))")
-        cg.emit(f"_first_stage_field(y[{n + nz}:{n + nz + ne}], _e, W[{L.o_Y}:{L.o_Y + my}], "
-                f"W[{L.o_Om}:{L.o_Om + p * my}].reshape({p}, {my}), P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}], _e)")
+        cg.const("_gradient_field_into", K.gradient_field_into)
+        cg.emit(f"_gradient_field_into(y[{n + nz}:{n + nz + ne}], W[{L.o_Y}:{L.o_Y + my}], "
+                f"W[{L.o_Om}:{L.o_Om + p * my}], {my}, P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
     cg.emit("return")
 
     # the one function the driver calls: model(op, t, y, P, bd, W, out)
@@ -770,13 +853,15 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     cg.emit("elif op == 3:      # estimate rows, with (Delta, calY) = bd")
     cg.emit("est_rows(y, P, bd, W, out)", 2)
     cg.emit("elif op == 4:      # d/dt (Y, Omega) into out, along the field passed as bd")
-    cg.emit("signals_rate(y, bd, P, out)", 2)
+    cg.emit("signals_rate(y, bd, P, W, out)", 2)
     cg.emit("else:              # control and th_used into W")
     cg.emit("control_at(t, y, P, W)", 2)
     cg.emit("return")
     _, model_t = _driver_signature()
     names = ["model_eval", "control", "high_inputs", "plant_rows", "control_at", "signals", "signals_rate", "est_rows",
              "model"]
+    cg.const("_SCR0", L.nW)            # scratch buffers of the allocation-free calls follow the fixed layout
+    L.nW += cg.scratch_size
     funcs, src = cg.compile(names, inline=("model_eval", "control", "high_inputs", "plant_rows", "control_at",
                                            "signals", "signals_rate", "est_rows"),
                             signatures={"model": model_t.signature})
@@ -897,7 +982,7 @@ def _all_finite(a):
     return True
 
 
-@_kernel
+@_hot
 def _dense_prepare(H, U, na, Kd):
     """Vectors ``k_j = sum_i H[j, i] u_i`` of a Rosenbrock step's continuous extension."""
     for j in range(H.shape[0]):
@@ -1009,7 +1094,7 @@ def _lagrange_first(ts, vals, tau):
     return acc
 
 
-@_kernel
+@_hot
 def _delta_calY(b, p, theta_g0, bd, work):
     """``bd = (Delta, calY)`` of a first-stage state ``b = (theta_g, Phi)`` (eq. (aydelt)); ``work`` (2p, p).
 
@@ -1042,7 +1127,7 @@ def _radau_work(p, m):
             np.empty((p, nc)), np.empty((m, nc)), np.empty(nK))
 
 
-@_kernel
+@_hot
 def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B, err, work):
     """One Radau IIA step of ``b' = -gamma_g Omega Omega^T b + gamma_g Omega Y`` for ``b = (theta_g, Phi)``.
 
@@ -1207,7 +1292,7 @@ def _stage_bd(tau, src, pts, pdc, cts, cdc, bd_held, bd_out):
         _lagrange(pts, pdc, tau, bd_out)
 
 
-@_kernel
+@_hot
 def _iteration_matrix(S, J, core, nc, n, nz, ne, nch, r, P, o_A, Jz, gd, ig, piv, wk):
     """Factors of ``I/(h gamma) - J`` for the smooth block; False if singular.
 
@@ -1328,7 +1413,7 @@ def _err_norm(err, y0, y1, atol, rtol, lo, hi):
     return np.sqrt(acc / max(hi - lo, 1))
 
 
-@_kernel
+@_hot
 def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g, Om0, Y0, Om_nodes,
                       Y_nodes, p, my, hz, hcoef, hQ, sgbuf, Bst, rwork, err_b, cts, cvals, cdc, theta_g0, mwork, atol,
                       rtol):
@@ -1375,7 +1460,7 @@ def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, 
 # The compiled loop: small closures over the generated model code, generic
 # numerics in the cached kernels above
 # ----------------------------------------------------------------------------
-@_kernel
+@_hot
 def _jacobian(model, gd, t, a, F0, P, bd, W, J, Jz, core, v_cur, dims, autonomous, src, pts, pdc,
               cts, cdc, bd_t, Ys, Ft):
     """Finite-difference columns of the core ``(x, estimate)`` and of time; ``d(estimate)/dz`` (gradient)."""
@@ -1436,7 +1521,7 @@ def _jacobian(model, gd, t, a, F0, P, bd, W, J, Jz, core, v_cur, dims, autonomou
                 Jz[i, j] = (Ft[n + nz + i] - F0[n + nz + i]) / dl
     return nfev
 
-@_kernel
+@_hot
 def _ros_pass(model, gd, t, h, a, F0, P, W, ta, tc, tm, tme, tct, tgs, S, piv, J, U, Ys, Fs, a1, err, F1, src, pts,
               pdc, cts, cdc, bd, bd_s, core, n, nch, r, wk):
     """One Rosenbrock step of the smooth block, first stage from ``src``; ``F1`` = field at the end."""
@@ -1468,7 +1553,7 @@ def _ros_pass(model, gd, t, h, a, F0, P, W, ta, tc, tm, tme, tct, tgs, S, piv, J
     nfev += 1
     return nfev, _all_finite(F1)
 
-@_kernel
+@_hot
 def _write_outputs(model, gd, t, h, t_new, k_out, t_eval, a, a1, F0, F1, U, Hd, Kd, P, W,
                    dims, n_hist, hz, hcoef, sgbuf, cts, cdc, bd, u_end, thu_end, sig_end, Ys, Ft,
                    out_t, out_x, out_u, out_est, out_thu, out_delta, out_y, out_om):
@@ -1621,7 +1706,7 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
         v_cur[i] = W[o_v + i]
     for i in range(nsg):
         hist_v[1, i] = W[o_Y + i]
-    model(4, 0.0, a, P, F0, P, hist_d[1])
+    model(4, 0.0, a, P, F0, W, hist_d[1])
     hist_t[1] = t
     for i in range(my):
         Y0[i] = W[o_Y + i]
@@ -1700,7 +1785,7 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
                 break
             for i in range(nsg):
                 hist_v[2, i] = sig_end[i]
-            model(4, 0.0, a1, P, F1, P, hist_d[2])
+            model(4, 0.0, a1, P, F1, W, hist_d[2])
             hist_t[2] = t + h_try
             eb = _first_stage_step(b, bd, t, h_try, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g,
                                    Om0, Y0, Om_nodes, Y_nodes, p, my, hz, hcoef, hQ, sgbuf, Bst, rwork, err_b, cts,

@@ -64,20 +64,35 @@ def mixing_into(theta_g, Phi, theta_g0, work, calY):
 @njit(cache=True)
 def second_stage_field(delta, calY, G_hat, PT, gamma):
     """Right-hand side of eq. (thet): ``gamma P T Delta (calY - Delta G(theta_hat))``."""
-    out = np.empty(PT.shape[0])
-    second_stage_field_into(delta, calY, G_hat, PT, gamma, out)
+    q, p = PT.shape
+    out = np.empty(q)
+    second_stage_field_into(delta, calY, G_hat, np.ascontiguousarray(PT).ravel(), q, gamma, out)
     return out
 
 
 @njit(cache=True)
-def second_stage_field_into(delta, calY, G_hat, PT, gamma, out):
-    """:func:`second_stage_field` writing into ``out`` (q,)."""
-    q, p = PT.shape
+def second_stage_field_into(delta, calY, G_hat, PT, q, gamma, out):
+    """:func:`second_stage_field` writing into ``out`` (q,); ``PT`` flat, ``(q, p)`` row-major."""
+    p = PT.shape[0] // q
     for i in range(q):
         s = 0.0
         for j in range(p):
-            s += PT[i, j] * (calY[j] - delta * G_hat[j])
+            s += PT[i * p + j] * (calY[j] - delta * G_hat[j])
         out[i] = gamma * delta * s
+
+
+@njit(cache=True)
+def gradient_field_into(theta, y, omega, m, gamma, out):
+    """Right-hand side of eq. (graest), ``gamma Omega (y - Omega^T theta)``, into ``out``; ``omega`` flat ``(p, m)``."""
+    p = theta.shape[0]
+    for i in range(p):
+        out[i] = 0.0
+    for k in range(m):
+        r = y[k]
+        for i in range(p):
+            r -= omega[i * m + k] * theta[i]
+        for i in range(p):
+            out[i] += gamma * omega[i * m + k] * r
 
 
 @njit(cache=True)
