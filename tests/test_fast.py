@@ -251,3 +251,64 @@ def test_gd_on_a_vector_regression_matches_scipy():
     assert np.abs(res.theta_hat - ref.theta_hat).max() < 1e-6
     assert np.abs(res.delta - ref.delta).max() < 1e-6
     assert np.abs(res.x - ref.x).max() < 1e-4
+
+
+# --- p > 3: the first stage's adjugate by SVD -------------------------------------------------
+@njit
+def _f_rl(x, theta):
+    return np.array([-theta[2] * x[0] / theta[0], -theta[1] * x[1] / theta[0] ** 2])
+
+
+@njit
+def _g_rl(x, theta):
+    return np.array([[-x[1] / theta[0], 1.0 / theta[0]], [x[0] / theta[0] ** 2, 0.0]])
+
+
+@njit
+def _phi_d_rl(x):
+    return np.array([x[1] ** 2, x[0] ** 2])
+
+
+@njit
+def _G_d_rl(theta):
+    return np.array([theta[1], theta[2]])
+
+
+@njit
+def _G_rl(theta):
+    return np.array([theta[0], theta[0] ** 2, theta[1], theta[2]])
+
+
+@njit
+def _source_rl(t):
+    return np.array([15.0 + 10.0 * np.sin(7.0 * t) + 5.0 * np.sin(23.0 * t)])
+
+
+@njit
+def _beta_rl(x, theta, t):
+    return np.array([1.0 + 0.5 * np.sin(11.0 * t)])      # open loop: excitation from u and E
+
+
+def test_gd_with_p4_matches_scipy():
+    """A circuit with a series resistance theta3 in the inductor branch: G = (theta1, theta1^2, theta2, theta3)."""
+    from powerbalance import PBEP, GDEstimator, Plant, PowerBalance, simulate
+
+    theta = np.array([1.0, 1.5, 0.2])
+    plant = Plant(_f_rl, _g_rl, h=circuit.h, n=2, m=1, n_p=2, q=3, theta=theta)
+    pb = PowerBalance(q=3, n=2, n_p=2, b_s=circuit.b_s, phi_S=circuit.phi_S, G_S=circuit.G_S, phi_d=_phi_d_rl,
+                      G_d=_G_d_rl, theta=theta)
+    reg = PBEP(pb, 10.0)
+    T = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])
+    est = GDEstimator(G=_G_rl, T=T, P=np.eye(3), gamma_g=100.0, gamma=1e6, theta_g0=np.zeros(4),
+                      theta0=np.array([0.8, 1.2, 0.3]))
+    ctrl = CertaintyEquivalentController(_beta_rl, m=1)
+    kw = dict(theta=theta, x0=np.zeros(2), t_final=2.0, sources=_source_rl, n_points=201)
+    ref = simulate(plant, reg, est, ctrl, rtol=1e-12, atol=1e-12, stall=None, **kw)
+    res = simulate_fast(plant, reg, est, ctrl, **kw)
+    assert res.status == 0, res.message
+    assert res.omega.shape == (201, 4, 1)
+    assert ref.delta.max() > 1e-3                        # the fourth direction is excited
+    assert np.abs(res.theta_hat - ref.theta_hat).max() < 1e-5
+    assert np.abs(ref.theta_hat[-1] - ref.theta_hat[0]).min() > 1e-2   # and the estimate moves
+    assert np.abs(res.delta - ref.delta).max() < 1e-6 * ref.delta.max()
+    assert np.abs(res.x - ref.x).max() < 1e-4

@@ -57,6 +57,11 @@ def alloc_vector_slices(x, theta):
     return v
 
 
+@njit
+def lit_with_temporary(x, theta):
+    return np.array([np.sum(x * x), theta[0]])        # x * x allocates: the variant keeps reference counting
+
+
 def closure_factory(k):
     @njit
     def scaled(x, theta):
@@ -111,7 +116,8 @@ def _points():
     return [(rng.standard_normal(2), rng.standard_normal(2)) for _ in range(6)]
 
 
-REWRITTEN = [lit_vector, lit_matrix, lit_tuple_branches, alloc_matrix, alloc_vector_slices, closure_factory(2.5)]
+REWRITTEN = [lit_vector, lit_matrix, lit_tuple_branches, alloc_matrix, alloc_vector_slices, closure_factory(2.5),
+             lit_with_temporary]
 
 
 @pytest.mark.parametrize("func", REWRITTEN, ids=lambda f: f.py_func.__name__)
@@ -124,6 +130,8 @@ def test_rewritten_variant_writes_what_the_function_returns(func):
         buf = np.full(int(np.prod(shape)), np.nan)
         var(*args, buf)
         np.testing.assert_array_equal(buf, func(*args).ravel())
+    # compiled without reference counting unless the body allocates (array temporaries, slice copies)
+    assert var.targetoptions.get("_nrt", True) is (func in (lit_with_temporary, alloc_vector_slices))
 
 
 def test_three_dimensional_value():

@@ -37,6 +37,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 from numba import njit
+from numba.core.errors import NumbaError
 from numba.core.registry import CPUDispatcher
 
 __all__ = ["into_variant"]
@@ -270,22 +271,35 @@ def into_variant(disp: CPUDispatcher, probes: Sequence[tuple], ref_shape: tuple[
     except Exception:
         return None
     opts = {k: v for k, v in getattr(disp, "targetoptions", {}).items() if k not in ("cache", "nopython", "boundscheck")}
-    try:
-        var = njit(**opts)(ns[name])
-    except Exception:
-        return None
+    # first without reference counting (nothing to count in a function that allocates nothing; the
+    # count would cost two atomic calls per array argument per call), else as the user compiled it
+    for nrt in ({"_nrt": False}, {}):
+        try:
+            var = njit(**opts, **nrt)(ns[name])
+        except Exception:
+            return None
+        verdict = _check(disp, var, probes, tuple(ref_shape))
+        if verdict is not None:
+            return var if verdict else None
+    return None
+
+
+def _check(disp, var, probes, shape) -> bool | None:
+    """True if ``var`` agrees with ``disp`` at the probes, False if not, None if ``var`` does not compile."""
     checked = 0
     for args in probes:
         try:
             ref = disp(*[np.copy(x) if isinstance(x, np.ndarray) else x for x in args])
         except Exception:
             continue
-        buf = np.full(int(np.prod(ref_shape)), np.nan)
+        buf = np.full(int(np.prod(shape)), np.nan)
         try:
             var(*[np.copy(x) if isinstance(x, np.ndarray) else x for x in args], buf)
+        except NumbaError:
+            return None
         except Exception:
-            return None
-        if np.shape(ref) != tuple(ref_shape) or not _same(np.ravel(ref), buf):
-            return None
+            return False
+        if np.shape(ref) != shape or not _same(np.ravel(ref), buf):
+            return False
         checked += 1
-    return var if checked else None
+    return checked > 0

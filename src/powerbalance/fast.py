@@ -86,7 +86,7 @@ from .estimators import _kernels as K
 from .estimators.base import AbstractEstimator
 from .estimators.gd import GDEstimator
 from .estimators.gradient import GradientEstimator
-from .linalg import det_adj_into
+from .linalg import det_adj_into, det_adj_small_into
 from .model import Plant
 from .regression import PBEP, FilteredRegression, StandardLRE
 from .results import SimulationResult
@@ -422,17 +422,25 @@ class _Codegen:
         ns = dict(self.globals)
         exec(compile(src, "<powerbalance.fast generated>", "exec"), ns)
         signatures = signatures or {}
-        nrt = {} if self.allocating else {"_nrt": False}
-        out = {}
-        for nm in names:  # the functions share ``ns`` as globals: each sees the others' dispatchers
-            if nm in inline:
-                out[nm] = njit(inline="always", **nrt)(ns[nm])
-            elif nm in signatures:
-                out[nm] = njit(signatures[nm], **nrt)(ns[nm])
-            else:
-                out[nm] = njit(**nrt)(ns[nm])
-            ns[nm] = out[nm]
-        return out, src
+        for nrt in ([] if self.allocating else [{"_nrt": False}]) + [{}]:
+            out = {}
+            try:
+                for nm in names:  # the functions share ``ns`` as globals: each sees the others' dispatchers
+                    if nm in inline:
+                        out[nm] = njit(inline="always", **nrt)(ns[nm])
+                    elif nm in signatures:
+                        out[nm] = njit(signatures[nm], **nrt)(ns[nm])
+                    else:
+                        out[nm] = njit(**nrt)(ns[nm])
+                    ns[nm] = out[nm]
+            except NumbaError:
+                if not nrt:
+                    raise
+                # a user function compiled here for the first time allocates: keep reference counting
+                ns = dict(self.globals)
+                exec(compile(src, "<powerbalance.fast generated>", "exec"), ns)
+                continue
+            return out, src
 
 
 def _b_name(pb, func) -> str:
@@ -1094,6 +1102,18 @@ def _lagrange_first(ts, vals, tau):
     return acc
 
 
+@njit(types.float64(types.float64[:, ::1], types.float64[:, ::1]), cache=True, error_model="numpy",
+      fastmath=_FASTMATH)
+def _det_adj_large(A, adj):
+    """:func:`powerbalance.linalg.det_adj_into` for ``p > 3`` (SVD: allocates).
+
+    Compiled eagerly, with reference counting: a kernel compiled without it
+    that calls a function not compiled yet passes that setting on, and the
+    callee's allocations would then fail to compile.
+    """
+    return det_adj_into(A, adj)
+
+
 @_hot
 def _delta_calY(b, p, theta_g0, bd, work):
     """``bd = (Delta, calY)`` of a first-stage state ``b = (theta_g, Phi)`` (eq. (aydelt)); ``work`` (2p, p).
@@ -1106,7 +1126,7 @@ def _delta_calY(b, p, theta_g0, bd, work):
         for j in range(p):
             I_Phi[i, j] = -b[p + i * p + j]
         I_Phi[i, i] += 1.0
-    bd[0] = det_adj_into(I_Phi, adj)
+    bd[0] = det_adj_small_into(I_Phi, adj) if p <= 3 else _det_adj_large(I_Phi, adj)
     for i in range(p):
         s = 0.0
         for j in range(p):
@@ -1610,6 +1630,7 @@ def _write_outputs(model, gd, t, h, t_new, k_out, t_eval, a, a1, F0, F1, U, Hd, 
 
 def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, out_x, out_u, out_est, out_thu,
          out_delta, out_y, out_om, counters, fstate, model):
+    """Allocate the work arrays of one run and call :func:`_loop` (which allocates nothing)."""
     n, nz, ne, nb, p, q = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]
     m, my, q_used, nch = dims[6], dims[7], dims[8], dims[9]
     max_steps = dims[11]
@@ -1661,9 +1682,6 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
     n_pred_max = int(opts[12])
     pts_all = np.zeros(n_pred_max + 3)    # times and (Delta, calY) of the last first-stage nodes: the predictor
     pdc_all = np.zeros((n_pred_max + 3, 1 + p))
-    n_pred = 0
-    pts = pts_all[:4]
-    pdc = pdc_all[:4]
     cts = np.zeros(4)
     cvals = np.zeros((4, max(nb, 1)))
     cdc = np.zeros((4, 1 + p))
@@ -1685,6 +1703,44 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
     u_end = np.empty(m)
     thu_end = np.empty(q_used)
     v_end = np.empty(nv)
+    return _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, out_x, out_u, out_est, out_thu,
+                 out_delta, out_y, out_om, counters, fstate, model,
+                 theta_g0, core, a, b, F0, F1, Fs, Ft, Ys, U, a1, err, J, Jz, S, piv, wk, v_cur, bd, bd_s, bd_t,
+                 mwork, Kd, pts_all, pdc_all, cts, cvals, cdc, Om0, Y0, Om_nodes, Y_nodes, Bst, rwork, err_b, hist_t,
+                 hist_v, hist_d, hz, hcoef, hQ, sgbuf, sig_end, u_end, thu_end, v_end)
+
+
+@_hot
+def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, out_x, out_u, out_est, out_thu,
+          out_delta, out_y, out_om, counters, fstate, model,
+          theta_g0, core, a, b, F0, F1, Fs, Ft, Ys, U, a1, err, J, Jz, S, piv, wk, v_cur, bd, bd_s, bd_t, mwork, Kd,
+          pts_all, pdc_all, cts, cvals, cdc, Om0, Y0, Om_nodes, Y_nodes, Bst, rwork, err_b, hist_t, hist_v, hist_d,
+          hz, hcoef, hQ, sgbuf, sig_end, u_end, thu_end, v_end):
+    """The integration loop of :func:`_run` (see :func:`simulate_fast`); returns the status."""
+    n, nz, ne, nb, p, q = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]
+    m, my, q_used, nch = dims[6], dims[7], dims[8], dims[9]
+    max_steps = dims[11]
+    o_u, o_thu, o_Y, o_Om, o_v, nv = dims[12], dims[13], dims[14], dims[15], dims[16], dims[17]
+    o_est, o_A = dims[18], dims[19]
+    r = dims[10]
+    gd = dims[20] != 0
+    tm, tme, tct, tgs = tv[0], tv[1], tv[2], tv[3]
+    gam = opts[0]
+    rtol, atol, h_first, h_max, h_min, dt_fixed = opts[1], opts[2], opts[3], opts[4], opts[5], opts[6]
+    corr_tol = opts[8]
+    U1 = opts[9]
+    expo = opts[10]
+    autonomous = opts[11] != 0.0
+    ns = tm.shape[0]
+    na = n + nz + ne
+    nc = n + ne
+    N = t_eval.shape[0]
+    gamma_g = P[o_est]
+    nsg = my + p * my
+    n_pred_max = int(opts[12])
+    n_pred = 0
+    pts = pts_all[:4]
+    pdc = pdc_all[:4]
     n_hist = 1
     have_poly = False
     nfev = 0

@@ -50,6 +50,32 @@ def det_adj(A):
 def det_adj_into(A, adj):
     """:func:`det_adj` writing the adjugate into ``adj`` (p, p); returns the determinant."""
     p = A.shape[0]
+    if p <= 3:
+        return det_adj_small_into(A, adj)
+    U, s, Vt = np.linalg.svd(A)
+    sign = np.linalg.det(U) * np.linalg.det(Vt)
+    cof = np.empty(p)
+    for k in range(p):
+        prod = 1.0
+        for j in range(p):
+            if j != k:
+                prod *= s[j]
+        cof[k] = prod
+    det = sign
+    for j in range(p):
+        det *= s[j]
+    adj[:, :] = sign * (Vt.T * cof) @ U.T
+    return det
+
+
+@njit(cache=True, _nrt=False)
+def det_adj_small_into(A, adj):
+    """:func:`det_adj_into` for ``p <= 3`` (cofactor formulas; allocates nothing). NaN for larger ``p``.
+
+    Compiled without reference counting (its callers in the compiled loop are, see
+    :mod:`powerbalance.fast`): with it, each call increfs and decrefs both arrays.
+    """
+    p = A.shape[0]
     if p == 1:
         adj[0, 0] = 1.0
         return A[0, 0]
@@ -73,20 +99,7 @@ def det_adj_into(A, adj):
         adj[2, 1] = b * g - a * h
         adj[2, 2] = a * e - b * d
         return a * adj[0, 0] + b * adj[1, 0] + c * adj[2, 0]
-    U, s, Vt = np.linalg.svd(A)
-    sign = np.linalg.det(U) * np.linalg.det(Vt)
-    cof = np.empty(p)
-    for k in range(p):
-        prod = 1.0
-        for j in range(p):
-            if j != k:
-                prod *= s[j]
-        cof[k] = prod
-    det = sign
-    for j in range(p):
-        det *= s[j]
-    adj[:, :] = sign * (Vt.T * cof) @ U.T
-    return det
+    return np.nan
 
 
 def adjugate(A) -> np.ndarray:

@@ -64,6 +64,16 @@ class Example:
     drem: dict | None = None
     ngd: dict | None = None
     default_estimator: str = RECOMMENDED
+    _parts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def _part(self, kind: str, lam, make: Callable):
+        """The regression or controller ``make()`` of ``kind``, built once per filter ``lam`` (they are immutable)."""
+        if isinstance(lam, bool) or not isinstance(lam, (int, float, np.floating, np.integer)):
+            return make()                 # a transfer function or filter object: not cached
+        key = (kind, float(lam))
+        if key not in self._parts:
+            self._parts[key] = make()
+        return self._parts[key]
 
     def settings_of(self, estimator: str) -> dict:
         """Default constructor settings of a PBEP estimator (``"gd"``, ``"lsd"``, ``"drem"``, ``"ngd"``)."""
@@ -95,9 +105,10 @@ class Example:
                     raise ValueError("theta_g0: the DREM estimator has no theta_g0 (its extension starts at 0); "
                                      "got a value for 'drem'")
                 cfg["theta_g0"] = theta_g0
-            reg = self.pbep(lam)
+            reg = self._part("pbep", lam, lambda: self.pbep(lam))
             est = MIXING[name](G=self.G, G_jacobian=self.G_jacobian, theta0=th0, **cfg)
-            ctrl = CertaintyEquivalentController(self.beta, m=self.plant.m, x_star=self.x_star)
+            ctrl = self._part("ctrl", 0.0, lambda: CertaintyEquivalentController(self.beta, m=self.plant.m,
+                                                                                 x_star=self.x_star))
             truth = self.theta
         else:
             if self.standard_lre is None:
@@ -108,9 +119,10 @@ class Example:
             cfg = dict(self.gradient, **gains)
             th0 = cfg.pop("theta0") if theta0 is None else theta0
             cfg.pop("theta0", None)
-            reg = self.standard_lre(lam)
+            reg = self._part("lre", lam, lambda: self.standard_lre(lam))
             est = GradientEstimator(theta0=th0, **cfg)
-            ctrl = CertaintyEquivalentController(self.beta, m=self.plant.m, x_star=self.x_star, recover=self.recover)
+            ctrl = self._part("ctrl_recover", 0.0, lambda: CertaintyEquivalentController(
+                self.beta, m=self.plant.m, x_star=self.x_star, recover=self.recover))
             truth = np.asarray(self.C(self.theta), dtype=float)
         settings = dict(estimator=name, lam=_setting(lam), theta0=np.asarray(th0, float).tolist(),
                         **{k: _setting(v) for k, v in cfg.items()})
