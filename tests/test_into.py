@@ -216,3 +216,32 @@ def test_exception_in_a_rewritten_user_function_stops_the_run_cleanly():
         assert np.all(np.isfinite(arr))
     src, _ = _generated_source(circuit.plant, ctrl)
     assert "beta__into" in src
+
+
+@njit
+def _helper_allocating(x):
+    tmp = np.empty(3)                # allocates: cannot be compiled without reference counting
+    tmp[:] = x[0]
+    return tmp.sum()
+
+
+def test_generated_code_compiles_allocating_callees_with_reference_counting():
+    """A callee compiled first from code without reference counting would inherit that, fail and stay broken."""
+    from numba import types
+
+    from powerbalance.fast import _Codegen
+
+    cg = _Codegen()
+    cg.emit("def model(op, t, y, P, bd, W, out):", 0)
+    cg.emit(f"out[0] = {cg.fn('helper', _helper_allocating)}(y)")
+    cg.emit("return")
+    v1 = types.float64[::1]
+    sig = types.void(types.int64, types.float64, v1, v1, v1, v1, v1)
+    assert not cg.allocating
+    funcs, _ = cg.compile(["model"], signatures={"model": sig})
+    out = np.zeros(1)
+    funcs["model"](0, 0.0, np.array([2.0]), np.zeros(1), np.zeros(1), np.zeros(1), out)
+    assert out[0] == 6.0
+    # the callee was compiled first with reference counting, so the lean model could call it
+    assert funcs["model"].targetoptions.get("_nrt") is False
+    assert _helper_allocating(np.array([1.0])) == 3.0   # and the user's function still works on its own

@@ -37,7 +37,6 @@ from typing import Callable, Sequence
 
 import numpy as np
 from numba import njit
-from numba.core.errors import NumbaError
 from numba.core.registry import CPUDispatcher
 
 __all__ = ["into_variant"]
@@ -271,21 +270,27 @@ def into_variant(disp: CPUDispatcher, probes: Sequence[tuple], ref_shape: tuple[
     except Exception:
         return None
     opts = {k: v for k, v in getattr(disp, "targetoptions", {}).items() if k not in ("cache", "nopython", "boundscheck")}
-    # first without reference counting (nothing to count in a function that allocates nothing; the
-    # count would cost two atomic calls per array argument per call), else as the user compiled it
-    for nrt in ({"_nrt": False}, {}):
-        try:
-            var = njit(**opts, **nrt)(ns[name])
-        except Exception:
-            return None
-        verdict = _check(disp, var, probes, tuple(ref_shape))
-        if verdict is not None:
-            return var if verdict else None
-    return None
+    try:
+        var = njit(**opts)(ns[name])
+    except Exception:
+        return None
+    if not _check(disp, var, probes, tuple(ref_shape)):
+        return None
+    # Then, if it compiles so, without reference counting (a function that allocates nothing has
+    # nothing to count, and the count costs two atomic calls per array argument per call). Only now:
+    # its callees are compiled by the check above, with reference counting; compiled first from here
+    # they would inherit its absence and, if they allocate, be left unusable for the process.
+    try:
+        lean = njit(**opts, _nrt=False)(ns[name])
+        if _check(disp, lean, probes, tuple(ref_shape)):
+            return lean
+    except Exception:
+        pass
+    return var
 
 
-def _check(disp, var, probes, shape) -> bool | None:
-    """True if ``var`` agrees with ``disp`` at the probes, False if not, None if ``var`` does not compile."""
+def _check(disp, var, probes, shape) -> bool:
+    """True if ``var`` agrees with ``disp`` at the probes (at least one where ``disp`` does not raise)."""
     checked = 0
     for args in probes:
         try:
@@ -295,8 +300,6 @@ def _check(disp, var, probes, shape) -> bool | None:
         buf = np.full(int(np.prod(shape)), np.nan)
         try:
             var(*[np.copy(x) if isinstance(x, np.ndarray) else x for x in args], buf)
-        except NumbaError:
-            return None
         except Exception:
             return False
         if np.shape(ref) != shape or not _same(np.ravel(ref), buf):

@@ -416,31 +416,38 @@ class _Codegen:
     def compile(self, names, inline=(), signatures=None):
         """Exec the source; njit the functions in ``names`` (dependency order), eagerly for ``signatures``.
 
-        Without reference counting (see ``_hot``) unless a call in the code returns a new array.
+        Compiled with reference counting first, then -- unless a call in the code
+        returns a new array -- once more without it (see ``_hot``), which is the
+        version returned. The first pass compiles every function the code calls,
+        with reference counting, for the types it calls them with: a function
+        compiled for the first time from code without reference counting
+        inherits that setting, and a failure to compile it then (it allocates)
+        would leave the user's dispatcher unusable for the rest of the process.
         """
         src = "\n".join(self.lines)
-        ns = dict(self.globals)
-        exec(compile(src, "<powerbalance.fast generated>", "exec"), ns)
         signatures = signatures or {}
-        for nrt in ([] if self.allocating else [{"_nrt": False}]) + [{}]:
+
+        def build(nrt):
+            ns = dict(self.globals)
+            exec(compile(src, "<powerbalance.fast generated>", "exec"), ns)
             out = {}
+            for nm in names:  # the functions share ``ns`` as globals: each sees the others' dispatchers
+                if nm in inline:
+                    out[nm] = njit(inline="always", **nrt)(ns[nm])
+                elif nm in signatures:
+                    out[nm] = njit(signatures[nm], **nrt)(ns[nm])
+                else:
+                    out[nm] = njit(**nrt)(ns[nm])
+                ns[nm] = out[nm]
+            return out
+
+        out = build({})
+        if not self.allocating:
             try:
-                for nm in names:  # the functions share ``ns`` as globals: each sees the others' dispatchers
-                    if nm in inline:
-                        out[nm] = njit(inline="always", **nrt)(ns[nm])
-                    elif nm in signatures:
-                        out[nm] = njit(signatures[nm], **nrt)(ns[nm])
-                    else:
-                        out[nm] = njit(**nrt)(ns[nm])
-                    ns[nm] = out[nm]
-            except NumbaError:
-                if not nrt:
-                    raise
-                # a user function compiled here for the first time allocates: keep reference counting
-                ns = dict(self.globals)
-                exec(compile(src, "<powerbalance.fast generated>", "exec"), ns)
-                continue
-            return out, src
+                out = build({"_nrt": False})
+            except NumbaError:      # something in the code itself needs reference counting: keep the first
+                pass
+        return out, src
 
 
 def _b_name(pb, func) -> str:
