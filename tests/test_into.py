@@ -225,23 +225,43 @@ def _helper_allocating(x):
     return tmp.sum()
 
 
-def test_generated_code_compiles_allocating_callees_with_reference_counting():
-    """A callee compiled first from code without reference counting would inherit that, fail and stay broken."""
+def _model_signature():
     from numba import types
 
+    v1 = types.float64[::1]
+    return types.void(types.int64, types.float64, v1, v1, v1, v1, v1)
+
+
+def _run_model(funcs, y):
+    out = np.zeros(1)
+    funcs["model"](0, 0.0, np.asarray(y, dtype=float), np.zeros(1), np.zeros(1), np.zeros(1), out)
+    return out[0]
+
+
+def test_generated_code_calls_a_probed_allocating_function_without_counting_itself():
+    """The callee is compiled (counted) before, as the code generator's probes do; the model itself is lean."""
     from powerbalance.fast import _Codegen
 
+    assert _helper_allocating(np.array([1.0])) == 3.0            # the probe: compiled with reference counting
     cg = _Codegen()
     cg.emit("def model(op, t, y, P, bd, W, out):", 0)
     cg.emit(f"out[0] = {cg.fn('helper', _helper_allocating)}(y)")
     cg.emit("return")
-    v1 = types.float64[::1]
-    sig = types.void(types.int64, types.float64, v1, v1, v1, v1, v1)
-    assert not cg.allocating
-    funcs, _ = cg.compile(["model"], signatures={"model": sig})
-    out = np.zeros(1)
-    funcs["model"](0, 0.0, np.array([2.0]), np.zeros(1), np.zeros(1), np.zeros(1), out)
-    assert out[0] == 6.0
-    # the callee was compiled first with reference counting, so the lean model could call it
+    funcs, _ = cg.compile(["model"], signatures={"model": _model_signature()})
+    assert _run_model(funcs, [2.0]) == 6.0
     assert funcs["model"].targetoptions.get("_nrt") is False
-    assert _helper_allocating(np.array([1.0])) == 3.0   # and the user's function still works on its own
+    assert _helper_allocating(np.array([1.0])) == 3.0            # the user's function is untouched
+
+
+def test_generated_code_that_allocates_itself_keeps_reference_counting():
+    from powerbalance.fast import _Codegen
+
+    cg = _Codegen()
+    cg.emit("def model(op, t, y, P, bd, W, out):", 0)
+    cg.emit("tmp = np.empty(2)")
+    cg.emit("tmp[:] = y[0]")
+    cg.emit("out[0] = tmp.sum()")
+    cg.emit("return")
+    funcs, _ = cg.compile(["model"], signatures={"model": _model_signature()})
+    assert _run_model(funcs, [2.5]) == 5.0
+    assert funcs["model"].targetoptions.get("_nrt", True) is True

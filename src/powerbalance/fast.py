@@ -66,6 +66,21 @@ compiled once and kept in numba's on-disk cache. The plant, power balance or
 standard LRE, controller and ``G`` must be numba-compilable (``@njit``
 dispatchers, or plain functions numba can compile); one that cannot raises
 :class:`FastCompileError` naming it -- use ``engine="scipy"`` for such models.
+
+Allocation and reference counting, the two costs that dominated a step
+(measured: a field evaluation of the paper's circuit went from 784 ns to
+40 ns, the whole run from ~11 ms to ~2.6 ms): a user function returning a new
+array is called through an allocation-free variant that writes into a slice
+of the work array (:func:`powerbalance._into.into_variant`, a source rewrite
+accepted only where it returns the same values at probe points; other
+functions are called as they are), and the integration loop, its kernels and
+the generated model are compiled without numba's reference counting
+(``_nrt=False``), which otherwise increfs and decrefs every array argument
+of every call wherever numba's pruning gives up. Only :func:`_run`, which
+allocates the work arrays, counts references. The generated model is
+compiled without counting only after a first, counted compile, so no user
+function is ever compiled for the first time from uncounted code (it would
+inherit the setting, and fail, if it allocates).
 """
 
 from __future__ import annotations
@@ -416,13 +431,16 @@ class _Codegen:
     def compile(self, names, inline=(), signatures=None):
         """Exec the source; njit the functions in ``names`` (dependency order), eagerly for ``signatures``.
 
-        Compiled with reference counting first, then -- unless a call in the code
-        returns a new array -- once more without it (see ``_hot``), which is the
-        version returned. The first pass compiles every function the code calls,
-        with reference counting, for the types it calls them with: a function
-        compiled for the first time from code without reference counting
-        inherits that setting, and a failure to compile it then (it allocates)
-        would leave the user's dispatcher unusable for the rest of the process.
+        Without reference counting (see ``_hot``) unless a call in the code
+        returns a new array, or the code does not compile so (then with it).
+
+        Every function the code calls must already be compiled, with reference
+        counting, for the argument types of the call (float64 scalars and
+        contiguous float64 vectors: :func:`_probe` and
+        :func:`~powerbalance._into.into_variant` do that): one compiled for the
+        first time from code without counting inherits that setting, and if it
+        allocates, the failed compile leaves its dispatcher unusable for the
+        rest of the process.
         """
         src = "\n".join(self.lines)
         signatures = signatures or {}
@@ -441,13 +459,12 @@ class _Codegen:
                 ns[nm] = out[nm]
             return out
 
-        out = build({})
         if not self.allocating:
             try:
-                out = build({"_nrt": False})
-            except NumbaError:      # something in the code itself needs reference counting: keep the first
+                return build({"_nrt": False}), src
+            except NumbaError:      # the generated code itself needs reference counting
                 pass
-        return out, src
+        return build({}), src
 
 
 def _b_name(pb, func) -> str:
