@@ -265,3 +265,25 @@ def test_generated_code_that_allocates_itself_keeps_reference_counting():
     funcs, _ = cg.compile(["model"], signatures={"model": _model_signature()})
     assert _run_model(funcs, [2.5]) == 5.0
     assert funcs["model"].targetoptions.get("_nrt", True) is True
+
+
+@njit
+def _inner_allocating(x):
+    t = np.empty(2)
+    t[:] = x[0]
+    return t.sum()
+
+
+@njit
+def calls_allocating_helper(x, theta):
+    return np.array([_inner_allocating(x), theta[0]])
+
+
+def test_variant_calling_an_allocating_function_leaves_it_usable():
+    pts = _points()
+    var = into_variant(calls_allocating_helper, pts[:2], (2,))
+    assert var is not None
+    buf = np.zeros(2)
+    var(*pts[3], buf)
+    np.testing.assert_array_equal(buf, calls_allocating_helper(*pts[3]))
+    assert _inner_allocating(np.array([1.5, 0.0])) == 3.0

@@ -270,22 +270,34 @@ def into_variant(disp: CPUDispatcher, probes: Sequence[tuple], ref_shape: tuple[
     except Exception:
         return None
     opts = {k: v for k, v in getattr(disp, "targetoptions", {}).items() if k not in ("cache", "nopython", "boundscheck")}
-    try:
-        var = njit(**opts)(ns[name])
-    except Exception:
-        return None
-    if not _check(disp, var, probes, tuple(ref_shape)):
-        return None
-    # Then, if it compiles so, without reference counting (a function that allocates nothing has
-    # nothing to count, and the count costs two atomic calls per array argument per call). Only now:
-    # its callees are compiled by the check above, with reference counting; compiled first from here
-    # they would inherit its absence and, if they allocate, be left unusable for the process.
+    shape = tuple(ref_shape)
+    # Without reference counting if it compiles so: a function that allocates nothing has nothing to
+    # count, and the count costs two atomic calls per array argument per call. If the body calls other
+    # compiled functions, a counted compile goes first: compiled first from uncounted code they would
+    # inherit that and, if they allocate, fail and be left unusable for the rest of the process.
+    calls_compiled = any(isinstance(ns.get(nd.id), CPUDispatcher) for nd in ast.walk(ast.parse(src))
+                         if isinstance(nd, ast.Name))
+    var = None
+    if calls_compiled:
+        try:
+            var = njit(**opts)(ns[name])
+        except Exception:
+            return None
+        if not _check(disp, var, probes, shape):
+            return None
     try:
         lean = njit(**opts, _nrt=False)(ns[name])
-        if _check(disp, lean, probes, tuple(ref_shape)):
+        if _check(disp, lean, probes, shape):
             return lean
     except Exception:
         pass
+    if var is None:
+        try:
+            var = njit(**opts)(ns[name])
+        except Exception:
+            return None
+        if not _check(disp, var, probes, shape):
+            return None
     return var
 
 
