@@ -62,3 +62,19 @@ def test_result_to_pandas(circ_gd):
     assert list(df.columns[:2]) == ["x1", "x2"]
     assert {"theta_hat1", "theta_hat2", "delta", "omega1", "y1", "u1"} <= set(df.columns)
     assert df.index.name == "t" and len(df) == circ_gd.t.size
+
+
+def test_example_builds_its_immutable_parts_once_per_filter():
+    from powerbalance.examples import circuit
+
+    ex = circuit.EXAMPLE
+    reg_a, est_a, ctrl_a, _, _ = ex.build("gd")
+    reg_b, est_b, ctrl_b, _, _ = ex.build("gd", lam=10.0)
+    reg_c, _, _, _, _ = ex.build("gd", lam=20.0)
+    assert reg_a is reg_b and ctrl_a is ctrl_b          # the default lam is 10
+    assert est_a is not est_b                           # estimators carry state: always new
+    assert reg_c is not reg_a and reg_c.filter.order == 1
+    num_den = ([10.0], [1.0, 10.0])
+    assert ex.build("gd", lam=num_den)[0] is not ex.build("gd", lam=num_den)[0]   # filter objects: not cached
+    lre_a = ex.build("gradient")[0]
+    assert lre_a is ex.build("gradient")[0] and lre_a is not reg_a
