@@ -277,28 +277,17 @@ def into_variant(disp: CPUDispatcher, probes: Sequence[tuple], ref_shape: tuple[
     # inherit that and, if they allocate, fail and be left unusable for the rest of the process.
     calls_compiled = any(isinstance(ns.get(nd.id), CPUDispatcher) for nd in ast.walk(ast.parse(src))
                          if isinstance(nd, ast.Name))
-    var = None
-    if calls_compiled:
+    def compiled(**flags):
         try:
-            var = njit(**opts)(ns[name])
+            var = njit(**opts, **flags)(ns[name])
+            return var if _check(disp, var, probes, shape) else None
         except Exception:
             return None
-        if not _check(disp, var, probes, shape):
-            return None
-    try:
-        lean = njit(**opts, _nrt=False)(ns[name])
-        if _check(disp, lean, probes, shape):
-            return lean
-    except Exception:
-        pass
-    if var is None:
-        try:
-            var = njit(**opts)(ns[name])
-        except Exception:
-            return None
-        if not _check(disp, var, probes, shape):
-            return None
-    return var
+
+    counted = compiled() if calls_compiled else None
+    if calls_compiled and counted is None:
+        return None
+    return compiled(_nrt=False) or counted or compiled()
 
 
 def _check(disp, var, probes, shape) -> bool:

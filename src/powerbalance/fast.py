@@ -77,10 +77,10 @@ functions are called as they are), and the integration loop, its kernels and
 the generated model are compiled without numba's reference counting
 (``_nrt=False``), which otherwise increfs and decrefs every array argument
 of every call wherever numba's pruning gives up. Only :func:`_run`, which
-allocates the work arrays, counts references. The generated model is
-compiled without counting only after a first, counted compile, so no user
-function is ever compiled for the first time from uncounted code (it would
-inherit the setting, and fail, if it allocates).
+allocates the work arrays, counts references. Every user function is
+compiled (counted) by the probes before the model is, so none is ever
+compiled for the first time from uncounted code (it would inherit the
+setting, and fail, if it allocates).
 """
 
 from __future__ import annotations
@@ -376,7 +376,7 @@ class _Codegen:
         """Emit ``var = disp(args)``; allocation-free through :func:`~powerbalance._into.into_variant` when it applies.
 
         ``probes``: argument tuples at which a rewritten variant must agree with ``disp``;
-        ``val``: ``disp``'s value at the first of them.
+        ``val``: ``disp``'s value at the first of them. Returns True if the call is allocation-free.
         """
         key = id(disp)
         if val.ndim >= 1 and val.size and key not in self._into:
@@ -386,11 +386,12 @@ class _Codegen:
         if into is None:
             self.allocating |= val.ndim >= 1
             self.emit(f"{var} = {self.fn(label, disp)}({args})", indent)
-            return
+            return False
         if val.ndim > 1:
             self._flat[var] = val.shape
         self.emit(f"{var} = {self.buffer(key, val.size)}", indent)
         self.emit(f"{self.fn(label + '__into', into)}({args}, {var})", indent)
+        return True
 
     def fn(self, label: str, disp) -> str:
         key = id(disp)
@@ -482,6 +483,7 @@ def _emit_inputs(cg: _Codegen, plant: Plant, regression, x0, up0, yp0, high_only
     """
     n, n_p = plant.n, plant.n_p
     zero: list[int] = []
+    x_probes = _probes((x0.copy(),))                 # where the variants of functions of x alone are checked
     if isinstance(regression, PBEP):
         pb = regression.power_balance
         k = 0
@@ -514,13 +516,13 @@ def _emit_inputs(cg: _Codegen, plant: Plant, regression, x0, up0, yp0, high_only
         for term in (tm for tm in pb.terms if tm.highpass):
             d = _as_dispatcher(f"phi_{term.name}", term.phi)
             val = _probe(f"phi_{term.name}", d, (x0.copy(),))
-            cg.value("_p", "phi_" + term.name, d, "x", _probes((x0.copy(),)), val, indent)
+            cg.value("_p", "phi_" + term.name, d, "x", x_probes, val, indent)
             cg.copy("v", k, "_p", val.reshape(term.size), sign=term.sign, indent=indent)
             k += term.size
         if pb.b_S is not None:
             d = _as_dispatcher("b_S", pb.b_S)
             val = _probe("b_S", d, (x0.copy(),))
-            cg.value("_bv", "b_S", d, "x", _probes((x0.copy(),)), val, indent)
+            cg.value("_bv", "b_S", d, "x", x_probes, val, indent)
             cg.emit(f"v[{k}] = {cg.scalar('_bv', val)}", indent)
         else:
             zero.append(k)
@@ -531,12 +533,12 @@ def _emit_inputs(cg: _Codegen, plant: Plant, regression, x0, up0, yp0, high_only
         if not high_only:
             d = _as_dispatcher("w_f", regression.w_f)
             val = _probe("w_f", d, (x0.copy(),))
-            cg.value("_w", "w_f", d, "x", _probes((x0.copy(),)), val, indent)
+            cg.value("_w", "w_f", d, "x", x_probes, val, indent)
             cg.copy("v", 0, "_w", val.reshape(n, nw), indent=indent)
             if regression.phi_g is not None:
                 d = _as_dispatcher("phi_g", regression.phi_g)
                 val = _probe("phi_g", d, (x0.copy(),))
-                cg.value("_pg", "phi_g", d, "x", _probes((x0.copy(),)), val, indent)
+                cg.value("_pg", "phi_g", d, "x", x_probes, val, indent)
                 cg.emit(f"for _i in range({n}):", indent)
                 cg.emit(f"for _k in range({nw}):", indent + 1)
                 cg.emit("_s = 0.0", indent + 2)
@@ -546,7 +548,7 @@ def _emit_inputs(cg: _Codegen, plant: Plant, regression, x0, up0, yp0, high_only
             if regression.b_f is not None:
                 d = _as_dispatcher("b_f", regression.b_f)
                 val = _probe("b_f", d, (x0.copy(),))
-                cg.value("_bf", "b_f", d, "x", _probes((x0.copy(),)), val, indent)
+                cg.value("_bf", "b_f", d, "x", x_probes, val, indent)
                 cg.copy("v", nW, "_bf", val.reshape(n), indent=indent)
             else:
                 cg.emit(f"for _i in range({n}):", indent)
@@ -554,7 +556,7 @@ def _emit_inputs(cg: _Codegen, plant: Plant, regression, x0, up0, yp0, high_only
             if regression.B_g is not None:
                 d = _as_dispatcher("B_g", regression.B_g)
                 val = _probe("B_g", d, (x0.copy(),))
-                cg.value("_Bg", "B_g", d, "x", _probes((x0.copy(),)), val, indent)
+                cg.value("_Bg", "B_g", d, "x", x_probes, val, indent)
                 cg.emit(f"for _i in range({n}):", indent)
                 cg.emit(f"for _j in range({n_p}):", indent + 1)
                 cg.emit(f"v[{nW} + _i] += {cg.ix('_Bg', '_i', '_j')} * up[_j]", indent + 2)
@@ -708,10 +710,11 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
         E0 = np.zeros(0)
     up0 = np.concatenate([u0, E0])
     # outputs y_p = h(x, theta) + j(x, theta) u_p
+    xt_probes = _probes((x0.copy(), theta.copy()))    # where the variants of h, j, f, g are checked
     if plant.h is not None:
         h = _as_dispatcher("h", plant.h)
         yp0 = _probe("h", h, (x0.copy(), theta.copy()))
-        cg.value("_h", "h", h, "x, theta", _probes((x0.copy(), theta.copy())), yp0)
+        cg.value("_h", "h", h, "x, theta", xt_probes, yp0)
         cg.copy("yp", 0, "_h", yp0.reshape(n_p))
         yp0 = np.asarray(yp0, dtype=float).reshape(n_p)
     else:
@@ -721,7 +724,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     if plant.j is not None:
         j = _as_dispatcher("j", plant.j)
         j0 = _probe("j", j, (x0.copy(), theta.copy()))
-        cg.value("_jm", "j", j, "x, theta", _probes((x0.copy(), theta.copy())), j0)
+        cg.value("_jm", "j", j, "x, theta", xt_probes, j0)
         cg.emit(f"for _i in range({n_p}):")
         cg.emit("_s = 0.0", 2)
         cg.emit(f"for _k in range({n_p}):", 2)
@@ -733,8 +736,8 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     g = _as_dispatcher("g", plant.g)
     f0 = _probe("f", f, (x0.copy(), theta.copy()))
     g0 = _probe("g", g, (x0.copy(), theta.copy()))
-    cg.value("_fx", "f", f, "x, theta", _probes((x0.copy(), theta.copy())), f0)
-    cg.value("_gx", "g", g, "x, theta", _probes((x0.copy(), theta.copy())), g0)
+    cg.value("_fx", "f", f, "x, theta", xt_probes, f0)
+    cg.value("_gx", "g", g, "x, theta", xt_probes, g0)
     cg.emit(f"for _i in range({n}):")
     cg.emit("_s = _fx[_i]", 2)
     cg.emit(f"for _k in range({n_p}):", 2)
@@ -858,10 +861,9 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     p, my, q = L.p, L.my, L.q
     if gd:
         cg.const("_second_stage_field_into", K.second_stage_field_into)
-        G0 = np.asarray(G_disp(est0.copy()))
+        G0 = _probe("G", G_disp, (est0.copy(),))
         cg.emit("_S = W")
-        cg.value("_Gh", "G", G_disp, f"y[{n + nz}:{n + nz + ne}]", _probes((est0.copy(),)), G0)
-        if cg._into.get(id(G_disp)) is None:
+        if not cg.value("_Gh", "G", G_disp, f"y[{n + nz}:{n + nz + ne}]", _probes((est0.copy(),)), G0):
             cg.emit("_Gh = np.asarray(_Gh, dtype=np.float64)")
         cg.emit(f"_second_stage_field_into(bd[0], bd[1:{1 + p}], _Gh, P[{L.o_est + 2}:{L.o_est + 2 + q * p}], "
                 f"{q}, P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
@@ -1656,24 +1658,12 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
          out_delta, out_y, out_om, counters, fstate, model):
     """Allocate the work arrays of one run and call :func:`_loop` (which allocates nothing)."""
     n, nz, ne, nb, p, q = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]
-    m, my, q_used, nch = dims[6], dims[7], dims[8], dims[9]
-    max_steps = dims[11]
-    o_u, o_thu, o_Y, o_Om, o_v, nv = dims[12], dims[13], dims[14], dims[15], dims[16], dims[17]
-    o_est, o_A = dims[18], dims[19]
-    r = dims[10]
+    m, my, q_used, nv, r = dims[6], dims[7], dims[8], dims[17], dims[10]
+    o_est = dims[18]
     gd = dims[20] != 0
-    tm, tme, tct, tgs = tv[0], tv[1], tv[2], tv[3]
-    gam = opts[0]
-    rtol, atol, h_first, h_max, h_min, dt_fixed = opts[1], opts[2], opts[3], opts[4], opts[5], opts[6]
-    corr_tol = opts[8]
-    U1 = opts[9]
-    expo = opts[10]
-    autonomous = opts[11] != 0.0
-    ns = tm.shape[0]
+    ns = tv.shape[1]
     na = n + nz + ne
     nc = n + ne
-    N = t_eval.shape[0]
-    gamma_g = P[o_est]
     theta_g0 = P[o_est + 2 + q * p:o_est + 2 + q * p + p].copy() if gd else np.zeros(p)
     nsg = my + p * my
 

@@ -66,7 +66,7 @@ def second_stage_field(delta, calY, G_hat, PT, gamma):
     """Right-hand side of eq. (thet): ``gamma P T Delta (calY - Delta G(theta_hat))``."""
     q, p = PT.shape
     out = np.empty(q)
-    second_stage_field_into(delta, calY, G_hat, np.ascontiguousarray(PT).ravel(), q, gamma, out)
+    second_stage_field_into(delta, calY, G_hat, PT.ravel(), q, gamma, out)
     return out
 
 
