@@ -34,11 +34,21 @@ _SYMBOLIC = ("DissipativeModel", "check_monotone", "euler_lagrange", "port_hamil
              "Separation", "CombinedSeparation")
 
 
+# Model files (issue 9): TOML -> DissipativeModel, expressions parsed without eval; sympy imported on first use.
+_MODELFILE = {"load_model": "modelfile", "ModelFileError": "modelfile", "parse_expression": "symbolic.parse",
+              "ExpressionError": "symbolic.parse"}
+__all__ += list(_MODELFILE)
+
+
 def __getattr__(name):
     if name in _SYMBOLIC:
         from . import symbolic
 
         return getattr(symbolic, name)
+    if name in _MODELFILE:
+        from importlib import import_module
+
+        return getattr(import_module(f".{_MODELFILE[name]}", __name__), name)
     raise AttributeError(f"module 'powerbalance' has no attribute {name!r}")
 
 
@@ -54,3 +64,8 @@ from .noise import BandLimitedNoise  # noqa: E402
 __all__ += ["BandLimitedNoise", "Box", "ConvexSet", "DREMEstimator", "LSDEstimator", "MixingEstimator",
             "NormalizedGDEstimator", "StallCriterion", "StallReport", "StalledEstimatorWarning", "check_stall",
             "detect_stall", "excitation"]
+
+# Open-loop identification experiments (issue 9): a prescribed input in place of the controller.
+from .inputs import OpenLoop, multisine  # noqa: E402
+
+__all__ += ["OpenLoop", "multisine"]

@@ -49,6 +49,8 @@ import numpy as np
 import scipy
 
 from . import __version__
+from .io import json_safe as _json_safe
+from .io import write_atomic as _write_atomic
 
 __all__ = ["main", "summarize"]
 
@@ -114,6 +116,28 @@ def _parser() -> argparse.ArgumentParser:
                      help="output directory (default ./out/robustness-<example>)")
     rob.add_argument("--quick", action="store_true", help="3 x 3 grids, one SNR, one seed, 5 s noise runs")
     rob.add_argument("--json", action="store_true", help="print robustness.json on stdout instead of the tables")
+    ide = sub.add_parser("identify", help="parameters of a model (TOML) from a measured log (CSV / Parquet)",
+                         description="Identify the parameters of a model file from a log: PBEP least squares, "
+                                     "instrumental variables, output error; a table of estimates and 95%% "
+                                     "intervals on stdout.")
+    ide.add_argument("--model", required=True, metavar="M.toml",
+                     help="model file (keys states, inputs, params, storage, dissipation, supply, dynamics, ...), "
+                          "or the name of a shipped one: duffing, pendulum, friction")
+    ide.add_argument("--data", required=True, metavar="LOG", help="log as .csv or .parquet with a column t")
+    ide.add_argument("--columns", default=None, metavar="a=b,...",
+                     help="rename columns of the log to the model's names: column_in_log=model_name,...")
+    ide.add_argument("--method", choices=("auto", "ls", "iv", "oe"), default="auto")
+    ide.add_argument("--gaps", choices=("error", "keep"), default="error",
+                     help="time steps > 10x the median: refuse (default) or integrate across")
+    ide.add_argument("--json", action="store_true", help="print the result as JSON instead of the table")
+    ide.add_argument("--out", type=Path, default=None, metavar="DIR",
+                     help="write identification.json and figures (PNG, SVG) into DIR, atomically")
+    mk = sub.add_parser("make-log", help="write a synthetic log of a built-in test rig (to try identify)",
+                        description="Simulate a built-in rig under a multisine and write its log.")
+    mk.add_argument("rig", choices=("duffing", "pendulum", "friction"))
+    mk.add_argument("--out", type=Path, required=True, metavar="FILE", help=".csv or .parquet")
+    mk.add_argument("--snr", type=float, default=None, metavar="DB", help="white noise on every state at this SNR")
+    mk.add_argument("--seed", type=int, default=0)
     return parser
 
 
@@ -127,8 +151,9 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help(sys.stderr)
         return 2
+    handlers = {"robustness": _robustness, "reproduce": _reproduce, "identify": _identify, "make-log": _make_log}
     try:
-        return _robustness(args) if args.command == "robustness" else _reproduce(args)
+        return handlers[args.command](args)
     except UsageError as exc:
         print(f"powerbalance: error: {exc}", file=sys.stderr)
         return 2
@@ -154,26 +179,6 @@ def _output_dir(out: Path | None, example: str) -> Path:
     except OSError as exc:
         raise UsageError(f"argument --out: cannot write in {str(out)!r}: {exc.strerror}") from None
     return out
-
-
-def _write_atomic(path: Path, write) -> None:
-    """Call ``write(binary_file)`` on a temporary file next to ``path``, then rename it to ``path``."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 def _run(module, scheme: str, engine: str, t_final):
@@ -222,21 +227,6 @@ def _reproduce(args) -> int:
 
 
 # ---------------------------------------------------------------------------- summary
-
-def _json_safe(obj):
-    """Arrays -> lists, numpy scalars -> Python numbers, NaN/inf -> None, recursively."""
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, np.ndarray)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    return obj
-
 
 def _norm(v) -> float:
     return float(np.linalg.norm(np.asarray(v, dtype=float)))
@@ -375,4 +365,74 @@ def _robustness(args) -> int:
         raise UsageError(f"argument --out: cannot write in {str(out)!r}: {exc.strerror or exc}") from None
     print(text if args.json else markdown(study) + f"\nwrote {len(figures)} figures and robustness.json to {out} "
           f"({study['wall_time_s_total']:.0f} s)")
+    return 0
+
+
+# ---------------------------------------------------------------------------- identify
+
+def _columns(text):
+    if not text:
+        return None
+    out = {}
+    for item in text.split(","):
+        if item.count("=") != 1 or not all(p.strip() for p in item.split("=")):
+            raise UsageError(f"argument --columns: expected column_in_log=model_name,..., got {item!r}")
+        a, b = (p.strip() for p in item.split("="))
+        out[a] = b
+    return out
+
+
+def _identify(args) -> int:
+    from .identify import IdentificationError, LogError, identify
+    from .modelfile import ModelFileError, load_model
+    from .symbolic.parse import ExpressionError
+
+    columns = _columns(args.columns)
+    path = Path(args.model)
+    if not path.exists() and path.suffix == "" and path.name == args.model:
+        from importlib.resources import files
+
+        shipped = files("powerbalance") / "examples" / "models" / f"{args.model}.toml"
+        if shipped.is_file():
+            path = shipped
+    try:
+        model = load_model(path)
+        res = identify(model, args.data, method=args.method, columns=columns, gaps=args.gaps)
+    except FileNotFoundError as exc:
+        raise UsageError(str(exc)) from None
+    except (ModelFileError, ExpressionError, LogError, IdentificationError) as exc:
+        print(f"powerbalance identify: error: {exc}", file=sys.stderr)
+        return 2
+    if args.out is not None:
+        try:
+            args.out.mkdir(parents=True, exist_ok=True)
+            res.save(args.out)
+        except OSError as exc:
+            raise UsageError(f"argument --out: cannot write in {str(args.out)!r}: {exc.strerror or exc}") from None
+    if args.json:
+        print(res.to_json())
+    else:
+        print(res)
+        print(f"method: {res.method['why']}")
+        for note in res.notes:
+            print(f"note: {note}")
+    return 0
+
+
+def _make_log(args) -> int:
+    from .examples.rigs import make_log
+
+    suffix = args.out.suffix.lower()
+    if suffix not in (".csv", ".parquet"):
+        raise UsageError(f"argument --out: expected a .csv or .parquet file name, got {str(args.out)!r}")
+    if args.snr is not None and not math.isfinite(args.snr):
+        raise UsageError(f"argument --snr: expected a finite number of dB, got {args.snr}")
+    df = make_log(args.rig, snr_db=args.snr, seed=args.seed)
+    if not args.out.parent.is_dir():
+        raise UsageError(f"argument --out: directory {str(args.out.parent)!r} does not exist")
+    if suffix == ".csv":
+        _write_atomic(args.out, lambda fh: df.to_csv(fh, index=False))
+    else:
+        _write_atomic(args.out, lambda fh: df.to_parquet(fh, index=False))
+    print(f"wrote {len(df)} rows of rig {args.rig!r} to {args.out}")
     return 0

@@ -1,17 +1,50 @@
-"""Certainty-equivalent control ``u = beta(x, theta_hat, t)`` (Proposition 3)."""
+"""Certainty-equivalent control ``u = beta(x, theta_hat, t)`` (Proposition 3).
+
+:class:`AbstractInput` is what the loop of :mod:`powerbalance.simulate` takes
+from its input; the certainty-equivalent controller is one,
+:class:`powerbalance.inputs.OpenLoop` (an identification experiment) another.
+"""
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import Callable
 
 import numpy as np
 
 from ._validation import reject_unknown
 
-__all__ = ["CertaintyEquivalentController"]
+__all__ = ["AbstractInput", "CertaintyEquivalentController"]
 
 
-class CertaintyEquivalentController:
+class AbstractInput(ABC):
+    """The plant input of a simulated loop: ``u = input(x, estimate, t)``.
+
+    Attributes
+    ----------
+    m : int
+        Number of controls it produces.
+    """
+
+    m: int
+
+    @abstractmethod
+    def __call__(self, x, estimate, t) -> np.ndarray:
+        """The control ``u`` (m,) at state ``x``, estimator output ``estimate`` and time ``t``."""
+
+    def parameters(self, estimate) -> np.ndarray:
+        """The parameter the input uses for a given estimator output (recorded as ``theta_used``)."""
+        return np.asarray(estimate, dtype=float)
+
+    def x_star(self, t):
+        """Desired state at time ``t``; None when there is none."""
+        return None
+
+    def check_horizon(self, t_final: float) -> None:
+        """Raise ``ValueError`` when the input is not defined on ``[0, t_final]`` (default: it is)."""
+
+
+class CertaintyEquivalentController(AbstractInput):
     """Certainty-equivalent controller of Proposition 3.
 
     The user's known-parameter law ``beta(x, theta, t)`` (assumption A5) is

@@ -378,3 +378,48 @@ def robustness_figures(study: Mapping) -> dict:
                      f"{len(noise['seeds'])} seeds", fontsize="small")
         figs["noise"] = fig
     return figs
+
+
+def plot_identification(ident, level: float = 0.95, *, pyplot: bool = False, max_points: int = 4000):
+    """Figure of an :class:`~powerbalance.identify.Identification`: estimates, regression fit, residuals.
+
+    Panels: (1) each parameter's interval at ``level`` relative to its
+    estimate (percent), labelled by the parameter names; (2) the regression
+    ``Y`` against ``Omega^T G_hat`` (eq. (lre)); (3) the residuals: the
+    output-error residual per state when the method simulated the model,
+    else the regression residual.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    if pyplot:
+        import matplotlib.pyplot as plt
+
+        fig = plt.figure(figsize=(7.0, 9.0), layout="constrained")
+    else:
+        fig = Figure(figsize=(7.0, 9.0), layout="constrained")
+        FigureCanvasAgg(fig)
+    ax_p, ax_y, ax_r = fig.subplots(3, 1)
+    ci = ident.ci(level)
+    th = ident.theta
+    rel_lo = 100.0 * (ci["lower"] / th - 1.0)
+    rel_hi = 100.0 * (ci["upper"] / th - 1.0)
+    ypos = np.arange(len(th))
+    ax_p.errorbar(np.zeros(len(th)), ypos, xerr=[-rel_lo.to_numpy(), rel_hi.to_numpy()], fmt="o", capsize=4)
+    ax_p.set_yticks(ypos, [f"{k} = {v:.5g}" for k, v in th.items()])
+    ax_p.axvline(0.0, color="0.6", lw=0.8)
+    ax_p.set_xlabel(f"{int(round(100 * level))} % interval relative to the estimate [%]")
+    ax_p.set_title(f"{ident.model}: {ident.method.get('name')} from {ident.n_samples} samples")
+    ax_p.grid(True, alpha=0.3)
+    fit = ident.fit
+    step = max(1, len(fit) // max_points)
+    f = fit.iloc[::step]
+    ax_y.plot(f.index, f["Y"], lw=1.0, label="Y (measured)")
+    ax_y.plot(f.index, f["Omega^T G_hat"], lw=1.0, ls="--", label=r"$\Omega^\top G(\hat\theta)$")
+    _finish(ax_y, "Y", "power-balance regression (eq. (lre))")
+    res = ident.residuals.iloc[::step]
+    cols = [c for c in res.columns if c != "regression"] or ["regression"]
+    for c in cols:
+        ax_r.plot(res.index, res[c], lw=0.6, label=c if c == "regression" else f"{c} - {c} (simulated)")
+    _finish(ax_r, "residual", "residuals")
+    return fig

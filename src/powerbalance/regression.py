@@ -12,6 +12,12 @@ inputs (filtered by ``F``) and of *high-pass* inputs (filtered by ``pF``),
 followed by a fixed assembly into ``(Y, Omega)``; they share that machinery
 in :class:`FilteredRegression`. ``Omega`` is always returned as a
 ``(p, m)`` matrix, ``m`` the length of ``Y`` (``m = 1`` for the PBEP).
+
+Recorded data go through :meth:`FilteredRegression.from_data`: the inputs
+are evaluated row by row, all channels are filtered at once by the compiled
+:func:`powerbalance.filterbank.filter_bank` (exact for first-order-hold
+inputs, irregular stamps included) and ``(Y, Omega)`` is assembled for all
+rows by :meth:`FilteredRegression.assemble_many`.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from typing import Callable
 import numpy as np
 
 from ._validation import as_vector, call_checked, reject_unknown
+from .filterbank import check_rows, check_times, filter_bank, foh_matrices
 from .filters import LTIFilter, as_filter
 from .model import PowerBalance
 
@@ -31,14 +38,18 @@ class FilteredRegression:
     """Common machinery: filter-bank state, exact start-up, assembly of ``(Y, Omega)``.
 
     Subclasses define :meth:`inputs` (the low-pass and high-pass input
-    vectors at a point) and :meth:`assemble` (how ``F[low]`` and ``pF[high]``
-    form ``Y`` and ``Omega``). The filter state is an ``(r, n_low + n_high)``
-    array stored flat; low-pass channels start at zero and high-pass channels
-    at the DC steady state of their input, so the regression identity holds
-    from t = 0 (see :mod:`powerbalance.filters`).
+    vectors at a point), :meth:`assemble` (how ``F[low]`` and ``pF[high]``
+    form ``Y`` and ``Omega``) and, optionally, its batched form
+    :meth:`assemble_many`, and expose the state and port dimensions ``n`` and
+    ``n_p``. The filter state is an ``(r, n_low + n_high)`` array stored flat;
+    low-pass channels start at zero and high-pass channels at the DC steady
+    state of their input, so the regression identity holds from t = 0 (see
+    :mod:`powerbalance.filters`).
     """
 
     filter: LTIFilter
+    n: int
+    n_p: int
     n_low: int
     n_high: int
     p: int
@@ -49,6 +60,29 @@ class FilteredRegression:
 
     def assemble(self, F_low, pF_high):  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def assemble_many(self, F_low, pF_high):
+        """:meth:`assemble` for many instants at once.
+
+        Parameters
+        ----------
+        F_low : ndarray (N, n_low)
+        pF_high : ndarray (N, n_high)
+
+        Returns
+        -------
+        Y : ndarray (N, m)
+        Omega : ndarray (N, p, m)
+
+        The default loops over :meth:`assemble`; :class:`PBEP` and
+        :class:`StandardLRE` override it with vectorised versions.
+        """
+        N = F_low.shape[0]
+        Y = np.empty((N, self.m))
+        Omega = np.empty((N, self.p, self.m))
+        for k in range(N):
+            Y[k], Omega[k] = self.assemble(F_low[k], pF_high[k])
+        return Y, Omega
 
     @property
     def n_states(self) -> int:
@@ -91,42 +125,94 @@ class FilteredRegression:
         return SampledRegression(self)
 
     def from_data(self, t, x, u_p, y_p=None):
-        """Regression signals from sampled records (a rig's logs).
+        """Regression signals ``(Y, Omega)`` of ``Y = Omega^T G(theta)`` from sampled records (a rig's logs).
 
-        A loop over :meth:`SampledRegression.step`: the filters are advanced
-        exactly for inputs that are piecewise linear between samples
-        (first-order hold), so for smooth signals the result approaches the
-        continuous-time regression as the sampling gets finer.
+        The filter inputs are evaluated at every row (:meth:`inputs`, i.e. the
+        user's maps), all channels are filtered at once by
+        :func:`powerbalance.filterbank.filter_bank` -- ``F`` for the low-pass
+        channels, ``pF`` for the high-pass ones (Proposition 1, eq. (dynext);
+        realisation of remark P6, any strictly proper stable filter by remark
+        P8) -- and ``(Y, Omega)`` is assembled for all rows by
+        :meth:`assemble_many`. The filters are advanced exactly for inputs
+        that are linear between samples (first-order hold), with one exact
+        step per interval when the stamps are irregular; the result equals the
+        loop over :meth:`SampledRegression.step` (to rounding) and, for smooth
+        signals, approaches the continuous-time regression as the sampling
+        gets finer (the error is that of the first-order hold, O(h^2) in the
+        step ``h``). The exact start-up makes ``Y = Omega^T G`` hold at the
+        first row.
 
         Parameters
         ----------
-        t : array_like (N,)       strictly increasing sample times
-        x : array_like (N, n)     states
-        u_p : array_like (N, n_p) ports
-        y_p : array_like (N, n_p), optional   outputs (zeros if omitted)
+        t : array_like (N,)
+            Strictly increasing finite sample times, ``N >= 2``.
+        x : array_like (N, n)
+            States (1-D accepted when ``n = 1``).
+        u_p : array_like (N, n_p)
+            Ports (1-D accepted when ``n_p = 1``).
+        y_p : array_like (N, n_p), optional
+            Port outputs (zeros if omitted; 1-D accepted when ``n_p = 1``).
 
         Returns
         -------
         Y : ndarray (N, m)
         Omega : ndarray (N, p, m)
+
+        Raises
+        ------
+        ValueError
+            If ``t`` is not strictly increasing and finite, or an array has
+            the wrong number of rows or columns or non-finite entries; the
+            message names the argument and the first offending row.
         """
-        t = np.asarray(t, dtype=float)
-        x = np.asarray(x, dtype=float)
-        u_p = np.asarray(u_p, dtype=float)
+        t = check_times("t", t)
         N = t.shape[0]
-        if t.ndim != 1 or N < 2 or np.any(np.diff(t) <= 0) or not np.all(np.isfinite(t)):
-            raise ValueError(f"t: expected a strictly increasing finite vector of >= 2 samples, got shape {t.shape}")
-        y_p = np.zeros_like(u_p) if y_p is None else np.asarray(y_p, dtype=float)
-        for name, arr in (("x", x), ("u_p", u_p), ("y_p", y_p)):
-            if arr.ndim != 2 or arr.shape[0] != N or not np.all(np.isfinite(arr)):
-                raise ValueError(f"{name}: expected a finite array with {N} rows, got shape {arr.shape}")
-        online = self.sampled()
-        Ys = np.empty((N, self.m))
-        Oms = np.empty((N, self.p, self.m))
-        Ys[0], Oms[0] = online.start(x[0], u_p[0], y_p[0])
-        for k in range(1, N):
-            Ys[k], Oms[k] = online.step(t[k] - t[k - 1], x[k], u_p[k], y_p[k])
-        return Ys, Oms
+        x = _columns("x", x, N, self.n, "n", "states")
+        u_p = _columns("u_p", u_p, N, self.n_p, "n_p", "ports")
+        y_p = np.zeros((N, self.n_p)) if y_p is None else _columns("y_p", y_p, N, self.n_p, "n_p", "ports")
+        nl, nh = self.n_low, self.n_high
+        V = np.empty((N, nl + nh))
+        inputs = self.inputs
+        for k in range(N):
+            low, high = inputs(x[k], u_p[k], y_p[k])
+            V[k, :nl] = low
+            V[k, nl:] = high
+        bad = ~np.isfinite(V)
+        if bad.any():
+            k = int(np.flatnonzero(bad.any(axis=1))[0])
+            raise ValueError(f"x, u_p, y_p: the filter inputs evaluated at row {k} are not finite (NaN or inf) "
+                             f"although the data are; check the model's maps at that sample")
+        highpass = np.zeros(nl + nh, dtype=bool)
+        highpass[nl:] = True
+        out = filter_bank(self.filter, t, V, highpass)
+        return self.assemble_many(out[:, :nl], out[:, nl:])
+
+
+def _columns(name: str, value, N: int, count: int, symbol: str, what: str) -> np.ndarray:
+    """``value`` as a finite C-contiguous (N, count) array; 1-D accepted when ``count == 1``."""
+    arr = check_rows(name, value, N)
+    if arr.ndim == 1:
+        if count != 1:
+            raise ValueError(f"{name}: expected {count} columns ({symbol} = {count} {what}), "
+                             f"got a 1-D array of shape {arr.shape}")
+        return arr.reshape(N, 1)
+    if arr.ndim != 2:
+        raise ValueError(f"{name}: expected an array of shape ({N}, {count}), got shape {arr.shape}")
+    if arr.shape[1] != count:
+        raise ValueError(f"{name}: expected {count} column{'s' if count != 1 else ''} "
+                         f"({symbol} = {count} {what}), got {arr.shape[1]}")
+    return arr
+
+
+def _size_checked(name: str, value, count: int, symbol: str, what: str) -> np.ndarray:
+    """One sample of ``x``/``u_p``/``y_p`` as a finite float vector of ``count`` values."""
+    arr = np.asarray(value, dtype=float)
+    if arr.size != count:
+        raise ValueError(f"{name}: expected {count} value{'s' if count != 1 else ''} ({symbol} = {count} {what}), "
+                         f"got {arr.size} (shape {arr.shape})")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: expected finite values, got {arr.tolist()!r} (contains NaN or inf)")
+    return arr.reshape(count)
 
 
 class SampledRegression:
@@ -151,9 +237,16 @@ class SampledRegression:
         self._v = None
         self._cache = {}
 
-    def _inputs(self, x, u_p, y_p):
+    def _inputs(self, x, u_p, y_p, suffix=""):
         reg = self.regression
-        return np.concatenate(reg.inputs(np.asarray(x, float), np.asarray(u_p, float), np.asarray(y_p, float)))
+        x = _size_checked("x" + suffix, x, reg.n, "n", "states")
+        u_p = _size_checked("u_p" + suffix, u_p, reg.n_p, "n_p", "ports")
+        y_p = _size_checked("y_p" + suffix, y_p, reg.n_p, "n_p", "ports")
+        v = np.concatenate(reg.inputs(x, u_p, y_p))
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"x{suffix}, u_p{suffix}, y_p{suffix}: expected finite samples, "
+                             "got NaN or inf in the filter inputs")
+        return v
 
     def _signals(self, v):
         reg = self.regression
@@ -162,44 +255,48 @@ class SampledRegression:
         return reg.assemble(F.C @ self._z[:, : reg.n_low], F.C @ dz[:, reg.n_low:])
 
     def start(self, x0, u_p0, y_p0):
-        """Initialise at the first sample (exact start-up); return ``(Y, Omega)`` there."""
+        """Initialise at the first sample (exact start-up); return ``(Y, Omega)`` there.
+
+        Raises ``ValueError`` naming ``x0``, ``u_p0`` or ``y_p0`` if a sample
+        has the wrong size or is not finite; the state is then left unchanged.
+        """
         reg = self.regression
-        self._z = reg.initial_state(x0, u_p0, y_p0).reshape(reg.filter.order, -1)
-        self._v = self._inputs(x0, u_p0, y_p0)
-        return self._signals(self._v)
+        v = self._inputs(x0, u_p0, y_p0, suffix="0")
+        F = reg.filter
+        z = np.hstack([F.initial_state(v[: reg.n_low], highpass=False),
+                       F.initial_state(v[reg.n_low:], highpass=True)])
+        self._z, self._v = z, v
+        return self._signals(v)
 
     def step(self, dt, x, u_p, y_p):
-        """Advance by ``dt`` to the new sample; return ``(Y, Omega)`` there."""
+        """Advance by ``dt`` to the new sample; return ``(Y, Omega)`` there.
+
+        Raises ``ValueError`` if ``dt`` is not a finite number > 0 or a sample
+        has the wrong size or is not finite; the state is then left unchanged.
+        """
         if self._z is None:
             raise RuntimeError("step: call start(x0, u_p0, y_p0) with the first sample before step")
-        if not dt > 0.0:
-            raise ValueError(f"dt: expected a step length > 0, got {dt!r}")
-        key = round(float(dt), 15)
-        if key not in self._cache:
-            self._cache[key] = _foh_matrices(self.regression.filter.A, self.regression.filter.B, float(dt))
-        Ad, B0, B1 = self._cache[key]
+        if isinstance(dt, (str, bytes)):
+            raise TypeError(f"dt: expected a positive float, got {type(dt).__name__}")
+        try:
+            h = float(np.asarray(dt, dtype=float).reshape(()))
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"dt: expected a positive float, got {type(dt).__name__}") from exc
+        if not (h > 0.0 and h < np.inf):
+            raise ValueError(f"dt: expected a finite step length > 0, got {dt!r}")
         v = self._inputs(x, u_p, y_p)
-        if not np.all(np.isfinite(v)):
-            raise ValueError("x, u_p, y_p: expected finite samples, got NaN or inf in the filter inputs")
+        key = round(h, 15)
+        if key not in self._cache:
+            self._cache[key] = _foh_matrices(self.regression.filter.A, self.regression.filter.B, h)
+        Ad, B0, B1 = self._cache[key]
         self._z = Ad @ self._z + np.outer(B0, self._v) + np.outer(B1, v)
         self._v = v
         return self._signals(v)
 
 
 def _foh_matrices(A, B, h):
-    """Exact first-order-hold step ``z+ = Ad z + B0 v_k + B1 v_{k+1}``."""
-    import scipy.linalg
-
-    r = A.shape[0]
-    M = np.zeros((r + 2, r + 2))
-    M[:r, :r] = A * h
-    M[:r, r] = B * h
-    M[r, r + 1] = 1.0
-    E = scipy.linalg.expm(M)
-    Ad = E[:r, :r]
-    G1 = E[:r, r]        # int_0^h e^{A s} ds B / h * h
-    G2 = E[:r, r + 1]    # int_0^h e^{A (h - s)} (s / h) ds B
-    return Ad, G1 - G2, G2
+    """Exact first-order-hold step ``z+ = Ad z + B0 v_k + B1 v_{k+1}`` (see :func:`powerbalance.filterbank.foh_matrices`)."""
+    return foh_matrices(A, B, h)
 
 
 class PBEP(FilteredRegression):
@@ -234,6 +331,16 @@ class PBEP(FilteredRegression):
         self._high_index = np.concatenate([np.arange(pb.slices[t.name].start, pb.slices[t.name].stop)
                                            for t in high_terms] or [np.zeros(0, int)]).astype(int)
 
+    @property
+    def n(self) -> int:
+        """State dimension (``power_balance.n``): the columns of ``x`` in :meth:`from_data`."""
+        return self.power_balance.n
+
+    @property
+    def n_p(self) -> int:
+        """Port dimension (``power_balance.n_p``): the columns of ``u_p`` and ``y_p``."""
+        return self.power_balance.n_p
+
     def G(self, theta) -> np.ndarray:
         """The map ``G(theta)`` of the regression (eq. (calg))."""
         return self.power_balance.G(theta)
@@ -247,6 +354,17 @@ class PBEP(FilteredRegression):
         Omega[self._low_index, 0] = F_low[:-1]
         Omega[self._high_index, 0] = pF_high[:-1]
         Y = np.array([F_low[-1] - pF_high[-1]])
+        return Y, Omega
+
+    def assemble_many(self, F_low, pF_high):
+        """:meth:`assemble` for N instants: ``Y (N, 1)``, ``Omega (N, p, 1)`` of eq. (dynext), vectorised."""
+        F_low = np.asarray(F_low, dtype=float)
+        pF_high = np.asarray(pF_high, dtype=float)
+        N = F_low.shape[0]
+        Omega = np.empty((N, self.p, 1))
+        Omega[:, self._low_index, 0] = F_low[:, :-1]
+        Omega[:, self._high_index, 0] = pF_high[:, :-1]
+        Y = (F_low[:, -1] - pF_high[:, -1]).reshape(N, 1)
         return Y, Omega
 
 
@@ -311,4 +429,14 @@ class StandardLRE(FilteredRegression):
         nW = self.n * self.n_w
         Omega = F_low[:nW].reshape(self.n, self.n_w).T.copy()
         Y = pF_high - F_low[nW:]
+        return Y, Omega
+
+    def assemble_many(self, F_low, pF_high):
+        """:meth:`assemble` for N instants: ``Y (N, n)``, ``Omega (N, n_w, n)`` of eq. (dynexts), vectorised."""
+        F_low = np.asarray(F_low, dtype=float)
+        pF_high = np.asarray(pF_high, dtype=float)
+        N = F_low.shape[0]
+        nW = self.n * self.n_w
+        Omega = np.ascontiguousarray(F_low[:, :nW].reshape(N, self.n, self.n_w).transpose(0, 2, 1))
+        Y = pF_high - F_low[:, nW:]
         return Y, Omega

@@ -351,7 +351,7 @@ def _save_rows(rows_file, cfg, done) -> None:
     import json
     from pathlib import Path
 
-    from .cli import _json_safe, _write_atomic
+    from .io import json_safe as _json_safe, write_atomic as _write_atomic
 
     path = Path(rows_file)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -365,7 +365,7 @@ def _checkpointed(directory, stem, cfg, compute):
     import json
     from pathlib import Path
 
-    from .cli import _json_safe, _write_atomic
+    from .io import json_safe as _json_safe, write_atomic as _write_atomic
 
     path = Path(directory) / f"{stem}.json"
     key = repr(cfg)

@@ -18,6 +18,10 @@ high-gain feedback then turns sensor noise into large input noise).
 Every result carries the outcome of the stall detector
 (:func:`powerbalance.diagnostics.detect_stall`, ``result.stall``), and a
 :class:`~powerbalance.diagnostics.StalledEstimatorWarning` is emitted when it fires.
+
+An identification experiment runs the same loop open: pass an
+:class:`~powerbalance.inputs.OpenLoop` (e.g. :func:`~powerbalance.inputs.multisine`)
+in place of the controller; the estimator still runs, the input ignores it.
 """
 
 from __future__ import annotations
@@ -29,9 +33,10 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from ._validation import as_vector, call_checked, positive_scalar, reject_unknown
-from .control import CertaintyEquivalentController
+from .control import AbstractInput, CertaintyEquivalentController
 from .diagnostics import StallCriterion, StalledEstimatorWarning, check_stall
 from .estimators.base import AbstractEstimator
+from .inputs import OpenLoop
 from .model import Plant
 from .regression import FilteredRegression
 from .results import SimulationResult
@@ -51,7 +56,8 @@ class ClosedLoop:
     plant : Plant
     regression : FilteredRegression  (PBEP or StandardLRE)
     estimator : AbstractEstimator    started from its current state
-    controller : CertaintyEquivalentController
+    controller : CertaintyEquivalentController or OpenLoop (any AbstractInput)
+        The certainty-equivalent law, or a prescribed open-loop input (identification experiment).
     theta : array_like (q,)          true plant parameters
     sources : callable ``t -> (n_p - m,)`` or array_like, optional
         External sources ``E`` (remark on ports ``u_p = col(u, E)``).
@@ -62,14 +68,16 @@ class ClosedLoop:
     """
 
     def __init__(self, plant: Plant, regression: FilteredRegression, estimator: AbstractEstimator,
-                 controller: CertaintyEquivalentController, *, theta, sources=None, measurement_noise=None,
-                 noisy_control: bool = False, **kwargs):
+                 controller: CertaintyEquivalentController | OpenLoop, *, theta, sources=None,
+                 measurement_noise=None, noisy_control: bool = False, **kwargs):
         reject_unknown("ClosedLoop", kwargs)
-        for name, obj, cls in (("plant", plant, Plant), ("regression", regression, FilteredRegression),
-                               ("estimator", estimator, AbstractEstimator),
-                               ("controller", controller, CertaintyEquivalentController)):
+        for name, obj, cls, what in (
+                ("plant", plant, Plant, "Plant"), ("regression", regression, FilteredRegression, "FilteredRegression"),
+                ("estimator", estimator, AbstractEstimator, "AbstractEstimator"),
+                ("controller", controller, AbstractInput,
+                 "CertaintyEquivalentController or an OpenLoop (an AbstractInput)")):
             if not isinstance(obj, cls):
-                raise TypeError(f"{name}: expected a {cls.__name__}, got {type(obj).__name__}")
+                raise TypeError(f"{name}: expected a {what}, got {type(obj).__name__}")
         if estimator.p != regression.p:
             raise ValueError(f"estimator: expected a regressor of length p = {regression.p} "
                              f"(from the regression), got an estimator for p = {estimator.p}")
@@ -143,7 +151,7 @@ class ClosedLoop:
 
 
 def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEstimator,
-             controller: CertaintyEquivalentController, *, theta, x0, t_final: float, sources=None,
+             controller: CertaintyEquivalentController | OpenLoop, *, theta, x0, t_final: float, sources=None,
              t_eval=None, n_points: int = 2001, method: str = "LSODA", rtol: float = 1e-9, atol: float = 1e-11,
              max_step: float = np.inf, allow_explicit: bool = False, theta_true_estimate=None,
              settings: dict | None = None, measurement_noise=None, noisy_control: bool = False,
@@ -155,6 +163,11 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
     ----------
     plant, regression, estimator, controller
         The layers; the estimator starts from its current state and is not modified.
+        ``controller`` may be an :class:`~powerbalance.inputs.OpenLoop` input
+        (an identification experiment): the estimator runs, the input ignores its
+        estimate; ``result.x_star`` is then None, ``result.theta_used`` the estimate
+        and ``settings["input"]`` describes the input. A table input must cover
+        ``[0, t_final]``.
     theta : array_like (q,)
         True plant parameters.
     x0 : array_like (n,)
@@ -197,6 +210,7 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
                          "gamma_g*|Omega|^2); expected 'LSODA', 'Radau' or 'BDF', or pass allow_explicit=True")
     loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources,
                       measurement_noise=measurement_noise, noisy_control=noisy_control)
+    controller.check_horizon(t_final)
     s0 = loop.initial_state(x0)
     if t_eval is None:
         t_eval = np.linspace(0.0, t_final, int(n_points))
@@ -219,6 +233,8 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
                                                       noisy_control=bool(noisy_control))
     if x_bound is not None:
         extra["x_bound"] = x_bound
+    if isinstance(controller, OpenLoop):
+        extra["input"] = repr(controller)
     result = _collect(loop, sol.t, sol.y.T, status=int(sol.status), message=message,
                       counters=dict(nfev=int(sol.nfev), njev=int(sol.njev), nlu=int(sol.nlu), nsteps=0),
                       engine=f"scipy-{method}", theta_true_estimate=theta_true_estimate,

@@ -1,0 +1,161 @@
+"""Simulation of a model along a log's inputs, with forward sensitivities (compiled).
+
+Integrates ``x' = f(x, theta) + g(x, theta) u_p(t)`` (eq. (sys)) over the
+log's own time stamps with the classical fourth-order Runge-Kutta method,
+``u_p`` linear between samples (first-order hold, the same assumption as
+the regression filters), and optionally the sensitivities
+
+``S_theta' = (df/dx) S_theta + df/dtheta``, ``S_theta(0) = 0``;
+``S_0' = (df/dx) S_0``, ``S_0(0) = I``,
+
+so that one pass gives the prediction and the Jacobian of an output-error
+criterion in ``(theta, x(0))``. Each log step is split into ``substeps``
+equal steps chosen from the spectral radius of ``df/dx`` along the log
+(``rho h <= 0.2``: RK4's error is then ``~ (rho h)^4 / 120`` per unit of
+``rho t``, far below measurement noise). A run that goes non-finite stops
+and reports the row.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["simulate_log", "choose_substeps", "SimulationError"]
+
+MAX_SUBSTEPS = 400
+
+
+class SimulationError(RuntimeError):
+    """The model's simulation along the log went non-finite."""
+
+
+@njit(cache=False)
+def _field(rhs, z, w, theta, n, q, sens, out):
+    v = rhs(z[:n], w, theta)
+    for i in range(n):
+        out[i] = v[i]
+    if not sens:
+        return
+    jx = n
+    jt = n + n * n
+    s_th = n
+    s_0 = n + n * q
+    for i in range(n):
+        for j in range(q):
+            acc = v[jt + i * q + j]
+            for k in range(n):
+                acc += v[jx + i * n + k] * z[s_th + k * q + j]
+            out[s_th + i * q + j] = acc
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += v[jx + i * n + k] * z[s_0 + k * n + j]
+            out[s_0 + i * n + j] = acc
+
+
+@njit(cache=False)
+def _rk4(rhs, t, U, x0, theta, substeps, sens, Z):
+    N = t.shape[0]
+    n = x0.shape[0]
+    q = theta.shape[0]
+    m = Z.shape[1]
+    z = np.zeros(m)
+    z[:n] = x0
+    if sens:
+        for i in range(n):
+            z[n + n * q + i * n + i] = 1.0
+    k1 = np.empty(m)
+    k2 = np.empty(m)
+    k3 = np.empty(m)
+    k4 = np.empty(m)
+    tmp = np.empty(m)
+    w = np.empty(U.shape[1])
+    Z[0, :] = z
+    for r in range(N - 1):
+        dt = t[r + 1] - t[r]
+        h = dt / substeps
+        for s in range(substeps):
+            a0 = s / substeps
+            a1 = (s + 0.5) / substeps
+            a2 = (s + 1.0) / substeps
+            for j in range(U.shape[1]):
+                w[j] = U[r, j] + a0 * (U[r + 1, j] - U[r, j])
+            _field(rhs, z, w, theta, n, q, sens, k1)
+            for j in range(U.shape[1]):
+                w[j] = U[r, j] + a1 * (U[r + 1, j] - U[r, j])
+            for i in range(m):
+                tmp[i] = z[i] + 0.5 * h * k1[i]
+            _field(rhs, tmp, w, theta, n, q, sens, k2)
+            for i in range(m):
+                tmp[i] = z[i] + 0.5 * h * k2[i]
+            _field(rhs, tmp, w, theta, n, q, sens, k3)
+            for j in range(U.shape[1]):
+                w[j] = U[r, j] + a2 * (U[r + 1, j] - U[r, j])
+            for i in range(m):
+                tmp[i] = z[i] + h * k3[i]
+            _field(rhs, tmp, w, theta, n, q, sens, k4)
+            for i in range(m):
+                z[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        for i in range(m):
+            if not math.isfinite(z[i]):
+                return r + 1
+        Z[r + 1, :] = z
+    return -1
+
+
+def choose_substeps(rhs, t, x, u_p, theta, *, rows: int = 200) -> int:
+    """RK4 substeps per log step so that ``rho(df/dx) h <= 0.2`` at sampled rows of the log."""
+    n = x.shape[1]
+    idx = np.unique(np.linspace(0, x.shape[0] - 1, min(rows, x.shape[0])).astype(int))
+    rho = 0.0
+    theta = np.asarray(theta, dtype=float)
+    for k in idx:
+        v = np.asarray(rhs(np.ascontiguousarray(x[k]), np.ascontiguousarray(u_p[k]), theta))
+        J = v[n:n + n * n].reshape(n, n)
+        if np.all(np.isfinite(J)):
+            rho = max(rho, float(np.max(np.abs(np.linalg.eigvals(J)))))
+    h = float(np.max(np.diff(t)))
+    return int(min(MAX_SUBSTEPS, max(1, math.ceil(rho * h / 0.2))))
+
+
+def simulate_log(rhs, t, u_p, x0, theta, *, substeps: int = 1, sensitivities: bool = False):
+    """Simulate the model along the log's inputs.
+
+    Parameters
+    ----------
+    rhs : compiled kernel of :meth:`Problem.rhs_kernel`
+    t : ndarray (N,)
+    u_p : ndarray (N, n_p)      ports, linear between samples
+    x0 : ndarray (n,)
+    theta : ndarray (q,)
+    substeps : int
+    sensitivities : bool
+
+    Returns
+    -------
+    x : ndarray (N, n)
+    S_theta : ndarray (N, n, q) or None     ``dx/dtheta``
+    S_0 : ndarray (N, n, n) or None         ``dx/dx(0)``
+
+    Raises
+    ------
+    SimulationError
+        When the state goes non-finite (the row is named).
+    """
+    x0 = np.ascontiguousarray(x0, dtype=float)
+    theta = np.ascontiguousarray(theta, dtype=float)
+    n, q = x0.shape[0], theta.shape[0]
+    width = n + n * q + n * n if sensitivities else n
+    Z = np.empty((t.shape[0], width))
+    bad = _rk4(rhs, np.ascontiguousarray(t, dtype=float), np.ascontiguousarray(u_p, dtype=float), x0, theta,
+               int(substeps), bool(sensitivities), Z)
+    if bad >= 0:
+        raise SimulationError(f"simulation at theta = {theta.tolist()} went non-finite at row {bad} "
+                              f"(t = {t[bad]:.6g})")
+    x = Z[:, :n]
+    if not sensitivities:
+        return x, None, None
+    return x, Z[:, n:n + n * q].reshape(-1, n, q), Z[:, n + n * q:].reshape(-1, n, n)
