@@ -138,6 +138,8 @@ def _parser() -> argparse.ArgumentParser:
     mk.add_argument("--out", type=Path, required=True, metavar="FILE", help=".csv or .parquet")
     mk.add_argument("--snr", type=float, default=None, metavar="DB", help="white noise on every state at this SNR")
     mk.add_argument("--seed", type=int, default=0)
+    mk.add_argument("--t-final", type=_positive_float, default=60.0, metavar="T", help="length in seconds (60)")
+    mk.add_argument("--rate", type=_positive_float, default=1000.0, metavar="HZ", help="sampling rate (1000)")
     return parser
 
 
@@ -427,7 +429,7 @@ def _make_log(args) -> int:
         raise UsageError(f"argument --out: expected a .csv or .parquet file name, got {str(args.out)!r}")
     if args.snr is not None and not math.isfinite(args.snr):
         raise UsageError(f"argument --snr: expected a finite number of dB, got {args.snr}")
-    df = make_log(args.rig, snr_db=args.snr, seed=args.seed)
+    df = make_log(args.rig, snr_db=args.snr, seed=args.seed, t_final=args.t_final, rate=args.rate)
     if not args.out.parent.is_dir():
         raise UsageError(f"argument --out: directory {str(args.out.parent)!r} does not exist")
     if suffix == ".csv":

@@ -2084,6 +2084,9 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     if method not in _METHODS:
         raise ValueError(f"method: expected one of {sorted(_METHODS)}, got {method!r}")
     tab = _METHODS[method]
+    if not isinstance(controller, CertaintyEquivalentController):
+        raise FastCompileError(f"engine='fast': an input of type {type(controller).__name__} (open loop) is not "
+                               "implemented in the compiled loop; use engine='scipy'")
     if getattr(estimator, "projection", None) is not None:
         raise FastCompileError("engine='fast': the estimator's parameter projection is not implemented in the "
                                "compiled loop; use engine='scipy' or projection=None")

@@ -366,8 +366,9 @@ def multisine(t_final, *, band, amplitude, n_freq=None, m: int = 1, seed=0, offs
 
     .. math:: \\varphi_k = -\\pi k (k - 1) / K, \\quad k = 1, \\dots, K,
 
-    which give a low crest factor (peak / RMS, about 1.4-1.8 against ``sqrt(2 K)``
-    for equal phases), or independent uniform draws on ``[0, 2 pi)`` from ``seed``
+    which give a low crest factor (peak / RMS: 1.7 for 50 consecutive lines, below 2
+    for the grids tried with ``K >= 10``, against ``sqrt(2 K)`` for equal phases
+    and typically 3-4 for random ones), or independent uniform draws on ``[0, 2 pi)`` from ``seed``
     (``crest="random"``, a random-phase multisine). ``a_j`` is set so that the
     **peak** ``max_t |u_j(t) - o_j|`` over a period equals ``amplitude``
     (found on a grid of 16 samples per period of the highest line, refined by

@@ -205,14 +205,12 @@ def _columns(name: str, value, N: int, count: int, symbol: str, what: str) -> np
 
 
 def _size_checked(name: str, value, count: int, symbol: str, what: str) -> np.ndarray:
-    """One sample of ``x``/``u_p``/``y_p`` as a finite float vector of ``count`` values."""
+    """One sample of ``x``/``u_p``/``y_p`` as a float vector of ``count`` values (finiteness checked by the caller)."""
     arr = np.asarray(value, dtype=float)
     if arr.size != count:
         raise ValueError(f"{name}: expected {count} value{'s' if count != 1 else ''} ({symbol} = {count} {what}), "
                          f"got {arr.size} (shape {arr.shape})")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: expected finite values, got {arr.tolist()!r} (contains NaN or inf)")
-    return arr.reshape(count)
+    return arr if arr.shape == (count,) else arr.reshape(count)
 
 
 class SampledRegression:
@@ -243,7 +241,11 @@ class SampledRegression:
         u_p = _size_checked("u_p" + suffix, u_p, reg.n_p, "n_p", "ports")
         y_p = _size_checked("y_p" + suffix, y_p, reg.n_p, "n_p", "ports")
         v = np.concatenate(reg.inputs(x, u_p, y_p))
-        if not np.all(np.isfinite(v)):
+        if not np.isfinite(v).all():      # slow path only on error: say which sample is not finite
+            for name, arr in (("x", x), ("u_p", u_p), ("y_p", y_p)):
+                if not np.isfinite(arr).all():
+                    raise ValueError(f"{name}{suffix}: expected finite values, got {arr.tolist()!r} "
+                                     "(contains NaN or inf)")
             raise ValueError(f"x{suffix}, u_p{suffix}, y_p{suffix}: expected finite samples, "
                              "got NaN or inf in the filter inputs")
         return v
@@ -261,6 +263,10 @@ class SampledRegression:
         has the wrong size or is not finite; the state is then left unchanged.
         """
         reg = self.regression
+        for name, arr in (("x0", x0), ("u_p0", u_p0), ("y_p0", y_p0)):
+            arr = np.asarray(arr, dtype=float)
+            if not np.isfinite(arr).all():
+                raise ValueError(f"{name}: expected finite values, got {arr.tolist()!r} (contains NaN or inf)")
         v = self._inputs(x0, u_p0, y_p0, suffix="0")
         F = reg.filter
         z = np.hstack([F.initial_state(v[: reg.n_low], highpass=False),
@@ -271,8 +277,9 @@ class SampledRegression:
     def step(self, dt, x, u_p, y_p):
         """Advance by ``dt`` to the new sample; return ``(Y, Omega)`` there.
 
-        Raises ``ValueError`` if ``dt`` is not a finite number > 0 or a sample
-        has the wrong size or is not finite; the state is then left unchanged.
+        Raises ``ValueError`` if ``dt`` is not a finite number > 0 (``dt = inf``
+        would turn every later step into NaN), or a sample has the wrong size
+        or gives non-finite filter inputs; the state is then left unchanged.
         """
         if self._z is None:
             raise RuntimeError("step: call start(x0, u_p0, y_p0) with the first sample before step")
@@ -283,7 +290,7 @@ class SampledRegression:
         except (TypeError, ValueError) as exc:
             raise TypeError(f"dt: expected a positive float, got {type(dt).__name__}") from exc
         if not (h > 0.0 and h < np.inf):
-            raise ValueError(f"dt: expected a finite step length > 0, got {dt!r}")
+            raise ValueError(f"dt: expected a finite step length > 0, got {h!r}")
         v = self._inputs(x, u_p, y_p)
         key = round(h, 15)
         if key not in self._cache:

@@ -59,8 +59,10 @@ def default_filter(t, x) -> LTIFilter:
     if X.shape[1] == 0:
         lam = lo
     else:
-        P = np.sum(np.abs(np.fft.rfft(X, axis=0)) ** 2, axis=1)[1:]
-        f = np.fft.rfftfreq(N, dt)[1:]
+        from scipy.signal import welch
+
+        f, Pxx = welch(X, fs=1.0 / dt, nperseg=min(N, 8192), axis=0)
+        P, f = np.sum(Pxx, axis=1)[1:], f[1:]
         cum = np.cumsum(P) / np.sum(P)
         lam = 2 * math.pi * float(f[min(np.searchsorted(cum, 0.9), f.size - 1)])
     lam = float(np.clip(lam, lo, max(hi, lo)))

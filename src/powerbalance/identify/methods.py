@@ -135,7 +135,10 @@ def second_stage(problem, fit: Fit, starts) -> np.ndarray:
         return L @ problem.G_jacobian(th)
 
     best = None
+    floor = 1e-24 * max(1.0, float(np.sum((L @ fit.G) ** 2)))
     for th0 in starts:
+        if best is not None and best.cost <= floor:   # an exact fit (p = q, G invertible): nothing to improve
+            break
         th0 = _inside(th0, lo, hi)
         try:
             sol = scipy.optimize.least_squares(res, th0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",

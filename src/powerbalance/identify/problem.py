@@ -18,11 +18,17 @@
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 from ..regression import PBEP
 
 __all__ = ["Problem"]
+
+# what a symbolic model gives identification, derived once per model (sympy work is milliseconds per call)
+_VECTORISED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_RHS_INTO: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 def _broadcast_rows(vals, N):
@@ -77,21 +83,12 @@ class Problem:
         self.states = tuple(str(s) for s in model.states)
         self.ports = tuple(str(s) for s in model.ports)
         self.outputs = tuple(str(s) for s in model.output_symbols)
-        self.power_balance = model.power_balance()
-        sep = model.separation
-        signals = [list(model.states), list(model.ports),
-                   list(model.output_symbols) or [sp.Dummy(f"y{k}") for k in range(model.n_p)]]
-        low, high = [], []
-        pb = self.power_balance
-        for t in pb.terms:
-            phi = getattr(sep, f"phi_{t.name}")
-            (high if t.highpass else low).extend(t.sign * e for e in phi)
-        low.append(sep.b_s - sep.b_d)
-        high.append(sep.b_S)
-        self._low = sp.lambdify(signals, low, modules="numpy", cse=True)
-        self._high = sp.lambdify(signals, high, modules="numpy", cse=True)
-        self.G_names = tuple(str(e) for e in sep.G)
-        self._G, self._G_jac = model.G_function(jacobian=True)
+        cached = _VECTORISED.get(model)
+        if cached is None:
+            cached = _derive(model)
+            _VECTORISED[model] = cached
+        self.power_balance, self._low, self._high, self._G, self._G_jac = cached
+        self.G_names = tuple(str(e) for e in model.separation.G)
         self.has_dynamics = model.dynamics is not None
         self.positive = tuple(bool(s.is_positive) for s in model.params)
         self.file_bounds = dict(getattr(model, "bounds", None) or {})
@@ -189,7 +186,8 @@ class Problem:
         return _broadcast_rows(vals, x.shape[0])
 
     def rhs_kernel(self):
-        """Compiled ``(x, u_p, theta) -> col(f + g u_p, d/dx, d/dtheta)`` (flat, ``n + n^2 + n q``), built once."""
+        """Compiled ``rhs_into(x, u_p, theta, out)``: ``out = col(f + g u_p, df/dx, df/dtheta)`` (flat,
+        ``n + n^2 + n q``, eq. (sys) and its Jacobians), built once per model."""
         if not self.has_dynamics:
             raise ValueError(f"{self.name}: simulation needs the model's dynamics (eq. (sys)); none were given")
         if self._rhs is None:
@@ -197,14 +195,59 @@ class Problem:
             F = m._explicit_dynamics()
             exprs = list(F) + list(F.jacobian(m.states)) + list(F.jacobian(m.params))
             n, q = m.n, m.q
-            self._rhs = m._compile("identify_rhs", exprs, [("x", m.states), ("w", m.ports), ("theta", m.params)],
-                                   shape=(n + n * n + n * q,))
+            rhs = m._compile("identify_rhs", exprs, [("x", m.states), ("w", m.ports), ("theta", m.params)],
+                             shape=(n + n * n + n * q,))
             if m.compile_info["identify_rhs"].backend != "numba":
                 raise ValueError(f"{self.name}: the simulation kernel did not compile with numba "
                                  f"({m.compile_info['identify_rhs'].reason}); output error needs it")
+            self._rhs = _RHS_INTO.get(m)
+            if self._rhs is None:
+                from .simulation import rhs_into
+
+                self._rhs = _RHS_INTO[m] = rhs_into(rhs)
         return self._rhs
 
 
-def _safe(name: str) -> str:
-    s = "".join(c if c.isalnum() else "_" for c in name)
-    return s if s and not s[0].isdigit() else f"m_{s}"
+def _derive(model):
+    """Power balance, vectorised PBEP inputs (low-pass, high-pass), ``G`` and ``dG`` of a symbolic model.
+
+    Everything is built with numpy ``lambdify`` (no numba compile): identification
+    evaluates the regressors on whole columns, and ``G`` a few hundred times.
+    The core :class:`~powerbalance.PowerBalance` carries the stacking order
+    ``G = col(G_s, G_S, G_d)`` of eq. (calg), the same as ``model.power_balance()``.
+    """
+    import sympy as sp
+
+    from ..model import PowerBalance
+
+    sep = model.separation
+    x, up = list(model.states), list(model.ports)
+    yp = list(model.output_symbols) or [sp.Dummy(f"y{k}") for k in range(model.n_p)]
+    th = list(model.params)
+
+    def vec(args, exprs):
+        f = sp.lambdify(args, list(exprs), modules="numpy", cse=True)
+        return lambda *a: np.array(f(*a), dtype=float)
+
+    def scal(args, expr):
+        f = sp.lambdify(args, expr, modules="numpy")
+        return lambda *a: float(f(*a))
+
+    fns = {}
+    for name, phi, b, G, kind in sep.terms():
+        args = [x] if kind == "x" else [x, up, yp]
+        if G.rows:
+            fns[f"phi_{name}"] = vec(args, phi)
+            fns[f"G_{name}"] = vec([th], G)
+        if sp.expand(b) != 0:
+            fns[f"b_{name}"] = scal(args, b)
+    pb = PowerBalance(q=model.q, n=model.n, n_p=model.n_p, theta=model._theta_probe(), **fns)
+    low, high = [], []
+    for t in pb.terms:
+        (high if t.highpass else low).extend(t.sign * e for e in getattr(sep, f"phi_{t.name}"))
+    low.append(sep.b_s - sep.b_d)
+    high.append(sep.b_S)
+    signals = [x, up, yp]
+    return (pb, sp.lambdify(signals, low, modules="numpy", cse=True),
+            sp.lambdify(signals, high, modules="numpy", cse=True),
+            vec([th], sep.G), vec([th], sep.G.jacobian(th)))

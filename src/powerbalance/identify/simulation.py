@@ -19,9 +19,11 @@ and reports the row.
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core.errors import NumbaExperimentalFeatureWarning
 
 __all__ = ["simulate_log", "choose_substeps", "SimulationError"]
 
@@ -32,9 +34,17 @@ class SimulationError(RuntimeError):
     """The model's simulation along the log went non-finite."""
 
 
-@njit(cache=False)
-def _field(rhs, z, w, theta, n, q, sens, out):
-    v = rhs(z[:n], w, theta)
+_V1 = types.float64[::1]
+_V2 = types.float64[:, ::1]
+#: ``rhs_into(x, u_p, theta, out)``: writes ``col(f + g u_p, df/dx, df/dtheta)`` into ``out``
+RHS_TYPE = types.FunctionType(types.void(_V1, _V1, _V1, _V1))
+
+
+@njit(cache=True)
+def _field(rhs, z, w, theta, n, q, sens, xb, v, out):
+    for i in range(n):
+        xb[i] = z[i]
+    rhs(xb, w, theta, v)
     for i in range(n):
         out[i] = v[i]
     if not sens:
@@ -56,8 +66,7 @@ def _field(rhs, z, w, theta, n, q, sens, out):
             out[s_0 + i * n + j] = acc
 
 
-@njit(cache=False)
-def _rk4(rhs, t, U, x0, theta, substeps, sens, Z):
+def _rk4_py(rhs, t, U, x0, theta, substeps, sens, Z):
     N = t.shape[0]
     n = x0.shape[0]
     q = theta.shape[0]
@@ -72,6 +81,8 @@ def _rk4(rhs, t, U, x0, theta, substeps, sens, Z):
     k3 = np.empty(m)
     k4 = np.empty(m)
     tmp = np.empty(m)
+    xb = np.empty(n)
+    v = np.empty(n + n * n + n * q)
     w = np.empty(U.shape[1])
     Z[0, :] = z
     for r in range(N - 1):
@@ -83,20 +94,20 @@ def _rk4(rhs, t, U, x0, theta, substeps, sens, Z):
             a2 = (s + 1.0) / substeps
             for j in range(U.shape[1]):
                 w[j] = U[r, j] + a0 * (U[r + 1, j] - U[r, j])
-            _field(rhs, z, w, theta, n, q, sens, k1)
+            _field(rhs, z, w, theta, n, q, sens, xb, v, k1)
             for j in range(U.shape[1]):
                 w[j] = U[r, j] + a1 * (U[r + 1, j] - U[r, j])
             for i in range(m):
                 tmp[i] = z[i] + 0.5 * h * k1[i]
-            _field(rhs, tmp, w, theta, n, q, sens, k2)
+            _field(rhs, tmp, w, theta, n, q, sens, xb, v, k2)
             for i in range(m):
                 tmp[i] = z[i] + 0.5 * h * k2[i]
-            _field(rhs, tmp, w, theta, n, q, sens, k3)
+            _field(rhs, tmp, w, theta, n, q, sens, xb, v, k3)
             for j in range(U.shape[1]):
                 w[j] = U[r, j] + a2 * (U[r + 1, j] - U[r, j])
             for i in range(m):
                 tmp[i] = z[i] + h * k3[i]
-            _field(rhs, tmp, w, theta, n, q, sens, k4)
+            _field(rhs, tmp, w, theta, n, q, sens, xb, v, k4)
             for i in range(m):
                 z[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
         for i in range(m):
@@ -106,14 +117,39 @@ def _rk4(rhs, t, U, x0, theta, substeps, sens, Z):
     return -1
 
 
+_RK4 = []
+
+
+def _rk4():
+    """The RK4 loop, compiled once for every model (the model is a first-class function argument; disk cache)."""
+    if not _RK4:
+        sig = types.int64(RHS_TYPE, _V1, _V2, _V1, _V1, types.int64, types.boolean, _V2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
+            _RK4.append(njit(sig, cache=True)(_rk4_py))
+    return _RK4[0]
+
+
+def rhs_into(rhs):
+    """Wrap a compiled ``rhs(x, u_p, theta) -> array`` as the ``rhs_into(x, u_p, theta, out)`` of :data:`RHS_TYPE`."""
+    @njit
+    def into(x, w, theta, out):
+        v = rhs(x, w, theta)
+        for i in range(out.shape[0]):
+            out[i] = v[i]
+
+    return into
+
+
 def choose_substeps(rhs, t, x, u_p, theta, *, rows: int = 200) -> int:
     """RK4 substeps per log step so that ``rho(df/dx) h <= 0.2`` at sampled rows of the log."""
-    n = x.shape[1]
+    n, q = x.shape[1], len(theta)
+    v = np.empty(n + n * n + n * q)
     idx = np.unique(np.linspace(0, x.shape[0] - 1, min(rows, x.shape[0])).astype(int))
     rho = 0.0
     theta = np.asarray(theta, dtype=float)
     for k in idx:
-        v = np.asarray(rhs(np.ascontiguousarray(x[k]), np.ascontiguousarray(u_p[k]), theta))
+        rhs(np.ascontiguousarray(x[k]), np.ascontiguousarray(u_p[k]), theta, v)
         J = v[n:n + n * n].reshape(n, n)
         if np.all(np.isfinite(J)):
             rho = max(rho, float(np.max(np.abs(np.linalg.eigvals(J)))))
@@ -126,7 +162,7 @@ def simulate_log(rhs, t, u_p, x0, theta, *, substeps: int = 1, sensitivities: bo
 
     Parameters
     ----------
-    rhs : compiled kernel of :meth:`Problem.rhs_kernel`
+    rhs : ``rhs_into`` kernel of :meth:`Problem.rhs_kernel` (:data:`RHS_TYPE`)
     t : ndarray (N,)
     u_p : ndarray (N, n_p)      ports, linear between samples
     x0 : ndarray (n,)
@@ -150,8 +186,10 @@ def simulate_log(rhs, t, u_p, x0, theta, *, substeps: int = 1, sensitivities: bo
     n, q = x0.shape[0], theta.shape[0]
     width = n + n * q + n * n if sensitivities else n
     Z = np.empty((t.shape[0], width))
-    bad = _rk4(rhs, np.ascontiguousarray(t, dtype=float), np.ascontiguousarray(u_p, dtype=float), x0, theta,
-               int(substeps), bool(sensitivities), Z)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
+        bad = _rk4()(rhs, np.ascontiguousarray(t, dtype=float), np.ascontiguousarray(u_p, dtype=float), x0,
+                     theta, int(substeps), bool(sensitivities), Z)
     if bad >= 0:
         raise SimulationError(f"simulation at theta = {theta.tolist()} went non-finite at row {bad} "
                               f"(t = {t[bad]:.6g})")

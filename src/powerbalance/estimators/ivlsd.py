@@ -1,0 +1,323 @@
+"""IV-LS+D: LS+D whose least-squares first stage uses instruments from an auxiliary model (noise-aware).
+
+Under measurement noise ``x_m = x + v`` the regressor ``Omega`` holds filtered
+products of noisy states, so ``int Omega Omega^T`` and ``int Omega Y`` of the
+least-squares first stage of :class:`~powerbalance.estimators.LSDEstimator`
+collect products of the noise that do not average out (errors in variables):
+its estimate of ``G(theta)`` is biased, whatever the gain or forgetting.
+This estimator replaces them by the cross moments with an *instrument* ``Z``
+that is correlated with the noise-free ``Omega`` but not with the noise::
+
+    M' = -beta M + Z Omega^T,        M(0) = 0
+    N' = -beta N + Z Y,              N(0) = 0
+    psi' = -beta psi,                psi(0) = 1 / f0
+
+``Z = Omega(x_a)`` is the same regressor (same power balance, same filters)
+evaluated along an *auxiliary model* of the loop run inside the estimator at
+the current estimate::
+
+    x_a' = f(x_a, theta_m) + g(x_a, theta_m) u_pa,   u_pa = col(u_a(x_a, theta_m, t), E(t)),
+    theta_m = clip(theta_hat, model_lower, model_upper)
+
+where ``u_a`` is the controller of the loop applied to ``x_a`` (a *closed-loop*
+auxiliary model: the circuit's ``x1`` has no dissipation, so a copy driven open
+loop would drift) or, for an open-loop experiment
+(:class:`~powerbalance.inputs.OpenLoop`), the same prescribed input. The
+estimator sees only ``(Y, Omega)``, as every estimator of the library, so it
+needs no access to the measured state or the applied input.
+
+Mixing (the IV form of LS+D's): ``M`` is not symmetric; with its singular
+values ``s_i`` and singular vectors ``M = U diag(s) V^T``::
+
+    Delta = prod_i s_i / sqrt(s_i^2 + psi^2)    ( = |det M| / sqrt(det(M^T M + psi^2 I)) )
+    calY  = V diag(c_i) U^T N,   c_i = Delta / s_i = prod_{j != i} r_j / sqrt(s_i^2 + psi^2)
+
+so ``N = M G`` (exact regression) gives ``calY = Delta G`` to rounding, ``0 <= Delta < 1``
+and each excited direction saturates, as for LS+D (which this reduces to, with
+``s / sqrt(s^2 + psi^2)`` in place of ``lambda / (lambda + psi)``, when ``Z = Omega``).
+The second stage is eq. (thet) of :class:`~powerbalance.estimators.mixing.MixingEstimator`,
+unchanged.
+
+Noise-free, ``Y = Omega^T G(theta)`` holds exactly, so ``N = M G`` whatever
+``Z`` is: the auxiliary model only has to make ``M`` non-singular; it need
+not match the plant (it does not while ``theta_hat`` is wrong). Under noise,
+``Z`` is a deterministic function of ``theta_hat``'s past, which depends on the
+noise only through the slowly varying first-stage estimate, so the cross
+moments lose the noise products; what remains is variance, and the weak
+correlation of ``theta_hat`` with the noise.
+
+State: ``[M (p*p), N (p), psi, t, x_a (n), z_a (regression filter states), theta_hat (q)]``.
+
+Parameters
+----------
+G, T, P, gamma, theta0, G_jacobian, projection, f0, beta, theta_g0
+    As for :class:`~powerbalance.estimators.LSDEstimator`.
+plant : Plant
+    The model of the plant (its ``f``, ``g``, ``h`` at ``theta_m``).
+regression : FilteredRegression
+    The regression of the loop (same filter): ``Z`` is its ``Omega`` along ``x_a``.
+controller : CertaintyEquivalentController or OpenLoop (an AbstractInput)
+    What drives the auxiliary model: ``u_a = controller(x_a, theta_m, t)``.
+x0 : array_like (n,)
+    Initial state of the auxiliary model (the nominal initial state of the plant).
+sources : array_like or callable ``t -> (n_p - m,)``, optional
+    Known external sources ``E``, as for :func:`powerbalance.simulate`.
+model_lower, model_upper : array_like (q,), optional
+    Bounds of ``theta_m`` (default ``-inf``, ``inf``): keep the model defined
+    (the circuit's ``f`` divides by ``theta1^alpha``).
+
+Notes
+-----
+The continuous face (:meth:`rhs`, used by :func:`powerbalance.simulate`) is the
+reference. The sampled face (:meth:`update`) holds ``Z``, ``Omega``, ``Y`` over
+a step (as LS+D) and advances the auxiliary model over the step with scipy's
+``solve_ivp`` (Radau) at the held ``theta_m``: correct at any step, but a
+Python-speed step; it has no compiled step (:meth:`compiled_step` raises).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from numba import njit
+from scipy.integrate import solve_ivp
+
+from .._validation import as_vector, nonnegative_scalar, positive_scalar, reject_unknown
+from ..control import AbstractInput
+from ..model import Plant
+from ..regression import FilteredRegression
+from . import _kernels as K
+from . import _kernels_ext as KX
+from .mixing import MixingEstimator
+
+__all__ = ["IVLSDEstimator", "iv_mixing"]
+
+
+@njit(cache=True)
+def iv_mixing(M, N, psi, calY):
+    """Mixing of a (non-symmetric) cross-moment pair ``(M, N)``; returns ``Delta`` (see the module docstring)."""
+    p = M.shape[0]
+    U, s, Vt = np.linalg.svd(M)
+    r = np.empty(p)
+    d = np.empty(p)
+    for i in range(p):
+        d[i] = np.sqrt(s[i] * s[i] + psi * psi)
+        r[i] = s[i] / d[i] if d[i] > 0.0 else 0.0
+    delta = 1.0
+    for i in range(p):
+        delta *= r[i]
+    for k in range(p):
+        calY[k] = 0.0
+    for i in range(p):
+        if not d[i] > 0.0:
+            continue
+        c = 1.0 / d[i]
+        for j in range(p):
+            if j != i:
+                c *= r[j]
+        uN = 0.0
+        for k in range(p):
+            uN += U[k, i] * N[k]
+        for k in range(p):
+            calY[k] += c * uN * Vt[i, k]
+    return delta
+
+
+@njit(cache=True)
+def iv_mix(work, params, p, q, calY):
+    M = work[:p * p].reshape(p, p)
+    N = work[p * p:p * p + p]
+    return iv_mixing(np.ascontiguousarray(M), N.copy(), work[p * p + p], calY)
+
+
+class IVLSDEstimator(MixingEstimator):
+    __doc__ = __doc__
+
+    _mix_kernel = staticmethod(iv_mix)
+
+    def __init__(self, *, G: Callable, T, P, gamma, theta0, plant, regression, controller, x0, sources=None,
+                 f0=1e4, beta=0.0, theta_g0=None, model_lower=None, model_upper=None,
+                 G_jacobian: Callable | None = None, projection=None, **kwargs):
+        reject_unknown("IVLSDEstimator", kwargs)
+        if not isinstance(plant, Plant):
+            raise TypeError(f"plant: expected a Plant, got {type(plant).__name__}")
+        if not isinstance(regression, FilteredRegression):
+            raise TypeError(f"regression: expected a FilteredRegression, got {type(regression).__name__}")
+        if not isinstance(controller, AbstractInput):
+            raise TypeError(f"controller: expected a CertaintyEquivalentController or OpenLoop, "
+                            f"got {type(controller).__name__}")
+        p = None if theta_g0 is None else as_vector("theta_g0", theta_g0).size
+        self._init_second_stage(G=G, T=T, P=P, gamma=gamma, theta0=theta0, p=p,
+                                p_name="G" if theta_g0 is None else "theta_g0", G_jacobian=G_jacobian)
+        if regression.p != self.p:
+            raise ValueError(f"regression: expected p = {self.p} regressors (from G), got p = {regression.p}")
+        if plant.q != self.q:
+            raise ValueError(f"plant: expected q = {self.q} parameters (from theta0), got q = {plant.q}")
+        self.f0 = positive_scalar("f0", f0)
+        self.beta = nonnegative_scalar("beta", beta)
+        self.theta_g0 = np.zeros(self.p) if theta_g0 is None else as_vector("theta_g0", theta_g0, self.p)
+        self.plant, self.regression, self.controller = plant, regression, controller
+        self.x0 = as_vector("x0", x0, plant.n)
+        nE = plant.n_sources
+        if sources is None:
+            if nE:
+                raise ValueError(f"sources: the plant has {nE} external source(s); expected a callable or an array")
+            self._sources = lambda t: np.zeros(0)
+        elif callable(sources):
+            self._sources = sources
+        else:
+            E = as_vector("sources", sources, nE)
+            self._sources = lambda t: E
+        q = self.q
+        self.model_lower = np.full(q, -np.inf) if model_lower is None else as_vector("model_lower", model_lower, q)
+        self.model_upper = np.full(q, np.inf) if model_upper is None else as_vector("model_upper", model_upper, q)
+        if np.any(self.model_lower > self.model_upper):
+            raise ValueError("model_lower, model_upper: expected model_lower <= model_upper")
+        p = self.p
+        self._nM = p * p + p + 1          # M, N, psi
+        self._o_t = self._nM               # clock
+        self._o_x = self._nM + 1           # x_a
+        self._o_z = self._o_x + plant.n    # z_a
+        self._n1 = self._o_z + regression.n_states
+        self._params = np.concatenate([[self.beta, self.gamma], self._PT.ravel(), self.theta_g0, [self.f0]])
+        self._finish_init(projection)
+        self.backend = "python"
+
+    # -- auxiliary model ------------------------------------------------
+    def model_theta(self, theta_hat) -> np.ndarray:
+        """``theta_m = clip(theta_hat, model_lower, model_upper)``: the parameters of the auxiliary model."""
+        return np.minimum(np.maximum(np.asarray(theta_hat, dtype=float), self.model_lower), self.model_upper)
+
+    def _aux_ports(self, t, xa, th_m):
+        u = np.atleast_1d(np.asarray(self.controller(xa, th_m, t), dtype=float))
+        u_p = np.concatenate([u, np.atleast_1d(np.asarray(self._sources(t), dtype=float))])
+        return u_p, self.plant.output(xa, u_p, th_m)
+
+    def _aux_field(self, t, xa, za, th_m):
+        """``(dx_a, dz_a, Z)`` of the auxiliary model and its regressor."""
+        u_p, y_p = self._aux_ports(t, xa, th_m)
+        dxa = self.plant.dynamics(xa, u_p, th_m)
+        dza, _, Z = self.regression.evaluate(za, xa, u_p, y_p)
+        return dxa, dza, Z
+
+    def _first_initial(self) -> np.ndarray:
+        p = self.p
+        th_m = self.model_theta(self.theta0)
+        u_p, y_p = self._aux_ports(0.0, self.x0, th_m)
+        z0 = self.regression.initial_state(self.x0, u_p, y_p)
+        return np.concatenate([np.zeros(p * p + p), [1.0 / self.f0, 0.0], self.x0, z0])
+
+    # -- continuous-time face --------------------------------------------
+    def rhs(self, state, y, omega) -> np.ndarray:
+        """Vector field: cross moments, auxiliary model, eq. (thet) (projected when a set is given)."""
+        state = np.ascontiguousarray(state, dtype=float)
+        p, n1 = self.p, self._n1
+        th = state[n1:]
+        th_m = self.model_theta(th)
+        t = state[self._o_t]
+        xa = state[self._o_x:self._o_z]
+        za = state[self._o_z:n1]
+        dxa, dza, Z = self._aux_field(t, xa, za, th_m)
+        omega = np.asarray(omega, dtype=float).reshape(p, -1)
+        y = np.asarray(y, dtype=float).reshape(-1)
+        M = state[:p * p].reshape(p, p)
+        N = state[p * p:p * p + p]
+        d = np.empty(state.size)
+        d[:p * p] = (Z @ omega.T - self.beta * M).ravel()
+        d[p * p:p * p + p] = Z @ y - self.beta * N
+        d[p * p + p] = -self.beta * state[p * p + p]
+        d[self._o_t] = 1.0
+        d[self._o_x:self._o_z] = dxa
+        d[self._o_z:n1] = dza
+        delta, calY = self._mix(state)
+        G_hat = np.asarray(self.G(th), dtype=float)
+        d_th = K.second_stage_field(delta, calY, G_hat, self._PT, self.gamma)
+        if self.projection is not None:
+            d_th = np.asarray(self.projection.tangent(th, d_th, self._W), dtype=float)
+        d[n1:] = d_th
+        return d
+
+    # -- sampled-data face -------------------------------------------------
+    def compiled_step(self):
+        raise TypeError("compiled_step: IVLSDEstimator runs its auxiliary model from Python (backend 'python'); "
+                        "use update() or the continuous face (simulate)")
+
+    def _step(self, y, omega, dt) -> int:
+        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(omega))):
+            return K.BAD_INPUT
+        work = self._state.copy()
+        p, q, n1 = self.p, self.q, self._n1
+        th = work[n1:].copy()
+        th_m = self.model_theta(th)
+        t = work[self._o_t]
+        nx = self.plant.n
+        s0 = work[self._o_x:n1].copy()
+        _, _, Z = self._aux_field(t, s0[:nx], s0[nx:], th_m)
+
+        def field(tt, s):
+            dxa, dza, _ = self._aux_field(tt, s[:nx], s[nx:], th_m)
+            return np.concatenate([dxa, dza])
+
+        sol = solve_ivp(field, (t, t + dt), s0, method="Radau", rtol=1e-8, atol=1e-10)
+        if not sol.success:
+            return K.BAD_RESULT
+        work[self._o_x:n1] = sol.y[:, -1]
+        work[self._o_t] = t + dt
+        b = self.beta
+        e = np.exp(-b * dt)
+        w = dt if b == 0.0 else -np.expm1(-b * dt) / b
+        M = work[:p * p].reshape(p, p)
+        M[...] = e * M + w * (Z @ omega.T)
+        work[p * p:p * p + p] = e * work[p * p:p * p + p] + w * (Z @ y)
+        work[p * p + p] *= e
+        calY = np.empty(p)
+        delta = iv_mix(work, self._params, p, q, calY)
+        self._aux[0] = delta
+        self._aux[1:] = calY
+        if not (np.isfinite(delta) and np.all(np.isfinite(calY)) and np.all(np.isfinite(work))):
+            return K.BAD_RESULT
+        G_hat = np.asarray(self.G(th), dtype=float)
+        J_G = self.jacobian_G(th)
+        status = _second_stage_py(work, self._params, n1, G_hat, J_G, dt, p, q, self._aux)
+        if status == K.OK and self.projection is not None:
+            work[n1:] = np.asarray(self.projection.project(work[n1:], self._W), dtype=float)
+            if not np.all(np.isfinite(work[n1:])):
+                status = K.BAD_RESULT
+        if status == K.OK:
+            self._state = work
+        return status
+
+    # -- reported quantities ---------------------------------------------
+    @property
+    def information(self) -> np.ndarray:
+        """``M = int_0^t e^{-beta (t - s)} Z Omega^T ds`` (the instrumented cross moment)."""
+        p = self.p
+        return self._state[:p * p].reshape(p, p).copy()
+
+    @property
+    def psi(self) -> float:
+        return float(self._state[self.p * self.p + self.p])
+
+    @property
+    def theta_g(self) -> np.ndarray:
+        """IV estimate of ``G(theta)``: ``(M + psi I)^{-1} (N + psi theta_g0)``."""
+        p = self.p
+        N = self._state[p * p:p * p + p]
+        with np.errstate(all="ignore"):
+            return np.linalg.solve(self.information + self.psi * np.eye(p), N + self.psi * self.theta_g0)
+
+    @property
+    def aux_state(self) -> np.ndarray:
+        """State ``x_a`` of the auxiliary model."""
+        return self._state[self._o_x:self._o_z].copy()
+
+
+def _second_stage_py(work, params, n1, G_hat, J_G, dt, p, q, aux):
+    """The exponential-Euler second stage of the mixing estimators on the last ``q`` entries of ``work``."""
+    # KX.second_stage reads theta_hat as the last q entries of work[n1 - p - p*p:]; give it a view of that shape.
+    view = np.concatenate([np.zeros(p + p * p), work[n1:]])
+    status = KX.second_stage(view, params, p + p * p, np.ascontiguousarray(G_hat), np.ascontiguousarray(J_G),
+                             dt, p, q, aux)
+    work[n1:] = view[p + p * p:]
+    return status
