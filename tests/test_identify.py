@@ -28,10 +28,10 @@ def _relerr(res, name):
 @pytest.mark.parametrize("name", sorted(rigs.RIGS))
 def test_noise_free_log_gives_the_parameters(name):
     res = identify(rigs.rig(name).model(), rigs.make_log(name, **SHORT))
-    assert res.method["name"] == "oe"
-    assert np.max(_relerr(res, name)) < 1e-5
-    ls = identify(rigs.rig(name).model(), rigs.make_log(name, **SHORT), method="ls")
-    assert np.max(_relerr(ls, name)) < 1e-8
+    assert res.method["name"] == "ls" and "noise-free" in res.method["why"]
+    assert np.max(_relerr(res, name)) < 1e-8
+    oe = identify(rigs.rig(name).model(), rigs.make_log(name, **SHORT), method="oe")
+    assert np.max(_relerr(oe, name)) < 1e-5
 
 
 def test_vectorised_regression_equals_the_per_sample_filters():
@@ -105,7 +105,7 @@ def test_output_error_beats_least_squares_at_20db():
 def test_irregular_stamps_and_renamed_columns():
     name = "duffing"
     df = rigs.make_log(name, jitter=0.3, seed=1, **SHORT).rename(columns={"q": "pos", "v": "vel", "u": "force"})
-    res = identify(rigs.rig(name).model(), df, columns={"pos": "q", "vel": "v", "force": "u"})
+    res = identify(rigs.rig(name).model(), df, columns={"pos": "q", "vel": "v", "force": "u"}, method="oe")
     assert np.max(_relerr(res, name)) < 1e-5
     assert any("irregular" in n for n in res.notes)
 

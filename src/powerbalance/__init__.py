@@ -36,7 +36,10 @@ _SYMBOLIC = ("DissipativeModel", "check_monotone", "euler_lagrange", "port_hamil
 
 # Model files (issue 9): TOML -> DissipativeModel, expressions parsed without eval; sympy imported on first use.
 _MODELFILE = {"load_model": "modelfile", "ModelFileError": "modelfile", "parse_expression": "symbolic.parse",
-              "ExpressionError": "symbolic.parse"}
+              "ExpressionError": "symbolic.parse",
+              # identification from logs (issue 9), imported on first use
+              "identify": "identify", "Identification": "identify", "IdentificationError": "identify",
+              "LogError": "identify", "default_filter": "identify", "filter_bank": "filterbank"}
 __all__ += list(_MODELFILE)
 
 

@@ -34,6 +34,7 @@ __all__ = ["identify", "default_filter"]
 
 METHODS = ("auto", "ls", "iv", "oe")
 IDENTIFIABILITY_TOL = 1e-10
+NOISE_FREE = 1e-6
 
 
 def default_filter(t, x) -> LTIFilter:
@@ -143,12 +144,20 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
     states, ports, outputs = _names_for(model, names)
     log = read_log(data, states=states, ports=ports, outputs=outputs, columns=columns, gaps=gaps)
     notes = list(log.notes)
-    chosen = "oe" if (method == "auto" and problem.has_dynamics) else ("ls" if method == "auto" else method)
+    sigma = noise_std(log.x)
+    spread = np.std(log.x, axis=0)
+    clean = bool(np.all(sigma <= NOISE_FREE * np.maximum(spread, 1e-300)))
+    chosen = method
+    if method == "auto":
+        chosen = "oe" if (problem.has_dynamics and not clean) else "ls"
     why = {"oe": "the model has dynamics: output error (consistent under white measurement noise) started from "
                  "instrumental variables started from PBEP least squares",
            "iv": "asked for: PBEP least squares, then iterated instrumental variables",
-           "ls": "PBEP least squares" + ("" if problem.has_dynamics else
-                                          " (the model has no dynamics: instruments and output error need them)")}
+           "ls": "PBEP least squares" + (
+               f" (the log is noise-free: noise below {NOISE_FREE:g} of every state's spread by fourth "
+               "differences, and the regression is then exact)" if clean and method == "auto" else
+               "" if problem.has_dynamics else
+               " (the model has no dynamics: instruments and output error need them)")}
     if chosen in ("iv", "oe") and not problem.has_dynamics:
         raise IdentificationError(f"method: {chosen!r} simulates the model, but {problem.name!r} has no dynamics; "
                                   "give dynamics= (or a model file's `dynamics`) or use method='ls'")
@@ -157,7 +166,6 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
     F = as_filter(filter) if filter is not None else default_filter(log.t, log.x)
     problem.set_filter(F)
     t, x, u_p, y_p = log.t, log.x, log.u_p, log.y_p
-    sigma = noise_std(x)
     steps = []
     Y, Omega = regression_from_log(problem, t, x, u_p, y_p)
     fit = least_squares_G(Y, Omega)
@@ -210,7 +218,7 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
         info = JG.T @ Wg @ JG
         cov = np.linalg.pinv(info)
         G_hat, G_cov = fit.G, fit.cov
-        if chosen == "ls" and np.any(sigma > 0):
+        if chosen == "ls" and not clean:
             notes.append("least squares on noisy data is biased (errors in variables); with dynamics, "
                          "method='oe' removes it")
     tscale = np.maximum(np.abs(theta), 1e-12)

@@ -56,13 +56,16 @@ class Fit:
 
 
 def noise_std(x: np.ndarray) -> np.ndarray:
-    """Per-column white-noise level from second differences: ``std(x_{k+1} - 2 x_k + x_{k-1}) / sqrt(6)``.
+    """Per-column white-noise level from fourth differences: ``std(D4 x) / sqrt(70)``.
 
-    For a signal that is smooth at the sample rate the second difference is
-    the noise's (variance ``6 sigma^2``) plus ``h^2 x''``, negligible.
+    White noise of variance ``sigma^2`` gives the fourth difference ``D4`` the
+    variance ``70 sigma^2`` (70 is the sum of the squared binomial coefficients
+    1, 4, 6, 4, 1); a signal smooth at the sample rate contributes ``h^4`` times
+    its fourth derivative, e.g. ``2.5e-8`` of its amplitude for a 2 Hz line
+    sampled at 1 kHz, so noise-free logs read as such.
     """
-    d2 = x[2:] - 2.0 * x[1:-1] + x[:-2]
-    return np.sqrt(np.mean(d2 ** 2, axis=0) / 6.0)
+    d4 = x[4:] - 4.0 * x[3:-1] + 6.0 * x[2:-2] - 4.0 * x[1:-3] + x[:-4]
+    return np.sqrt(np.mean(d4 ** 2, axis=0) / 70.0)
 
 
 def regression_from_log(problem, t, x, u_p, y_p):
