@@ -8,8 +8,9 @@ Parts (``python benchmarks/bench_identify.py PART [--seeds N] [--out DIR]``):
   fit started at the truth (the anchor: same criterion, started where no local minimum can catch it);
   coverage of the 95 % intervals.
 * ``anchor``    what a user would write instead: ``scipy.optimize.least_squares`` over a
-  ``solve_ivp`` simulation (finite-difference Jacobian, ``np.interp`` input), started from all
-  ones and from +-20 % of the truth; accuracy and time against ``identify`` on the same logs.
+  ``solve_ivp`` simulation (finite-difference Jacobian, ``np.interp`` input, at most 60
+  evaluations of the residual), started from all ones and from +-20 % of the truth; accuracy
+  and time against ``identify`` on the same logs.
 * ``speed``     ``identify(method="ls")`` and the default path on a 60 000-row log against
   filtering the same regression with ``scipy.signal.lsim`` (one call per channel; and one call
   with all channels as a block-diagonal system) and solving with ``numpy.linalg.lstsq``;
@@ -93,7 +94,8 @@ def accuracy(seeds: int):
 
 
 def _anchor_fit(name, df, start):
-    """The lean user baseline: least_squares over solve_ivp (LSODA), finite-difference Jacobian."""
+    """The lean user baseline: least_squares over solve_ivp (RK45, rtol 1e-6: the rigs are not stiff),
+    finite-difference Jacobian, x(0) fitted too, residuals scaled by each state's spread."""
     from scipy.integrate import solve_ivp
     from scipy.optimize import least_squares
 
@@ -109,7 +111,7 @@ def _anchor_fit(name, df, start):
         def rhs(tt, z):
             return f(z, th) + g(z, th)[:, 0] * np.interp(tt, t, u)
 
-        sol = solve_ivp(rhs, (t[0], t[-1]), p[-2:], t_eval=t, method="LSODA", rtol=1e-7, atol=1e-9)
+        sol = solve_ivp(rhs, (t[0], t[-1]), p[-2:], t_eval=t, method="RK45", rtol=1e-6, atol=1e-8)
         if not sol.success or sol.y.shape[1] != t.size:
             return np.full(x.size, 1e6)
         return ((sol.y.T - x) / x.std(axis=0)).ravel()
@@ -118,7 +120,7 @@ def _anchor_fit(name, df, start):
     lo = np.r_[np.zeros(len(start)), -np.inf, -np.inf]
     t0 = time.perf_counter()
     sol = least_squares(resid, np.maximum(p0, lo + 1e-6), bounds=(lo, np.inf), method="trf", x_scale="jac",
-                        max_nfev=200)
+                        max_nfev=60)
     return sol.x[:-2], time.perf_counter() - t0, int(sol.nfev)
 
 

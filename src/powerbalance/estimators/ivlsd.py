@@ -137,8 +137,8 @@ class IVLSDEstimator(MixingEstimator):
     _mix_kernel = staticmethod(iv_mix)
 
     def __init__(self, *, G: Callable, T, P, gamma, theta0, plant, regression, controller, x0, sources=None,
-                 f0=1e4, beta=0.0, theta_g0=None, model_lower=None, model_upper=None,
-                 G_jacobian: Callable | None = None, projection=None, **kwargs):
+                 f0=1e4, beta=0.0, theta_g0=None, model_lower=None, model_upper=None, T_span=None,
+                 c_max=None, G_jacobian: Callable | None = None, projection=None, **kwargs):
         reject_unknown("IVLSDEstimator", kwargs)
         if not isinstance(plant, Plant):
             raise TypeError(f"plant: expected a Plant, got {type(plant).__name__}")
@@ -150,13 +150,14 @@ class IVLSDEstimator(MixingEstimator):
         p = None if theta_g0 is None else as_vector("theta_g0", theta_g0).size
         self._init_second_stage(G=G, T=T, P=P, gamma=gamma, theta0=theta0, p=p,
                                 p_name="G" if theta_g0 is None else "theta_g0", G_jacobian=G_jacobian)
-        if regression.p != self.p:
-            raise ValueError(f"regression: expected p = {self.p} regressors (from G), got p = {regression.p}")
-        if plant.q != self.q:
-            raise ValueError(f"plant: expected q = {self.q} parameters (from theta0), got q = {plant.q}")
+        p, q = self.p, self.q
+        if regression.p != p:
+            raise ValueError(f"regression: expected p = {p} regressors (from G), got p = {regression.p}")
+        if plant.q != q:
+            raise ValueError(f"plant: expected q = {q} parameters (from theta0), got q = {plant.q}")
         self.f0 = positive_scalar("f0", f0)
         self.beta = nonnegative_scalar("beta", beta)
-        self.theta_g0 = np.zeros(self.p) if theta_g0 is None else as_vector("theta_g0", theta_g0, self.p)
+        self.theta_g0 = np.zeros(p) if theta_g0 is None else as_vector("theta_g0", theta_g0, p)
         self.plant, self.regression, self.controller = plant, regression, controller
         self.x0 = as_vector("x0", x0, plant.n)
         nE = plant.n_sources
@@ -169,17 +170,23 @@ class IVLSDEstimator(MixingEstimator):
         else:
             E = as_vector("sources", sources, nE)
             self._sources = lambda t: E
-        q = self.q
         self.model_lower = np.full(q, -np.inf) if model_lower is None else as_vector("model_lower", model_lower, q)
         self.model_upper = np.full(q, np.inf) if model_upper is None else as_vector("model_upper", model_upper, q)
         if np.any(self.model_lower > self.model_upper):
             raise ValueError("model_lower, model_upper: expected model_lower <= model_upper")
-        p = self.p
-        self._nM = p * p + p + 1          # M, N, psi
-        self._o_t = self._nM               # clock
-        self._o_x = self._nM + 1           # x_a
+        if T_span is None:
+            self.T_span, self.c_max, self._rows = None, None, []
+        else:
+            self.T_span = np.asarray(T_span, dtype=float).reshape(q, p)
+            self.c_max = np.full(q, 1e3) if c_max is None else as_vector("c_max", c_max, q)
+            self._rows = [i for i in range(q) if np.any(self.T_span[i] != 0.0)]
+        self._T0 = self.T.copy()
+        o = p * p + p + 1                  # M, N, psi
+        self._o_t = o                      # clock
+        self._o_x = o + 1                  # x_a
         self._o_z = self._o_x + plant.n    # z_a
-        self._n1 = self._o_z + regression.n_states
+        self._o_R = self._o_z + regression.n_states   # R = int Z Z^T (only with T_span)
+        self._n1 = self._o_R + (p * p if self.T_span is not None else 0)
         self._params = np.concatenate([[self.beta, self.gamma], self._PT.ravel(), self.theta_g0, [self.f0]])
         self._finish_init(projection)
         self.backend = "python"
@@ -206,7 +213,49 @@ class IVLSDEstimator(MixingEstimator):
         th_m = self.model_theta(self.theta0)
         u_p, y_p = self._aux_ports(0.0, self.x0, th_m)
         z0 = self.regression.initial_state(self.x0, u_p, y_p)
-        return np.concatenate([np.zeros(p * p + p), [1.0 / self.f0, 0.0], self.x0, z0])
+        R0 = np.zeros(p * p if self.T_span is not None else 0)
+        return np.concatenate([np.zeros(p * p + p), [1.0 / self.f0, 0.0], self.x0, z0, R0])
+
+    # -- the choice of T ------------------------------------------------
+    def T_of(self, state) -> np.ndarray:
+        """``T(t) = T + diag(c) T_span`` at a flat state (``T`` itself without ``T_span``).
+
+        Each ``c_i`` in ``[0, c_max_i]`` minimises the linearised variance of
+        ``theta_hat_i`` from the scalar equation ``t_i^T G(theta_hat) = t_i^T G_hat``,
+        ``t_i(c) = T_i + c T_span_i``, with ``Cov(G_hat) ~ (R + psi I)^{-1}``
+        (``R = int Z Z^T``)::
+
+            f(c) = t^T C t / (t^T dG/dtheta_i)^2,   c* = (a s1 - b s0) / (d s0 - b s1)
+
+        (``a, b, d = t0^T C t0, t0^T C t1, t1^T C t1``; ``s0, s1 = t0^T j, t1^T j``).
+        """
+        if self.T_span is None:
+            return self._T0
+        p, q, n1 = self.p, self.q, self._n1
+        R = state[self._o_R:n1].reshape(p, p)
+        psi = max(state[p * p + p], 1e-300)
+        lam, V = np.linalg.eigh(0.5 * (R + R.T))
+        C = (V / (np.maximum(lam, 0.0) + psi)) @ V.T
+        th = state[n1:]
+        J = self.jacobian_G(th)
+        T = self._T0.copy()
+        for i in self._rows:
+            t0, t1, j = self._T0[i], self.T_span[i], J[:, i]
+            Ct0, Ct1 = C @ t0, C @ t1
+            a, b, d = t0 @ Ct0, t0 @ Ct1, t1 @ Ct1
+            s0, s1 = t0 @ j, t1 @ j
+            cands = [0.0, self.c_max[i]]
+            den = d * s0 - b * s1
+            if den != 0.0:
+                cands.append(min(max((a * s1 - b * s0) / den, 0.0), self.c_max[i]))
+            best, fbest = 0.0, np.inf
+            for c in cands:
+                sc = s0 + c * s1
+                f = (a + 2 * b * c + d * c * c) / (sc * sc) if sc != 0.0 else np.inf
+                if f < fbest:
+                    best, fbest = c, f
+            T[i] = t0 + best * t1
+        return T
 
     # -- continuous-time face --------------------------------------------
     def rhs(self, state, y, omega) -> np.ndarray:
@@ -217,22 +266,24 @@ class IVLSDEstimator(MixingEstimator):
         th_m = self.model_theta(th)
         t = state[self._o_t]
         xa = state[self._o_x:self._o_z]
-        za = state[self._o_z:n1]
+        za = state[self._o_z:self._o_R]
         dxa, dza, Z = self._aux_field(t, xa, za, th_m)
         omega = np.asarray(omega, dtype=float).reshape(p, -1)
         y = np.asarray(y, dtype=float).reshape(-1)
-        M = state[:p * p].reshape(p, p)
-        N = state[p * p:p * p + p]
+        b = self.beta
         d = np.empty(state.size)
-        d[:p * p] = (Z @ omega.T - self.beta * M).ravel()
-        d[p * p:p * p + p] = Z @ y - self.beta * N
-        d[p * p + p] = -self.beta * state[p * p + p]
+        d[:p * p] = (Z @ omega.T).ravel() - b * state[:p * p]
+        d[p * p:p * p + p] = Z @ y - b * state[p * p:p * p + p]
+        d[p * p + p] = -b * state[p * p + p]
         d[self._o_t] = 1.0
         d[self._o_x:self._o_z] = dxa
-        d[self._o_z:n1] = dza
+        d[self._o_z:self._o_R] = dza
+        if self.T_span is not None:
+            d[self._o_R:n1] = (Z @ Z.T).ravel() - b * state[self._o_R:n1]
         delta, calY = self._mix(state)
         G_hat = np.asarray(self.G(th), dtype=float)
-        d_th = K.second_stage_field(delta, calY, G_hat, self._PT, self.gamma)
+        PT = self._PT if self.T_span is None else self.P @ self.T_of(state)
+        d_th = K.second_stage_field(delta, calY, G_hat, PT, self.gamma)
         if self.projection is not None:
             d_th = np.asarray(self.projection.tangent(th, d_th, self._W), dtype=float)
         d[n1:] = d_th
@@ -252,7 +303,7 @@ class IVLSDEstimator(MixingEstimator):
         th_m = self.model_theta(th)
         t = work[self._o_t]
         nx = self.plant.n
-        s0 = work[self._o_x:n1].copy()
+        s0 = work[self._o_x:self._o_R].copy()
         _, _, Z = self._aux_field(t, s0[:nx], s0[nx:], th_m)
 
         def field(tt, s):
@@ -262,15 +313,16 @@ class IVLSDEstimator(MixingEstimator):
         sol = solve_ivp(field, (t, t + dt), s0, method="Radau", rtol=1e-8, atol=1e-10)
         if not sol.success:
             return K.BAD_RESULT
-        work[self._o_x:n1] = sol.y[:, -1]
+        work[self._o_x:self._o_R] = sol.y[:, -1]
         work[self._o_t] = t + dt
         b = self.beta
         e = np.exp(-b * dt)
         w = dt if b == 0.0 else -np.expm1(-b * dt) / b
-        M = work[:p * p].reshape(p, p)
-        M[...] = e * M + w * (Z @ omega.T)
+        work[:p * p] = e * work[:p * p] + w * (Z @ omega.T).ravel()
         work[p * p:p * p + p] = e * work[p * p:p * p + p] + w * (Z @ y)
         work[p * p + p] *= e
+        if self.T_span is not None:
+            work[self._o_R:n1] = e * work[self._o_R:n1] + w * (Z @ Z.T).ravel()
         calY = np.empty(p)
         delta = iv_mix(work, self._params, p, q, calY)
         self._aux[0] = delta
@@ -279,7 +331,11 @@ class IVLSDEstimator(MixingEstimator):
             return K.BAD_RESULT
         G_hat = np.asarray(self.G(th), dtype=float)
         J_G = self.jacobian_G(th)
-        status = _second_stage_py(work, self._params, n1, G_hat, J_G, dt, p, q, self._aux)
+        params = self._params
+        if self.T_span is not None:
+            params = params.copy()
+            params[2:2 + q * p] = (self.P @ self.T_of(work)).ravel()
+        status = _second_stage_py(work, params, n1, G_hat, J_G, dt, p, q, self._aux)
         if status == K.OK and self.projection is not None:
             work[n1:] = np.asarray(self.projection.project(work[n1:], self._W), dtype=float)
             if not np.all(np.isfinite(work[n1:])):

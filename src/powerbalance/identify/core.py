@@ -79,18 +79,26 @@ def _names_for(model, names):
         tuple(map(str, names.get("outputs", ())))
 
 
+def _combination(v, names, rel):
+    v = v / np.max(np.abs(v))
+    keep = np.flatnonzero(np.abs(v) > 0.05)
+    return {"parameters": [names[i] for i in keep],
+            "combination": " + ".join(f"{v[i]:.3g}*d{names[i]}/{names[i]}" for i in keep),
+            "relative_information": float(rel)}
+
+
 def _unidentified(info, scale, names, tol):
-    """Parameter combinations whose (scaled) information is below ``tol`` times the largest."""
+    """Excitation report (A7) of an information matrix in relative coordinates.
+
+    Returns the combinations whose information is below ``tol`` times the
+    largest (the data cannot separate them), the relative eigenvalues, and
+    the worst-identified combination (smallest eigenvalue) whatever its size.
+    """
     Is = info * np.outer(scale, scale)
     w, V = np.linalg.eigh(0.5 * (Is + Is.T))
     top = max(float(w[-1]), 1e-300)
-    out = []
-    for k in np.flatnonzero(w < tol * top):
-        v = V[:, k] / np.max(np.abs(V[:, k]))
-        involved = [names[i] for i in np.flatnonzero(np.abs(v) > 0.05)]
-        combo = " + ".join(f"{v[i]:.3g}*d{names[i]}/{names[i]}" for i in np.flatnonzero(np.abs(v) > 0.05))
-        out.append({"parameters": involved, "combination": combo, "relative_information": float(w[k] / top)})
-    return out, (w / top).tolist()
+    weak = [_combination(V[:, k], names, w[k] / top) for k in np.flatnonzero(w < tol * top)]
+    return weak, (w / top).tolist(), _combination(V[:, 0], names, w[0] / top)
 
 
 def identify(model, data, *, method: str = "auto", filter=None, columns=None, names=None, bounds=None,
@@ -170,7 +178,7 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
     Y, Omega = regression_from_log(problem, t, x, u_p, y_p)
     fit = least_squares_G(Y, Omega)
     gscale = np.maximum(np.abs(fit.G), 1e-12 * max(1.0, float(np.max(np.abs(fit.G)))))
-    weak_G, sv_G = _unidentified(fit.info, gscale, list(problem.G_names), IDENTIFIABILITY_TOL)
+    weak_G, sv_G, worst_G = _unidentified(fit.info, gscale, list(problem.G_names), IDENTIFIABILITY_TOL)
     theta = second_stage(problem, fit, default_starts(problem, fit))
     steps.append({"step": "least squares", "theta": theta.tolist(), "G": fit.G.tolist()})
     substeps = None
@@ -222,7 +230,7 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
             notes.append("least squares on noisy data is biased (errors in variables); with dynamics, "
                          "method='oe' removes it")
     tscale = np.maximum(np.abs(theta), 1e-12)
-    weak, sv = _unidentified(info, tscale, list(problem.params), IDENTIFIABILITY_TOL)
+    weak, sv, worst = _unidentified(info, tscale, list(problem.params), IDENTIFIABILITY_TOL)
     if weak:
         desc = "; ".join(f"{w['combination']} (relative information {w['relative_information']:.2g})" for w in weak)
         raise IdentificationError(
@@ -238,9 +246,11 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
             res[s] = state_res[:, k]
             fitdf[s] = x[:, k]
             fitdf[f"{s} (simulated)"] = x_sim[:, k]
-    excitation = {"G": {"names": list(problem.G_names), "relative_singular_values": sv_G,
-                        "weak": weak_G},
-                  "theta": {"names": P, "relative_singular_values": sv, "weak": weak}}
+    excitation = {"G": {"names": list(problem.G_names), "relative_eigenvalues": sv_G, "weak": weak_G,
+                        "worst": worst_G, "information": "Omega^T Omega of the PBEP regression"},
+                  "theta": {"names": P, "relative_eigenvalues": sv, "weak": weak, "worst": worst,
+                            "information": "J^T J of the output error" if chosen == "oe" else
+                                           "dG^T cov(G_hat)^-1 dG"}}
     meth = {"name": chosen, "asked": method, "why": why[chosen], "steps": steps,
             "filter": {"num": F.num.tolist(), "den": F.den.tolist()},
             "substeps": substeps, "fit_x0": bool(fit_x0 and chosen == "oe")}
