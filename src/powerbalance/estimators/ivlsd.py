@@ -98,6 +98,10 @@ __all__ = ["IVLSDEstimator", "iv_mixing"]
 def iv_mixing(M, N, psi, calY):
     """Mixing of a (non-symmetric) cross-moment pair ``(M, N)``; returns ``Delta`` (see the module docstring)."""
     p = M.shape[0]
+    if not (np.all(np.isfinite(M)) and np.all(np.isfinite(N))):
+        for k in range(p):
+            calY[k] = np.nan
+        return np.nan
     U, s, Vt = np.linalg.svd(M)
     r = np.empty(p)
     d = np.empty(p)
@@ -220,41 +224,26 @@ class IVLSDEstimator(MixingEstimator):
     def T_of(self, state) -> np.ndarray:
         """``T(t) = T + diag(c) T_span`` at a flat state (``T`` itself without ``T_span``).
 
-        Each ``c_i`` in ``[0, c_max_i]`` minimises the linearised variance of
-        ``theta_hat_i`` from the scalar equation ``t_i^T G(theta_hat) = t_i^T G_hat``,
-        ``t_i(c) = T_i + c T_span_i``, with ``Cov(G_hat) ~ (R + psi I)^{-1}``
-        (``R = int Z Z^T``)::
-
-            f(c) = t^T C t / (t^T dG/dtheta_i)^2,   c* = (a s1 - b s0) / (d s0 - b s1)
-
-        (``a, b, d = t0^T C t0, t0^T C t1, t1^T C t1``; ``s0, s1 = t0^T j, t1^T j``).
+        Row ``i`` is ``t_i(c) = T_i + c_i T_span_i`` with ``c_i`` in ``[0, c_max_i]``
+        minimising ``t_i^T C t_i``, the variance of ``t_i^T G_hat`` for
+        ``Cov(G_hat) ~ C = (R + psi I)^{-1}``, ``R = int Z Z^T``: ``c_i = -(T_i^T C T_span_i) /
+        (T_span_i^T C T_span_i)``, clipped. A continuous function of the state; ``c = 0``
+        (``T``) while nothing is excited (``C ~ I / psi``).
         """
         if self.T_span is None:
             return self._T0
-        p, q, n1 = self.p, self.q, self._n1
+        p, n1 = self.p, self._n1
         R = state[self._o_R:n1].reshape(p, p)
         psi = max(state[p * p + p], 1e-300)
         lam, V = np.linalg.eigh(0.5 * (R + R.T))
         C = (V / (np.maximum(lam, 0.0) + psi)) @ V.T
-        th = state[n1:]
-        J = self.jacobian_G(th)
         T = self._T0.copy()
         for i in self._rows:
-            t0, t1, j = self._T0[i], self.T_span[i], J[:, i]
-            Ct0, Ct1 = C @ t0, C @ t1
-            a, b, d = t0 @ Ct0, t0 @ Ct1, t1 @ Ct1
-            s0, s1 = t0 @ j, t1 @ j
-            cands = [0.0, self.c_max[i]]
-            den = d * s0 - b * s1
-            if den != 0.0:
-                cands.append(min(max((a * s1 - b * s0) / den, 0.0), self.c_max[i]))
-            best, fbest = 0.0, np.inf
-            for c in cands:
-                sc = s0 + c * s1
-                f = (a + 2 * b * c + d * c * c) / (sc * sc) if sc != 0.0 else np.inf
-                if f < fbest:
-                    best, fbest = c, f
-            T[i] = t0 + best * t1
+            t0, t1 = self._T0[i], self.T_span[i]
+            Ct1 = C @ t1
+            d = t1 @ Ct1
+            c = -(t0 @ Ct1) / d if d > 0.0 else 0.0
+            T[i] = t0 + min(max(c, 0.0), self.c_max[i]) * t1
         return T
 
     # -- continuous-time face --------------------------------------------

@@ -195,16 +195,17 @@ class Problem:
             F = m._explicit_dynamics()
             exprs = list(F) + list(F.jacobian(m.states)) + list(F.jacobian(m.params))
             n, q = m.n, m.q
-            rhs = m._compile("identify_rhs", exprs, [("x", m.states), ("w", m.ports), ("theta", m.params)],
-                             shape=(n + n * n + n * q,))
-            if m.compile_info["identify_rhs"].backend != "numba":
-                raise ValueError(f"{self.name}: the simulation kernel did not compile with numba "
-                                 f"({m.compile_info['identify_rhs'].reason}); output error needs it")
             self._rhs = _RHS_INTO.get(m)
             if self._rhs is None:
-                from .simulation import rhs_into
+                from ..symbolic.codegen import compile_function
 
-                self._rhs = _RHS_INTO[m] = rhs_into(rhs)
+                rhs, info = compile_function("identify_rhs", exprs, [("x", m.states), ("w", m.ports),
+                                                                     ("theta", m.params)],
+                                             shape=(n + n * n + n * q,), into=True)
+                if info.backend != "numba":
+                    raise ValueError(f"{self.name}: the simulation kernel did not compile with numba ({info.reason}); "
+                                     "the instrumental-variable and output-error steps need it (use method='ls')")
+                self._rhs = _RHS_INTO[m] = rhs
         return self._rhs
 
 

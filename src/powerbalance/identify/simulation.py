@@ -130,17 +130,6 @@ def _rk4():
     return _RK4[0]
 
 
-def rhs_into(rhs):
-    """Wrap a compiled ``rhs(x, u_p, theta) -> array`` as the ``rhs_into(x, u_p, theta, out)`` of :data:`RHS_TYPE`."""
-    @njit
-    def into(x, w, theta, out):
-        v = rhs(x, w, theta)
-        for i in range(out.shape[0]):
-            out[i] = v[i]
-
-    return into
-
-
 def choose_substeps(rhs, t, x, u_p, theta, *, rows: int = 200) -> int:
     """RK4 substeps per log step so that ``rho(df/dx) h <= 0.2`` at sampled rows of the log."""
     n, q = x.shape[1], len(theta)
@@ -181,15 +170,16 @@ def simulate_log(rhs, t, u_p, x0, theta, *, substeps: int = 1, sensitivities: bo
     SimulationError
         When the state goes non-finite (the row is named).
     """
-    x0 = np.ascontiguousarray(x0, dtype=float)
-    theta = np.ascontiguousarray(theta, dtype=float)
+    def arr(a):   # the compiled loop takes writable C arrays (pandas hands out read-only views)
+        return np.require(a, dtype=float, requirements=["C", "W"])
+
+    x0, theta, t, u_p = arr(x0), arr(theta), arr(t), arr(u_p)
     n, q = x0.shape[0], theta.shape[0]
     width = n + n * q + n * n if sensitivities else n
     Z = np.empty((t.shape[0], width))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
-        bad = _rk4()(rhs, np.ascontiguousarray(t, dtype=float), np.ascontiguousarray(u_p, dtype=float), x0,
-                     theta, int(substeps), bool(sensitivities), Z)
+        bad = _rk4()(rhs, t, u_p, x0, theta, int(substeps), bool(sensitivities), Z)
     if bad >= 0:
         raise SimulationError(f"simulation at theta = {theta.tolist()} went non-finite at row {bad} "
                               f"(t = {t[bad]:.6g})")

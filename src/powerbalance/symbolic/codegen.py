@@ -80,7 +80,8 @@ def count_ops_cse(exprs: Sequence[sp.Expr]) -> int:
 
 
 def compile_function(name: str, exprs, args: Sequence[tuple[str, Sequence[sp.Symbol] | sp.Symbol]], *,
-                     shape: tuple[int, ...] = (), solve: tuple | None = None, numba: bool = True):
+                     shape: tuple[int, ...] = (), solve: tuple | None = None, numba: bool = True,
+                     into: bool = False):
     """Generate, compile and probe a numeric function of array arguments.
 
     Parameters
@@ -101,6 +102,10 @@ def compile_function(name: str, exprs, args: Sequence[tuple[str, Sequence[sp.Sym
         ``shape`` is then the shape of ``value``.
     numba : bool
         Try ``numba.njit``; False keeps the Python function.
+    into : bool
+        Generate ``name(*args, out)`` that writes the flat value into ``out``
+        (a 1-D array of ``prod(shape)`` entries) and returns nothing: no
+        allocation per call. Not with ``solve``.
 
     Returns
     -------
@@ -110,6 +115,8 @@ def compile_function(name: str, exprs, args: Sequence[tuple[str, Sequence[sp.Sym
     """
     flat = _flatten(exprs)
     size = int(np.prod(shape)) if shape else 1
+    if into and (solve is not None or not shape):
+        raise ValueError(f"{name}: into=True needs an array value and no mass-matrix solve")
     if len(flat) != size:
         raise ValueError(f"{name}: expected {size} expression(s) for shape {shape}, got {len(flat)}")
     mass = []
@@ -142,11 +149,17 @@ def compile_function(name: str, exprs, args: Sequence[tuple[str, Sequence[sp.Sym
             if safe in used:
                 header.append(f"    {safe.name} = {a_name}[{k}]")
     try:
-        return _generate(name, flat, mass, all_exprs, header, arg_names, args, shape, solve, numba)
+        return _generate(name, flat, mass, all_exprs, header, arg_names, args, shape, solve, numba, into)
     except Exception as exc:  # the code printer does not know a function: evaluate through lambdify instead
         first = next((ln for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)
-        return _lambdified(name, flat, mass, args, shape, solve, f"code generation failed ({first.strip()}); "
-                                                                 "sympy.lambdify (numpy/scipy) used")
+        fn, info = _lambdified(name, flat, mass, args, shape, solve, f"code generation failed ({first.strip()}); "
+                                                                     "sympy.lambdify (numpy/scipy) used")
+        if into:
+            def fn_into(*vals, _fn=fn):
+                vals[-1][:] = np.ravel(_fn(*vals[:-1]))
+
+            return fn_into, info
+        return fn, info
 
 
 def _lambdified(name, flat, mass, args, shape, solve, reason):
@@ -169,7 +182,7 @@ def _lambdified(name, flat, mass, args, shape, solve, reason):
     return fn, CompileInfo(name, "python", reason, "<lambdify>", ops)
 
 
-def _generate(name, flat, mass, all_exprs, header, arg_names, args, shape, solve, numba):
+def _generate(name, flat, mass, all_exprs, header, arg_names, args, shape, solve, numba, into=False):
     nonzero = [(k, e) for k, e in enumerate(all_exprs) if e != 0]
     repl, red = sp.cse([e for _, e in nonzero], symbols=sp.numbered_symbols("_c"))
     ops = int(sum(sp.count_ops(r) for _, r in repl) + sum(sp.count_ops(r) for r in red))
@@ -178,7 +191,13 @@ def _generate(name, flat, mass, all_exprs, header, arg_names, args, shape, solve
         body.append(f"    {s.name} = {_PRINTER.doprint(r)}")
     values = dict(zip([k for k, _ in nonzero], red))
     n_val = len(flat)
-    if solve is None and not shape:
+    if into:
+        body.insert(0, f"    for _k in range({n_val}):\n        _out[_k] = 0.0")
+        for k in range(n_val):
+            if k in values:
+                body.append(f"    _out[{k}] = {_PRINTER.doprint(values[k])}")
+        arg_names = [*arg_names, "_out"]
+    elif solve is None and not shape:
         body.append(f"    return {_PRINTER.doprint(values[0]) if 0 in values else '0.0'}")
     else:
         val_shape = shape if shape else (1,)
@@ -202,7 +221,7 @@ def _generate(name, flat, mass, all_exprs, header, arg_names, args, shape, solve
     py.__doc__ = f"Generated from sympy by powerbalance.symbolic (cse, {ops} operations)."
     if not numba:
         return py, CompileInfo(name, "python", "numba disabled by the caller", src, ops)
-    probe = _probe_args(args)
+    probe = _probe_args(args) + ([np.zeros(n_val)] if into else [])
     try:
         from numba import njit
 
