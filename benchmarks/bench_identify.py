@@ -93,15 +93,19 @@ def accuracy(seeds: int):
     return out
 
 
-def _anchor_fit(name, df, start):
-    """The lean user baseline: least_squares over solve_ivp (RK45, rtol 1e-6: the rigs are not stiff),
-    finite-difference Jacobian, x(0) fitted too, residuals scaled by each state's spread."""
+def _anchor_fit(name, df, start, careful=False):
+    """The lean user baseline: least_squares over solve_ivp (RK45: the rigs are not stiff),
+    finite-difference Jacobian, x(0) fitted too, residuals scaled by each state's spread.
+
+    Default ("quick"): rtol 1e-6 and scipy's default difference step. ``careful``: rtol 1e-8 and
+    ``diff_step=1e-5``, so that the difference quotients are not swamped by the integrator's error."""
     from scipy.integrate import solve_ivp
     from scipy.optimize import least_squares
 
     model = rigs.rig(name).model()
     states = [str(s) for s in model.states]
     t, x, u = df["t"].to_numpy(), df[states].to_numpy(), df["u"].to_numpy()
+    rtol = 1e-8 if careful else 1e-6
     plant = model.plant()
     f, g = plant.f, plant.g
 
@@ -111,7 +115,7 @@ def _anchor_fit(name, df, start):
         def rhs(tt, z):
             return f(z, th) + g(z, th)[:, 0] * np.interp(tt, t, u)
 
-        sol = solve_ivp(rhs, (t[0], t[-1]), p[-2:], t_eval=t, method="RK45", rtol=1e-6, atol=1e-8)
+        sol = solve_ivp(rhs, (t[0], t[-1]), p[-2:], t_eval=t, method="RK45", rtol=rtol, atol=rtol * 1e-2)
         if not sol.success or sol.y.shape[1] != t.size:
             return np.full(x.size, 1e6)
         return ((sol.y.T - x) / x.std(axis=0)).ravel()
@@ -120,33 +124,33 @@ def _anchor_fit(name, df, start):
     lo = np.r_[np.zeros(len(start)), -np.inf, -np.inf]
     t0 = time.perf_counter()
     sol = least_squares(resid, np.maximum(p0, lo + 1e-6), bounds=(lo, np.inf), method="trf", x_scale="jac",
-                        max_nfev=60)
+                        max_nfev=60, diff_step=1e-5 if careful else None)
     return sol.x[:-2], time.perf_counter() - t0, int(sol.nfev)
 
 
-def anchor(seeds: int):
+def anchor(seeds: int, careful: bool):
     out = {}
-    for name in RIGS:
+    todo = [(name, snr) for name in RIGS for snr in (40.0, 20.0)] if not careful else [("duffing", 40.0)]
+    for name, snr in todo:
         model = rigs.rig(name).model()
         params = [str(s) for s in model.params]
         tru = _truth(name, params)
-        rng = np.random.default_rng(7)
-        for snr in (40.0, 20.0):
-            for seed in range(seeds):
-                df = rigs.make_log(name, snr_db=snr, seed=seed)
-                t0 = time.perf_counter()
-                res = identify(model, df)
-                t_ours = time.perf_counter() - t0
-                row = {"identify": {"max_rel": float(np.max(np.abs(res.theta.to_numpy() / tru - 1))),
-                                    "time_s": t_ours}}
-                starts = {"ones": np.ones(len(params)), "pm20": tru * (1 + 0.2 * rng.choice([-1, 1], len(params)))}
-                for label, st in starts.items():
-                    th, el, nfev = _anchor_fit(name, df, st)
-                    row[f"anchor_{label}"] = {"max_rel": float(np.max(np.abs(th / tru - 1))), "time_s": el,
-                                              "nfev": nfev, "start": st.tolist()}
-                key = f"{name}/{snr:g}dB/seed{seed}"
-                out[key] = row
-                print(key, json.dumps(json_safe(row)), flush=True)
+        signs = np.array([1, -1, 1, -1][:len(params)])
+        for seed in range(seeds):
+            df = rigs.make_log(name, snr_db=snr, seed=seed)
+            t0 = time.perf_counter()
+            res = identify(model, df)
+            t_ours = time.perf_counter() - t0
+            row = {"identify": {"max_rel": float(np.max(np.abs(res.theta.to_numpy() / tru - 1))), "time_s": t_ours}}
+            starts = {"pm20": tru * (1 + 0.2 * signs)} if careful else \
+                {"ones": np.ones(len(params)), "pm20": tru * (1 + 0.2 * signs)}
+            for label, st in starts.items():
+                th, el, nfev = _anchor_fit(name, df, st, careful=careful)
+                row[f"anchor_{label}"] = {"max_rel": float(np.max(np.abs(th / tru - 1))), "time_s": el,
+                                          "nfev": nfev, "start": st.tolist(), "careful": careful}
+            key = f"{name}/{snr:g}dB/seed{seed}"
+            out[key] = row
+            print(key, json.dumps(json_safe(row)), flush=True)
     return out
 
 
@@ -236,13 +240,16 @@ def main():
     ap.add_argument("part", choices=("accuracy", "anchor", "speed"))
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--careful", action="store_true", help="anchor: the careful baseline (rtol 1e-8, diff_step 1e-5), "
+                                                           "one rig, +-20 %% start only (about half an hour)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "identify"))
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
-    res = {"accuracy": lambda: accuracy(args.seeds), "anchor": lambda: anchor(args.seeds),
+    res = {"accuracy": lambda: accuracy(args.seeds), "anchor": lambda: anchor(args.seeds, args.careful),
            "speed": lambda: speed(args.repeat)}[args.part]()
     res = {"part": args.part, "powerbalance": pb.__version__, "results": res}
-    write_atomic(os.path.join(args.out, f"{args.part}.json"), (json.dumps(json_safe(res), indent=1) + "\n").encode())
+    stem = args.part + ("_careful" if args.part == "anchor" and args.careful else "")
+    write_atomic(os.path.join(args.out, f"{stem}.json"), (json.dumps(json_safe(res), indent=1) + "\n").encode())
 
 
 if __name__ == "__main__":

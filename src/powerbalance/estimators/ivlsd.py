@@ -235,12 +235,13 @@ class IVLSDEstimator(MixingEstimator):
         p, n1 = self.p, self._n1
         R = state[self._o_R:n1].reshape(p, p)
         psi = max(state[p * p + p], 1e-300)
-        lam, V = np.linalg.eigh(0.5 * (R + R.T))
-        C = (V / (np.maximum(lam, 0.0) + psi)) @ V.T
         T = self._T0.copy()
+        if not np.all(np.isfinite(R)):
+            return T
+        A = 0.5 * (R + R.T) + psi * np.eye(p)
         for i in self._rows:
             t0, t1 = self._T0[i], self.T_span[i]
-            Ct1 = C @ t1
+            Ct1 = np.linalg.solve(A, t1)
             d = t1 @ Ct1
             c = -(t0 @ Ct1) / d if d > 0.0 else 0.0
             T[i] = t0 + min(max(c, 0.0), self.c_max[i]) * t1

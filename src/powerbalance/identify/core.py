@@ -60,10 +60,11 @@ def default_filter(t, x) -> LTIFilter:
     if X.shape[1] == 0:
         lam = lo
     else:
-        from scipy.signal import welch
+        from scipy.fft import next_fast_len, rfft, rfftfreq
 
-        f, Pxx = welch(X, fs=1.0 / dt, nperseg=min(N, 8192), axis=0)
-        P, f = np.sum(Pxx, axis=1)[1:], f[1:]
+        L = next_fast_len(N, real=True)
+        P = np.sum(np.abs(rfft(X, n=L, axis=0)) ** 2, axis=1)[1:]
+        f = rfftfreq(L, dt)[1:]
         cum = np.cumsum(P) / np.sum(P)
         lam = 2 * math.pi * float(f[min(np.searchsorted(cum, 0.9), f.size - 1)])
     lam = float(np.clip(lam, lo, max(hi, lo)))

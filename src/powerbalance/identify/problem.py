@@ -192,12 +192,13 @@ class Problem:
             raise ValueError(f"{self.name}: simulation needs the model's dynamics (eq. (sys)); none were given")
         if self._rhs is None:
             m = self.symbolic
-            F = m._explicit_dynamics()
-            exprs = list(F) + list(F.jacobian(m.states)) + list(F.jacobian(m.params))
-            n, q = m.n, m.q
             self._rhs = _RHS_INTO.get(m)
             if self._rhs is None:
                 from ..symbolic.codegen import compile_function
+
+                F = m.explicit_dynamics()
+                exprs = list(F) + list(F.jacobian(m.states)) + list(F.jacobian(m.params))
+                n, q = m.n, m.q
 
                 rhs, info = compile_function("identify_rhs", exprs, [("x", m.states), ("w", m.ports),
                                                                      ("theta", m.params)],
@@ -242,7 +243,7 @@ def _derive(model):
             fns[f"G_{name}"] = vec([th], G)
         if sp.expand(b) != 0:
             fns[f"b_{name}"] = scal(args, b)
-    pb = PowerBalance(q=model.q, n=model.n, n_p=model.n_p, theta=model._theta_probe(), **fns)
+    pb = PowerBalance(q=model.q, n=model.n, n_p=model.n_p, theta=model.theta_probe, **fns)
     low, high = [], []
     for t in pb.terms:
         (high if t.highpass else low).extend(t.sign * e for e in getattr(sep, f"phi_{t.name}"))

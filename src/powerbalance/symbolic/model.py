@@ -769,6 +769,21 @@ class DissipativeModel:
         return check_monotone(G, box, T=T, P=P, **kwargs)
 
     # ------------------------------------------------------------ standard LRE
+    def explicit_dynamics(self) -> sp.Matrix:
+        """``x' = f(x, theta) + g(x, theta) u_p`` solved for ``x'`` (eq. (sys)): ``M^{-1} r`` in mass-matrix form.
+
+        Raises
+        ------
+        AssumptionA6Error
+            Without dynamics, or when a parameter-dependent mass matrix is too large to invert symbolically.
+        """
+        return self._explicit_dynamics()
+
+    @property
+    def theta_probe(self) -> np.ndarray:
+        """The centre of the parameter box of ``domain``: where shapes are probed."""
+        return self._theta_probe()
+
     def _explicit_dynamics(self):
         if self.dynamics is None:
             raise AssumptionA6Error(f"{self.name}: the standard LRE (A6) is derived from the dynamics; give dynamics=")
