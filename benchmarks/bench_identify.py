@@ -32,11 +32,11 @@ import numpy as np
 
 import powerbalance as pb
 from powerbalance.examples import rigs
-from powerbalance.identify import identify
-from powerbalance.identify.core import default_filter
-from powerbalance.identify.methods import noise_std, output_error
-from powerbalance.identify.problem import Problem
-from powerbalance.identify.simulation import choose_substeps
+from powerbalance.identification import identify
+from powerbalance.identification.core import default_filter
+from powerbalance.identification.methods import noise_std, output_error
+from powerbalance.identification.problem import Problem
+from powerbalance.identification.simulation import choose_substeps
 from powerbalance.io import json_safe, write_atomic
 
 RIGS = ("duffing", "pendulum", "friction")
@@ -219,7 +219,7 @@ def speed(repeat: int):
            "G_ls_vs_lsim_max_rel_diff": float(np.max(np.abs(G_ls / G_lsim - 1)))}
     code = ("import time; t0=time.perf_counter(); import powerbalance as pb; from powerbalance.examples import rigs;"
             "df=rigs.make_log('duffing', snr_db=40, t_final=60.0); t1=time.perf_counter();"
-            "from powerbalance.identify import identify; identify(rigs.rig('duffing').model(), df{kw});"
+            "from powerbalance.identification import identify; identify(rigs.rig('duffing').model(), df{kw});"
             "print(time.perf_counter()-t1)")
     for label, kw, env_extra in (("cold_ls_warm_cache", ", method='ls'", {}),
                                  ("cold_default_warm_cache", "", {}),

@@ -102,3 +102,18 @@ def test_make_log(tmp_path):
     assert list(df.columns) == ["t", "q", "w", "u"] and len(df) == 1001
     code, out, err = _run("make-log", "friction", "--out", str(tmp_path / "f.txt"))
     assert code == 2 and ".csv or .parquet" in err
+
+
+def test_model_and_log_errors_from_the_library_exit_2(tmp_path):
+    bad_model = tmp_path / "wrong.toml"
+    bad_model.write_text('states = ["q", "v"]\ninputs = ["u"]\nparams = ["m", "c"]\n'
+                         'storage = "m*v**2/2"\ndissipation = "c*v**2"\nsupply = "u*v"\n'
+                         'dynamics = ["v", "(u - 2*c*v)/m"]\n')
+    log = tmp_path / "log.csv"
+    rigs.make_log("duffing", t_final=2.0, rate=100.0).to_csv(log, index=False)
+    code, out, err = _run("identify", "--model", str(bad_model), "--data", str(log))
+    assert code == 2 and "power balance" in err
+    empty = tmp_path / "empty.csv"
+    empty.write_text("t,q,v,u\n")
+    code, out, err = _run("identify", "--model", "duffing", "--data", str(empty))
+    assert code == 2 and "at least 20 samples, got 0" in err

@@ -9,9 +9,9 @@ import sympy as sp
 
 import powerbalance as pb
 from powerbalance.examples import rigs
-from powerbalance.identify import IdentificationError, LogError, identify
-from powerbalance.identify.methods import instrumental_G, least_squares_G, regression_from_log
-from powerbalance.identify.problem import Problem
+from powerbalance.identification import IdentificationError, LogError, identify
+from powerbalance.identification.methods import instrumental_G, least_squares_G, regression_from_log
+from powerbalance.identification.problem import Problem
 
 SHORT = dict(t_final=20.0, rate=500.0)
 
@@ -218,3 +218,39 @@ def test_model_without_dynamics_refuses_simulation_methods(small_log):
     assert any("not checked" in n for n in res.notes)
     with pytest.raises(IdentificationError, match="has no dynamics"):
         identify(model, small_log, method="oe")
+
+
+def test_identify_stays_callable_after_importing_the_subpackage():
+    import powerbalance.identification.core  # noqa: F401
+
+    assert callable(pb.identify) and pb.identify is pb.identification.identify
+
+
+def test_input_hold_zoh_for_a_digital_rig():
+    """A DAC holds the input: input_hold='zoh' fits it; the default (linear) leaves a bias."""
+    from scipy.integrate import solve_ivp
+
+    r = rigs.rig("duffing")
+    m, k, k3, c = (r.theta[s] for s in ("m", "k", "k3", "c"))
+    rate, T = 100.0, 20.0
+    t = np.arange(0.0, T + 0.5 / rate, 1.0 / rate)
+    u = pb.multisine(T, band=(0.05, 2.0), amplitude=6.0).sample(t)[:, 0]
+
+    def rhs(tt, x):
+        uk = u[min(int(tt * rate + 1e-9), len(u) - 1)]
+        return [x[1], (uk - c * x[1] - k * x[0] - k3 * x[0] ** 3) / m]
+
+    x, x0 = [np.array(r.x0, float)], np.array(r.x0, float)
+    for j in range(len(t) - 1):     # exact zero-order hold: one integration per held interval
+        x0 = solve_ivp(rhs, (t[j], t[j + 1]), x0, method="DOP853", rtol=1e-12, atol=1e-13).y[:, -1]
+        x.append(x0)
+    x = np.array(x)
+    x = x + 1e-3 * x.std(axis=0) * np.random.default_rng(0).standard_normal(x.shape)
+    df = pd.DataFrame({"t": t, "q": x[:, 0], "v": x[:, 1], "u": u})
+    zoh = identify(r.model(), df, input_hold="zoh")
+    foh = identify(r.model(), df)
+    assert zoh.method["input_hold"] == "zoh"
+    assert np.max(_relerr(zoh, "duffing")) < 2e-3
+    assert np.max(_relerr(zoh, "duffing")) < 0.2 * np.max(_relerr(foh, "duffing"))
+    with pytest.raises(ValueError, match="input_hold: expected one of"):
+        identify(r.model(), df, input_hold="cubic")

@@ -38,8 +38,9 @@ _SYMBOLIC = ("DissipativeModel", "check_monotone", "euler_lagrange", "port_hamil
 _MODELFILE = {"load_model": "modelfile", "ModelFileError": "modelfile", "parse_expression": "symbolic.parse",
               "ExpressionError": "symbolic.parse",
               # identification from logs (issue 9), imported on first use
-              "identify": "identify", "Identification": "identify", "IdentificationError": "identify",
-              "LogError": "identify", "default_filter": "identify", "filter_bank": "filterbank"}
+              "identify": "identification", "Identification": "identification",
+              "IdentificationError": "identification", "LogError": "identification",
+              "default_filter": "identification", "filter_bank": "filterbank"}
 __all__ += list(_MODELFILE)
 
 

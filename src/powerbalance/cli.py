@@ -118,7 +118,7 @@ def _parser() -> argparse.ArgumentParser:
     rob.add_argument("--json", action="store_true", help="print robustness.json on stdout instead of the tables")
     ide = sub.add_parser("identify", help="parameters of a model (TOML) from a measured log (CSV / Parquet)",
                          description="Identify the parameters of a model file from a log: PBEP least squares, "
-                                     "instrumental variables, output error; a table of estimates and 95%% "
+                                     "instrumental variables, output error; a table of estimates and 95 percent "
                                      "intervals on stdout.")
     ide.add_argument("--model", required=True, metavar="M.toml",
                      help="model file (keys states, inputs, params, storage, dissipation, supply, dynamics, ...), "
@@ -156,6 +156,10 @@ def main(argv=None) -> int:
     handlers = {"robustness": _robustness, "reproduce": _reproduce, "identify": _identify, "make-log": _make_log}
     try:
         return handlers[args.command](args)
+    except BrokenPipeError:   # e.g. `powerbalance identify ... | head`: the reader has gone, nothing to report
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
     except UsageError as exc:
         print(f"powerbalance: error: {exc}", file=sys.stderr)
         return 2
@@ -385,24 +389,18 @@ def _columns(text):
 
 
 def _identify(args) -> int:
-    from .identify import IdentificationError, LogError, identify
+    from .identification import IdentificationError, LogError, identify
     from .modelfile import ModelFileError, load_model
     from .symbolic.parse import ExpressionError
 
     columns = _columns(args.columns)
-    path = Path(args.model)
-    if not path.exists() and path.suffix == "" and path.name == args.model:
-        from importlib.resources import files
-
-        shipped = files("powerbalance") / "examples" / "models" / f"{args.model}.toml"
-        if shipped.is_file():
-            path = shipped
     try:
-        model = load_model(path)
+        model = load_model(args.model)
         res = identify(model, args.data, method=args.method, columns=columns, gaps=args.gaps)
     except FileNotFoundError as exc:
-        raise UsageError(str(exc)) from None
-    except (ModelFileError, ExpressionError, LogError, IdentificationError) as exc:
+        print(f"powerbalance identify: error: {exc}", file=sys.stderr)
+        return 2
+    except (ModelFileError, ExpressionError, LogError, IdentificationError, ValueError, TypeError) as exc:
         print(f"powerbalance identify: error: {exc}", file=sys.stderr)
         return 2
     if args.out is not None:

@@ -399,7 +399,7 @@ def multisine(t_final, *, band, amplitude, n_freq=None, m: int = 1, seed=0, offs
     Returns
     -------
     Multisine
-        An :class:`OpenLoop` whose ``u`` is vectorised (scalar ``t`` -> (m,),
+        An :class:`OpenLoop` whose signal is vectorised (scalar ``t`` -> (m,),
         (N,) -> (N, m)), with ``.frequencies``, ``.phases``, ``.crest_factor``
         and ``.sample(t)`` -> (N, m).
 

@@ -243,13 +243,27 @@ def _syntax_error(path: Path, exc: Exception) -> ModelFileError:
     return ModelFileError(f"{path}: TOML syntax error at {where}: {msg}")
 
 
+SHIPPED = ("duffing", "pendulum", "friction")
+
+
+def _shipped(path) -> Path:
+    """``path`` itself, or the shipped model file of that name when ``path`` is a bare name that is not a file."""
+    p = Path(os.fspath(path))
+    if not p.exists() and p.suffix == "" and str(p) in SHIPPED:
+        from importlib.resources import files
+
+        return Path(str(files("powerbalance") / "examples" / "models" / f"{p}.toml"))
+    return p
+
+
 def load_model(path, **overrides):
     """Read a dissipative model from a TOML file; no code in the file is ever evaluated.
 
     Parameters
     ----------
     path : str or os.PathLike
-        The model file (UTF-8 TOML). Keys:
+        The model file (UTF-8 TOML), or the name of a shipped one
+        (``"duffing"``, ``"pendulum"``, ``"friction"``: :mod:`powerbalance.examples.rigs`). Keys:
 
         ``name`` (string, optional; default the file's stem),
         ``states``, ``inputs`` (the controls ``u``), ``params`` (arrays of
@@ -307,11 +321,12 @@ def load_model(path, **overrides):
     given = sorted(k for k in overrides if k in _FROM_FILE)
     if given:
         raise TypeError(f"load_model: {given} come(s) from the model file and cannot be overridden")
-    path = Path(os.fspath(path))
+    path = _shipped(path)
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
-        raise FileNotFoundError(errno.ENOENT, "model file not found", str(path)) from None
+        raise FileNotFoundError(errno.ENOENT, f"model file not found (shipped models: {', '.join(SHIPPED)})",
+                                str(path)) from None
     try:
         doc = tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError as exc:

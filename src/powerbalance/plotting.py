@@ -381,7 +381,7 @@ def robustness_figures(study: Mapping) -> dict:
 
 
 def plot_identification(ident, level: float = 0.95, *, pyplot: bool = False, max_points: int = 4000):
-    """Figure of an :class:`~powerbalance.identify.Identification`: estimates, regression fit, residuals.
+    """Figure of an :class:`~powerbalance.identification.Identification`: estimates, regression fit, residuals.
 
     Panels: (1) each parameter's interval at ``level`` relative to its
     estimate (percent), labelled by the parameter names; (2) the regression

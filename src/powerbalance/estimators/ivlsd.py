@@ -225,25 +225,33 @@ class IVLSDEstimator(MixingEstimator):
         """``T(t) = T + diag(c) T_span`` at a flat state (``T`` itself without ``T_span``).
 
         Row ``i`` is ``t_i(c) = T_i + c_i T_span_i`` with ``c_i`` in ``[0, c_max_i]``
-        minimising ``t_i^T C t_i``, the variance of ``t_i^T G_hat`` for
-        ``Cov(G_hat) ~ C = (R + psi I)^{-1}``, ``R = int Z Z^T``: ``c_i = -(T_i^T C T_span_i) /
-        (T_span_i^T C T_span_i)``, clipped. A continuous function of the state; ``c = 0``
-        (``T``) while nothing is excited (``C ~ I / psi``).
+        minimising ``t_i^T C t_i``, the variance of ``t_i^T G_hat`` for the IV
+        estimate ``G_hat = M^{-1} N`` with a white equation error,
+        ``Cov(G_hat) ~ C = M^+ R M^{+T}`` (``R = int Z Z^T``, ``M^+ = (M^T M + psi^2 I)^{-1} M^T``)::
+
+            c_i = -(T_i^T C T_span_i) / (T_span_i^T C T_span_i),   clipped to [0, c_max_i].
+
+        A continuous function of the state; ``c = 0`` (``T``) while nothing is excited.
         """
         if self.T_span is None:
             return self._T0
         p, n1 = self.p, self._n1
-        R = state[self._o_R:n1].reshape(p, p)
-        psi = max(state[p * p + p], 1e-300)
         T = self._T0.copy()
-        if not np.all(np.isfinite(R)):
+        M = state[:p * p].reshape(p, p)
+        R = state[self._o_R:n1].reshape(p, p)
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(M))):
             return T
-        A = 0.5 * (R + R.T) + psi * np.eye(p)
+        psi = state[p * p + p]
+        U, sv, Vt = np.linalg.svd(M)
+        den = sv * sv + psi * psi
+        f = np.divide(sv, den, out=np.zeros_like(sv), where=den > 0.0)
         for i in self._rows:
             t0, t1 = self._T0[i], self.T_span[i]
-            Ct1 = np.linalg.solve(A, t1)
-            d = t1 @ Ct1
-            c = -(t0 @ Ct1) / d if d > 0.0 else 0.0
+            a0 = U @ (f * (Vt @ t0))            # M^{+T} t0
+            a1 = U @ (f * (Vt @ t1))            # M^{+T} t1
+            Ra1 = R @ a1
+            d = a1 @ Ra1
+            c = -(a0 @ Ra1) / d if d > 0.0 else 0.0
             T[i] = t0 + min(max(c, 0.0), self.c_max[i]) * t1
         return T
 

@@ -133,11 +133,14 @@ def read_log(data, *, states, ports, outputs=(), time="t", columns=None, gaps: s
     need = [time, *states, *ports, *outputs]
     missing = [c for c in need if c not in df.columns]
     if missing:
-        raise LogError(f"data: missing column(s) {missing}; the model needs {need} (use columns={{'in data': "
-                       f"'model name'}} to rename), the data has {list(map(str, df.columns))}")
+        raise LogError(f"data: missing column(s) {missing}; the model needs {need}, the data has "
+                       f"{list(map(str, df.columns))} (rename with columns={{'in data': 'model name'}}, or "
+                       "--columns in_data=model_name on the command line)")
     extra = [str(c) for c in df.columns if c not in need]
     if extra:
         notes.append(f"columns not used by the model, ignored: {extra}")
+    if len(df) < min_samples:
+        raise LogError(f"data: expected at least {min_samples} samples, got {len(df)}")
     arrays = {}
     for c in need:
         col = df[c]
@@ -162,16 +165,17 @@ def read_log(data, *, states, ports, outputs=(), time="t", columns=None, gaps: s
     dt = np.diff(t)
     if np.any(dt == 0):
         row = int(np.flatnonzero(dt == 0)[0]) + 1
-        raise LogError(f"data: column {time!r} has a duplicated time stamp {t[row]!r} at row {row}")
+        raise LogError(f"data: column {time!r} has a duplicated time stamp {float(t[row])!r} at row {row}")
     if np.any(dt < 0):
         row = int(np.flatnonzero(dt < 0)[0]) + 1
-        raise LogError(f"data: column {time!r} decreases at row {row} ({t[row - 1]!r} -> {t[row]!r}); sort the log")
+        raise LogError(f"data: column {time!r} decreases at row {row} ({float(t[row - 1])!r} -> {float(t[row])!r}); "
+                       "sort the log")
     med = float(np.median(dt))
     big = dt > max_gap * med
     if big.any():
         row = int(np.flatnonzero(big)[0]) + 1
         msg = (f"data: column {time!r} has {int(big.sum())} gap(s) longer than {max_gap:g} x the median step "
-               f"{med:.3g}, the first before row {row} ({t[row - 1]!r} -> {t[row]!r})")
+               f"{med:.3g}, the first before row {row} ({float(t[row - 1])!r} -> {float(t[row])!r})")
         if gaps == "error":
             raise LogError(msg + "; pass gaps='keep' to integrate across them (inputs are then interpolated "
                                  "linearly over the gap)")

@@ -34,7 +34,8 @@ __all__ = ["identify", "default_filter"]
 
 METHODS = ("auto", "ls", "iv", "oe")
 IDENTIFIABILITY_TOL = 1e-10
-NOISE_FREE = 1e-6
+NOISE_FREE = 1e-6          # relative level below which a log is taken as noise-free
+HOLDS = {"zoh": 0, "foh": 1}
 
 
 def default_filter(t, x) -> LTIFilter:
@@ -103,7 +104,8 @@ def _unidentified(info, scale, names, tol):
 
 
 def identify(model, data, *, method: str = "auto", filter=None, columns=None, names=None, bounds=None,
-             fit_x0: bool = True, gaps: str = "error", iv_iterations: int = 4, **kwargs) -> Identification:
+             fit_x0: bool = True, gaps: str = "error", iv_iterations: int = 4, input_hold: str = "foh",
+             **kwargs) -> Identification:
     """Identify the parameters of a dissipative model from a measured log.
 
     Parameters
@@ -130,6 +132,12 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
         Time steps longer than 10 x the median: refused, or integrated across.
     iv_iterations : int
         Maximum instrumental-variable iterations.
+    input_hold : {"foh", "zoh"}
+        How the inputs behave between samples in the simulations of the IV and
+        output-error steps: linear (``"foh"``, a sampled continuous signal) or
+        held (``"zoh"``, a digital controller's DAC). The regression filters are
+        exact for linear inputs; a wrong choice leaves a bias of order ``h^2 u''``
+        (FOH) or ``h u'`` (ZOH) that the intervals do not cover.
 
     Returns
     -------
@@ -149,13 +157,28 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
         raise ValueError(f"method: expected one of {list(METHODS)}, got {method!r}")
     if not (isinstance(iv_iterations, int) and iv_iterations >= 1):
         raise ValueError(f"iv_iterations: expected a positive integer, got {iv_iterations!r}")
+    if input_hold not in HOLDS:
+        raise ValueError(f"input_hold: expected one of {list(HOLDS)}, got {input_hold!r}")
+    hold = HOLDS[input_hold]
     problem = Problem(model, names=names, bounds=bounds)
     states, ports, outputs = _names_for(model, names)
     log = read_log(data, states=states, ports=ports, outputs=outputs, columns=columns, gaps=gaps)
     notes = list(log.notes)
-    sigma = noise_std(log.x)
-    spread = np.std(log.x, axis=0)
-    clean = bool(np.all(sigma <= NOISE_FREE * np.maximum(spread, 1e-300)))
+    if method in ("iv", "oe") and not problem.has_dynamics:
+        raise IdentificationError(f"method: {method!r} simulates the model, but {problem.name!r} has no dynamics; "
+                                  "give dynamics= (or a model file's `dynamics`) or use method='ls'")
+    if not problem.has_dynamics:
+        notes.append(f"power balance {problem.verification}: the estimate assumes the model is right")
+    F = as_filter(filter) if filter is not None else default_filter(log.t, log.x)
+    problem.set_filter(F)
+    t, x, u_p, y_p = log.t, log.x, log.u_p, log.y_p
+    sigma = noise_std(x)
+    steps = []
+    Y, Omega = regression_from_log(problem, t, x, u_p, y_p)
+    fit = least_squares_G(Y, Omega)
+    rel_residual = float(np.sqrt(np.mean(fit.residuals ** 2) / max(np.mean(Y ** 2), 1e-300)))
+    by_differences = bool(np.all(sigma <= NOISE_FREE * np.maximum(np.std(x, axis=0), 1e-300)))
+    clean = rel_residual <= NOISE_FREE or by_differences
     chosen = method
     if method == "auto":
         chosen = "oe" if (problem.has_dynamics and not clean) else "ls"
@@ -163,21 +186,10 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
                  "instrumental variables started from PBEP least squares",
            "iv": "asked for: PBEP least squares, then iterated instrumental variables",
            "ls": "PBEP least squares" + (
-               f" (the log is noise-free: noise below {NOISE_FREE:g} of every state's spread by fourth "
-               "differences, and the regression is then exact)" if clean and method == "auto" else
+               f" (the log is noise-free: the regression residual is {rel_residual:.2g} of Y, and the regression "
+               "is then exact)" if clean and method == "auto" else
                "" if problem.has_dynamics else
                " (the model has no dynamics: instruments and output error need them)")}
-    if chosen in ("iv", "oe") and not problem.has_dynamics:
-        raise IdentificationError(f"method: {chosen!r} simulates the model, but {problem.name!r} has no dynamics; "
-                                  "give dynamics= (or a model file's `dynamics`) or use method='ls'")
-    if not problem.has_dynamics:
-        notes.append(f"power balance {problem.verification}: the estimate assumes the model is right")
-    F = as_filter(filter) if filter is not None else default_filter(log.t, log.x)
-    problem.set_filter(F)
-    t, x, u_p, y_p = log.t, log.x, log.u_p, log.y_p
-    steps = []
-    Y, Omega = regression_from_log(problem, t, x, u_p, y_p)
-    fit = least_squares_G(Y, Omega)
     gscale = np.maximum(np.abs(fit.G), 1e-12 * max(1.0, float(np.max(np.abs(fit.G)))))
     weak_G, sv_G, worst_G = _unidentified(fit.info, gscale, list(problem.G_names), IDENTIFIABILITY_TOL)
     theta = second_stage(problem, fit, default_starts(problem, fit))
@@ -188,7 +200,7 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
         substeps = choose_substeps(rhs, t, x, u_p, theta)
         for it in range(iv_iterations):
             try:
-                Z, _, dY, dOmega = instruments(problem, t, u_p, x[0], theta, substeps, sigma=sigma)
+                Z, _, dY, dOmega = instruments(problem, t, u_p, x[0], theta, substeps, sigma=sigma, hold=hold)
             except SimulationError as exc:
                 notes.append(f"instrumental variables stopped at iteration {it + 1}: {exc}")
                 break
@@ -204,7 +216,7 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
     state_res = None
     x_sim = None
     if chosen == "oe":
-        oe = output_error(problem, t, x, u_p, theta, x[0], sigma, substeps=substeps, fit_x0=fit_x0)
+        oe = output_error(problem, t, x, u_p, theta, x[0], sigma, substeps=substeps, fit_x0=fit_x0, hold=hold)
         theta = oe.theta
         cov = oe.cov[:problem.q, :problem.q]
         x0 = pd.Series(oe.x0, index=list(states), name="x0")
@@ -254,7 +266,8 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
                                            "dG^T cov(G_hat)^-1 dG"}}
     meth = {"name": chosen, "asked": method, "why": why[chosen], "steps": steps,
             "filter": {"num": F.num.tolist(), "den": F.den.tolist()},
-            "substeps": substeps, "fit_x0": bool(fit_x0 and chosen == "oe")}
+            "substeps": substeps, "fit_x0": bool(fit_x0 and chosen == "oe"), "input_hold": input_hold,
+            "regression_relative_residual": rel_residual}
     return Identification(
         theta=pd.Series(theta, index=P, name="theta"),
         cov=pd.DataFrame(cov, index=P, columns=P),

@@ -174,7 +174,7 @@ def default_starts(problem, fit: Fit, previous=None, n_random: int = 6, seed: in
     return starts
 
 
-def instruments(problem, t, u_p, x0, theta, substeps, sigma=None, draws: int = 8, seed: int = 0):
+def instruments(problem, t, u_p, x0, theta, substeps, sigma=None, draws: int = 8, seed: int = 0, hold: int = 1):
     """Instruments for the IV step, and the noise-induced shift of the measured regression.
 
     ``Z`` is the PBEP regressor rebuilt from a noise-free simulation ``x_s`` at
@@ -193,7 +193,7 @@ def instruments(problem, t, u_p, x0, theta, substeps, sigma=None, draws: int = 8
     dY, dOmega : (N,), (N, p) or None   noise-induced shift (None without ``sigma``)
     """
     rhs = problem.rhs_kernel()
-    xs, _, _ = simulate_log(rhs, t, u_p, x0, theta, substeps=substeps)
+    xs, _, _ = simulate_log(rhs, t, u_p, x0, theta, substeps=substeps, hold=hold)
     ys = problem.predicted_outputs(xs, u_p, theta)
     if ys is None:
         raise IdentificationError("instruments: the supply uses measured outputs that the model does not predict "
@@ -233,7 +233,7 @@ class OEResult:
 
 
 def output_error(problem, t, x, u_p, theta0, x0, sigma, *, substeps, fit_x0: bool = True,
-                 max_nfev: int = 60) -> OEResult:
+                 max_nfev: int = 60, hold: int = 1) -> OEResult:
     """Output-error refinement (Gauss-Newton / trust region with forward sensitivities) from ``theta0``."""
     rhs = problem.rhs_kernel()
     q, n = problem.q, x.shape[1]
@@ -250,7 +250,7 @@ def output_error(problem, t, x, u_p, theta0, x0, sigma, *, substeps, fit_x0: boo
             th = pv[:q]
             x0v = pv[q:] if fit_x0 else x0
             try:
-                xs, Sth, S0 = simulate_log(rhs, t, u_p, x0v, th, substeps=substeps, sensitivities=True)
+                xs, Sth, S0 = simulate_log(rhs, t, u_p, x0v, th, substeps=substeps, sensitivities=True, hold=hold)
             except SimulationError:
                 cache[key] = None
                 return None
@@ -272,7 +272,11 @@ def output_error(problem, t, x, u_p, theta0, x0, sigma, *, substeps, fit_x0: boo
     p0 = np.r_[theta0, x0] if fit_x0 else np.asarray(theta0, dtype=float)
     p0 = _inside(p0, lo_all, hi_all)
     if run(p0) is None:
-        raise IdentificationError(f"output error: the simulation from theta = {list(theta0)} is not finite")
+        raise IdentificationError(
+            f"output error: the model simulated along the log's inputs from theta = "
+            f"{[float(v) for v in theta0]} (the least-squares / IV estimate) goes non-finite; the log may not "
+            "excite the system enough for the regression to give a usable start (see the excitation of "
+            "method='ls'), or the model is unstable there")
     sol = scipy.optimize.least_squares(fun, p0, jac=jac, bounds=(lo_all, hi_all), method="trf", x_scale="jac",
                                        xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=max_nfev)
     r, J, xs = run(sol.x)

@@ -3,7 +3,7 @@
 Integrates ``x' = f(x, theta) + g(x, theta) u_p(t)`` (eq. (sys)) over the
 log's own time stamps with the classical fourth-order Runge-Kutta method,
 ``u_p`` linear between samples (first-order hold, the same assumption as
-the regression filters), and optionally the sensitivities
+the regression filters) or held (zero-order hold, a DAC), and optionally the sensitivities
 
 ``S_theta' = (df/dx) S_theta + df/dtheta``, ``S_theta(0) = 0``;
 ``S_0' = (df/dx) S_0``, ``S_0(0) = I``,
@@ -66,7 +66,7 @@ def _field(rhs, z, w, theta, n, q, sens, xb, v, out):
             out[s_0 + i * n + j] = acc
 
 
-def _rk4_py(rhs, t, U, x0, theta, substeps, sens, Z):
+def _rk4_py(rhs, t, U, x0, theta, substeps, sens, hold, Z):
     N = t.shape[0]
     n = x0.shape[0]
     q = theta.shape[0]
@@ -93,10 +93,10 @@ def _rk4_py(rhs, t, U, x0, theta, substeps, sens, Z):
             a1 = (s + 0.5) / substeps
             a2 = (s + 1.0) / substeps
             for j in range(U.shape[1]):
-                w[j] = U[r, j] + a0 * (U[r + 1, j] - U[r, j])
+                w[j] = U[r, j] + hold * a0 * (U[r + 1, j] - U[r, j])
             _field(rhs, z, w, theta, n, q, sens, xb, v, k1)
             for j in range(U.shape[1]):
-                w[j] = U[r, j] + a1 * (U[r + 1, j] - U[r, j])
+                w[j] = U[r, j] + hold * a1 * (U[r + 1, j] - U[r, j])
             for i in range(m):
                 tmp[i] = z[i] + 0.5 * h * k1[i]
             _field(rhs, tmp, w, theta, n, q, sens, xb, v, k2)
@@ -104,7 +104,7 @@ def _rk4_py(rhs, t, U, x0, theta, substeps, sens, Z):
                 tmp[i] = z[i] + 0.5 * h * k2[i]
             _field(rhs, tmp, w, theta, n, q, sens, xb, v, k3)
             for j in range(U.shape[1]):
-                w[j] = U[r, j] + a2 * (U[r + 1, j] - U[r, j])
+                w[j] = U[r, j] + hold * a2 * (U[r + 1, j] - U[r, j])
             for i in range(m):
                 tmp[i] = z[i] + h * k3[i]
             _field(rhs, tmp, w, theta, n, q, sens, xb, v, k4)
@@ -123,7 +123,7 @@ _RK4 = []
 def _rk4():
     """The RK4 loop, compiled once for every model (the model is a first-class function argument; disk cache)."""
     if not _RK4:
-        sig = types.int64(RHS_TYPE, _V1, _V2, _V1, _V1, types.int64, types.boolean, _V2)
+        sig = types.int64(RHS_TYPE, _V1, _V2, _V1, _V1, types.int64, types.boolean, types.float64, _V2)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
             _RK4.append(njit(sig, cache=True)(_rk4_py))
@@ -146,7 +146,7 @@ def choose_substeps(rhs, t, x, u_p, theta, *, rows: int = 200) -> int:
     return int(min(MAX_SUBSTEPS, max(1, math.ceil(rho * h / 0.2))))
 
 
-def simulate_log(rhs, t, u_p, x0, theta, *, substeps: int = 1, sensitivities: bool = False):
+def simulate_log(rhs, t, u_p, x0, theta, *, substeps: int = 1, sensitivities: bool = False, hold: int = 1):
     """Simulate the model along the log's inputs.
 
     Parameters
@@ -158,6 +158,8 @@ def simulate_log(rhs, t, u_p, x0, theta, *, substeps: int = 1, sensitivities: bo
     theta : ndarray (q,)
     substeps : int
     sensitivities : bool
+    hold : {1, 0}
+        Inputs linear between samples (1, first-order hold) or held (0, zero-order hold).
 
     Returns
     -------
@@ -179,7 +181,7 @@ def simulate_log(rhs, t, u_p, x0, theta, *, substeps: int = 1, sensitivities: bo
     Z = np.empty((t.shape[0], width))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
-        bad = _rk4()(rhs, t, u_p, x0, theta, int(substeps), bool(sensitivities), Z)
+        bad = _rk4()(rhs, t, u_p, x0, theta, int(substeps), bool(sensitivities), float(hold), Z)
     if bad >= 0:
         raise SimulationError(f"simulation at theta = {theta.tolist()} went non-finite at row {bad} "
                               f"(t = {t[bad]:.6g})")
