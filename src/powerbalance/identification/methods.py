@@ -82,8 +82,8 @@ def _batch_cov(g: np.ndarray) -> np.ndarray:
     """Covariance of ``sum_k g_k`` by batch means (the filtered residuals are correlated over ~1/lam)."""
     N = g.shape[0]
     B = min(N_BATCHES, max(2, N // 10))
-    edges = np.linspace(0, N, B + 1).astype(int)
-    sums = np.array([g[a:b].sum(axis=0) for a, b in zip(edges[:-1], edges[1:])])
+    L = N // B
+    sums = g[:B * L].reshape(B, L, -1).sum(axis=1) * (N / (B * L))   # the last N - B L rows are left out
     dev = sums - sums.mean(axis=0)
     return B / (B - 1) * dev.T @ dev
 
