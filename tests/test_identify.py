@@ -227,7 +227,7 @@ def test_identify_stays_callable_after_importing_the_subpackage():
 
 
 def test_input_hold_zoh_for_a_digital_rig():
-    """A DAC holds the input: input_hold='zoh' fits it; the default (linear) leaves a bias."""
+    """A DAC holds the input: input_hold="zoh" fits it; the default (a smooth input) leaves a bias."""
     from scipy.integrate import solve_ivp
 
     r = rigs.rig("duffing")
@@ -253,4 +253,4 @@ def test_input_hold_zoh_for_a_digital_rig():
     assert np.max(_relerr(zoh, "duffing")) < 2e-3
     assert np.max(_relerr(zoh, "duffing")) < 0.2 * np.max(_relerr(foh, "duffing"))
     with pytest.raises(ValueError, match="input_hold: expected one of"):
-        identify(r.model(), df, input_hold="cubic")
+        identify(r.model(), df, input_hold="spline")

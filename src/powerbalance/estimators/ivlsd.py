@@ -135,6 +135,61 @@ def iv_mix(work, params, p, q, calY):
     return iv_mixing(np.ascontiguousarray(M), N.copy(), work[p * p + p], calY)
 
 
+@njit(cache=True)
+def span_T(M, R, psi, T0, T_span, c_max, rows, T_out):
+    """``T(t) = T0 + diag(c) T_span`` (see :meth:`IVLSDEstimator.T_of`), written into ``T_out``."""
+    q, p = T0.shape
+    for i in range(q):
+        for j in range(p):
+            T_out[i, j] = T0[i, j]
+    if not (np.all(np.isfinite(M)) and np.all(np.isfinite(R))):
+        return
+    U, s, Vt = np.linalg.svd(M)
+    f = np.zeros(p)
+    for k in range(p):
+        den = s[k] * s[k] + psi * psi
+        if den > 0.0:
+            f[k] = s[k] / den
+    a0 = np.empty(p)
+    a1 = np.empty(p)
+    w0 = np.empty(p)
+    w1 = np.empty(p)
+    for i in range(q):
+        if not rows[i]:
+            continue
+        for k in range(p):
+            v0 = 0.0
+            v1 = 0.0
+            for j in range(p):
+                v0 += Vt[k, j] * T0[i, j]
+                v1 += Vt[k, j] * T_span[i, j]
+            w0[k] = f[k] * v0
+            w1[k] = f[k] * v1
+        for j in range(p):
+            v0 = 0.0
+            v1 = 0.0
+            for k in range(p):
+                v0 += U[j, k] * w0[k]
+                v1 += U[j, k] * w1[k]
+            a0[j] = v0
+            a1[j] = v1
+        num = 0.0
+        d = 0.0
+        for j in range(p):
+            Ra1 = 0.0
+            for k in range(p):
+                Ra1 += R[j, k] * a1[k]
+            num += a0[j] * Ra1
+            d += a1[j] * Ra1
+        c = -num / d if d > 0.0 else 0.0
+        if not c > 0.0:
+            c = 0.0
+        if c > c_max[i]:
+            c = c_max[i]
+        for j in range(p):
+            T_out[i, j] = T0[i, j] + c * T_span[i, j]
+
+
 class IVLSDEstimator(MixingEstimator):
     __doc__ = __doc__
 
@@ -183,8 +238,10 @@ class IVLSDEstimator(MixingEstimator):
         else:
             self.T_span = np.asarray(T_span, dtype=float).reshape(q, p)
             self.c_max = np.full(q, 1e3) if c_max is None else as_vector("c_max", c_max, q)
+            self.T_span = np.ascontiguousarray(self.T_span)
             self._rows = [i for i in range(q) if np.any(self.T_span[i] != 0.0)]
-        self._T0 = self.T.copy()
+            self._row_mask = np.array([i in self._rows for i in range(q)])
+        self._T0 = np.ascontiguousarray(self.T, dtype=float)
         o = p * p + p + 1                  # M, N, psi
         self._o_t = o                      # clock
         self._o_x = o + 1                  # x_a
@@ -236,23 +293,10 @@ class IVLSDEstimator(MixingEstimator):
         if self.T_span is None:
             return self._T0
         p, n1 = self.p, self._n1
-        T = self._T0.copy()
-        M = state[:p * p].reshape(p, p)
-        R = state[self._o_R:n1].reshape(p, p)
-        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(M))):
-            return T
-        psi = state[p * p + p]
-        U, sv, Vt = np.linalg.svd(M)
-        den = sv * sv + psi * psi
-        f = np.divide(sv, den, out=np.zeros_like(sv), where=den > 0.0)
-        for i in self._rows:
-            t0, t1 = self._T0[i], self.T_span[i]
-            a0 = U @ (f * (Vt @ t0))            # M^{+T} t0
-            a1 = U @ (f * (Vt @ t1))            # M^{+T} t1
-            Ra1 = R @ a1
-            d = a1 @ Ra1
-            c = -(a0 @ Ra1) / d if d > 0.0 else 0.0
-            T[i] = t0 + min(max(c, 0.0), self.c_max[i]) * t1
+        T = np.empty_like(self._T0)
+        span_T(np.ascontiguousarray(state[:p * p].reshape(p, p)),
+               np.ascontiguousarray(state[self._o_R:n1].reshape(p, p)), float(state[p * p + p]),
+               self._T0, self.T_span, self.c_max, self._row_mask, T)
         return T
 
     # -- continuous-time face --------------------------------------------

@@ -35,7 +35,7 @@ __all__ = ["identify", "default_filter"]
 METHODS = ("auto", "ls", "iv", "oe")
 IDENTIFIABILITY_TOL = 1e-10
 NOISE_FREE = 1e-6          # relative level below which a log is taken as noise-free
-HOLDS = {"zoh": 0, "foh": 1}
+HOLDS = {"zoh": 0, "foh": 1, "cubic": 2}
 
 
 def default_filter(t, x) -> LTIFilter:
@@ -104,7 +104,7 @@ def _unidentified(info, scale, names, tol):
 
 
 def identify(model, data, *, method: str = "auto", filter=None, columns=None, names=None, bounds=None,
-             fit_x0: bool = True, gaps: str = "error", iv_iterations: int = 4, input_hold: str = "foh",
+             fit_x0: bool = True, gaps: str = "error", iv_iterations: int = 4, input_hold: str = "cubic",
              **kwargs) -> Identification:
     """Identify the parameters of a dissipative model from a measured log.
 
@@ -132,12 +132,13 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
         Time steps longer than 10 x the median: refused, or integrated across.
     iv_iterations : int
         Maximum instrumental-variable iterations.
-    input_hold : {"foh", "zoh"}
+    input_hold : {"cubic", "foh", "zoh"}
         How the inputs behave between samples in the simulations of the IV and
-        output-error steps: linear (``"foh"``, a sampled continuous signal) or
-        held (``"zoh"``, a digital controller's DAC). The regression filters are
-        exact for linear inputs; a wrong choice leaves a bias of order ``h^2 u''``
-        (FOH) or ``h u'`` (ZOH) that the intervals do not cover.
+        output-error steps: the cubic through the four neighbouring samples
+        (``"cubic"``, a sampled smooth signal), linear (``"foh"``) or held
+        (``"zoh"``, a digital controller's DAC). A wrong choice leaves a bias
+        the intervals do not cover: of order ``h u'`` when a held input is
+        taken as smooth, ``h^2 u''`` for linear interpolation of a smooth one.
 
     Returns
     -------

@@ -174,7 +174,7 @@ def default_starts(problem, fit: Fit, previous=None, n_random: int = 6, seed: in
     return starts
 
 
-def instruments(problem, t, u_p, x0, theta, substeps, sigma=None, draws: int = 8, seed: int = 0, hold: int = 1):
+def instruments(problem, t, u_p, x0, theta, substeps, sigma=None, draws: int = 8, seed: int = 0, hold: int = 2):
     """Instruments for the IV step, and the noise-induced shift of the measured regression.
 
     ``Z`` is the PBEP regressor rebuilt from a noise-free simulation ``x_s`` at
@@ -233,7 +233,7 @@ class OEResult:
 
 
 def output_error(problem, t, x, u_p, theta0, x0, sigma, *, substeps, fit_x0: bool = True,
-                 max_nfev: int = 60, hold: int = 1) -> OEResult:
+                 max_nfev: int = 60, hold: int = 2) -> OEResult:
     """Output-error refinement (Gauss-Newton / trust region with forward sensitivities) from ``theta0``."""
     rhs = problem.rhs_kernel()
     q, n = problem.q, x.shape[1]

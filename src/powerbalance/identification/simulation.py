@@ -2,8 +2,8 @@
 
 Integrates ``x' = f(x, theta) + g(x, theta) u_p(t)`` (eq. (sys)) over the
 log's own time stamps with the classical fourth-order Runge-Kutta method,
-``u_p`` linear between samples (first-order hold, the same assumption as
-the regression filters) or held (zero-order hold, a DAC), and optionally the sensitivities
+``u_p`` between samples the cubic through the four neighbouring samples (a
+sampled smooth signal), linear (first-order hold) or held (zero-order hold, a DAC), and optionally the sensitivities
 
 ``S_theta' = (df/dx) S_theta + df/dtheta``, ``S_theta(0) = 0``;
 ``S_0' = (df/dx) S_0``, ``S_0(0) = I``,
@@ -66,6 +66,31 @@ def _field(rhs, z, w, theta, n, q, sens, xb, v, out):
             out[s_0 + i * n + j] = acc
 
 
+@njit(cache=True)
+def _inputs_at(t, U, r, a, hold, w):
+    """``u_p`` at ``t_r + a (t_{r+1} - t_r)``: held (0), linear (1) or cubic through 4 neighbouring samples (2)."""
+    N = t.shape[0]
+    if hold == 0:
+        for j in range(U.shape[1]):
+            w[j] = U[r, j]
+        return
+    if hold == 1:
+        for j in range(U.shape[1]):
+            w[j] = U[r, j] + a * (U[r + 1, j] - U[r, j])
+        return
+    tau = t[r] + a * (t[r + 1] - t[r])
+    i0 = min(max(r - 1, 0), N - 4)
+    for j in range(U.shape[1]):
+        w[j] = 0.0
+    for k in range(i0, i0 + 4):
+        c = 1.0
+        for m in range(i0, i0 + 4):
+            if m != k:
+                c *= (tau - t[m]) / (t[k] - t[m])
+        for j in range(U.shape[1]):
+            w[j] += c * U[k, j]
+
+
 def _rk4_py(rhs, t, U, x0, theta, substeps, sens, hold, Z):
     N = t.shape[0]
     n = x0.shape[0]
@@ -89,22 +114,16 @@ def _rk4_py(rhs, t, U, x0, theta, substeps, sens, hold, Z):
         dt = t[r + 1] - t[r]
         h = dt / substeps
         for s in range(substeps):
-            a0 = s / substeps
-            a1 = (s + 0.5) / substeps
-            a2 = (s + 1.0) / substeps
-            for j in range(U.shape[1]):
-                w[j] = U[r, j] + hold * a0 * (U[r + 1, j] - U[r, j])
+            _inputs_at(t, U, r, s / substeps, hold, w)
             _field(rhs, z, w, theta, n, q, sens, xb, v, k1)
-            for j in range(U.shape[1]):
-                w[j] = U[r, j] + hold * a1 * (U[r + 1, j] - U[r, j])
+            _inputs_at(t, U, r, (s + 0.5) / substeps, hold, w)
             for i in range(m):
                 tmp[i] = z[i] + 0.5 * h * k1[i]
             _field(rhs, tmp, w, theta, n, q, sens, xb, v, k2)
             for i in range(m):
                 tmp[i] = z[i] + 0.5 * h * k2[i]
             _field(rhs, tmp, w, theta, n, q, sens, xb, v, k3)
-            for j in range(U.shape[1]):
-                w[j] = U[r, j] + hold * a2 * (U[r + 1, j] - U[r, j])
+            _inputs_at(t, U, r, (s + 1.0) / substeps, hold, w)
             for i in range(m):
                 tmp[i] = z[i] + h * k3[i]
             _field(rhs, tmp, w, theta, n, q, sens, xb, v, k4)
@@ -123,7 +142,7 @@ _RK4 = []
 def _rk4():
     """The RK4 loop, compiled once for every model (the model is a first-class function argument; disk cache)."""
     if not _RK4:
-        sig = types.int64(RHS_TYPE, _V1, _V2, _V1, _V1, types.int64, types.boolean, types.float64, _V2)
+        sig = types.int64(RHS_TYPE, _V1, _V2, _V1, _V1, types.int64, types.boolean, types.int64, _V2)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
             _RK4.append(njit(sig, cache=True)(_rk4_py))
@@ -146,7 +165,7 @@ def choose_substeps(rhs, t, x, u_p, theta, *, rows: int = 200) -> int:
     return int(min(MAX_SUBSTEPS, max(1, math.ceil(rho * h / 0.2))))
 
 
-def simulate_log(rhs, t, u_p, x0, theta, *, substeps: int = 1, sensitivities: bool = False, hold: int = 1):
+def simulate_log(rhs, t, u_p, x0, theta, *, substeps: int = 1, sensitivities: bool = False, hold: int = 2):
     """Simulate the model along the log's inputs.
 
     Parameters
@@ -158,8 +177,9 @@ def simulate_log(rhs, t, u_p, x0, theta, *, substeps: int = 1, sensitivities: bo
     theta : ndarray (q,)
     substeps : int
     sensitivities : bool
-    hold : {1, 0}
-        Inputs linear between samples (1, first-order hold) or held (0, zero-order hold).
+    hold : {2, 1, 0}
+        Inputs between samples: the cubic through the four neighbouring samples (2, a sampled smooth
+        signal: error ``~ 0.023 h^4 u`` at mid-step), linear (1, first-order hold) or held (0, a DAC).
 
     Returns
     -------
@@ -181,7 +201,7 @@ def simulate_log(rhs, t, u_p, x0, theta, *, substeps: int = 1, sensitivities: bo
     Z = np.empty((t.shape[0], width))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
-        bad = _rk4()(rhs, t, u_p, x0, theta, int(substeps), bool(sensitivities), float(hold), Z)
+        bad = _rk4()(rhs, t, u_p, x0, theta, int(substeps), bool(sensitivities), int(hold), Z)
     if bad >= 0:
         raise SimulationError(f"simulation at theta = {theta.tolist()} went non-finite at row {bad} "
                               f"(t = {t[bad]:.6g})")
