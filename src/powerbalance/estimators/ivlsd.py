@@ -197,7 +197,7 @@ class IVLSDEstimator(MixingEstimator):
 
     def __init__(self, *, G: Callable, T, P, gamma, theta0, plant, regression, controller, x0, sources=None,
                  f0=1e4, beta=0.0, theta_g0=None, model_lower=None, model_upper=None, T_span=None,
-                 c_max=None, G_jacobian: Callable | None = None, projection=None, **kwargs):
+                 c_max=None, tau_m=0.0, G_jacobian: Callable | None = None, projection=None, **kwargs):
         reject_unknown("IVLSDEstimator", kwargs)
         if not isinstance(plant, Plant):
             raise TypeError(f"plant: expected a Plant, got {type(plant).__name__}")
@@ -247,7 +247,9 @@ class IVLSDEstimator(MixingEstimator):
         self._o_x = o + 1                  # x_a
         self._o_z = self._o_x + plant.n    # z_a
         self._o_R = self._o_z + regression.n_states   # R = int Z Z^T (only with T_span)
-        self._n1 = self._o_R + (p * p if self.T_span is not None else 0)
+        self.tau_m = nonnegative_scalar("tau_m", tau_m)
+        self._o_f = self._o_R + (p * p if self.T_span is not None else 0)   # theta_f (only with tau_m > 0)
+        self._n1 = self._o_f + (q if self.tau_m > 0.0 else 0)
         self._params = np.concatenate([[self.beta, self.gamma], self._PT.ravel(), self.theta_g0, [self.f0]])
         self._finish_init(projection)
         self.backend = "python"
@@ -275,7 +277,13 @@ class IVLSDEstimator(MixingEstimator):
         u_p, y_p = self._aux_ports(0.0, self.x0, th_m)
         z0 = self.regression.initial_state(self.x0, u_p, y_p)
         R0 = np.zeros(p * p if self.T_span is not None else 0)
-        return np.concatenate([np.zeros(p * p + p), [1.0 / self.f0, 0.0], self.x0, z0, R0])
+        thf0 = self.theta0 if self.tau_m > 0.0 else np.zeros(0)
+        return np.concatenate([np.zeros(p * p + p), [1.0 / self.f0, 0.0], self.x0, z0, R0, thf0])
+
+    def _theta_model_of(self, state) -> np.ndarray:
+        """``theta_m`` at a flat state: the clipped ``theta_f`` (``tau_m > 0``) or ``theta_hat``."""
+        th = state[self._o_f:self._n1] if self.tau_m > 0.0 else state[self._n1:]
+        return self.model_theta(th)
 
     # -- the choice of T ------------------------------------------------
     def T_of(self, state) -> np.ndarray:
@@ -295,7 +303,7 @@ class IVLSDEstimator(MixingEstimator):
         p, n1 = self.p, self._n1
         T = np.empty_like(self._T0)
         span_T(np.ascontiguousarray(state[:p * p].reshape(p, p)),
-               np.ascontiguousarray(state[self._o_R:n1].reshape(p, p)), float(state[p * p + p]),
+               np.ascontiguousarray(state[self._o_R:self._o_f].reshape(p, p)), float(state[p * p + p]),
                self._T0, self.T_span, self.c_max, self._row_mask, T)
         return T
 
@@ -305,7 +313,7 @@ class IVLSDEstimator(MixingEstimator):
         state = np.ascontiguousarray(state, dtype=float)
         p, n1 = self.p, self._n1
         th = state[n1:]
-        th_m = self.model_theta(th)
+        th_m = self._theta_model_of(state)
         t = state[self._o_t]
         xa = state[self._o_x:self._o_z]
         za = state[self._o_z:self._o_R]
@@ -321,7 +329,9 @@ class IVLSDEstimator(MixingEstimator):
         d[self._o_x:self._o_z] = dxa
         d[self._o_z:self._o_R] = dza
         if self.T_span is not None:
-            d[self._o_R:n1] = (Z @ Z.T).ravel() - b * state[self._o_R:n1]
+            d[self._o_R:self._o_f] = (Z @ Z.T).ravel() - b * state[self._o_R:self._o_f]
+        if self.tau_m > 0.0:
+            d[self._o_f:n1] = (th - state[self._o_f:n1]) / self.tau_m
         delta, calY = self._mix(state)
         G_hat = np.asarray(self.G(th), dtype=float)
         PT = self._PT if self.T_span is None else self.P @ self.T_of(state)
@@ -342,7 +352,7 @@ class IVLSDEstimator(MixingEstimator):
         work = self._state.copy()
         p, q, n1 = self.p, self.q, self._n1
         th = work[n1:].copy()
-        th_m = self.model_theta(th)
+        th_m = self._theta_model_of(work)
         t = work[self._o_t]
         nx = self.plant.n
         s0 = work[self._o_x:self._o_R].copy()
@@ -364,7 +374,9 @@ class IVLSDEstimator(MixingEstimator):
         work[p * p:p * p + p] = e * work[p * p:p * p + p] + w * (Z @ y)
         work[p * p + p] *= e
         if self.T_span is not None:
-            work[self._o_R:n1] = e * work[self._o_R:n1] + w * (Z @ Z.T).ravel()
+            work[self._o_R:self._o_f] = e * work[self._o_R:self._o_f] + w * (Z @ Z.T).ravel()
+        if self.tau_m > 0.0:
+            work[self._o_f:n1] += -np.expm1(-dt / self.tau_m) * (th - work[self._o_f:n1])
         calY = np.empty(p)
         delta = iv_mix(work, self._params, p, q, calY)
         self._aux[0] = delta

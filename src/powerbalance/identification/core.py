@@ -150,6 +150,16 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
         A column or row of the log that cannot be used (named).
     IdentificationError
         Parameters the data cannot separate (named), or a method the model cannot support.
+
+    Examples
+    --------
+    >>> import powerbalance as pb
+    >>> from powerbalance.examples import rigs
+    >>> log = rigs.make_log("pendulum", snr_db=40, t_final=20.0, rate=500.0)
+    >>> res = pb.identify(pb.load_model("pendulum"), log)          # doctest: +SKIP
+    >>> res.theta.round(3).to_dict()                                # doctest: +SKIP
+    {'m': 0.8, 'l': 0.6, 'b': 0.15}
+    >>> res.ci(0.95)                                                # doctest: +SKIP
     """
     import pandas as pd
 
