@@ -61,11 +61,11 @@ __all__ += list(_SYMBOLIC)
 # Estimators beyond G+D, parameter projection, excitation diagnostics and measurement noise (issue 4).
 from .diagnostics import (StallCriterion, StalledEstimatorWarning, StallReport, check_stall,  # noqa: E402
                           detect_stall, excitation)
-from .estimators import (Box, ConvexSet, DREMEstimator, LSDEstimator, MixingEstimator,  # noqa: E402
-                         NormalizedGDEstimator)
+from .estimators import (Box, ConvexSet, DREMEstimator, IVLSDEstimator, LSDEstimator,  # noqa: E402
+                         MixingEstimator, NormalizedGDEstimator)
 from .noise import BandLimitedNoise  # noqa: E402
 
-__all__ += ["BandLimitedNoise", "Box", "ConvexSet", "DREMEstimator", "LSDEstimator", "MixingEstimator",
+__all__ += ["BandLimitedNoise", "Box", "ConvexSet", "DREMEstimator", "IVLSDEstimator", "LSDEstimator", "MixingEstimator",
             "NormalizedGDEstimator", "StallCriterion", "StallReport", "StalledEstimatorWarning", "check_stall",
             "detect_stall", "excitation"]
 

@@ -2,6 +2,7 @@
 
 * :class:`GDEstimator` -- G+D of Lemma 1 (the paper's);
 * :class:`LSDEstimator` -- least-squares first stage + the same mixing and second stage;
+* :class:`IVLSDEstimator` -- LS+D with instruments from an auxiliary model of the loop (noise-aware);
 * :class:`DREMEstimator` -- DREM with the Kreisselmeier extension + the same second stage;
 * :class:`NormalizedGDEstimator` -- G+D with a normalised-gradient first stage;
 * :class:`GradientEstimator` -- gradient on a linear regression, eq. (graest).
@@ -15,9 +16,10 @@ from .base import AbstractEstimator, BatchResult
 from .drem import DREMEstimator
 from .gd import GDEstimator, NormalizedGDEstimator
 from .gradient import GradientEstimator
+from .ivlsd import IVLSDEstimator
 from .lsd import LSDEstimator
 from .mixing import MixingEstimator
 from .projection import Box, ConvexSet
 
 __all__ = ["AbstractEstimator", "BatchResult", "Box", "ConvexSet", "DREMEstimator", "GDEstimator",
-           "GradientEstimator", "LSDEstimator", "MixingEstimator", "NormalizedGDEstimator"]
+           "GradientEstimator", "IVLSDEstimator", "LSDEstimator", "MixingEstimator", "NormalizedGDEstimator"]

@@ -1,52 +1,79 @@
-"""IV-LS+D: LS+D whose least-squares first stage uses instruments from an auxiliary model (noise-aware).
+"""IV-LS+D: LS+D with instruments from an auxiliary model of the loop (a noise-aware online estimator).
 
+Why
+---
 Under measurement noise ``x_m = x + v`` the regressor ``Omega`` holds filtered
 products of noisy states, so ``int Omega Omega^T`` and ``int Omega Y`` of the
 least-squares first stage of :class:`~powerbalance.estimators.LSDEstimator`
 collect products of the noise that do not average out (errors in variables):
-its estimate of ``G(theta)`` is biased, whatever the gain or forgetting.
-This estimator replaces them by the cross moments with an *instrument* ``Z``
-that is correlated with the noise-free ``Omega`` but not with the noise::
+its estimate of ``G(theta)`` is biased whatever its gain or forgetting
+(BENCHMARKS.md, "Robustness (issue 4)"; ``benchmarks/bench_online_noise.py``).
+
+First stage: instrumental variables
+-----------------------------------
+The least-squares moments are replaced by cross moments with an *instrument*
+``Z``, correlated with the noise-free ``Omega`` but not with the noise::
 
     M' = -beta M + Z Omega^T,        M(0) = 0
     N' = -beta N + Z Y,              N(0) = 0
     psi' = -beta psi,                psi(0) = 1 / f0
+    R' = -beta R + Z Z^T,            R(0) = 0           (only with ``T_span``, see below)
 
 ``Z = Omega(x_a)`` is the same regressor (same power balance, same filters)
-evaluated along an *auxiliary model* of the loop run inside the estimator at
-the current estimate::
+along an *auxiliary model* of the loop run inside the estimator::
 
-    x_a' = f(x_a, theta_m) + g(x_a, theta_m) u_pa,   u_pa = col(u_a(x_a, theta_m, t), E(t)),
-    theta_m = clip(theta_hat, model_lower, model_upper)
+    x_a' = f(x_a, theta_m) + g(x_a, theta_m) u_pa,   u_pa = col(u_a(x_a, theta_m, t), E(t))
+    theta_f' = (theta_hat - theta_f) / tau_m,         theta_m = clip(theta_f, model_lower, model_upper)
 
-where ``u_a`` is the controller of the loop applied to ``x_a`` (a *closed-loop*
-auxiliary model: the circuit's ``x1`` has no dissipation, so a copy driven open
-loop would drift) or, for an open-loop experiment
-(:class:`~powerbalance.inputs.OpenLoop`), the same prescribed input. The
-estimator sees only ``(Y, Omega)``, as every estimator of the library, so it
-needs no access to the measured state or the applied input.
+``u_a`` is the loop's controller applied to ``x_a`` (a *closed-loop* auxiliary
+model: the circuit's ``x1`` has no dissipation, so a copy driven open loop would
+drift) or, in an open-loop experiment (:class:`~powerbalance.inputs.OpenLoop`),
+the same prescribed input. The estimator sees only ``(Y, Omega)``, as every
+estimator here, so it needs neither the measured state nor the applied input.
 
-Mixing (the IV form of LS+D's): ``M`` is not symmetric; with its singular
-values ``s_i`` and singular vectors ``M = U diag(s) V^T``::
+``theta_f`` is ``theta_hat`` low-passed with time constant ``tau_m``. It matters:
+the second stage moves ``theta_hat`` within tens of ms in response to the
+*current* equation error, the auxiliary loop follows ``theta_m`` as fast (its
+set point moves with it) and the high-pass channels of ``Z`` then carry the
+current noise; ``Z`` correlated with the noise brings the bias back (measured
+on the circuit at 20 dB: +28 % and +345 % on theta1 with ``tau_m = 0``, within
+3.2 % with ``tau_m = 1 s``). Take ``tau_m`` several times the filter's time
+constant and the noise's correlation time; ``0`` uses ``theta_hat`` itself.
 
-    Delta = prod_i s_i / sqrt(s_i^2 + psi^2)    ( = |det M| / sqrt(det(M^T M + psi^2 I)) )
+Mixing (the IV form of LS+D's): ``M`` is not symmetric; with ``M = U diag(s) V^T``::
+
+    Delta = prod_i r_i,  r_i = s_i / sqrt(s_i^2 + psi^2)     ( = |det M| / sqrt(det(M^T M + psi^2 I)) )
     calY  = V diag(c_i) U^T N,   c_i = Delta / s_i = prod_{j != i} r_j / sqrt(s_i^2 + psi^2)
 
-so ``N = M G`` (exact regression) gives ``calY = Delta G`` to rounding, ``0 <= Delta < 1``
-and each excited direction saturates, as for LS+D (which this reduces to, with
-``s / sqrt(s^2 + psi^2)`` in place of ``lambda / (lambda + psi)``, when ``Z = Omega``).
-The second stage is eq. (thet) of :class:`~powerbalance.estimators.mixing.MixingEstimator`,
-unchanged.
+so that ``N = M G`` (exact regression) gives ``calY = Delta G`` to rounding,
+``0 <= Delta < 1``, and each excited direction saturates as for LS+D (to which
+this reduces, with ``s / sqrt(s^2 + psi^2)`` in place of ``lambda / (lambda + psi)``,
+when ``Z = Omega``). Noise-free, ``N = M G`` holds whatever ``Z`` is: the
+auxiliary model only has to make ``M`` non-singular, it need not match the
+plant (it does not while ``theta_hat`` is wrong).
 
-Noise-free, ``Y = Omega^T G(theta)`` holds exactly, so ``N = M G`` whatever
-``Z`` is: the auxiliary model only has to make ``M`` non-singular; it need
-not match the plant (it does not while ``theta_hat`` is wrong). Under noise,
-``Z`` is a deterministic function of ``theta_hat``'s past, which depends on the
-noise only through the slowly varying first-stage estimate, so the cross
-moments lose the noise products; what remains is variance, and the weak
-correlation of ``theta_hat`` with the noise.
+Second stage: eq. (thet) with an information-chosen ``T``
+---------------------------------------------------------
+The second stage is eq. (thet), ``theta_hat' = gamma Delta P T (calY - Delta G(theta_hat))``.
+With ``T_span`` the matrix ``T`` may vary in time within a family the user
+declares monotone, ``T(t) = T + diag(c(t)) T_span`` with ``c_i`` in ``[0, c_max_i]``
+(circuit: ``T G = (theta1 + c theta1^2, theta2)``, strongly monotone with
+``rho = 1`` on ``theta_hat1 + theta1 >= 0`` for every ``c >= 0``; §5.1:
+``theta + c theta^2``). Because the bound ``V' <= -rho gamma Delta^2 |theta_tilde|^2``
+of ``V = theta_tilde^T P^-1 theta_tilde / 2`` holds for every member, noise-free
+convergence does not depend on how ``c(t)`` is chosen. It is chosen to
+minimise the variance of ``t_i^T G_hat`` (see :meth:`IVLSDEstimator.T_of`).
+Why: the PBEP over-parameterises (circuit: ``G = (theta1, theta1^2, theta2)``),
+and along a regulated run the two storage channels become collinear, so one
+combination of ``(G1, G2)`` is barely excited (eigenvalue ~0.3 against ~1e4).
+Under noise ``G_hat`` is then poor along that combination, and the paper's
+``T = [[1, 0, 0], [0, 0, 1]]`` reads ``theta1`` from ``G1`` alone: with ideal
+instruments and the fixed ``T`` the circuit's theta1 is ~200 % off at 20 dB,
+and ~7 % with the best fixed ``c`` (which depends on the unknown plant).
+Choosing ``c`` from the data is what makes ``theta1`` usable.
 
-State: ``[M (p*p), N (p), psi, t, x_a (n), z_a (regression filter states), theta_hat (q)]``.
+State: ``[M (p*p), N (p), psi, t, x_a (n), z_a (regression filter states), R (p*p, with T_span),
+theta_f (q, with tau_m > 0), theta_hat (q)]``.
 
 Parameters
 ----------
@@ -62,6 +89,13 @@ x0 : array_like (n,)
     Initial state of the auxiliary model (the nominal initial state of the plant).
 sources : array_like or callable ``t -> (n_p - m,)``, optional
     Known external sources ``E``, as for :func:`powerbalance.simulate`.
+T_span : array_like (q, p), optional
+    Directions along which the rows of ``T`` may move (None: ``T`` fixed, the paper's eq. (thet)).
+c_max : array_like (q,), optional
+    Upper bounds of ``c`` (default 1e3); the user asserts that ``T + diag(c) T_span`` makes ``T G``
+    strongly P-monotone for every ``c`` in ``[0, c_max]``.
+tau_m : float >= 0, default 1
+    Time constant of ``theta_f`` (s).
 model_lower, model_upper : array_like (q,), optional
     Bounds of ``theta_m`` (default ``-inf``, ``inf``): keep the model defined
     (the circuit's ``f`` divides by ``theta1^alpha``).
@@ -69,10 +103,35 @@ model_lower, model_upper : array_like (q,), optional
 Notes
 -----
 The continuous face (:meth:`rhs`, used by :func:`powerbalance.simulate`) is the
-reference. The sampled face (:meth:`update`) holds ``Z``, ``Omega``, ``Y`` over
-a step (as LS+D) and advances the auxiliary model over the step with scipy's
-``solve_ivp`` (Radau) at the held ``theta_m``: correct at any step, but a
-Python-speed step; it has no compiled step (:meth:`compiled_step` raises).
+reference. The sampled face (:meth:`update`) holds ``Z``, ``Omega``, ``Y`` and
+``T`` over a step (as LS+D does ``Omega``, ``Y``) and advances the auxiliary
+model over the step with scipy's ``solve_ivp`` (Radau) at the held ``theta_m``:
+valid at any step, but a Python-speed step; there is no compiled step
+(:meth:`compiled_step` raises, and ``engine="fast"`` does not run it).
+
+Cost: the state is about twice LS+D's (circuit with ``F1``: 32 entries against 15)
+and the right-hand side runs the auxiliary model in Python; with measurement
+noise a 20 s circuit run takes ~1 min with LSODA at ``rtol = 1e-5`` (LS+D ~25 s).
+
+References
+----------
+Söderström T, Stoica P. *Instrumental variable methods for system identification*, Springer 1983
+(IV with instruments from an auxiliary model; the bootstrap/iterative IV).
+Young P C. *Recursive Estimation and Time-Series Analysis*, Springer 2011, ch. 7-8 (recursive IV, RIVC).
+Wang L, Ortega R, Bobtsov A, Romero J, Yi B. arXiv:2108.08436 (G+D; the mixing and second stage).
+
+Examples
+--------
+>>> import numpy as np, powerbalance as pb
+>>> from powerbalance.examples import ph_lti as ex
+>>> reg = ex.pbep(10.0)
+>>> ctrl = pb.CertaintyEquivalentController(ex.beta, m=1)
+>>> est = IVLSDEstimator(G=ex.G, T=[[1.0, 0.0]], P=[[1.0]], gamma=10.0, theta0=[4.0], f0=1e6,
+...                      plant=ex.plant, regression=reg, controller=ctrl, x0=[0.0, 1.0],
+...                      T_span=[[0.0, 1.0]], c_max=[10.0], model_lower=[0.1])
+>>> r = pb.simulate(ex.plant, reg, est, ctrl, theta=ex.THETA, x0=[0.0, 1.0], t_final=5.0, stall=None)
+>>> round(float(r.theta_hat[-1, 0]), 6)
+2.0
 """
 
 from __future__ import annotations
@@ -197,7 +256,7 @@ class IVLSDEstimator(MixingEstimator):
 
     def __init__(self, *, G: Callable, T, P, gamma, theta0, plant, regression, controller, x0, sources=None,
                  f0=1e4, beta=0.0, theta_g0=None, model_lower=None, model_upper=None, T_span=None,
-                 c_max=None, tau_m=0.0, G_jacobian: Callable | None = None, projection=None, **kwargs):
+                 c_max=None, tau_m=1.0, G_jacobian: Callable | None = None, projection=None, **kwargs):
         reject_unknown("IVLSDEstimator", kwargs)
         if not isinstance(plant, Plant):
             raise TypeError(f"plant: expected a Plant, got {type(plant).__name__}")
