@@ -10,7 +10,8 @@ run, as in the robustness study) on the state the regression measures, at
 * ``lsd_F1``  -- today's recommended LS+D (:class:`~powerbalance.LSDEstimator`), ``F1 = 10/(p+10)``;
 * ``lsd_F2``  -- candidate 1: the same LS+D with ``F2 = 100/(p+10)^2``;
 * ``ivlsd``   -- the chosen noise-aware estimator
-  (:class:`~powerbalance.estimators.ivlsd.IVLSDEstimator`, settings :data:`IVLSD`), ``F1``.
+  (:class:`~powerbalance.estimators.ivlsd.IVLSDEstimator`, settings :data:`IVLSD`); circuit with
+  ``F2' = 25/(p+5)^2``, §5.1 with ``F1``.
 
 Reported per run: ``theta_hat(t_final)``, the relative error per parameter, wall
 time, evaluations; and the Cramér-Rao bound of that run (:func:`crb`: the states
@@ -50,17 +51,21 @@ from powerbalance.io import json_safe, write_atomic
 from powerbalance.noise import BandLimitedNoise
 from powerbalance.robustness import GRIDS, X_BOUND, grid_starts, time_to_tolerance
 
-F1 = 10.0
-F2 = ([100.0], [1.0, 20.0, 100.0])
-FILTER_LABEL = {"F1": "F1 = 10/(p+10)", "F2": "F2 = 100/(p+10)^2"}
-METHODS = {"lsd_F1": ("lsd", "F1"), "lsd_F2": ("lsd", "F2"), "ivlsd": ("ivlsd", "F1")}
+FILTERS = {"F1": 10.0,                                  # the paper's, the examples' default
+           "F2": ([100.0], [1.0, 20.0, 100.0]),          # the robustness study's second-order filter
+           "F2_5": ([25.0], [1.0, 10.0, 25.0])}          # second order, lambda = 5
+FILTER_LABEL = {"F1": "F1 = 10/(p+10)", "F2": "F2 = 100/(p+10)^2", "F2_5": "F2' = 25/(p+5)^2"}
+METHODS = {"lsd_F1": ("lsd", "F1"), "lsd_F2": ("lsd", "F2"), "ivlsd": ("ivlsd", None)}
 LABELS = {"lsd_F1": "LS+D, F1 (today's default)", "lsd_F2": "LS+D, F2 (candidate 1)",
-          "ivlsd": "IV-LS+D, F1 (chosen)"}
+          "ivlsd": "IV-LS+D (chosen)"}
 
-#: Settings of the chosen estimator beyond the example's LS+D settings (T, P, gamma, theta0, f0, projection).
+#: The chosen configuration: filter and the settings of IVLSDEstimator beyond the example's LS+D settings
+#: (T, P, gamma, theta0, f0; ph also its projection onto theta_hat >= 0.1).
+IVLSD_FILTER = {"circuit": "F2_5", "ph": "F1"}
 IVLSD = {
-    "circuit": dict(T_span=[[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]], c_max=[10.0, 0.0], tau_m=1.0,
-                    model_lower=[0.05, 0.05], model_upper=[10.0, 10.0]),
+    "circuit": dict(T_span=[[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]], c_max=[10.0, 0.0], tau_m=1.0, psi0=1e4, tau_psi=0.3,
+                    model_lower=[0.05, 0.05], model_upper=[10.0, 10.0],
+                    projection=Box([0.0, 0.0], [np.inf, np.inf])),
     "ph": dict(T_span=[[0.0, 1.0]], c_max=[10.0], tau_m=1.0, model_lower=[0.1]),
 }
 NOISE_RATE = 50.0
@@ -82,10 +87,16 @@ def ivlsd_settings(example: str) -> dict:
     return cfg
 
 
-def build_ivlsd(example: str, lam=F1, theta0=None, x0=None, **overrides):
+def method_filter(example: str, method: str):
+    """Key of :data:`FILTERS` that ``method`` uses on ``example``."""
+    kind, filt = METHODS[method]
+    return IVLSD_FILTER[example] if filt is None else filt
+
+
+def build_ivlsd(example: str, lam=None, theta0=None, x0=None, **overrides):
     """``(regression, estimator, controller)`` of the chosen configuration on one example."""
     ex = _module(example).EXAMPLE
-    reg = ex.pbep(lam)
+    reg = ex.pbep(FILTERS[IVLSD_FILTER[example]] if lam is None else lam)
     ctrl = pb.CertaintyEquivalentController(ex.beta, m=ex.plant.m, x_star=ex.x_star)
     cfg = dict(ivlsd_settings(example), **overrides)
     if theta0 is not None:
@@ -101,8 +112,8 @@ def run_method(example, method, *, noise=None, theta0=None, x0=None, t_final=Non
     """One closed-loop run of ``method`` (a key of :data:`METHODS`); returns the SimulationResult."""
     mod = _module(example)
     ex = mod.EXAMPLE
-    kind, filt = METHODS[method]
-    lam = F1 if filt == "F1" else F2
+    kind = METHODS[method][0]
+    lam = FILTERS[method_filter(example, method)]
     t_final = ex.t_final if t_final is None else t_final
     atol = rtol * 1e-2 if atol is None else atol
     with warnings.catch_warnings():
@@ -191,7 +202,7 @@ def run_crb(example, r, sigma):
 
 
 def noise_sigma(example: str, snr_db: float) -> np.ndarray:
-    """``sigma_i = RMS(x_i) / 10^(SNR/20)``, RMS of the noise-free G+D run (as :func:`powerbalance.robustness.noise_study`)."""
+    """``sigma_i = RMS(x_i) / 10^(SNR/20)``, RMS of the noise-free G+D run (as in the robustness noise study)."""
     mod = _module(example)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", StalledEstimatorWarning)
@@ -206,7 +217,8 @@ def noise_task(args):
     ex = _module(example).EXAMPLE
     t_final = ex.t_final
     noise = BandLimitedNoise(np.asarray(sigma), t_final=t_final, rate=NOISE_RATE, seed=seed)
-    out = dict(example=example, method=method, filter=FILTER_LABEL[METHODS[method][1]], snr_db=snr, seed=seed,
+    out = dict(example=example, method=method, filter=FILTER_LABEL[method_filter(example, method)], snr_db=snr,
+               seed=seed,
                sigma=list(sigma))
     t0 = time.perf_counter()
     try:
@@ -284,17 +296,19 @@ def _pct(v):
 
 
 def markdown(summary, clean):
-    lines = ["| example | method | SNR [dB] | seeds | failed | max abs rel. error per parameter [%] | RMS [%] | "
-             "CRB [%] | RMS / CRB | wall per run [s] |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| example | method | filter | SNR [dB] | seeds | failed | max abs rel. error per parameter [%] | "
+             "RMS [%] | CRB [%] | RMS / CRB | wall per run [s] |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
-        lines.append(f"| {s['example']} | {s['label']} | {s['snr_db']:g} | {len(s['seeds'])} | {s['failed']} | "
+        lines.append(f"| {s['example']} | {s['label']} | {s['filter']} | {s['snr_db']:g} | {len(s['seeds'])} | "
+                     f"{s['failed']} | "
                      f"{_pct(s['max_abs_rel_error']) if 'max_abs_rel_error' in s else '-'} | "
                      f"{_pct(s['rms_rel_error']) if 'rms_rel_error' in s else '-'} | "
                      f"{_pct(s['crb_rel_mean']) if 'crb_rel_mean' in s else '-'} | "
                      f"{', '.join(f'{v:.2g}' for v in s['rms_over_crb']) if 'rms_over_crb' in s else '-'} | "
                      f"{s['wall_s_mean']:.0f} |")
     if clean:
-        lines += ["", "| example | grid | starts | converged (1-norm < 0.01 from t <= 20 s on) | median time to 1 % [s] |",
+        lines += ["", "| example | grid | starts | converged (1-norm < 0.01 from t <= 20 s on) | "
+                      "median time to 1 % [s] |",
                   "|---|---|---|---|---|"]
         for (example, grid), c in clean.items():
             lines.append(f"| {example} | {grid} | {c['n']} | {c['converged']}/{c['n']} | "
@@ -357,12 +371,13 @@ def main(argv=None):
                 cs[(e, g)] = dict(n=len(rs), converged=int(ok.sum()),
                                   median_t1=float(np.median(t1[ok])) if ok.any() else None,
                                   what=GRIDS[e][g]["what"].replace("n x n", f"{grid_n} x {grid_n}")
-                                  .replace("n values", f"{grid_n} values").replace("x n directions", f"x {grid_n} directions"))
+                                  .replace("n values", f"{grid_n} values")
+                                  .replace("x n directions", f"x {grid_n} directions"))
     result = dict(
         what=__doc__.splitlines()[0], seeds=seeds, snr_db=snrs, noise_rate_hz=NOISE_RATE, rtol_noise=RTOL_NOISE,
-        rtol_clean=RTOL_CLEAN, atol_clean=ATOL_CLEAN, methods={m: dict(label=LABELS[m], estimator=METHODS[m][0],
-                                                                         filter=FILTER_LABEL[METHODS[m][1]])
-                                                              for m in methods},
+        rtol_clean=RTOL_CLEAN, atol_clean=ATOL_CLEAN,
+        methods={m: dict(label=LABELS[m], estimator=METHODS[m][0],
+                         filter={e: FILTER_LABEL[method_filter(e, m)] for e in examples}) for m in methods},
         ivlsd_settings={e: {k: (repr(v) if isinstance(v, Box) else np.asarray(v).tolist() if not np.isscalar(v) else v)
                             for k, v in ivlsd_settings(e).items()} for e in examples},
         sigma={f"{e} {s:g} dB": v for (e, s), v in sig.items()}, runs=sorted(rows, key=lambda r: (

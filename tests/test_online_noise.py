@@ -15,22 +15,24 @@ from powerbalance.estimators.ivlsd import IVLSDEstimator, iv_mixing
 from powerbalance.examples import circuit, ph_lti
 from powerbalance.noise import BandLimitedNoise
 
-EXTRA = {  # beyond the example's LS+D settings (T, P, gamma, theta0, f0, projection)
-    "circuit": dict(T_span=[[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]], c_max=[10.0, 0.0], tau_m=1.0,
-                    model_lower=[0.05, 0.05], model_upper=[10.0, 10.0]),
+EXTRA = {  # beyond the example's LS+D settings (T, P, gamma, theta0, f0; ph: its projection)
+    "circuit": dict(T_span=[[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]], c_max=[10.0, 0.0], tau_m=1.0, psi0=1e4, tau_psi=0.3,
+                    model_lower=[0.05, 0.05], model_upper=[10.0, 10.0],
+                    projection=pb.Box([0.0, 0.0], [np.inf, np.inf])),
     "ph": dict(T_span=[[0.0, 1.0]], c_max=[10.0], tau_m=1.0, model_lower=[0.1]),
 }
+FILTER = {"circuit": ([25.0], [1.0, 10.0, 25.0]), "ph": 10.0}
 MODULES = {"circuit": circuit, "ph": ph_lti}
 RMS = {"circuit": np.array([20.23, 13.50]), "ph": np.array([0.0948, 0.0822])}  # of the noise-free G+D runs
 
 
-def build(name, theta0=None, x0=None, lam=10.0):
+def build(name, theta0=None, x0=None, lam=None):
     ex = MODULES[name].EXAMPLE
     cfg = dict(ex.settings_of("lsd"), **EXTRA[name])
     if theta0 is not None:
         cfg["theta0"] = theta0
     x0 = ex.x0 if x0 is None else np.asarray(x0, dtype=float)
-    reg = ex.pbep(lam)
+    reg = ex.pbep(FILTER[name] if lam is None else lam)
     ctrl = pb.CertaintyEquivalentController(ex.beta, m=ex.plant.m, x_star=ex.x_star)
     est = IVLSDEstimator(G=ex.G, G_jacobian=ex.G_jacobian, plant=ex.plant, regression=reg, controller=ctrl,
                          x0=x0, sources=ex.sources, **cfg)
@@ -81,6 +83,14 @@ def test_noise_free_convergence(name, theta0):
     assert r.delta[-1] > 0.99
 
 
+def test_warm_up_of_psi():
+    ex, reg, est, ctrl, x0 = build("circuit")
+    assert est.psi_at(0.0) == pytest.approx(1e4)
+    assert est.psi_at(20.0) == pytest.approx(1e-4, rel=1e-6)
+    h = 1e-6
+    assert est._dpsi_at(0.5) == pytest.approx((est.psi_at(0.5 + h) - est.psi_at(0.5 - h)) / (2 * h), rel=1e-5)
+
+
 def test_ph_reaches_the_40_dB_target():
     sigma = RMS["ph"] / 10 ** (40 / 20)
     noise = BandLimitedNoise(sigma, t_final=20.0, rate=50.0, seed=1)
@@ -110,7 +120,7 @@ def test_sampled_face_follows_a_digital_loop():
     H[:2, :2], H[:2, 2] = A * dt, np.array([th[0], th[0] ** 2]) * dt
     E = scipy.linalg.expm(H)
     finals = []
-    for est in (build("ph")[2], ph_lti.EXAMPLE.build("lsd")[1]):
+    for est in (build("ph")[2], ph_lti.EXAMPLE.build("lsd")[1]):   # both on F1 = 10/(p+10)
         online = ph_lti.pbep(10.0).sampled()
         x = np.array([0.0, 1.0])
         online.start(x, ph_lti.beta(x, est.theta_hat, 0.0), ph_lti.h(x, th))

@@ -36,9 +36,9 @@ the second stage moves ``theta_hat`` within tens of ms in response to the
 *current* equation error, the auxiliary loop follows ``theta_m`` as fast (its
 set point moves with it) and the high-pass channels of ``Z`` then carry the
 current noise; ``Z`` correlated with the noise brings the bias back (measured
-on the circuit at 20 dB: +28 % and +345 % on theta1 with ``tau_m = 0``, within
-3.2 % with ``tau_m = 1 s``). Take ``tau_m`` several times the filter's time
-constant and the noise's correlation time; ``0`` uses ``theta_hat`` itself.
+on the circuit at 20 dB, filter ``F1``, no warm-up, two and three seeds: theta1
++28 % and +345 % off with ``tau_m = 0``, within 3.2 % with ``tau_m = 1 s``). Take
+``tau_m`` several times the filter's time constant and the noise's correlation time; ``0`` uses ``theta_hat`` itself.
 
 Mixing (the IV form of LS+D's): ``M`` is not symmetric; with ``M = U diag(s) V^T``::
 
@@ -56,7 +56,7 @@ Second stage: eq. (thet) with an information-chosen ``T``
 ---------------------------------------------------------
 The second stage is eq. (thet), ``theta_hat' = gamma Delta P T (calY - Delta G(theta_hat))``.
 With ``T_span`` the matrix ``T`` may vary in time within a family the user
-declares monotone, ``T(t) = T + diag(c(t)) T_span`` with ``c_i`` in ``[0, c_max_i]``
+declares monotone, ``T(t) = T + diag(c(t)) T_span`` with ``c_i`` in ``[c_min_i, c_max_i]``
 (circuit: ``T G = (theta1 + c theta1^2, theta2)``, strongly monotone with
 ``rho = 1`` on ``theta_hat1 + theta1 >= 0`` for every ``c >= 0``; §5.1:
 ``theta + c theta^2``). Because the bound ``V' <= -rho gamma Delta^2 |theta_tilde|^2``
@@ -71,6 +71,11 @@ Under noise ``G_hat`` is then poor along that combination, and the paper's
 instruments and the fixed ``T`` the circuit's theta1 is ~200 % off at 20 dB,
 and ~7 % with the best fixed ``c`` (which depends on the unknown plant).
 Choosing ``c`` from the data is what makes ``theta1`` usable.
+
+The family is monotone only where the user's bound holds: for the circuit
+``(theta_hat1 - theta1)(1 + c (theta_hat1 + theta1))`` changes sign for
+``theta_hat1 < -1/c - theta1``, and a run that strays there diverges; project
+onto ``theta_hat >= 0`` (a :class:`~powerbalance.estimators.Box`).
 
 State: ``[M (p*p), N (p), psi, t, x_a (n), z_a (regression filter states), R (p*p, with T_span),
 theta_f (q, with tau_m > 0), theta_hat (q)]``.
@@ -91,11 +96,22 @@ sources : array_like or callable ``t -> (n_p - m,)``, optional
     Known external sources ``E``, as for :func:`powerbalance.simulate`.
 T_span : array_like (q, p), optional
     Directions along which the rows of ``T`` may move (None: ``T`` fixed, the paper's eq. (thet)).
-c_max : array_like (q,), optional
-    Upper bounds of ``c`` (default 1e3); the user asserts that ``T + diag(c) T_span`` makes ``T G``
-    strongly P-monotone for every ``c`` in ``[0, c_max]``.
+c_min, c_max : array_like (q,), optional
+    Bounds of ``c`` (default 0 and 1e3); the user asserts that ``T + diag(c) T_span`` makes ``T G``
+    strongly P-monotone, with one ``rho``, for every ``c`` in ``[c_min, c_max]`` on the set
+    ``theta_hat`` lives in (circuit: ``theta_hat1 >= 0``, kept by a projection).
 tau_m : float >= 0, default 1
     Time constant of ``theta_f`` (s).
+psi0, tau_psi : float > 0, optional
+    Warm-up of the mixing: ``psi(t) = e^{-beta t} (1/f0 + (psi0 - 1/f0) e^{-t/tau_psi})``
+    (default ``psi0 = 1/f0``: no warm-up; ``tau_psi = 1`` s). ``psi`` is the prior weight
+    of ``Delta`` (each factor is ``s_i / sqrt(s_i^2 + psi^2)``): a large ``psi0`` keeps
+    ``Delta ~ 0`` while ``M`` holds mostly noise (the first ~0.5 s of a noisy run from
+    ``x(0) = 0``), instead of letting the second stage chase it (measured on the circuit
+    at 40 dB without it: ``theta_hat2(0.3 s) ~ 70``, and from one seed of five the loop
+    locked at ``x ~ 0`` with ``theta_hat2 = 113``). The mixing identity
+    ``calY = Delta G`` holds for any ``psi(t)``; noise-free convergence is delayed
+    by about ``tau_psi ln(psi0 f0)`` at most.
 model_lower, model_upper : array_like (q,), optional
     Bounds of ``theta_m`` (default ``-inf``, ``inf``): keep the model defined
     (the circuit's ``f`` divides by ``theta1^alpha``).
@@ -109,9 +125,10 @@ model over the step with scipy's ``solve_ivp`` (Radau) at the held ``theta_m``:
 valid at any step, but a Python-speed step; there is no compiled step
 (:meth:`compiled_step` raises, and ``engine="fast"`` does not run it).
 
-Cost: the state is about twice LS+D's (circuit with ``F1``: 32 entries against 15)
+Cost: the state is about twice LS+D's (circuit with ``F1``: 34 entries against 15)
 and the right-hand side runs the auxiliary model in Python; with measurement
-noise a 20 s circuit run takes ~1 min with LSODA at ``rtol = 1e-5`` (LS+D ~25 s).
+noise a 20 s circuit run takes ~20-60 s with LSODA at ``rtol = 1e-5`` (LS+D ~15-25 s)
+on a shared 2-core machine.
 
 References
 ----------
@@ -195,7 +212,7 @@ def iv_mix(work, params, p, q, calY):
 
 
 @njit(cache=True)
-def span_T(M, R, psi, T0, T_span, c_max, rows, T_out):
+def span_T(M, R, psi, T0, T_span, c_min, c_max, rows, T_out):
     """``T(t) = T0 + diag(c) T_span`` (see :meth:`IVLSDEstimator.T_of`), written into ``T_out``."""
     q, p = T0.shape
     for i in range(q):
@@ -241,8 +258,8 @@ def span_T(M, R, psi, T0, T_span, c_max, rows, T_out):
             num += a0[j] * Ra1
             d += a1[j] * Ra1
         c = -num / d if d > 0.0 else 0.0
-        if not c > 0.0:
-            c = 0.0
+        if not c > c_min[i]:     # also NaN
+            c = c_min[i]
         if c > c_max[i]:
             c = c_max[i]
         for j in range(p):
@@ -256,7 +273,8 @@ class IVLSDEstimator(MixingEstimator):
 
     def __init__(self, *, G: Callable, T, P, gamma, theta0, plant, regression, controller, x0, sources=None,
                  f0=1e4, beta=0.0, theta_g0=None, model_lower=None, model_upper=None, T_span=None,
-                 c_max=None, tau_m=1.0, G_jacobian: Callable | None = None, projection=None, **kwargs):
+                 c_min=None, c_max=None, tau_m=1.0, psi0=None, tau_psi=1.0, G_jacobian: Callable | None = None,
+                 projection=None, **kwargs):
         reject_unknown("IVLSDEstimator", kwargs)
         if not isinstance(plant, Plant):
             raise TypeError(f"plant: expected a Plant, got {type(plant).__name__}")
@@ -275,6 +293,8 @@ class IVLSDEstimator(MixingEstimator):
             raise ValueError(f"plant: expected q = {q} parameters (from theta0), got q = {plant.q}")
         self.f0 = positive_scalar("f0", f0)
         self.beta = nonnegative_scalar("beta", beta)
+        self.psi0 = 1.0 / self.f0 if psi0 is None else positive_scalar("psi0", psi0)
+        self.tau_psi = positive_scalar("tau_psi", tau_psi)
         self.theta_g0 = np.zeros(p) if theta_g0 is None else as_vector("theta_g0", theta_g0, p)
         self.plant, self.regression, self.controller = plant, regression, controller
         self.x0 = as_vector("x0", x0, plant.n)
@@ -293,10 +313,13 @@ class IVLSDEstimator(MixingEstimator):
         if np.any(self.model_lower > self.model_upper):
             raise ValueError("model_lower, model_upper: expected model_lower <= model_upper")
         if T_span is None:
-            self.T_span, self.c_max, self._rows = None, None, []
+            self.T_span, self.c_min, self.c_max, self._rows = None, None, None, []
         else:
             self.T_span = np.asarray(T_span, dtype=float).reshape(q, p)
             self.c_max = np.full(q, 1e3) if c_max is None else as_vector("c_max", c_max, q)
+            self.c_min = np.zeros(q) if c_min is None else as_vector("c_min", c_min, q)
+            if np.any(self.c_min > self.c_max) or not np.all(np.isfinite(self.c_min)):
+                raise ValueError(f"c_min, c_max: expected finite c_min <= c_max, got {self.c_min} and {self.c_max}")
             self.T_span = np.ascontiguousarray(self.T_span)
             self._rows = [i for i in range(q) if np.any(self.T_span[i] != 0.0)]
             self._row_mask = np.array([i in self._rows for i in range(q)])
@@ -337,7 +360,16 @@ class IVLSDEstimator(MixingEstimator):
         z0 = self.regression.initial_state(self.x0, u_p, y_p)
         R0 = np.zeros(p * p if self.T_span is not None else 0)
         thf0 = self.theta0 if self.tau_m > 0.0 else np.zeros(0)
-        return np.concatenate([np.zeros(p * p + p), [1.0 / self.f0, 0.0], self.x0, z0, R0, thf0])
+        return np.concatenate([np.zeros(p * p + p), [self.psi_at(0.0), 0.0], self.x0, z0, R0, thf0])
+
+    def psi_at(self, t) -> float:
+        """``psi(t) = e^{-beta t} (1 / f0 + (psi0 - 1 / f0) e^{-t / tau_psi})``: the prior weight of the mixing."""
+        return float(np.exp(-self.beta * t) * (1.0 / self.f0 + (self.psi0 - 1.0 / self.f0) * np.exp(-t / self.tau_psi)))
+
+    def _dpsi_at(self, t) -> float:
+        e = np.exp(-t / self.tau_psi)
+        extra = (self.psi0 - 1.0 / self.f0) * e
+        return float(np.exp(-self.beta * t) * (-self.beta * (1.0 / self.f0 + extra) - extra / self.tau_psi))
 
     def _theta_model_of(self, state) -> np.ndarray:
         """``theta_m`` at a flat state: the clipped ``theta_f`` (``tau_m > 0``) or ``theta_hat``."""
@@ -348,12 +380,12 @@ class IVLSDEstimator(MixingEstimator):
     def T_of(self, state) -> np.ndarray:
         """``T(t) = T + diag(c) T_span`` at a flat state (``T`` itself without ``T_span``).
 
-        Row ``i`` is ``t_i(c) = T_i + c_i T_span_i`` with ``c_i`` in ``[0, c_max_i]``
+        Row ``i`` is ``t_i(c) = T_i + c_i T_span_i`` with ``c_i`` in ``[c_min_i, c_max_i]``
         minimising ``t_i^T C t_i``, the variance of ``t_i^T G_hat`` for the IV
         estimate ``G_hat = M^{-1} N`` with a white equation error,
         ``Cov(G_hat) ~ C = M^+ R M^{+T}`` (``R = int Z Z^T``, ``M^+ = (M^T M + psi^2 I)^{-1} M^T``)::
 
-            c_i = -(T_i^T C T_span_i) / (T_span_i^T C T_span_i),   clipped to [0, c_max_i].
+            c_i = -(T_i^T C T_span_i) / (T_span_i^T C T_span_i),   clipped to [c_min_i, c_max_i].
 
         A continuous function of the state; ``c = 0`` (``T``) while nothing is excited.
         """
@@ -363,7 +395,7 @@ class IVLSDEstimator(MixingEstimator):
         T = np.empty_like(self._T0)
         span_T(np.ascontiguousarray(state[:p * p].reshape(p, p)),
                np.ascontiguousarray(state[self._o_R:self._o_f].reshape(p, p)), float(state[p * p + p]),
-               self._T0, self.T_span, self.c_max, self._row_mask, T)
+               self._T0, self.T_span, self.c_min, self.c_max, self._row_mask, T)
         return T
 
     # -- continuous-time face --------------------------------------------
@@ -383,7 +415,7 @@ class IVLSDEstimator(MixingEstimator):
         d = np.empty(state.size)
         d[:p * p] = (Z @ omega.T).ravel() - b * state[:p * p]
         d[p * p:p * p + p] = Z @ y - b * state[p * p:p * p + p]
-        d[p * p + p] = -b * state[p * p + p]
+        d[p * p + p] = self._dpsi_at(t)
         d[self._o_t] = 1.0
         d[self._o_x:self._o_z] = dxa
         d[self._o_z:self._o_R] = dza
@@ -431,7 +463,7 @@ class IVLSDEstimator(MixingEstimator):
         w = dt if b == 0.0 else -np.expm1(-b * dt) / b
         work[:p * p] = e * work[:p * p] + w * (Z @ omega.T).ravel()
         work[p * p:p * p + p] = e * work[p * p:p * p + p] + w * (Z @ y)
-        work[p * p + p] *= e
+        work[p * p + p] = self.psi_at(t + dt)
         if self.T_span is not None:
             work[self._o_R:self._o_f] = e * work[self._o_R:self._o_f] + w * (Z @ Z.T).ravel()
         if self.tau_m > 0.0:
