@@ -20,6 +20,7 @@ __all__ = [
     "positive_definite",
     "call_checked",
     "reject_unknown",
+    "as_sources",
 ]
 
 
@@ -134,3 +135,19 @@ def reject_unknown(where: str, kwargs: dict) -> None:
     if kwargs:
         names = ", ".join(sorted(kwargs))
         raise TypeError(f"{where}: unexpected keyword argument(s): {names}")
+
+
+def as_sources(sources, n_sources: int):
+    """External sources ``E`` of ``u_p = col(u, E)`` as a callable ``t -> (n_sources,)``.
+
+    ``sources`` is None (only when the plant has none), a callable, or a constant vector.
+    """
+    if sources is None:
+        if n_sources:
+            raise ValueError(f"sources: the plant has {n_sources} external source(s); expected a callable "
+                             f"t -> ({n_sources},) or an array")
+        return lambda t: np.zeros(0)
+    if callable(sources):
+        return sources
+    E = as_vector("sources", sources, n_sources)
+    return lambda t: E

@@ -32,7 +32,7 @@ from typing import Callable
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from ._validation import as_vector, call_checked, positive_scalar, reject_unknown
+from ._validation import as_sources, as_vector, call_checked, positive_scalar, reject_unknown
 from .control import AbstractInput, CertaintyEquivalentController
 from .diagnostics import StallCriterion, StalledEstimatorWarning, check_stall
 from .estimators.base import AbstractEstimator
@@ -85,16 +85,7 @@ class ClosedLoop:
             raise ValueError(f"controller: expected m = {plant.m} controls, got m = {controller.m}")
         self.plant, self.regression, self.estimator, self.controller = plant, regression, estimator, controller
         self.theta = as_vector("theta", theta, plant.q)
-        nE = plant.n_sources
-        if sources is None:
-            if nE:
-                raise ValueError(f"sources: the plant has {nE} external source(s); expected a callable t -> ({nE},) or an array")
-            self._sources = lambda t: np.zeros(0)
-        elif callable(sources):
-            self._sources = sources
-        else:
-            E = as_vector("sources", sources, nE)
-            self._sources = lambda t: E
+        self._sources = as_sources(sources, plant.n_sources)
         self.n, self.nz = plant.n, regression.n_states
         self.ne = estimator.n_states
         if measurement_noise is not None:

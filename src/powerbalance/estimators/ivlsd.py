@@ -159,7 +159,7 @@ import numpy as np
 from numba import njit
 from scipy.integrate import solve_ivp
 
-from .._validation import as_vector, nonnegative_scalar, positive_scalar, reject_unknown
+from .._validation import as_sources, as_vector, nonnegative_scalar, positive_scalar, reject_unknown
 from ..control import AbstractInput
 from ..model import Plant
 from ..regression import FilteredRegression
@@ -298,16 +298,7 @@ class IVLSDEstimator(MixingEstimator):
         self.theta_g0 = np.zeros(p) if theta_g0 is None else as_vector("theta_g0", theta_g0, p)
         self.plant, self.regression, self.controller = plant, regression, controller
         self.x0 = as_vector("x0", x0, plant.n)
-        nE = plant.n_sources
-        if sources is None:
-            if nE:
-                raise ValueError(f"sources: the plant has {nE} external source(s); expected a callable or an array")
-            self._sources = lambda t: np.zeros(0)
-        elif callable(sources):
-            self._sources = sources
-        else:
-            E = as_vector("sources", sources, nE)
-            self._sources = lambda t: E
+        self._sources = as_sources(sources, plant.n_sources)
         self.model_lower = np.full(q, -np.inf) if model_lower is None else as_vector("model_lower", model_lower, q)
         self.model_upper = np.full(q, np.inf) if model_upper is None else as_vector("model_upper", model_upper, q)
         if np.any(self.model_lower > self.model_upper):
