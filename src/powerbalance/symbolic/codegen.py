@@ -21,6 +21,8 @@ import numpy as np
 import sympy as sp
 from sympy.printing.pycode import PythonCodePrinter
 
+from .values import to_expr
+
 __all__ = ["CompileInfo", "compile_function", "count_ops_cse"]
 
 
@@ -71,7 +73,7 @@ _PRINTER = _Printer({"fully_qualified_modules": True, "standard": "python3"})
 
 def count_ops_cse(exprs: Sequence[sp.Expr]) -> int:
     """Operation count of a list of expressions after common subexpression elimination."""
-    exprs = [sp.sympify(e) for e in exprs]
+    exprs = [to_expr("expression", e) for e in exprs]
     exprs = [e for e in exprs if e != 0]
     if not exprs:
         return 0
@@ -139,7 +141,7 @@ def compile_function(name: str, exprs, args: Sequence[tuple[str, Sequence[sp.Sym
         for k, s in enumerate(syms):
             safe = sp.Symbol(f"_{a_name}_{k}")
             subs[s] = safe
-    all_exprs = [sp.sympify(e).xreplace(subs) for e in flat + mass]
+    all_exprs = [to_expr("expression", e).xreplace(subs) for e in flat + mass]
     used = set().union(*[e.free_symbols for e in all_exprs]) if all_exprs else set()
     for a_name, syms in args:
         if isinstance(syms, sp.Symbol):
@@ -269,14 +271,14 @@ _SOLVE = """    _B = _out.reshape(({n}, {ncols}))
 
 def _flatten(exprs) -> list:
     if isinstance(exprs, (sp.MatrixBase, np.ndarray)):
-        return [sp.sympify(e) for e in np.asarray(exprs.tolist() if isinstance(exprs, sp.MatrixBase) else exprs,
+        return [to_expr("expression", e) for e in np.asarray(exprs.tolist() if isinstance(exprs, sp.MatrixBase) else exprs,
                                                    dtype=object).ravel()]
     if isinstance(exprs, (list, tuple)):
         out = []
         for e in exprs:
-            out.extend(_flatten(e) if isinstance(e, (list, tuple, sp.MatrixBase, np.ndarray)) else [sp.sympify(e)])
+            out.extend(_flatten(e) if isinstance(e, (list, tuple, sp.MatrixBase, np.ndarray)) else [to_expr("expression", e)])
         return out
-    return [sp.sympify(exprs)]
+    return [to_expr("expression", exprs)]
 
 
 def _probe_args(args):

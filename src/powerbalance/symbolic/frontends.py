@@ -19,8 +19,9 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from .model import DissipativeModel, ModelDefinitionError, _rationalise
+from .model import DissipativeModel, ModelDefinitionError, _symbols
 from .separation import _finite_rows, _independent_set, evaluate, separate
+from .values import rationalise, to_expr, to_matrix, to_number
 
 __all__ = ["PortHamiltonianModel", "EulerLagrangeModel", "InverseDynamicsRegressor", "port_hamiltonian",
            "euler_lagrange", "coriolis_matrix", "inverse_dynamics_regressor"]
@@ -28,17 +29,28 @@ __all__ = ["PortHamiltonianModel", "EulerLagrangeModel", "InverseDynamicsRegress
 
 def _mat(name, v, shape=None):
     try:
-        M = sp.Matrix(v)
-    except Exception:
-        raise TypeError(f"{name}: expected a sympy Matrix or nested list, got {type(v).__name__}") from None
+        M = to_matrix(name, v)
+    except ValueError as exc:
+        raise ModelDefinitionError(str(exc)) from None
     if shape is not None and M.shape != shape:
         raise ModelDefinitionError(f"{name}: expected shape {shape}, got {M.shape}")
     return M
 
 
+def _constants(constants) -> dict:
+    out = {}
+    for k, v in (constants or {}).items():
+        if not isinstance(k, sp.Symbol):
+            raise TypeError(f"constants: expected Symbol keys, got {k!r}")
+        try:
+            out[k] = to_number(f"constants[{k}]", v)
+        except ValueError as exc:
+            raise ModelDefinitionError(str(exc)) from None
+    return out
+
+
 def _subs_const(M, constants):
-    consts = {k: _rationalise(sp.sympify(v)) for k, v in (constants or {}).items()}
-    return M.applyfunc(lambda e: _rationalise(sp.sympify(e).xreplace(consts)))
+    return rationalise(M.xreplace(_constants(constants)))
 
 
 def _nonzero(e) -> bool:
@@ -79,10 +91,10 @@ class EulerLagrangeModel(DissipativeModel):
         x_star : callable ``t -> (2 n_q,)``, the reference ``(q_d, q_d')``
         """
         n = len(self.coordinates)
-        qd_t = sp.Matrix([_rationalise(sp.sympify(e)) for e in q_d])
+        qd_t = rationalise(to_matrix("q_d", list(q_d) if isinstance(q_d, (list, tuple)) else q_d))
         if qd_t.rows != n:
             raise ModelDefinitionError(f"q_d: expected {n} expressions of t, got {qd_t.rows}")
-        Kp, Kd = sp.Matrix(Kp), sp.Matrix(Kd)
+        Kp, Kd = _mat("Kp", Kp), _mat("Kd", Kd)
         if Kp.shape != (n, n) or Kd.shape != (n, n):
             raise ModelDefinitionError(f"Kp, Kd: expected ({n}, {n}) matrices, got {Kp.shape} and {Kd.shape}")
         if self.B.shape != (n, n):
@@ -177,14 +189,15 @@ def port_hamiltonian(*, states, J, R, H, g, controls, params, sources=(), repara
     PortHamiltonianModel
         with ``S = H``, ``d = grad H^T R grad H``, ``s = u_p^T y_p``.
     """
-    x = list(states)
+    x = _symbols("states", states, False)
+    controls, sources = _symbols("controls", controls, False), _symbols("sources", sources, True)
+    _symbols("params", params, False)
     n = len(x)
-    n_p = len(list(controls)) + len(list(sources))
+    n_p = len(controls) + len(sources)
     Jm = _subs_const(_mat("J", J, (n, n)), constants)
     Rm = _subs_const(_mat("R", R, (n, n)), constants)
     gm = _subs_const(_mat("g", g, (n, n_p)), constants)
-    consts = {k: _rationalise(sp.sympify(v)) for k, v in (constants or {}).items()}
-    Hx = _rationalise(sp.sympify(H).xreplace(consts))
+    Hx = rationalise(to_expr("H", H).xreplace(_constants(constants)))
     skew = (Jm + Jm.T).applyfunc(sp.expand)
     if any(e != 0 for e in skew):
         raise ModelDefinitionError(f"J: expected a skew-symmetric matrix (J = -J^T), got J + J^T = {skew.tolist()}")
@@ -255,19 +268,19 @@ def euler_lagrange(*, q, M, V, params, qdot=None, D=None, tau=None, B=None, cons
         ``s = q'^T B tau``, outputs ``y_p = B^T q'``; dynamics in mass-matrix
         form ``diag(I, M) x' = (q', B tau - C q' - grad V - D q')``.
     """
-    q = list(q)
+    q = _symbols("q", q, False)
+    _symbols("params", params, False)
     n = len(q)
-    qd = list(qdot) if qdot is not None else [sp.Symbol(f"{s.name}_dot") for s in q]
+    qd = _symbols("qdot", qdot, False) if qdot is not None else [sp.Symbol(f"{s.name}_dot") for s in q]
     if len(qd) != n:
         raise ModelDefinitionError(f"qdot: expected {n} symbols, got {len(qd)}")
-    tau = list(tau) if tau is not None else [sp.Symbol(f"tau{k + 1}") for k in range(n)]
+    tau = _symbols("tau", tau, False) if tau is not None else [sp.Symbol(f"tau{k + 1}") for k in range(n)]
     Mm = _subs_const(_mat("M", M, (n, n)), constants)
     Bm = _subs_const(_mat("B", B, (n, len(tau))), constants) if B is not None else sp.eye(n)
     if Bm.shape != (n, len(tau)):
         raise ModelDefinitionError(f"B: expected shape ({n}, {len(tau)}), got {Bm.shape}")
     Dm = _subs_const(_mat("D", D, (n, n)), constants) if D is not None else sp.zeros(n, n)
-    consts = {k: _rationalise(sp.sympify(v)) for k, v in (constants or {}).items()}
-    Vx = _rationalise(sp.sympify(V).xreplace(consts))
+    Vx = rationalise(to_expr("V", V).xreplace(_constants(constants)))
     for name, Mx in (("M", Mm), ("D", Dm)):
         asym = (Mx - Mx.T).applyfunc(sp.expand)
         if any(e != 0 for e in asym):

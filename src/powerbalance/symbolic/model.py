@@ -29,6 +29,7 @@ import sympy as sp
 from .._validation import reject_unknown
 from .codegen import compile_function
 from .separation import Sampler, SeparationError, evaluate, fit_to_given, is_identity, separate
+from .values import rationalise, to_expr, to_matrix, to_number
 
 __all__ = ["DissipativeModel", "Separation", "CombinedSeparation", "StandardParameterisation",
            "PowerBalanceError", "AssumptionA6Error", "DissipativityWarning", "ModelDefinitionError"]
@@ -193,20 +194,11 @@ def _symbols(name: str, value, allow_empty: bool) -> list:
     return out
 
 
-def _rationalise(e):
-    """Floats to exact decimal rationals, so that identities can be decided exactly."""
-    e = sp.sympify(e)
-    fl = e.atoms(sp.Float)
-    if not fl:
-        return e
-    return e.xreplace({f: sp.Rational(str(f)) for f in fl})
+_rationalise = rationalise
 
 
 def _expr(name: str, value):
-    try:
-        e = sp.sympify(value, strict=True) if not isinstance(value, sp.Basic) else value
-    except (sp.SympifyError, TypeError):
-        raise TypeError(f"{name}: expected a sympy expression, got {type(value).__name__} {value!r}") from None
+    e = to_expr(name, value)
     if isinstance(e, sp.MatrixBase):
         if e.shape == (1, 1):
             return e[0, 0]
@@ -320,11 +312,9 @@ class DissipativeModel:
             if not isinstance(k, sp.Symbol):
                 raise TypeError(f"constants: expected Symbol keys, got {k!r}")
             try:
-                consts[k] = _rationalise(sp.sympify(v))
-            except sp.SympifyError:
-                raise TypeError(f"constants: value of {k} must be a number, got {v!r}") from None
-            if consts[k].free_symbols:
-                raise ModelDefinitionError(f"constants: value of {k} must be a number, got {v!r}")
+                consts[k] = to_number(f"constants[{k}]", v)
+            except ValueError as exc:
+                raise ModelDefinitionError(str(exc)) from None
         self.constants = consts
         groups = [("states", self.states), ("controls", self.controls), ("sources", self.sources),
                   ("params", self.params), ("constants", list(consts))]
@@ -378,7 +368,7 @@ class DissipativeModel:
                 self._check_symbols(f"dynamics[{k}]", e, X | U | TH, Y, "x' = f(x, theta) + g(x, theta) u_p")
             self.dynamics = sp.Matrix(dyn)
             if mass_matrix is not None:
-                M = sp.Matrix(mass_matrix).applyfunc(lambda e: _rationalise(sp.sympify(e).xreplace(consts)))
+                M = rationalise(to_matrix("mass_matrix", mass_matrix).xreplace(consts))
                 if M.shape != (self.n, self.n):
                     raise ModelDefinitionError(f"mass_matrix: expected shape ({self.n}, {self.n}), got {M.shape}")
                 for e in M:

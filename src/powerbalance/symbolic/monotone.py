@@ -44,6 +44,8 @@ from typing import Callable
 import numpy as np
 import sympy as sp
 
+from .values import to_matrix
+
 __all__ = ["MonotoneResult", "MonotonicityError", "check_monotone"]
 
 _EPS = np.finfo(float).eps
@@ -247,7 +249,7 @@ class _Problem:
     def __init__(self, G, box, params, jacobian):
         self.symbolic = _is_sympy(G)
         if self.symbolic:
-            Gm = sp.Matrix(list(G)) if not isinstance(G, sp.MatrixBase) else sp.Matrix(list(G))
+            Gm = to_matrix("G", list(G))
             if isinstance(box, dict):
                 params = list(box) if params is None else list(params)
                 box = [box[s] for s in params]

@@ -34,6 +34,8 @@ from typing import Sequence
 import numpy as np
 import sympy as sp
 
+from .values import to_expr
+
 __all__ = ["SeparationError", "Sampler", "Column", "is_identity", "separate", "fit_to_given", "sort_key"]
 
 _REL_TOL = 1e-10
@@ -173,7 +175,7 @@ def separate(entries: Sequence[sp.Expr], *, params: Sequence[sp.Symbol], signals
     b = [sp.S.Zero] * L
     notes: list[str] = []
     for i, e in enumerate(entries):
-        e = sp.expand(sp.sympify(e))
+        e = sp.expand(to_expr("expression", e))
         for term in sp.Add.make_args(e):
             if not (term.free_symbols & pset):
                 b[i] += term
@@ -197,7 +199,7 @@ def separate(entries: Sequence[sp.Expr], *, params: Sequence[sp.Symbol], signals
     if mod_constants:
         kept = []
         for c in columns:
-            if all(sp.sympify(ph).free_symbols & sset == set() for ph in c.phi):
+            if all(to_expr("expression", ph).free_symbols & sset == set() for ph in c.phi):
                 notes.append(f"dropped the parameter-only term {sp.Add(*c.phi) * c.g}: a constant storage "
                              "term has zero time derivative and would give a zero regressor column")
             else:
@@ -285,7 +287,7 @@ def _reduce_phi(columns, b, signals, sampler, mod_constants, notes) -> bool:
     if not columns:
         return False
     L = len(columns[0].phi)
-    syms = sorted(set().union(*[sp.sympify(p).free_symbols for c in columns for p in c.phi]) & set(signals),
+    syms = sorted(set().union(*[to_expr("expression", p).free_symbols for c in columns for p in c.phi]) & set(signals),
                   key=sp.default_sort_key)
     n = max(3 * (len(columns) + L), 24)
     pts = sampler.points(syms, n)
@@ -357,7 +359,7 @@ def fit_to_given(columns: list, b: list, given: Sequence[sp.Expr], *, params, sa
     phis : list (one per given entry) of phi lists; ``None`` for entries the term does not use
     b : updated known part
     """
-    given = [sp.sympify(g) for g in given]
+    given = [to_expr("expression", g) for g in given]
     L = len(b)
     n = max(4 * (len(given) + len(columns) + 1), 24)
     pts = sampler.points(params, n)
