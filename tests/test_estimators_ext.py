@@ -384,8 +384,7 @@ def test_projection_keeps_estimate_in_box_and_converges(kind):
     th_star = np.array([1.0, 1.0])
     box = Box([0.02, 0.02], [10.0, 10.0])
     free, proj = projected(kind, None), projected(kind, box)
-    Winv = np.linalg.inv(P_TILTED)
-    V = lambda e: 0.5 * e @ Winv @ e  # noqa: E731
+    V = lambda e: 0.5 * e @ e  # noqa: E731  (A4 in the P-form: the Euclidean V decreases, see .projection)
     mins = [np.inf, np.inf]
     v_prev = V(proj.theta_hat - th_star)
     for k in range(1500):
@@ -400,6 +399,59 @@ def test_projection_keeps_estimate_in_box_and_converges(kind):
     assert mins[0] < 0.0            # the unprojected estimate crosses theta1 = 0 (beta undefined there)
     assert mins[1] >= 0.02
     np.testing.assert_allclose(proj.theta_hat, th_star, atol=1e-6)
+
+
+M_ROT = np.array([[3.0, 4.0], [-4.0, -1.0]])
+P_CERT = np.array([[1.154, 0.615], [0.615, 1.462]])
+
+
+@njit(cache=True)
+def G_rot(th):
+    return np.array([3.0 * th[0] + 4.0 * th[1], -4.0 * th[0] - th[1]])
+
+
+def test_projection_metric_nondiagonal_P():
+    """Issue 10's reproduction: A4 holds in the P-form (P from check_monotone) but T G is not monotone without P.
+
+    G(theta) = M theta, T = I: (a-b)^T P M (a-b) >= rho |a-b|^2 with this P, while M itself is
+    indefinite. Projected in the P^-1 metric the estimate stuck at the corner (0.5, 10); in the
+    Euclidean metric it converges to the truth, like the unprojected run.
+    """
+    from powerbalance.symbolic import check_monotone
+
+    assert np.linalg.eigvalsh(0.5 * (P_CERT @ M_ROT + (P_CERT @ M_ROT).T))[0] > 0
+    assert np.linalg.eigvalsh(0.5 * (M_ROT + M_ROT.T))[0] < 0
+    cert = check_monotone(G_rot, [(-10.0, 10.0), (-10.0, 10.0)], T=np.eye(2), P=P_CERT)
+    assert cert.ok
+    th_star = np.array([1.0, 1.0])
+    box = Box([0.5, -10.0], [10.0, 10.0])
+    runs = {}
+    for label, K in (("free", None), ("box", box)):
+        est = LSDEstimator(G=G_rot, T=np.eye(2), P=P_CERT, gamma=5.0, f0=100.0, theta0=np.array([3.0, 5.0]),
+                           projection=K)
+        norms = []
+        for k in range(4000):
+            om = np.array([1.0, 0.2 * np.sin(0.01 * k)]) if k % 2 else np.array([0.3, 1.0])
+            est.update(float(om @ G_rot(th_star)), om, 0.01)
+            norms.append(np.linalg.norm(est.theta_hat - th_star))
+            if K is not None:
+                assert K.contains(est.theta_hat)
+        runs[label] = (est.theta_hat.copy(), np.array(norms))
+    np.testing.assert_allclose(runs["free"][0], th_star, atol=1e-6)
+    np.testing.assert_allclose(runs["box"][0], th_star, atol=1e-6)
+    assert np.all(np.diff(runs["box"][1]) <= 1e-12)      # |e| never increases (V = |e|^2 / 2)
+
+
+def test_projection_metric_nondiagonal_P_continuous_face():
+    th_star = np.array([1.0, 1.0])
+    est = LSDEstimator(G=G_rot, T=np.eye(2), P=P_CERT, gamma=5.0, f0=100.0, theta0=np.array([3.0, 5.0]),
+                       projection=Box([0.5, -10.0], [10.0, 10.0]))
+    om = lambda t: np.array([1.0 + np.sin(5 * t), np.cos(3 * t)])  # noqa: E731
+    sol = solve_ivp(lambda t, s: est.rhs(s, np.array([om(t) @ G_rot(th_star)]), om(t)[:, None]), (0, 20.0),
+                    est.state, method="LSODA", rtol=1e-10, atol=1e-12, max_step=0.01)
+    th = sol.y[-2:]
+    assert th[0].min() > 0.5 - 1e-6
+    np.testing.assert_allclose(th[:, -1], th_star, atol=1e-4)
 
 
 def test_projection_continuous_face_stays_in_box():

@@ -46,8 +46,9 @@ def box_project(z, lower, upper, W):
 
     Cyclic coordinate descent on the strictly convex quadratic (exact in one
     sweep when ``W`` is diagonal); bounds may be infinite. Projection in the
-    metric ``W = P^{-1}`` of the Lyapunov function ``V = e^T P^{-1} e / 2`` is
-    non-expansive towards any point of the box, so it never increases ``V``.
+    metric ``W`` is non-expansive in that metric towards any point of the box;
+    the estimators pass ``W = I``, the metric of ``V = |e|^2 / 2`` (see
+    :mod:`.projection`).
     """
     q = z.shape[0]
     z0 = z.copy()
@@ -82,7 +83,8 @@ def box_tangent(theta, v, lower, upper, layer, P):
     Inside a boundary layer of width ``layer_i`` along face ``i`` the outward
     component ``v_i`` is scaled to ``s_i v_i``, ``s_i = dist_i / layer_i``
     (``s_i = 0`` on the face), by removing a combination of the
-    ``P^{-1}``-metric normals ``P e_i`` of the active faces (Pomet and Praly's
+    normals ``P e_i`` in the metric ``P^{-1}`` of the active faces (the estimators
+    pass ``P = I``: Euclidean normals, see :mod:`.projection`; Pomet and Praly's
     smooth projection): ``v <- v - P[:, A] lambda`` with
     ``P[A, A] lambda = (1 - s_A) v_A``. The field stays Lipschitz (a stiff
     integrator needs that: the exact tangent-cone projection chatters) and

@@ -60,7 +60,7 @@ declares monotone, ``T(t) = T + diag(c(t)) T_span`` with ``c_i`` in ``[c_min_i, 
 (circuit: ``T G = (theta1 + c theta1^2, theta2)``, strongly monotone with
 ``rho = 1`` on ``theta_hat1 + theta1 >= 0`` for every ``c >= 0``; §5.1:
 ``theta + c theta^2``). Because the bound ``V' <= -rho gamma Delta^2 |theta_tilde|^2``
-of ``V = theta_tilde^T P^-1 theta_tilde / 2`` holds for every member, noise-free
+of ``V = |theta_tilde|^2 / 2`` (A4 in its P-form) holds for every member, noise-free
 convergence does not depend on how ``c(t)`` is chosen. It is chosen to
 minimise the variance of ``t_i^T G_hat`` (see :meth:`IVLSDEstimator.T_of`).
 Why: the PBEP over-parameterises (circuit: ``G = (theta1, theta1^2, theta2)``),

@@ -111,8 +111,9 @@ class MixingEstimator(AbstractEstimator):
         self.p, self.q = p, q
         self.theta0 = theta0
         self._PT = P @ T
-        self._W = np.linalg.inv(P)
-        self._W = 0.5 * (self._W + self._W.T)
+        # Metric of the projection: Euclidean, that of V = |e|^2 / 2, which A4 in the P-form
+        # (a - b)^T P (W(a) - W(b)) >= rho |a - b|^2 makes decrease (see .projection).
+        self._W = np.eye(q)
 
     def _finish_init(self, projection):
         """Set the projection, the state and the backend (after ``_params`` is set)."""
@@ -200,7 +201,7 @@ class MixingEstimator(AbstractEstimator):
 
         ``kernel`` does first stage, mixing, second stage and projection; after
         a call ``aux[0] = Delta`` and ``aux[1:1 + p] = calY``. ``params`` is
-        ``_params`` followed by the projection tail ``[lower, upper, P^{-1}]``
+        ``_params`` followed by the projection tail ``[lower, upper, W]`` (``W = I``, see :mod:`.projection`)
         when the projection is a :class:`Box`.
 
         Raises

@@ -8,22 +8,29 @@ A mixing estimator (G+D, LS+D, DREM, normalised G+D) accepts
 
 * continuous face: ``theta_hat' = Pr_K(theta_hat, f)``, a projection of the
   field ``f = gamma P T Delta (calY - Delta G(theta_hat))`` of eq. (thet) that
-  removes its outward part at the boundary, in the metric ``W = P^{-1}``
-  (for a :class:`Box`, the smooth projection of Pomet and Praly over a thin
-  boundary layer, so that the field stays Lipschitz for the integrator);
-* sampled face: ``theta_hat+ = argmin_{th in K} |th - z|_W`` of the unprojected
+  removes its outward part at the boundary, in the Euclidean metric (for a
+  :class:`Box`, the smooth projection of Pomet and Praly over a thin boundary
+  layer, so that the field stays Lipschitz for the integrator);
+* sampled face: ``theta_hat+ = argmin_{th in K} |th - z|`` of the unprojected
   exponential-Euler step ``z``.
 
-Why convergence is kept: with ``e = theta_hat - theta`` and the Lyapunov
-function ``V = e^T P^{-1} e / 2`` of Lemma 1, ``theta in K`` makes ``-e`` a
-tangent direction, so removing the outward part of ``f`` along the
-``W``-normal only removes a part with ``(f - Pr f)^T W (-e) <= 0``:
-``V' = e^T W Pr f <= e^T W f <= -gamma rho Delta^2 |e|^2`` (A4; for the box's
+Why convergence is kept, and why the metric is Euclidean: with ``e = theta_hat - theta``
+the unprojected error obeys ``e' = -gamma Delta^2 P T (G(theta_hat) - G(theta))``.
+A4 as stated in the paper (eq. (monpro-S)) and as
+:func:`~powerbalance.symbolic.check_monotone` certifies it,
+``(a - b)^T P (W(a) - W(b)) >= rho |a - b|^2`` with ``W = T G``, makes
+``V = |e|^2 / 2`` decrease: ``V' = -gamma Delta^2 e^T P (W(theta_hat) - W(theta))
+<= -gamma rho Delta^2 |e|^2``. (The Lyapunov function ``e^T P^{-1} e / 2`` of the
+paper's proof of Proposition 3 needs ``T G`` monotone *without* ``P``; the two
+coincide for ``P = rho I``.) ``theta in K`` makes ``-e`` a tangent direction,
+so removing the outward part of ``f`` along the Euclidean normal only removes a
+part with ``(f - Pr f)^T (-e) <= 0``: ``V' = e^T Pr f <= e^T f`` (for the box's
 boundary layer this needs the true ``theta`` beyond the layer, whose width is
-``Box(layer=...)``). In the sampled face the ``W``-metric projection onto a
-convex set is non-expansive towards ``theta``, so
-``|theta_hat+ - theta|_W <= |z - theta|_W``. Both need the metric ``W = P^{-1}``;
-the Euclidean projection is the same only when ``P`` is diagonal (for a box).
+``Box(layer=...)``). In the sampled face the Euclidean projection onto a convex
+set is non-expansive towards ``theta``: ``|theta_hat+ - theta| <= |z - theta|``.
+A projection in the ``P^{-1}`` metric instead can increase ``|e|`` when ``P`` is
+not diagonal, and the estimate then sticks at a wrong corner of the box
+(``tests/test_estimators.py::test_projection_metric_nondiagonal_P``).
 
 Convex-set hook: subclass :class:`ConvexSet` and implement
 :meth:`ConvexSet.project` (and, for a sharper continuous face,
@@ -82,7 +89,7 @@ class ConvexSet:
 
 
 class Box(ConvexSet):
-    """The box ``lower <= theta <= upper`` (bounds may be ``-inf``/``inf``), projected in the metric ``P^{-1}``.
+    """The box ``lower <= theta <= upper`` (bounds may be ``-inf``/``inf``); projected in the metric ``W`` given.
 
     Parameters
     ----------
