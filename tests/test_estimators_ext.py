@@ -522,7 +522,7 @@ def ngd(**kw):
 CONSTRUCTION_CASES = [
     ("lsd zero f0", lambda: lsd(f0=0.0), ValueError, r"f0: expected a positive scalar"),
     ("lsd negative beta", lambda: lsd(beta=-1.0), ValueError, r"beta: expected a non-negative scalar"),
-    ("lsd theta_g0 wrong length", lambda: lsd(theta_g0=np.zeros(2)), ValueError, r"G: expected it to return shape \(2,\)"),
+    ("lsd theta_g0 wrong length", lambda: lsd(theta_g0=np.zeros(2)), ValueError, r"theta_g0, G: .*theta_g0 of shape \(3,\)"),
     ("lsd unknown keyword", lambda: lsd(gamma_g=1.0), TypeError, r"LSDEstimator: unexpected keyword argument\(s\): gamma_g"),
     ("lsd P not positive definite", lambda: lsd(P=-np.eye(2)), ValueError, r"P: .*positive definite"),
     ("lsd p < q", lambda: lsd(G=lambda th: np.ones(1), T=np.ones((2, 1))), ValueError, r"G: A3 needs p >= q = 2"),
@@ -602,3 +602,23 @@ def test_example_rejects_theta_g0_for_drem_and_fast_with_projection():
         circuit.simulate("gd", engine="fast", projection=Box([0.1, 0.1], [5.0, 5.0]), t_final=0.1)
     with pytest.raises(ValueError, match=r"estimator: expected one of"):
         circuit.simulate("rls")
+
+
+def test_sampled_second_stage_is_first_order_in_dt():
+    """The exponential-Euler second stage is exact only for frozen Delta, calY: with (y, omega) held it is O(dt)."""
+    G1 = lambda th: np.array([th[0]])  # noqa: E731
+    make = lambda: pb.GDEstimator(G=G1, T=np.eye(1), P=np.eye(1), gamma_g=1.0, gamma=5.0,  # noqa: E731
+                                  theta_g0=np.zeros(1), theta0=np.zeros(1))
+    om, y = np.array([1.0]), 2.0
+    ref = make()
+    sol = solve_ivp(lambda t, s: ref.rhs(s, np.array([y]), om[:, None]), (0, 1.0), ref.state, method="Radau",
+                    rtol=1e-12, atol=1e-14)
+    th_ref = ref.output(sol.y[:, -1])[0]
+    errs = []
+    for dt in (0.1, 0.01):
+        est = make()
+        for _ in range(int(round(1.0 / dt))):
+            est.update(y, om, dt)
+        errs.append(abs(est.theta_hat[0] - th_ref))
+    assert 7.0 < errs[0] / errs[1] < 13.0          # first order
+    assert 5e-3 < errs[1] < 1.5e-2                 # the README's figure (8.6e-3 at dt = 0.01)

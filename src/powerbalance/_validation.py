@@ -12,6 +12,7 @@ from typing import Callable
 import numpy as np
 
 __all__ = [
+    "real_array",
     "as_vector",
     "as_matrix",
     "positive_scalar",
@@ -33,14 +34,52 @@ def _describe(value) -> str:
     return f"array of shape {arr.shape}"
 
 
-def finite_array(name: str, value, dtype=float) -> np.ndarray:
-    """Return ``value`` as a float array, rejecting NaN and inf."""
+def real_array(name: str, value) -> np.ndarray:
+    """Return ``value`` as a float array; text, bools, complex numbers and ragged nests refused (NaN/inf kept).
+
+    numpy would turn ``"1.5"`` into 1.5, ``True`` into 1.0 and drop the imaginary
+    part of a complex number with only a warning: each is a clear ``TypeError`` here.
+    """
+    if value is None:
+        raise TypeError(f"{name}: expected a real number or array, got None")
+    if isinstance(value, (str, bytes)):
+        raise TypeError(f"{name}: expected a real number or array, got the string {value!r}")
     try:
-        arr = np.asarray(value, dtype=dtype)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name}: expected a real number or array, got {type(value).__name__}") from exc
+        raw = np.asarray(value)
+    except (TypeError, ValueError) as exc:   # ragged nested sequences
+        raise TypeError(f"{name}: expected a real number or a rectangular array, got {type(value).__name__} "
+                        f"({exc})") from None
+    kind = raw.dtype.kind
+    if kind == "O":
+        items = raw.ravel().tolist()
+        for v in items:
+            if isinstance(v, (str, bytes, bool, np.bool_, complex, np.complexfloating)) or v is None:
+                return real_array(name, v)
+        try:
+            return raw.astype(float)
+        except (TypeError, ValueError):
+            bad = next((v for v in items if not isinstance(v, (int, float, np.number))), items[:1])
+            raise TypeError(f"{name}: expected real numbers, got {type(bad).__name__} {bad!r}") from None
+    if kind in "US":
+        raise TypeError(f"{name}: expected real numbers, got text {raw.ravel()[:3].tolist()!r}")
+    if kind == "b":
+        raise TypeError(f"{name}: expected real numbers, got booleans {raw.ravel()[:3].tolist()!r}")
+    if kind == "c":
+        raise TypeError(f"{name}: expected real numbers, got complex values (dtype {raw.dtype}); "
+                        "pass the real part explicitly if that is what is meant")
+    if kind not in "iuf":
+        raise TypeError(f"{name}: expected real numbers, got dtype {raw.dtype}")
+    return raw.astype(float, copy=False)
+
+
+def finite_array(name: str, value, dtype=float) -> np.ndarray:
+    """Return ``value`` as a float array, rejecting text, bools, complex values, NaN and inf."""
+    arr = real_array(name, value)
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: expected finite values, got {arr!r} (contains NaN or inf)")
+        bad = np.argwhere(~np.isfinite(arr))
+        where = "" if arr.ndim == 0 else f" at index {tuple(int(i) for i in bad[0])}"
+        raise ValueError(f"{name}: expected finite values, got {arr.ravel()[~np.isfinite(arr.ravel())][0]!r}{where} "
+                         "(contains NaN or inf)")
     return arr
 
 
@@ -119,7 +158,10 @@ def call_checked(name: str, func: Callable, args: tuple, shape: tuple[int, ...] 
         out = func(*args)
     except Exception as exc:  # report the user function that failed and with what
         raise ValueError(f"{name}: calling it at the probe point raised {type(exc).__name__}: {exc}") from exc
-    arr = np.asarray(out, dtype=float)
+    arr = real_array(name, out)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: expected finite values at the probe point {_probe_text(args)}, got "
+                         f"{arr.tolist() if arr.size <= 8 else 'an array'} (NaN or inf)")
     if shape is not None:
         if shape == (1,) and arr.ndim == 0:
             arr = arr.reshape(1)
@@ -128,6 +170,16 @@ def call_checked(name: str, func: Callable, args: tuple, shape: tuple[int, ...] 
         if arr.shape != shape:
             raise ValueError(f"{name}: expected it to return shape {shape}, got shape {arr.shape}")
     return arr
+
+
+def _probe_text(args) -> str:
+    parts = []
+    for a in args:
+        try:
+            parts.append(np.array2string(np.asarray(a, dtype=float), precision=4, threshold=6))
+        except (TypeError, ValueError):
+            parts.append(type(a).__name__)
+    return "(" + ", ".join(parts) + ")"
 
 
 def reject_unknown(where: str, kwargs: dict) -> None:

@@ -43,6 +43,7 @@ import numpy as np
 import scipy.linalg
 from numba import njit
 
+from ._validation import real_array
 from .filters import LTIFilter, as_filter
 
 __all__ = ["filter_bank", "foh_matrices"]
@@ -76,10 +77,7 @@ def check_times(name: str, t) -> np.ndarray:
 
     Errors name ``name`` and the first offending row.
     """
-    try:
-        arr = np.asarray(t, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name}: expected a vector of sample times, got {type(t).__name__}") from exc
+    arr = real_array(name, t)
     if arr.ndim != 1:
         raise ValueError(f"{name}: expected a 1-D vector of sample times, got an array of shape {arr.shape}")
     if arr.shape[0] < 2:
@@ -102,10 +100,7 @@ def check_times(name: str, t) -> np.ndarray:
 
 def check_rows(name: str, value, N: int, what: str = "sample time in t") -> np.ndarray:
     """``value`` as a finite float array with ``N`` rows (C-contiguous); errors give the first bad row."""
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name}: expected a real array, got {type(value).__name__}") from exc
+    arr = real_array(name, value)
     if arr.ndim == 0 or arr.shape[0] != N:
         raise ValueError(f"{name}: expected {N} rows (one per {what}), got an array of shape {arr.shape}")
     bad = ~np.isfinite(arr)

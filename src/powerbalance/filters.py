@@ -5,7 +5,7 @@ filter ``F(p) = lam / (p + lam)`` of eq. (f) or, by remark P8, any strictly
 proper stable LTI filter. With a state-space realisation ``(A, B, C)``,
 ``z' = A z + B v``:
 
-* ``F[v]  = C z`` (low-pass), started at ``z(0) = 0``;
+* ``F[v]  = C z`` (low-pass), started at ``z(0) = 0`` (not at a steady state: the identity needs it);
 * ``pF[v] = C (A z + B v)`` (needs no derivative of ``v`` since ``F`` is
   strictly proper), started at the DC steady state ``z(0) = -A^{-1} B v(0)``.
 

@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from ._validation import as_vector, call_checked, reject_unknown
+from ._validation import as_vector, call_checked, real_array, reject_unknown
 from .filterbank import check_rows, check_times, filter_bank, foh_matrices
 from .filters import LTIFilter, as_filter
 from .model import PowerBalance
@@ -206,7 +206,7 @@ def _columns(name: str, value, N: int, count: int, symbol: str, what: str) -> np
 
 def _size_checked(name: str, value, count: int, symbol: str, what: str) -> np.ndarray:
     """One sample of ``x``/``u_p``/``y_p`` as a float vector of ``count`` values (finiteness checked by the caller)."""
-    arr = np.asarray(value, dtype=float)
+    arr = real_array(name, value)
     if arr.size != count:
         raise ValueError(f"{name}: expected {count} value{'s' if count != 1 else ''} ({symbol} = {count} {what}), "
                          f"got {arr.size} (shape {arr.shape})")
@@ -264,7 +264,7 @@ class SampledRegression:
         """
         reg = self.regression
         for name, arr in (("x0", x0), ("u_p0", u_p0), ("y_p0", y_p0)):
-            arr = np.asarray(arr, dtype=float)
+            arr = real_array(name, arr)
             if not np.isfinite(arr).all():
                 raise ValueError(f"{name}: expected finite values, got {arr.tolist()!r} (contains NaN or inf)")
         v = self._inputs(x0, u_p0, y_p0, suffix="0")

@@ -160,9 +160,11 @@ def gd_second_stage(work, params, G_hat, J_G, dt, p, q, aux):
     """Exponential-Euler step of eq. (thet) with ``Delta``, ``calY`` held at their new values.
 
     ``theta_hat+ = theta_hat + h phi_1(h J) F`` with ``F`` the field of eq. (thet)
-    and ``J = -gamma Delta^2 P T dG/dtheta``: exact when ``T G`` is affine in
-    ``theta`` (both examples of the paper), a Newton step as ``h -> inf``, and
-    exactly zero when ``Delta = 0``.
+    and ``J = -gamma Delta^2 P T dG/dtheta``: for ``Delta``, ``calY`` frozen over
+    the step exact when ``T G`` is affine in ``theta`` (both examples of the
+    paper), a Newton step as ``h -> inf``, and exactly zero when ``Delta = 0``.
+    Over a step of held ``(y, omega)`` the first stage moves ``Delta`` and
+    ``calY``, so the step is first order in ``h`` (README, "Numerics").
     """
     if not (all_finite(G_hat) and all_finite(J_G)):
         return BAD_RESULT

@@ -37,7 +37,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._validation import real_array
 from ._kernels import BAD_INPUT, OK
+
+#: Largest |entry| of y and Omega: products of four such entries (|Omega|^4 in G+D's Phi) stay finite.
+_SAFE_MAGNITUDE = 1e75
 
 
 @dataclass
@@ -108,26 +112,42 @@ class AbstractEstimator:
 
     # -- signals -------------------------------------------------------
     def _signals(self, y, omega):
-        """Coerce ``(y, omega)`` into ``(m,)`` and ``(p, m)`` float arrays, or raise."""
-        om = omega if (type(omega) is np.ndarray and omega.dtype == np.float64) else np.asarray(omega, dtype=float)
+        """Coerce ``(y, omega)`` into ``(m,)`` and ``(p, m)`` float arrays, or raise.
+
+        Besides shapes and types, the squares must stay finite: the first stages
+        form ``|Omega|^2`` and ``Omega Y``, and an overflow there would silently
+        stop the estimator (``-expm1(-inf) / inf = 0``) or emit a huge estimate.
+        """
+        om = omega if (type(omega) is np.ndarray and omega.dtype == np.float64) else real_array("omega", omega)
         if om.ndim == 1:
             if om.shape[0] != self.p:
                 raise ValueError(f"omega: expected shape ({self.p},) or ({self.p}, m), got {om.shape}")
             om = om.reshape(self.p, 1)
-        elif om.ndim != 2 or om.shape[0] != self.p:
-            raise ValueError(f"omega: expected shape ({self.p},) or ({self.p}, m), got {om.shape}")
+        elif om.ndim != 2 or om.shape[0] != self.p or om.shape[1] == 0:
+            raise ValueError(f"omega: expected shape ({self.p},) or ({self.p}, m) with m >= 1, got {om.shape}")
         if type(y) is float:
             yv = np.array([y])
+        elif type(y) is np.ndarray and y.dtype == np.float64:
+            yv = y.reshape(-1)
         else:
-            yv = np.asarray(y, dtype=float).reshape(-1)
+            yv = real_array("y", y).reshape(-1)
         if yv.shape[0] != om.shape[1]:
             raise ValueError(f"y: expected {om.shape[1]} value(s) to match omega of shape {om.shape}, got shape {np.shape(y)}")
+        flat = om.reshape(-1)
+        for name, v in (("omega", flat), ("y", yv)):
+            if not np.abs(v).max() <= _SAFE_MAGNITUDE:
+                if np.all(np.isfinite(v)):
+                    raise ValueError(f"{name}: |{name}|^2 would overflow float64 (largest entry "
+                                     f"{np.max(np.abs(v)):.3g}, safe up to {_SAFE_MAGNITUDE:.0e}); rescale the "
+                                     "signals; the estimator state was left unchanged")
+                raise ValueError(f"{name}: expected finite values, got NaN or inf; the estimator state was left "
+                                 "unchanged")
         return yv, om
 
     @staticmethod
     def _check_dt(dt) -> float:
         if type(dt) is not float:
-            if isinstance(dt, (str, bytes)):
+            if isinstance(dt, (str, bytes, bool, np.bool_)):
                 raise TypeError(f"dt: expected a positive float, got {type(dt).__name__} {dt!r}")
             try:
                 dt = float(dt)
@@ -196,10 +216,8 @@ class AbstractEstimator:
         BatchResult
             Row 0 is the initial estimate, row k the estimate at ``t_k``.
         """
-        t = np.asarray(t, dtype=float)
-        Y = np.asarray(Y, dtype=float)
-        Omega = np.asarray(Omega, dtype=float)
-        N = t.shape[0]
+        t, Y, Omega = real_array("t", t), real_array("Y", Y), real_array("Omega", Omega)
+        N = t.shape[0] if t.ndim else 0
         if t.ndim != 1 or N < 1 or np.any(np.diff(t) <= 0):
             raise ValueError(f"t: expected a strictly increasing vector, got shape {t.shape}")
         if Y.shape[0] != N or Omega.shape[0] != N:

@@ -77,7 +77,9 @@ class GDEstimator(_GradientFirstStage):
     ``exp(-gamma_g dt Omega Omega^T)``), so ``theta_g - Phi theta_g0 =
     (I - Phi) G(theta)`` holds to rounding at every step; the second stage is
     an exponential-Euler step with ``Delta``, ``calY`` held at their new values
-    (exact when ``T G`` is affine, stable at any ``dt``). The second stage and
+    (stable at any ``dt``; for *frozen* ``Delta``, ``calY`` exact when ``T G``
+    is affine, but with ``(y, omega)`` held ``Delta`` and ``calY`` still move
+    within the step, so the step is first order in ``dt``). The second stage and
     the projection are shared with the other mixing estimators
     (:class:`~powerbalance.estimators.mixing.MixingEstimator`).
 

@@ -36,6 +36,8 @@ class GradientEstimator(AbstractEstimator):
         reject_unknown("GradientEstimator", kwargs)
         self.gamma = positive_scalar("gamma", gamma)
         self.theta0 = as_vector("theta0", theta0)
+        if self.theta0.size == 0:
+            raise ValueError("theta0: expected at least one parameter, got an empty vector")
         self.p = self.theta0.size
         self._state = self.initial_state()
 

@@ -166,6 +166,7 @@ from ..regression import FilteredRegression
 from . import _kernels as K
 from . import _kernels_ext as KX
 from .mixing import MixingEstimator
+from .projection import project_checked, tangent_checked
 
 __all__ = ["IVLSDEstimator", "iv_mixing"]
 
@@ -419,7 +420,7 @@ class IVLSDEstimator(MixingEstimator):
         PT = self._PT if self.T_span is None else self.P @ self.T_of(state)
         d_th = K.second_stage_field(delta, calY, G_hat, PT, self.gamma)
         if self.projection is not None:
-            d_th = np.asarray(self.projection.tangent(th, d_th, self._W), dtype=float)
+            d_th = tangent_checked(self.projection, th, d_th, self._W)
         d[n1:] = d_th
         return d
 
@@ -473,9 +474,7 @@ class IVLSDEstimator(MixingEstimator):
             params[2:2 + q * p] = (self.P @ self.T_of(work)).ravel()
         status = _second_stage_py(work, params, n1, G_hat, J_G, dt, p, q, self._aux)
         if status == K.OK and self.projection is not None:
-            work[n1:] = np.asarray(self.projection.project(work[n1:], self._W), dtype=float)
-            if not np.all(np.isfinite(work[n1:])):
-                status = K.BAD_RESULT
+            work[n1:] = project_checked(self.projection, work[n1:], self._W)
         if status == K.OK:
             self._state = work
         return status

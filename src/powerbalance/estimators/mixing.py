@@ -40,11 +40,11 @@ from typing import Callable
 import numpy as np
 from numba.core.registry import CPUDispatcher
 
-from .._validation import as_matrix, as_vector, call_checked, positive_definite, positive_scalar
+from .._validation import as_matrix, as_vector, call_checked, positive_definite, positive_scalar, real_array
 from . import _kernels as K
 from . import _kernels_ext as KX
 from .base import AbstractEstimator
-from .projection import Box, _check_inside, as_projection
+from .projection import Box, _check_inside, as_projection, project_checked, tangent_checked
 
 __all__ = ["MixingEstimator"]
 
@@ -97,12 +97,22 @@ class MixingEstimator(AbstractEstimator):
             raise TypeError(f"G: expected a callable theta -> (p,), got {type(G).__name__}")
         theta0 = as_vector("theta0", theta0)
         q = theta0.size
-        if p is None:
-            p = np.atleast_1d(call_checked("G", G, (theta0.copy(),), None)).size
+        if q == 0:
+            raise ValueError("theta0: expected at least one parameter, got an empty vector")
+        p_G = np.atleast_1d(call_checked("G", G, (theta0.copy(),), None)).size
+        if p is not None and p != p_G:
+            raise ValueError(f"{p_name}, G: G(theta0) returns {p_G} value(s) but {p_name} has {p}; expected a "
+                             f"{p_name} of shape ({p_G},) or a G returning shape ({p},)")
+        p = p_G
         call_checked("G", G, (theta0.copy(),), (p,))
         if p < q:
             raise ValueError(f"{p_name}: A3 needs p >= q = {q}, got p = {p}")
-        T = as_matrix("T", T, (q, p))
+        T_arr = real_array("T", T)
+        if T_arr.ndim == 2 and T_arr.shape[1] == p and T_arr.shape[0] != q:
+            raise ValueError(f"theta0, T: theta0 has length {q} but T has {T_arr.shape[0]} rows (T G maps theta to "
+                             f"R^q, q = len(theta0)); expected a T of shape ({q}, {p}) or a theta0 of length "
+                             f"{T_arr.shape[0]}")
+        T = as_matrix("T", T_arr, (q, p))
         P = positive_definite("P", P, q)
         self.gamma = positive_scalar("gamma", gamma)
         if G_jacobian is not None:
@@ -189,7 +199,7 @@ class MixingEstimator(AbstractEstimator):
         G_hat = np.asarray(self.G(th), dtype=float)
         d_th = K.second_stage_field(delta, calY, G_hat, self._PT, self.gamma)
         if self.projection is not None:
-            d_th = np.asarray(self.projection.tangent(th, d_th, self._W), dtype=float)
+            d_th = tangent_checked(self.projection, th, d_th, self._W)
         return np.concatenate([d_first, d_th])
 
     # -- sampled-data face ---------------------------------------------
@@ -241,9 +251,7 @@ class MixingEstimator(AbstractEstimator):
                     raise ValueError(f"G: expected shapes ({p},) and Jacobian ({p}, {q}), got {G_hat.shape} and {J_G.shape}")
                 status = KX.second_stage(work, self._params, n1, G_hat, J_G, dt, p, q, self._aux)
             if status == K.OK and self.projection is not None:
-                work[n1:] = np.asarray(self.projection.project(work[n1:], self._W), dtype=float)
-                if not np.all(np.isfinite(work[n1:])):
-                    status = K.BAD_RESULT
+                work[n1:] = project_checked(self.projection, work[n1:], self._W)
         if status == K.OK:
             self._state = work
         return status

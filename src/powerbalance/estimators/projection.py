@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._validation import reject_unknown
+from .._validation import real_array, reject_unknown
 from . import _kernels_ext as KX
 
 __all__ = ["ConvexSet", "Box"]
@@ -110,8 +110,8 @@ class Box(ConvexSet):
 
     def __init__(self, lower, upper, layer=None, **kwargs):
         reject_unknown("Box", kwargs)
-        lo = np.atleast_1d(np.asarray(lower, dtype=float)).copy()
-        hi = np.atleast_1d(np.asarray(upper, dtype=float)).copy()
+        lo = np.atleast_1d(real_array("lower", lower)).copy()
+        hi = np.atleast_1d(real_array("upper", upper)).copy()
         if lo.ndim != 1 or hi.shape != lo.shape:
             raise ValueError(f"lower, upper: expected vectors of the same shape (q,), got {lo.shape} and {hi.shape}")
         if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
@@ -167,6 +167,25 @@ def as_projection(value, q: int):
     if K.q is not None and K.q != q:
         raise ValueError(f"projection: expected a set in R^{q} (q = len(theta0)), got one in R^{K.q}")
     return K
+
+
+def _checked(K, what: str, out, q: int) -> np.ndarray:
+    arr = np.asarray(out, dtype=float) if type(K) is Box else real_array(f"projection ({type(K).__name__}.{what})", out)
+    if arr.shape != (q,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"projection: {type(K).__name__}.{what} returned "
+                         f"{arr.tolist() if arr.size <= 8 else f'shape {arr.shape}'}; expected {q} finite values "
+                         "(NaN/inf or a wrong shape from the set's hook; the estimator state was left unchanged)")
+    return arr
+
+
+def project_checked(K, z, W) -> np.ndarray:
+    """``K.project(z, W)``, checked: a user set returning NaN or a wrong shape is named, not blamed on ``G``."""
+    return _checked(K, "project", K.project(z, W), z.shape[0])
+
+
+def tangent_checked(K, theta, v, W) -> np.ndarray:
+    """``K.tangent(theta, v, W)``, checked as :func:`project_checked`."""
+    return _checked(K, "tangent", K.tangent(theta, v, W), v.shape[0])
 
 
 def _check_inside(K, theta0):

@@ -18,6 +18,7 @@ Every step's outcome is kept in ``Identification.method["steps"]``.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
@@ -110,8 +111,9 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
 
     Parameters
     ----------
-    model : DissipativeModel or PowerBalance
-        The model (eq. (powbal), A3). A core ``PowerBalance`` needs ``names``
+    model : DissipativeModel, PowerBalance, or str / path
+        The model (eq. (powbal), A3); a string or path is read by
+        :func:`powerbalance.load_model` (a model file, or a shipped name such as ``"pendulum"``). A core ``PowerBalance`` needs ``names``
         and allows only ``method="ls"`` (no dynamics to simulate).
     data : pandas.DataFrame or path (.csv, .parquet)
         Column ``t`` and one column per state, control, source (and output
@@ -164,6 +166,10 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
     import pandas as pd
 
     reject_unknown("identify", kwargs)
+    if isinstance(model, (str, os.PathLike)):
+        from ..modelfile import load_model
+
+        model = load_model(model)
     if method not in METHODS:
         raise ValueError(f"method: expected one of {list(METHODS)}, got {method!r}")
     if not (isinstance(iv_iterations, int) and iv_iterations >= 1):

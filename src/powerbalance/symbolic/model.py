@@ -29,7 +29,7 @@ import sympy as sp
 from .._validation import reject_unknown
 from .codegen import compile_function
 from .separation import Sampler, SeparationError, evaluate, fit_to_given, is_identity, separate
-from .values import rationalise, to_expr, to_matrix, to_number
+from .values import check_model_expr, rationalise, to_expr, to_matrix, to_number
 
 __all__ = ["DissipativeModel", "Separation", "CombinedSeparation", "StandardParameterisation",
            "PowerBalanceError", "AssumptionA6Error", "DissipativityWarning", "ModelDefinitionError"]
@@ -205,7 +205,10 @@ def _expr(name: str, value):
         raise ModelDefinitionError(f"{name}: expected a scalar expression, got a matrix of shape {e.shape}")
     if not isinstance(e, sp.Expr):
         raise TypeError(f"{name}: expected a sympy expression, got {type(e).__name__}")
-    return e
+    try:
+        return check_model_expr(name, e)
+    except ValueError as exc:
+        raise ModelDefinitionError(str(exc)) from None
 
 
 class DissipativeModel:

@@ -16,7 +16,7 @@ import numbers
 import numpy as np
 import sympy as sp
 
-__all__ = ["to_expr", "to_matrix", "to_number", "rationalise"]
+__all__ = ["to_expr", "to_matrix", "to_number", "rationalise", "check_model_expr"]
 
 _TEXT_HINT = ("text is never evaluated; build the expression from sympy symbols, or parse it with "
               "powerbalance.parse_expression(text, symbols, key=...) / write a model file for powerbalance.load_model")
@@ -104,3 +104,24 @@ def rationalise(e):
     if not fl:
         return e
     return e.xreplace({f: sp.Rational(str(f)) for f in fl})
+
+
+def check_model_expr(name: str, e: sp.Expr) -> sp.Expr:
+    """Refuse what a model expression cannot hold: undefined functions, derivatives, integrals, ``I``, ``nan``, ``oo``.
+
+    An undefined ``sympy.Function("h")(x)`` would pass every symbolic step and
+    fail much later, in generated code, with a ``NameError``; ``I`` would make
+    a real storage or dissipation complex.
+    """
+    undef = sorted({str(f.func) for f in e.atoms(sp.core.function.AppliedUndef)})
+    if undef:
+        raise ValueError(f"{name}: uses undefined function(s) {undef}; only sympy's named functions (sin, exp, ...) "
+                         "can be compiled: write the function out, or make its values parameters or constants")
+    for kind, what in ((sp.Derivative, "a derivative"), (sp.Integral, "an integral")):
+        if e.has(kind):
+            raise ValueError(f"{name}: contains {what}; expected an explicit expression of the model's symbols")
+    if e.has(sp.I):
+        raise ValueError(f"{name}: expected a real expression, got one containing the imaginary unit I: {e}")
+    if e.has(sp.nan) or e.has(sp.zoo) or e.has(sp.oo) or e.has(-sp.oo):
+        raise ValueError(f"{name}: expected a finite expression, got {e}")
+    return e
