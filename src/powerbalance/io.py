@@ -7,9 +7,12 @@ import os
 import tempfile
 from pathlib import Path
 
+import json
+import warnings
+
 import numpy as np
 
-__all__ = ["json_safe", "write_atomic"]
+__all__ = ["json_safe", "write_atomic", "read_checkpoint", "write_checkpoint", "CheckpointWarning"]
 
 
 def write_atomic(path, write) -> None:
@@ -59,3 +62,54 @@ def json_safe(obj):
     if isinstance(obj, (float, np.floating)):
         return float(obj) if math.isfinite(obj) else None
     return obj
+
+
+class CheckpointWarning(UserWarning):
+    """A checkpoint file was unreadable (truncated, corrupt, foreign) and is recomputed."""
+
+
+def write_checkpoint(path, key: str, payload) -> None:
+    """Store ``payload`` under ``key`` (the configuration it belongs to) as JSON, atomically.
+
+    The file records its own length, so that a truncation by anything other
+    than :func:`write_atomic` (a copy, a full disk, an editor) is detected.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    body = json.dumps(json_safe(dict(config=key, part=payload)), allow_nan=False)
+    text = json.dumps({"format": "powerbalance-checkpoint-1", "length": len(body)}) + "\n" + body
+    write_atomic(path, text.encode())
+
+
+def read_checkpoint(path, key: str):
+    """The payload stored by :func:`write_checkpoint` for ``key``, or None (missing, other configuration, corrupt).
+
+    A corrupt or partial file (bad JSON, wrong length, missing fields, from
+    another program) is reported with a :class:`CheckpointWarning` naming the
+    file and why, renamed to ``<name>.corrupt`` (kept for inspection, never
+    read again) and None is returned, so that the part is recomputed.
+    """
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        raw = path.read_text()
+        head, sep, body = raw.partition("\n")
+        meta = json.loads(head)
+        if not sep or not isinstance(meta, dict) or meta.get("format") != "powerbalance-checkpoint-1":
+            raise ValueError("not a powerbalance checkpoint")
+        if meta.get("length") != len(body):
+            raise ValueError(f"truncated: {len(body)} of {meta.get('length')} characters")
+        saved = json.loads(body)
+        if not isinstance(saved, dict) or "config" not in saved or "part" not in saved:
+            raise ValueError("missing the 'config' or 'part' field")
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        bad = path.with_name(path.name + ".corrupt")
+        try:
+            os.replace(path, bad)
+        except OSError:
+            bad = path
+        warnings.warn(f"checkpoint {path}: unreadable ({exc}); moved to {bad.name} and recomputed",
+                      CheckpointWarning, stacklevel=2)
+        return None
+    return saved["part"] if saved["config"] == key else None
