@@ -23,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 
-from ._validation import finite_array, positive_scalar, reject_unknown
+from ._validation import finite_array, positive_scalar, real_array, reject_unknown
 from .control import AbstractInput
 
 __all__ = ["OpenLoop", "Multisine", "multisine"]
@@ -119,10 +119,7 @@ class OpenLoop(AbstractInput):
             k = int(bad[0])
             raise ValueError(f"{tn}: expected strictly increasing time stamps, got "
                              f"{tn}[{k + 1}] = {float(t[k + 1])!r} <= {tn}[{k}] = {float(t[k])!r}")
-        try:
-            U = np.asarray(U, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise TypeError(f"{un}: expected real numbers, got {type(U).__name__}") from exc
+        U = real_array(un, U)
         N = t.size
         want = f"({N},) or ({N}, m)" if m is None else (f"({N},) or ({N}, 1)" if m == 1 else f"({N}, {m})")
         given = U.shape
@@ -163,7 +160,7 @@ class OpenLoop(AbstractInput):
         """The input ``u(t)`` (m,) at one time ``t``."""
         if self._u is None:
             return self._interp(np.array([float(t)]))[0]
-        u = np.asarray(self._u(t), dtype=float)
+        u = real_array("u", self._u(t))
         if u.shape != (self.m,):
             if self.m == 1 and u.size == 1:
                 u = u.reshape(1)
@@ -183,7 +180,7 @@ class OpenLoop(AbstractInput):
         if self._u is None:
             return self._interp(t)
         if self._vectorized:
-            U = np.asarray(self._u(t), dtype=float)
+            U = real_array("u", self._u(t))
             if U.shape == (t.size,) and self.m == 1:
                 U = U.reshape(-1, 1)
             if U.shape != (t.size, self.m):
@@ -223,10 +220,7 @@ def _probe_callable(u: Callable, m):
         out = u(0.0)
     except Exception as exc:  # report the user function that failed
         raise ValueError(f"u: calling it at t = 0 raised {type(exc).__name__}: {exc}") from exc
-    try:
-        arr = np.asarray(out, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"u: expected it to return real numbers, got {type(out).__name__}") from exc
+    arr = real_array("u", out)
     if arr.ndim == 0:
         arr = arr.reshape(1)
     if arr.ndim != 1 or (m is not None and arr.shape != (m,)):
@@ -421,10 +415,7 @@ def multisine(t_final, *, band, amplitude, n_freq=None, m: int = 1, seed=0, offs
     reject_unknown("multisine", kwargs)
     T = positive_scalar("t_final", t_final)
     m = _positive_int("m", m)
-    try:
-        b = np.asarray(band, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"band: expected a pair (f_lo, f_hi) in Hz, got {type(band).__name__}") from exc
+    b = real_array("band", band)
     if b.shape != (2,) or not np.all(np.isfinite(b)) or not 0.0 < b[0] < b[1]:
         raise ValueError(f"band: expected (f_lo, f_hi) in Hz with 0 < f_lo < f_hi, got {band!r}")
     amp = finite_array("amplitude", amplitude)
