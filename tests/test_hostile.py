@@ -202,8 +202,8 @@ CASES = [
     ("plant m float", lambda: pb.Plant(circuit.f, circuit.g, n=2, m=1.5, q=2, n_p=2), ValueError, r"m: expected"),
     ("plant f complex", lambda: pb.Plant(lambda x, th: np.zeros(2) * 1j, circuit.g, n=2, m=1, q=2, n_p=2), TypeError,
      r"f: .*complex"),
-    ("plant f NaN", lambda: pb.Plant(lambda x, th: np.full(2, np.nan), circuit.g, n=2, m=1, q=2, n_p=2), ValueError,
-     r"f: .*finite"),
+    ("power balance theta NaN", lambda: pb.PowerBalance(q=1, n=2, n_p=1, phi_d=lambda x: x[:1], G_d=lambda th: th,
+                                                       theta=[np.nan]), ValueError, r"theta: expected finite"),
     ("power balance phi_d text", lambda: pb.PowerBalance(q=1, n=2, n_p=1, phi_d=lambda x: "x", G_d=lambda th: th),
      TypeError, r"phi_d: .*string"),
     # -- symbolic front-end

@@ -146,11 +146,14 @@ def positive_definite(name: str, value, size: int) -> np.ndarray:
     return arr
 
 
-def call_checked(name: str, func: Callable, args: tuple, shape: tuple[int, ...] | None) -> np.ndarray:
-    """Call ``func(*args)`` and check the shape of what it returns.
+def call_checked(name: str, func: Callable, args: tuple, shape: tuple[int, ...] | None, *,
+                 finite: bool = True) -> np.ndarray:
+    """Call ``func(*args)`` and check the type and shape of what it returns.
 
-    ``shape`` None only checks that the result is a finite array.
-    Scalars are accepted for shape ``()`` and ``(1,)``.
+    ``shape`` None accepts any shape. Scalars are accepted for shape ``()`` and
+    ``(1,)``. ``finite`` (default) also requires finite values: set it False
+    when ``args`` is an artificial probe point (e.g. ``x = 0``), where a map
+    may legitimately be singular.
     """
     if not callable(func):
         raise TypeError(f"{name}: expected a callable, got {type(func).__name__}")
@@ -159,7 +162,7 @@ def call_checked(name: str, func: Callable, args: tuple, shape: tuple[int, ...] 
     except Exception as exc:  # report the user function that failed and with what
         raise ValueError(f"{name}: calling it at the probe point raised {type(exc).__name__}: {exc}") from exc
     arr = real_array(name, out)
-    if not np.all(np.isfinite(arr)):
+    if finite and not np.all(np.isfinite(arr)):
         raise ValueError(f"{name}: expected finite values at the probe point {_probe_text(args)}, got "
                          f"{arr.tolist() if arr.size <= 8 else 'an array'} (NaN or inf)")
     if shape is not None:

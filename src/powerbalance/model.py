@@ -63,12 +63,12 @@ class Plant:
         self.f, self.g, self.h, self.j = f, g, h, j
         th = np.ones(self.q) if theta is None else as_vector("theta", theta, self.q)
         x0 = np.zeros(self.n)
-        call_checked("f", f, (x0, th), (self.n,))
-        call_checked("g", g, (x0, th), (self.n, self.n_p))
+        call_checked("f", f, (x0, th), (self.n,), finite=False)
+        call_checked("g", g, (x0, th), (self.n, self.n_p), finite=False)
         if h is not None:
-            call_checked("h", h, (x0, th), (self.n_p,))
+            call_checked("h", h, (x0, th), (self.n_p,), finite=False)
         if j is not None:
-            call_checked("j", j, (x0, th), (self.n_p, self.n_p))
+            call_checked("j", j, (x0, th), (self.n_p, self.n_p), finite=False)
 
     @property
     def n_sources(self) -> int:
@@ -85,6 +85,29 @@ class Plant:
         if self.j is not None:
             y = y + np.asarray(self.j(x, theta), dtype=float) @ u_p
         return y
+
+
+def _rows(value, size: int, N: int):
+    """A map's value on transposed columns as a (size, N) array, or None if its shape says it did not broadcast."""
+    if value is None:
+        return None
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "iuf":
+        return None
+    arr = arr.astype(float, copy=False)
+    if arr.shape == (size, N):
+        return arr
+    if size == 1 and arr.shape == (N,):
+        return arr.reshape(1, N)
+    if arr.ndim == 0 and size == 1 or arr.shape == (size,) and N != size:
+        return np.broadcast_to(arr.reshape(size, 1), (size, N))   # a constant map; checked against rows
+    return None
+
+
+def _same(a, b) -> bool:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return a.shape == b.shape and bool(np.all((a == b) | (np.abs(a - b) <= 1e-12 * np.maximum(np.abs(b), 1.0))
+                                               | (np.isnan(a) & np.isnan(b))))
 
 
 def _positive_int(name: str, value) -> int:
@@ -204,21 +227,21 @@ class PowerBalance:
         for t in terms:
             if t.phi is None:
                 continue
-            G_val = call_checked(f"G_{t.name}", t.G, (th,), None)
+            G_val = call_checked(f"G_{t.name}", t.G, (th,), None, finite=False)
             if G_val.ndim == 0:
                 G_val = G_val.reshape(1)
             if G_val.ndim != 1:
                 raise ValueError(f"G_{t.name}: expected it to return a vector, got shape {G_val.shape}")
             size = G_val.shape[0]
-            call_checked(f"phi_{t.name}", t.phi, self._probe_args(t.args), (size,))
+            call_checked(f"phi_{t.name}", t.phi, self._probe_args(t.args), (size,), finite=False)
             sized.append(_Term(t.name, t.phi, t.G, size, t.sign, t.highpass, t.args))
         if not sized:
             raise ValueError("PowerBalance: expected at least one parameterised term (phi with its G), got none")
         for sign, b, args, name in b_low:
             if b is not None:
-                call_checked(name, b, self._probe_args(args), ())
+                call_checked(name, b, self._probe_args(args), (), finite=False)
         if b_S is not None:
-            call_checked("b_S", b_S, (np.zeros(self.n),), ())
+            call_checked("b_S", b_S, (np.zeros(self.n),), (), finite=False)
         self.terms = tuple(sized)
         self._b_low = tuple((s, b, a) for s, b, a, _ in b_low if b is not None)
         self.b_S = b_S
@@ -251,6 +274,51 @@ class PowerBalance:
         parts = [t.sign * np.atleast_1d(np.asarray(t.phi(x), dtype=float)) for t in self.terms if t.highpass]
         parts.append(np.array([0.0 if self.b_S is None else float(self.b_S(x))]))
         return np.concatenate(parts)
+
+    def inputs_many(self, x, u_p, y_p):
+        """:meth:`lowpass_inputs` and :meth:`highpass_inputs` at N rows at once, or None.
+
+        Each user map is called once with the transposed columns (``x[i]`` is
+        then the i-th state over all rows), which numpy-written maps such as
+        ``0.5 * x**2`` or ``np.array([x[0] * x[1]])`` broadcast. The result is
+        used only if every map returned the expected shape and the values
+        match the row-by-row call at 8 rows spread over the record (first,
+        last, and six in between); otherwise (branches on values, ``float()``,
+        ``np.dot`` ...) None is returned and the caller loops over the rows.
+
+        Returns
+        -------
+        (V_low (N, n_low), V_high (N, n_high)) or None
+        """
+        N = x.shape[0]
+        xT, uT, yT = x.T, u_p.T, y_p.T
+
+        def on_columns(func, args, size):
+            # a numba dispatcher would compile (or fail to compile) a 2-D specialisation: use its Python source
+            return _rows(self._call(getattr(func, "py_func", func), args, xT, uT, yT), size, N)
+
+        try:
+            with np.errstate(all="ignore"):
+                low = [on_columns(t.phi, t.args, t.size) for t in self.terms if not t.highpass]
+                b = [on_columns(func, args, 1) for _, func, args in self._b_low]
+                high = [on_columns(t.phi, "x", t.size) for t in self.terms if t.highpass]
+                high.append(np.zeros((1, N)) if self.b_S is None else on_columns(self.b_S, "x", 1))
+        except Exception:  # any failure of a map on columns means: not vectorisable, loop instead
+            return None
+        if any(a is None for a in low + b + high):
+            return None
+        signs_low = [t.sign for t in self.terms if not t.highpass]
+        signs_high = [t.sign for t in self.terms if t.highpass]
+        low = [sg * a for sg, a in zip(signs_low, low)]
+        low.append(sum((sg * a for (sg, _, _), a in zip(self._b_low, b)), np.zeros((1, N))))
+        high = [sg * a for sg, a in zip(signs_high, high[:-1])] + [high[-1]]
+        V_low = np.vstack(low).T
+        V_high = np.vstack(high).T
+        for k in np.unique(np.linspace(0, N - 1, 8).astype(int)):
+            lo, hi = self.lowpass_inputs(x[k], u_p[k], y_p[k]), self.highpass_inputs(x[k])
+            if not (_same(V_low[k], lo) and _same(V_high[k], hi)):
+                return None
+        return np.ascontiguousarray(V_low), np.ascontiguousarray(V_high)
 
     def evaluate(self, x, u_p, y_p, theta) -> dict:
         """Values of ``s - d`` (net supply) and ``S`` at a point, from the parameterisation."""

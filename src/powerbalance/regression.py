@@ -120,6 +120,14 @@ class FilteredRegression:
         _, Y, Omega = self.evaluate(z, x, u_p, y_p)
         return Y, Omega
 
+    def inputs_many(self, x, u_p, y_p):
+        """Filter inputs at N rows at once ``(V_low (N, n_low), V_high (N, n_high))``, or None to loop over rows.
+
+        The default is None; :class:`PBEP` broadcasts the user's maps when they
+        allow it (:meth:`powerbalance.model.PowerBalance.inputs_many`).
+        """
+        return None
+
     def sampled(self) -> "SampledRegression":
         """An online, sample-by-sample version of this regression (see :class:`SampledRegression`)."""
         return SampledRegression(self)
@@ -171,12 +179,16 @@ class FilteredRegression:
         u_p = _columns("u_p", u_p, N, self.n_p, "n_p", "ports")
         y_p = np.zeros((N, self.n_p)) if y_p is None else _columns("y_p", y_p, N, self.n_p, "n_p", "ports")
         nl, nh = self.n_low, self.n_high
-        V = np.empty((N, nl + nh))
-        inputs = self.inputs
-        for k in range(N):
-            low, high = inputs(x[k], u_p[k], y_p[k])
-            V[k, :nl] = low
-            V[k, nl:] = high
+        many = self.inputs_many(x, u_p, y_p)
+        if many is not None:
+            V = np.hstack(many)
+        else:
+            V = np.empty((N, nl + nh))
+            inputs = self.inputs
+            for k in range(N):
+                low, high = inputs(x[k], u_p[k], y_p[k])
+                V[k, :nl] = low
+                V[k, nl:] = high
         bad = ~np.isfinite(V)
         if bad.any():
             k = int(np.flatnonzero(bad.any(axis=1))[0])
@@ -356,6 +368,9 @@ class PBEP(FilteredRegression):
         pb = self.power_balance
         return pb.lowpass_inputs(x, u_p, y_p), pb.highpass_inputs(x)
 
+    def inputs_many(self, x, u_p, y_p):
+        return self.power_balance.inputs_many(x, u_p, y_p)
+
     def assemble(self, F_low, pF_high):
         Omega = np.empty((self.p, 1))
         Omega[self._low_index, 0] = F_low[:-1]
@@ -404,14 +419,14 @@ class StandardLRE(FilteredRegression):
         self.filter = as_filter(filter)
         x0 = np.zeros(self.n)
         th = np.ones(self.q) if theta is None else as_vector("theta", theta, self.q)
-        call_checked("w_f", w_f, (x0,), (self.n, self.n_w))
-        call_checked("C", C, (th,), (self.n_w,))
+        call_checked("w_f", w_f, (x0,), (self.n, self.n_w), finite=False)
+        call_checked("C", C, (th,), (self.n_w,), finite=False)
         if b_f is not None:
-            call_checked("b_f", b_f, (x0,), (self.n,))
+            call_checked("b_f", b_f, (x0,), (self.n,), finite=False)
         if phi_g is not None:
-            call_checked("phi_g", phi_g, (x0,), (self.n, self.n_p, self.n_w))
+            call_checked("phi_g", phi_g, (x0,), (self.n, self.n_p, self.n_w), finite=False)
         if B_g is not None:
-            call_checked("B_g", B_g, (x0,), (self.n, self.n_p))
+            call_checked("B_g", B_g, (x0,), (self.n, self.n_p), finite=False)
         if self.n_w < self.q:
             raise ValueError(f"n_w: A6 needs n_w >= q = {self.q}, got {self.n_w}")
         self.w_f, self.b_f, self.phi_g, self.B_g, self.C = w_f, b_f, phi_g, B_g, C
