@@ -19,11 +19,12 @@ state: safe in scripts and the CLI; save them with ``fig.savefig``).
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
 
-from .results import SimulationResult
+if TYPE_CHECKING:  # for annotations only: results imports plotting lazily (result.plot())
+    from .results import SimulationResult
 
 __all__ = ["plot_result", "plot_estimates", "plot_states", "plot_control", "plot_delta", "plot_error",
            "example_figures", "robustness_figures", "PANELS"]

@@ -160,9 +160,6 @@ from numba import njit
 from scipy.integrate import solve_ivp
 
 from .._validation import as_sources, as_vector, nonnegative_scalar, positive_scalar, reject_unknown
-from ..control import AbstractInput
-from ..model import Plant
-from ..regression import FilteredRegression
 from . import _kernels as K
 from . import _kernels_ext as KX
 from .mixing import MixingEstimator
@@ -267,6 +264,12 @@ def span_T(M, R, psi, T0, T_span, c_min, c_max, rows, T_out):
             T_out[i, j] = T0[i, j] + c * T_span[i, j]
 
 
+def _require(name: str, obj, what: str, attrs) -> None:
+    missing = [a for a in attrs if not hasattr(obj, a)]
+    if missing:
+        raise TypeError(f"{name}: expected {what}, got {type(obj).__name__} (no {', '.join(missing)})")
+
+
 class IVLSDEstimator(MixingEstimator):
     __doc__ = __doc__
 
@@ -277,13 +280,13 @@ class IVLSDEstimator(MixingEstimator):
                  c_min=None, c_max=None, tau_m=1.0, psi0=None, tau_psi=1.0, G_jacobian: Callable | None = None,
                  projection=None, **kwargs):
         reject_unknown("IVLSDEstimator", kwargs)
-        if not isinstance(plant, Plant):
-            raise TypeError(f"plant: expected a Plant, got {type(plant).__name__}")
-        if not isinstance(regression, FilteredRegression):
-            raise TypeError(f"regression: expected a FilteredRegression, got {type(regression).__name__}")
-        if not isinstance(controller, AbstractInput):
-            raise TypeError(f"controller: expected a CertaintyEquivalentController or OpenLoop, "
-                            f"got {type(controller).__name__}")
+        # Protocols, not classes: the estimators sit below the model and regression layers (tests/test_layering.py).
+        _require("plant", plant, "a Plant", ("dynamics", "output", "n", "q", "n_sources"))
+        _require("regression", regression, "a FilteredRegression", ("evaluate", "initial_state", "n_states", "p"))
+        _require("controller", controller, "a CertaintyEquivalentController or an OpenLoop", ("m",))
+        if not callable(controller):
+            raise TypeError(f"controller: expected a CertaintyEquivalentController or an OpenLoop (callable "
+                            f"(x, theta, t) -> u), got {type(controller).__name__}")
         p = None if theta_g0 is None else as_vector("theta_g0", theta_g0).size
         self._init_second_stage(G=G, T=T, P=P, gamma=gamma, theta0=theta0, p=p,
                                 p_name="G" if theta_g0 is None else "theta_g0", G_jacobian=G_jacobian)
