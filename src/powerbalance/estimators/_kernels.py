@@ -173,7 +173,14 @@ def gd_second_stage(work, params, G_hat, J_G, dt, p, q, aux):
     delta = aux[0]
     calY = aux[1:1 + p]
     F = second_stage_field(delta, calY, G_hat, PT, gamma)
-    J = -gamma * delta * delta * (PT @ J_G)
+    J = np.empty((q, q))            # -gamma Delta^2 P T dG/dtheta, in loops: no BLAS call for a few entries
+    c = -gamma * delta * delta
+    for i in range(q):
+        for j in range(q):
+            acc = 0.0
+            for k in range(p):
+                acc += PT[i, k] * J_G[k, j]
+            J[i, j] = c * acc
     theta_hat += phi1_times(J, F, dt)
     if not all_finite(work):
         return BAD_RESULT

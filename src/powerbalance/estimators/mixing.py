@@ -49,6 +49,8 @@ from .projection import Box, _check_inside, as_projection, project_checked, tang
 __all__ = ["MixingEstimator"]
 
 _STEP_CACHE: dict = {}
+_SAFE = 1e75                 # |y|, |omega_i| above this: the general path's overflow message (base._SAFE_MAGNITUDE)
+_SAFE2 = _SAFE * _SAFE
 
 
 def _fd_jacobian_py(G, theta, G0):
@@ -137,6 +139,7 @@ class MixingEstimator(AbstractEstimator):
         compiled_set = self.projection is None or type(self.projection) is Box
         self.backend = "numba" if compiled_G and compiled_set else "python"
         self._compiled = None
+        self._fast = None            # (kernel, params) of the fast path of update, set by the first compiled step
 
     # -- layout --------------------------------------------------------
     def initial_state(self) -> np.ndarray:
@@ -234,13 +237,35 @@ class MixingEstimator(AbstractEstimator):
         kernel, params = self._compiled
         return kernel, params.copy(), np.zeros(1 + self.p)
 
+    def update(self, y, omega, dt) -> np.ndarray:
+        """Advance by ``dt`` with ``y``, ``omega`` held; return the new estimate (see :meth:`AbstractEstimator.update`).
+
+        Fast path (compiled backend): a float ``y``, a contiguous float64 ``omega``
+        of shape ``(p,)`` and a float ``dt`` in range go straight to the compiled
+        kernel, which checks finiteness itself; anything else, and any failure,
+        takes the general path, which names what is wrong.
+        """
+        fast = self._fast
+        if (fast is not None and type(omega) is np.ndarray and omega.dtype == np.float64 and omega.ndim == 1
+                and omega.shape[0] == self.p and type(dt) is float and 0.0 < dt < np.inf
+                and (type(y) is float or type(y) is np.float64) and abs(y) <= _SAFE
+                and omega.flags.c_contiguous and float(omega @ omega) <= _SAFE2):
+            kernel, params = fast
+            work = self._state.copy()
+            # np.float64(dt): numba's dispatcher types a Python float ~10x slower than a numpy scalar (~3 us)
+            if kernel(work, params, np.array([y]), omega.reshape(self.p, 1), np.float64(dt), self._aux) == K.OK:
+                self._state = work
+                return work[self._n1:].copy()
+        return super().update(y, omega, dt)
+
     def _step(self, y, omega, dt) -> int:
         work = self._state.copy()
         p, q, n1 = self.p, self.q, self._n1
         if self.backend == "numba":
             self.compiled_step()
             kernel, params = self._compiled
-            status = kernel(work, params, y, omega, dt, self._aux)
+            self._fast = self._compiled
+            status = kernel(work, params, y, omega, np.float64(dt), self._aux)
         else:
             status = self._first_stage_kernel(work, self._params, y, omega, dt, p, q, self._aux)
             if status == K.OK:
