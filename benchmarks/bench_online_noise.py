@@ -10,8 +10,10 @@ run, as in the robustness study) on the state the regression measures, at
 * ``lsd_F1``  -- today's recommended LS+D (:class:`~powerbalance.LSDEstimator`), ``F1 = 10/(p+10)``;
 * ``lsd_F2``  -- candidate 1: the same LS+D with ``F2 = 100/(p+10)^2``;
 * ``ivlsd``   -- the chosen noise-aware estimator
-  (:class:`~powerbalance.estimators.ivlsd.IVLSDEstimator`, settings :data:`IVLSD`); circuit with
-  ``F2' = 25/(p+5)^2``, §5.1 with ``F1``.
+  (:class:`~powerbalance.estimators.ivlsd.IVLSDEstimator`), with the examples' settings
+  (``EXAMPLE.settings_of("ivlsd")``: the LS+D settings plus ``IVLSD_EXTRA`` of
+  :mod:`powerbalance.examples.circuit` / ``.ph_lti``) and filter (``EXAMPLE.ivlsd_lam``):
+  circuit ``F2' = 25/(p+5)^2``, §5.1 ``F1``.
 
 Reported per run: ``theta_hat(t_final)``, the relative error per parameter, wall
 time, evaluations; and the Cramér-Rao bound of that run (:func:`crb`: the states
@@ -47,6 +49,7 @@ import powerbalance as pb
 from powerbalance.diagnostics import StalledEstimatorWarning
 from powerbalance.estimators import Box
 from powerbalance.estimators.ivlsd import IVLSDEstimator
+from powerbalance.examples import circuit as _circuit, ph_lti as _ph_lti
 from powerbalance.io import json_safe, write_atomic
 from powerbalance.noise import BandLimitedNoise
 from powerbalance.robustness import GRIDS, X_BOUND, grid_starts, time_to_tolerance
@@ -59,15 +62,22 @@ METHODS = {"lsd_F1": ("lsd", "F1"), "lsd_F2": ("lsd", "F2"), "ivlsd": ("ivlsd", 
 LABELS = {"lsd_F1": "LS+D, F1 (today's default)", "lsd_F2": "LS+D, F2 (candidate 1)",
           "ivlsd": "IV-LS+D (chosen)"}
 
-#: The chosen configuration: filter and the settings of IVLSDEstimator beyond the example's LS+D settings
-#: (T, P, gamma, theta0, f0; ph also its projection onto theta_hat >= 0.1).
-IVLSD_FILTER = {"circuit": "F2_5", "ph": "F1"}
-IVLSD = {
-    "circuit": dict(T_span=[[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]], c_max=[10.0, 0.0], tau_m=1.0, psi0=1e4, tau_psi=0.3,
-                    model_lower=[0.05, 0.05], model_upper=[10.0, 10.0],
-                    projection=Box([0.0, 0.0], [np.inf, np.inf])),
-    "ph": dict(T_span=[[0.0, 1.0]], c_max=[10.0], tau_m=1.0, model_lower=[0.1]),
-}
+_EXAMPLES = {"circuit": _circuit, "ph": _ph_lti}
+
+
+def _filter_key(lam) -> str:
+    """The key of :data:`FILTERS` whose filter is ``lam``."""
+    for key, value in FILTERS.items():
+        if value == lam:
+            return key
+    raise ValueError(f"lam: {lam!r} is not one of the benchmark's FILTERS")
+
+
+#: The chosen configuration, read from the example modules (one source of truth): the filter
+#: (``EXAMPLE.ivlsd_lam``, as a key of FILTERS) and the settings of IVLSDEstimator beyond the
+#: example's LS+D settings (T, P, gamma, theta0, f0; ph also its projection onto theta_hat >= 0.1).
+IVLSD_FILTER = {e: _filter_key(m.EXAMPLE.filter_of("ivlsd")) for e, m in _EXAMPLES.items()}
+IVLSD = {e: dict(m.IVLSD_EXTRA) for e, m in _EXAMPLES.items()}
 NOISE_RATE = 50.0
 RTOL_NOISE = 1e-5          # noise runs (the noise dominates the integration error by orders of magnitude)
 RTOL_CLEAN, ATOL_CLEAN = 1e-7, 1e-10   # noise-free grids, as the robustness study
@@ -81,10 +91,7 @@ def _module(example):
 
 def ivlsd_settings(example: str) -> dict:
     """Constructor settings of :class:`IVLSDEstimator` for an example (without plant, regression, controller)."""
-    ex = _module(example).EXAMPLE
-    cfg = {k: v for k, v in ex.settings_of("lsd").items() if k not in ("beta",)}
-    cfg.update(IVLSD[example])
-    return cfg
+    return _module(example).EXAMPLE.settings_of("ivlsd")
 
 
 def method_filter(example: str, method: str):

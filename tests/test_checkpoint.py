@@ -20,7 +20,7 @@ def test_round_trip_and_other_configuration(tmp_path):
     lambda t: t[:-1],                                            # one character short
     lambda t: "",                                                # empty file
     lambda t: "\x00\x01garbage",                                 # not JSON
-    lambda t: json.dumps({"config": "cfg-1", "part": 1}),        # an old/foreign file without the header
+    lambda t: json.dumps({"cfg": "cfg-1", "part": 1}),           # a foreign JSON file
     lambda t: t.replace('"part"', '"prat"'),                     # wrong fields (same length)
 ])
 def test_corrupt_file_is_reported_moved_aside_and_recomputed(tmp_path, damage):
@@ -37,5 +37,16 @@ def test_corrupt_file_is_reported_moved_aside_and_recomputed(tmp_path, damage):
 def test_binary_garbage(tmp_path):
     p = tmp_path / "b.json"
     p.write_bytes(b"\xff\xfe\x00 not text")
+    with pytest.warns(CheckpointWarning):
+        assert read_checkpoint(p, "k") is None
+
+
+def test_files_from_before_the_header_are_still_read(tmp_path):
+    p = tmp_path / "old.json"
+    p.write_text(json.dumps({"config": "k", "part": {"a": 1}}))
+    assert read_checkpoint(p, "k") == {"a": 1}
+    p.write_text(json.dumps({"config": "k", "rows": {"r": [1]}}))
+    assert read_checkpoint(p, "k") == {"r": [1]}
+    p.write_text(json.dumps({"config": "k", "rows": {"r": [1]}})[:-3])      # truncated old file
     with pytest.warns(CheckpointWarning):
         assert read_checkpoint(p, "k") is None

@@ -7,14 +7,30 @@ from its input; the certainty-equivalent controller is one,
 
 from __future__ import annotations
 
+import math
+import numbers
 from abc import ABC, abstractmethod
 from typing import Callable
 
 import numpy as np
 
-from ._validation import reject_unknown
+from ._validation import as_vector, reject_unknown
 
 __all__ = ["AbstractInput", "CertaintyEquivalentController"]
+
+
+def integer_arg(name: str, value, minimum: int) -> int:
+    """``value`` as an int >= ``minimum``; bools, strings, non-finite values and floats with a fractional
+    part are refused (``TypeError`` for a non-number, ``ValueError`` otherwise)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name}: expected an integer >= {minimum}, got {value!r} ({type(value).__name__})")
+    if not isinstance(value, numbers.Integral):
+        v = float(value)
+        if not math.isfinite(v) or v != math.floor(v):
+            raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    if int(value) < minimum:
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    return int(value)
 
 
 class AbstractInput(ABC):
@@ -54,11 +70,11 @@ class CertaintyEquivalentController(AbstractInput):
     ----------
     beta : callable ``(x, theta, t) -> (m,)``
         Stabilising law of A5 for known parameters.
-    m : int
-        Number of controls.
+    m : int >= 0
+        Number of controls (an integer; ``1.0`` is accepted, ``1.7``, ``True`` or ``"1"`` are not).
     x_star : callable ``t -> (n,)`` or array_like (n,), optional
-        Desired trajectory (tracking) or set point (regulation); used for
-        the tracking error in results, not by ``beta`` itself.
+        Desired trajectory (tracking) or set point (regulation; a finite
+        vector); used for the tracking error in results, not by ``beta`` itself.
     recover : callable, optional
         Map from the estimator's output to the ``theta`` that ``beta`` takes
         (e.g. from an overparameterised ``Theta = C(theta)`` back to ``theta``,
@@ -69,9 +85,16 @@ class CertaintyEquivalentController(AbstractInput):
         reject_unknown("CertaintyEquivalentController", kwargs)
         if not callable(beta):
             raise TypeError(f"beta: expected a callable (x, theta, t) -> (m,), got {type(beta).__name__}")
+        m = integer_arg("m", m, 0)
         if recover is not None and not callable(recover):
-            raise TypeError(f"recover: expected a callable, got {type(recover).__name__}")
-        self.beta, self.m, self.recover = beta, int(m), recover
+            raise TypeError(f"recover: expected a callable (estimator output) -> theta or None, "
+                            f"got {type(recover).__name__}")
+        if x_star is not None and not callable(x_star):
+            if isinstance(x_star, (str, bytes)):
+                raise TypeError(f"x_star: expected a callable t -> (n,), an array_like (n,) or None, got "
+                                f"{type(x_star).__name__}")
+            x_star = as_vector("x_star", x_star)
+        self.beta, self.m, self.recover = beta, m, recover
         self._x_star = x_star
 
     def parameters(self, estimate) -> np.ndarray:

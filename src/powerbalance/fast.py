@@ -96,7 +96,7 @@ from numba.core.registry import CPUDispatcher
 
 from ._into import into_variant
 from ._validation import nonnegative_scalar, positive_scalar, reject_unknown
-from .control import CertaintyEquivalentController
+from .control import CertaintyEquivalentController, integer_arg
 from .estimators import _kernels as K
 from .estimators.base import AbstractEstimator
 from .estimators.gd import GDEstimator
@@ -105,7 +105,7 @@ from .linalg import det_adj_into, det_adj_small_into
 from .model import Plant
 from .regression import PBEP, FilteredRegression, StandardLRE
 from .results import SimulationResult
-from .simulate import ClosedLoop
+from .simulate import ClosedLoop, _LoopShapeError, _NonFiniteSignal, max_step_arg, output_times, tolerance_arg
 
 __all__ = ["FastCompileError", "simulate_fast", "ROS34PW2", "RODAS4", "RODAS5P"]
 
@@ -113,7 +113,7 @@ __all__ = ["FastCompileError", "simulate_fast", "ROS34PW2", "RODAS4", "RODAS5P"]
 _OK, _NONFINITE, _STEP_TOO_SMALL, _KERNEL_INPUT, _SINGULAR, _MAX_STEPS = 0, -1, -2, -3, -4, -5
 _MESSAGES = {
     _OK: "The solver successfully reached the end of the integration interval.",
-    _NONFINITE: "stopped: the state became non-finite (NaN or inf) near t = {t:.6g}; outputs end at the last finite point",
+    _NONFINITE: "stopped: non-finite state or estimate (NaN or inf) at t = {t:.6g}; outputs end at the last finite point",
     _STEP_TOO_SMALL: "stopped: the step size fell below min_step = {hmin:.3g} at t = {t:.6g} (error control cannot be met)",
     _KERNEL_INPUT: "stopped: the regression signals (Y, Omega) became non-finite near t = {t:.6g}",
     _SINGULAR: "stopped: singular iteration matrix at t = {t:.6g}",
@@ -1895,7 +1895,7 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
             fac = 0.2 if errn >= 1e300 else max(0.2, 0.9 * errn ** (-expo))
             h = h_try * fac
             if h < h_min:
-                status = -2
+                status = -1 if errn >= 1e300 else -2   # -1: the step collapsed on a non-finite field
                 break
             continue
         reject_streak = 0
@@ -1970,6 +1970,9 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
     fstate[0] = t
     fstate[1] = hmin_used
     fstate[2] = hmax_used
+    if fstate.shape[0] >= 3 + na:   # the last accepted smooth state, for the caller's diagnosis of a failure
+        for i in range(na):
+            fstate[3 + i] = a[i]
     return status
 
 
@@ -2027,7 +2030,8 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     t_final : float > 0
     sources : callable ``t -> (n_p - m,)`` (compilable) or array_like, optional
     t_eval : array_like, optional
-        Output times (strictly increasing, from 0); default ``n_points`` equally spaced.
+        Output times (finite, strictly increasing, from 0, at most ``t_final``);
+        default ``n_points`` (an integer >= 2) equally spaced on ``[0, t_final]``.
     rtol, atol : float
         Tolerances of the local error estimates (smooth block, first stage and
         the prediction of the first stage inside a step), on every state
@@ -2060,7 +2064,15 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         times. ``status < 0`` with a message if the run stopped early (state or
         signals non-finite, step size too small, ``max_steps``, an exception in
         a user function); the outputs then end at the last output time reached
-        and never contain NaN.
+        and never contain NaN. When the step size collapsed on a non-finite
+        field (status -1) the message names the signal where it can be told
+        from the last accepted ``(x, estimate)`` (``u (controller output)``,
+        ``sources``, ``y_p``, ``plant f``/``g``), else "non-finite state or
+        estimate", and the time; ``result.nonfinite`` holds both.
+
+        All options (tolerances, step bounds, ``n_points``, ``t_eval``,
+        ``max_steps``, ``method``) are checked before anything is compiled, and
+        the signals at t = 0 must be finite (``ValueError`` naming the signal).
 
     Raises
     ------
@@ -2070,20 +2082,19 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     """
     reject_unknown("simulate_fast", kwargs)
     t_final = positive_scalar("t_final", t_final)
-    rtol = positive_scalar("rtol", rtol)
-    atol = positive_scalar("atol", atol)
+    rtol = tolerance_arg("rtol", rtol)
+    atol = tolerance_arg("atol", atol)
     first_step = positive_scalar("first_step", first_step)
-    max_step = float(max_step) if max_step == np.inf else positive_scalar("max_step", max_step)
+    max_step = max_step_arg(max_step)
     min_step = nonnegative_scalar("min_step", min_step)
     corr_tol = positive_scalar("corr_tol", corr_tol)
     if dt is not None:
         dt = positive_scalar("dt", dt)
-    for name, val in (("max_steps", max_steps),):
-        if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < 1:
-            raise ValueError(f"{name}: expected a positive integer, got {val!r}")
-    if method not in _METHODS:
+    max_steps = integer_arg("max_steps", max_steps, 1)
+    if not isinstance(method, str) or method not in _METHODS:
         raise ValueError(f"method: expected one of {sorted(_METHODS)}, got {method!r}")
     tab = _METHODS[method]
+    t_eval = np.ascontiguousarray(output_times(t_eval, n_points, t_final, from_zero=True))
     if not isinstance(controller, CertaintyEquivalentController):
         raise FastCompileError(f"engine='fast': an input of type {type(controller).__name__} (open loop) is not "
                                "implemented in the compiled loop; use engine='scipy'")
@@ -2098,15 +2109,15 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         raise FastCompileError(f"engine='fast': estimator of type {type(estimator).__name__} is not supported "
                                "(GDEstimator and GradientEstimator are); use engine='scipy'")
     loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources)
-    s0 = loop.initial_state(x0)
+    try:
+        s0 = loop.initial_state(x0)
+        loop.rhs(0.0, s0)
+    except _LoopShapeError as exc:
+        raise ValueError(str(exc)) from None
+    except _NonFiniteSignal as exc:
+        raise ValueError(f"{exc.signal}: expected finite values at t = 0, got NaN or inf") from None
     n = plant.n
     x0 = s0[:n]
-    if t_eval is None:
-        t_eval = np.linspace(0.0, t_final, int(n_points))
-    t_eval = np.ascontiguousarray(t_eval, dtype=float)
-    if (t_eval.ndim != 1 or t_eval.size < 1 or t_eval[0] != 0.0 or np.any(np.diff(t_eval) <= 0)
-            or not np.all(np.isfinite(t_eval))):
-        raise ValueError(f"t_eval: expected a strictly increasing finite vector starting at 0, got shape {t_eval.shape}")
     e0 = estimator.state
     est0 = estimator.output(e0).copy()
 
@@ -2146,7 +2157,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     out = dict(t=np.zeros(N), x=np.zeros((N, n)), u=np.zeros((N, L.m)), est=np.zeros((N, est0.size if gd else L.ne)),
                thu=np.zeros((N, L.q_used)), delta=np.zeros(N), y=np.zeros((N, my)), om=np.zeros((N, p * my)))
     counters = np.zeros(8, dtype=np.int64)
-    fstate = np.zeros(3)
+    fstate = np.zeros(3 + y0.size)      # t, h_min and h_max used, the last accepted smooth state
     t_run = time.perf_counter()
     error = None
     try:
@@ -2161,9 +2172,16 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         status = _NONFINITE
     t_run = time.perf_counter() - t_run
     k = int(counters[5])
+    nonfinite = None
     if error is not None:
         message = (f"stopped: {type(error).__name__} raised inside the compiled loop ({error}); "
                    f"outputs end at t = {out['t'][max(k - 1, 0)]:.6g}")
+    elif status == _NONFINITE:
+        nonfinite = _diagnose_nonfinite(loop, estimator, gd, fstate, n, z0.size, min_step)
+        what = (f"{nonfinite['signal']} became non-finite (NaN or inf)" if nonfinite["signal"] != _UNKNOWN
+                else f"non-finite {_UNKNOWN} (NaN or inf)")
+        message = (f"stopped: {what} at t = {nonfinite['t']:.6g} (the step size collapsed there); "
+                   f"outputs end at t = {out['t'][max(k - 1, 0)]:.6g}, the last output time before it")
     else:
         message = _MESSAGES[status].format(t=fstate[0], hmin=min_step, max_steps=max_steps)
     sl = {key: val[:k] for key, val in out.items()}
@@ -2175,8 +2193,10 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         k = int(np.argmin(finite))
         sl = {key: val[:k] for key, val in sl.items()}
         status = min(status, _NONFINITE)
-        if error is None and status == _NONFINITE:
+        if error is None and nonfinite is None and status == _NONFINITE:
             message = _MESSAGES[_NONFINITE].format(t=sl["t"][-1] if k else 0.0)
+            nonfinite = dict(signal="state or estimate", t=float(sl["t"][-1]) if k else 0.0,
+                             t_last_step=float(sl["t"][-1]) if k else 0.0)
     xs = _x_star_on(controller, sl["t"], n)
     settings = dict(settings or {}, engine="fast",
                     method=f"{tab.name} (x, z, estimate) + Radau IIA (first stage)" if gd else tab.name,
@@ -2190,7 +2210,51 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         delta=sl["delta"] if gd else None, y=sl["y"], omega=sl["om"].reshape(-1, p, my), x_star=xs,
         theta_true=None if theta_true_estimate is None else np.asarray(theta_true_estimate, dtype=float),
         status=status, message=message, nfev=int(counters[2]), njev=int(counters[3]), nlu=int(counters[4]),
-        nsteps=int(counters[0]), engine="fast", settings=settings)
+        nsteps=int(counters[0]), engine="fast", settings=settings, nonfinite=nonfinite)
+
+
+_UNKNOWN = "state or estimate (or the regression signals Y, Omega)"
+
+
+def _diagnose_nonfinite(loop: ClosedLoop, estimator, gd: bool, fstate, n: int, nz: int, min_step: float) -> dict:
+    """Which signal made the compiled loop's step collapse just after its last accepted time ``fstate[0]``.
+
+    The kernel only knows that the field of the trial steps was non-finite for every step size down to
+    ``min_step``; the signals that can be computed from ``(x, estimate)`` alone (``u``, sources, ``y_p``,
+    the plant field) are evaluated at the last accepted state and just after it (the last step sizes
+    tried, ``x`` frozen and Euler-extrapolated); when none is non-finite there the state, the estimate
+    or the regression signals are blamed together.
+    """
+    t = float(fstate[0])
+    a = np.asarray(fstate[3:], dtype=float)
+    x = a[:n]
+    tail = a[n + nz:]
+    found = None
+    try:
+        estimate = tail if gd else np.asarray(estimator.output(tail), dtype=float)
+        found = loop.first_nonfinite(t, x, estimate)
+        if found is None:
+            _, u_p = loop._controls(t, x, estimate)
+            dx = loop.dynamics(t, x, u_p)
+            # the step sizes the kernel tried last (it gave up below min_step, reducing by at most 5x) up to
+            # the time increment of its finite-difference Jacobian, at the last state and its Euler extrapolation
+            dl = 1.4901161193847656e-08 * max(abs(t), 1e-3)
+            h, hs = max(min_step, 4.0 * np.finfo(float).eps * max(1.0, abs(t))), []
+            while h < 2.0 * dl:
+                hs.append(h)
+                h *= 5.0
+            for h in sorted(hs + [dl]):
+                for xk in (x, x + h * dx):
+                    found = loop.first_nonfinite(t + h, xk, estimate)
+                    if found is not None:
+                        break
+                if found is not None:
+                    break
+    except Exception:   # the diagnosis must not mask the failure (a user function refusing the probe)
+        found = None
+    if found is None:
+        found = _UNKNOWN
+    return dict(signal=found, t=t, t_last_step=t)
 
 
 def _x_star_on(controller: CertaintyEquivalentController, t: np.ndarray, n: int):

@@ -81,8 +81,8 @@ def write_checkpoint(path, key: str, payload) -> None:
     write_atomic(path, text.encode())
 
 
-def read_checkpoint(path, key: str):
-    """The payload stored by :func:`write_checkpoint` for ``key``, or None (missing, other configuration, corrupt).
+def read_checkpoint(path, key: str | None):
+    """The payload stored by :func:`write_checkpoint` for ``key`` (None: any), or None (missing, other key, corrupt).
 
     A corrupt or partial file (bad JSON, wrong length, missing fields, from
     another program) is reported with a :class:`CheckpointWarning` naming the
@@ -95,12 +95,20 @@ def read_checkpoint(path, key: str):
     try:
         raw = path.read_text()
         head, sep, body = raw.partition("\n")
-        meta = json.loads(head)
-        if not sep or not isinstance(meta, dict) or meta.get("format") != "powerbalance-checkpoint-1":
-            raise ValueError("not a powerbalance checkpoint")
-        if meta.get("length") != len(body):
-            raise ValueError(f"truncated: {len(body)} of {meta.get('length')} characters")
-        saved = json.loads(body)
+        try:
+            meta = json.loads(head)
+        except ValueError:
+            meta = None
+        if isinstance(meta, dict) and meta.get("format") == "powerbalance-checkpoint-1" and sep:
+            if meta.get("length") != len(body):
+                raise ValueError(f"truncated: {len(body)} of {meta.get('length')} characters")
+            saved = json.loads(body)
+        else:
+            # files written before the header existed: one JSON object {"config", "part" | "rows"};
+            # complete ones are read, a truncated one fails to parse
+            saved = json.loads(raw)
+            if isinstance(saved, dict) and "part" not in saved and "rows" in saved:
+                saved = dict(saved, part=saved["rows"])
         if not isinstance(saved, dict) or "config" not in saved or "part" not in saved:
             raise ValueError("missing the 'config' or 'part' field")
     except (OSError, UnicodeDecodeError, ValueError) as exc:
@@ -112,4 +120,4 @@ def read_checkpoint(path, key: str):
         warnings.warn(f"checkpoint {path}: unreadable ({exc}); moved to {bad.name} and recomputed",
                       CheckpointWarning, stacklevel=2)
         return None
-    return saved["part"] if saved["config"] == key else None
+    return saved["part"] if key is None or saved["config"] == key else None

@@ -197,7 +197,7 @@ def plot_error(results: SimulationResult | Mapping[str, SimulationResult], ax, *
     ``theta`` (gradient), its error ``|theta_used - theta|`` is drawn dotted as well.
     Errors below ``ERROR_FLOOR`` are drawn at it.
     """
-    if isinstance(results, SimulationResult):
+    if not isinstance(results, Mapping):         # one SimulationResult
         results = {_SCHEME.get(_scheme(results), "estimate"): results}
     for i, (label, r) in enumerate(results.items()):
         err = _error(r)

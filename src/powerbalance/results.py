@@ -6,7 +6,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["SimulationResult"]
+__all__ = ["SimulationResult", "STATUS_OK", "STATUS_STOPPED", "STATUS_NONFINITE", "STATUS_INTEGRATOR"]
+
+#: ``SimulationResult.status`` codes shared by the engines (``engine="fast"`` adds -3 non-finite regression
+#: signals, -4 singular iteration matrix, -5 ``max_steps`` reached). ``success`` is ``status >= 0``.
+STATUS_OK = 0            #: reached ``t_final``
+STATUS_STOPPED = 1       #: stopped by ``x_bound`` (scipy engine), outputs up to the stop
+STATUS_NONFINITE = -1    #: a signal became non-finite; ``nonfinite`` says which and when, outputs end before it
+STATUS_INTEGRATOR = -2   #: the integrator failed (step size underflow, error control cannot be met)
 
 
 @dataclass
@@ -25,12 +32,15 @@ class SimulationResult:
     omega : ndarray (N, p, m_y)    regressor Omega
     x_star : ndarray (N, n) or None
     theta_true : ndarray or None   true value of what theta_hat estimates
-    status : int                   0 success, negative on solver failure
-    message : str
+    status : int                   0 success, 1 stopped by ``x_bound``, negative on failure (``STATUS_*``)
+    message : str                  on failure: what went wrong, where, and where the outputs end
     nfev, njev, nlu, nsteps : int  counters of the integrator
     engine : str                   which integrator produced it
     settings : dict                everything needed to reproduce the run
     stall : StallReport or None    outcome of the stall detector (:mod:`powerbalance.diagnostics`)
+    nonfinite : dict or None       for a run stopped by a non-finite signal (``status == STATUS_NONFINITE``):
+                                   ``signal`` (its label, e.g. ``"u (controller output)"``), ``t`` (when it was
+                                   first evaluated non-finite) and ``t_last_step`` (end of the last finite step)
     """
 
     t: np.ndarray
@@ -52,9 +62,11 @@ class SimulationResult:
     engine: str = ""
     settings: dict = field(default_factory=dict)
     stall: object = None
+    nonfinite: dict | None = None
 
     @property
     def success(self) -> bool:
+        """True when the run reached ``t_final`` or was stopped by ``x_bound`` (``status >= 0``)."""
         return self.status >= 0
 
     @property

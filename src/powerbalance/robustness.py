@@ -1,7 +1,8 @@
 """Robustness study of the estimators on the paper's examples (issue 4): convergence region and noise.
 
 Two measurements per example (``"circuit"``, §5.2; ``"ph"``, §5.1), for each
-estimator by name (``"gd"``, ``"lsd"``, ``"drem"``, ``"ngd"``, ``"gradient"``)
+estimator by name (``"gd"``, ``"lsd"``, ``"drem"``, ``"ngd"``, ``"gradient"``; and
+``"ivlsd"`` when asked for: it is not in the default :class:`StudyConfig`)
 with the example's default gains (no per-start tuning):
 
 * **convergence region**: a grid of starts (``theta_hat(0)`` grid and ``x(0)``
@@ -20,7 +21,10 @@ with the example's default gains (no per-start tuning):
   ``F2 = 100/(p+10)^2`` (``pF2`` strictly proper, so the high-pass channels no
   longer pass wide-band noise). Reported: bias (mean of ``theta_hat(t_final) -
   theta`` over seeds) and spread (standard deviation) per component; the same
-  noise realisations are used for every estimator.
+  noise realisations are used for every estimator. ``StudyConfig.extra["filters"]``
+  (a tuple of keys of :data:`FILTERS`) restricts the filters. IV-LS+D
+  (``"ivlsd"``) runs on its example's own filter only (``EXAMPLE.ivlsd_lam``:
+  circuit ``F2' = 25/(p+5)^2``, ph ``F1``), see :func:`filters_of`.
 
 Engine: ``engine="fast"`` (:mod:`powerbalance.fast`, its default tolerances)
 where it supports the estimator and succeeds, else scipy's LSODA at
@@ -28,7 +32,8 @@ where it supports the estimator and succeeds, else scipy's LSODA at
 1e-6 in ``theta_hat``, far under the 1% tolerance, while the library's default
 ``rtol = 1e-9`` costs up to ~3e5 evaluations on LS+D runs with a barely excited
 direction (see :class:`~powerbalance.estimators.LSDEstimator`). Noise runs
-always use LSODA at ``noise_rtol``.
+always use LSODA at ``noise_rtol``. IV-LS+D has no compiled step: it always runs in
+LSODA (:data:`SCIPY_ONLY`).
 The driver of the full study is ``benchmarks/bench_robustness.py``; the CLI
 runs it with ``powerbalance robustness circuit|ph [--quick]``.
 """
@@ -44,14 +49,23 @@ import numpy as np
 from .diagnostics import StalledEstimatorWarning
 from .noise import BandLimitedNoise
 
-__all__ = ["GRIDS", "FILTERS", "ESTIMATOR_NAMES", "StudyConfig", "grid_starts", "time_to_tolerance", "run_start",
-           "convergence_study", "noise_study", "robustness_study", "markdown"]
+__all__ = ["GRIDS", "FILTERS", "ESTIMATOR_NAMES", "DEFAULT_ESTIMATORS", "StudyConfig", "grid_starts",
+           "time_to_tolerance", "run_start", "convergence_study", "noise_study", "robustness_study", "markdown",
+           "filter_label", "filters_of"]
 
-ESTIMATOR_NAMES = ("gd", "lsd", "drem", "ngd", "gradient")
+#: Every estimator the study can run, by name.
+ESTIMATOR_NAMES = ("gd", "lsd", "drem", "ngd", "gradient", "ivlsd")
+#: What a default :class:`StudyConfig` runs (IV-LS+D, ~15x slower than LS+D per noise-free circuit run,
+#: is measured on its own: ``benchmarks/bench_robustness_ivlsd.py``).
+DEFAULT_ESTIMATORS = ("gd", "lsd", "drem", "ngd", "gradient")
 LABELS = {"gd": "G+D (paper)", "lsd": "LS+D", "drem": "DREM (Kreisselmeier)", "ngd": "normalised G+D",
-          "gradient": "gradient, standard LRE"}
+          "gradient": "gradient, standard LRE", "ivlsd": "IV-LS+D"}
+#: Estimators without a compiled engine: always run in scipy's LSODA.
+SCIPY_ONLY = ("ivlsd",)
 #: Filters of the noise study (remark P8).
 FILTERS = {"F1 = 10/(p+10)": 10.0, "F2 = 100/(p+10)^2": ([100.0], [1.0, 20.0, 100.0])}
+#: Labels of other filters an estimator may bring (IV-LS+D on the circuit).
+OTHER_FILTERS = {"F2' = 25/(p+5)^2": ([25.0], [1.0, 10.0, 25.0])}
 
 #: Grids of starts: ``theta`` varies theta_hat(0) (x(0) default), ``x0`` varies x(0) (theta_hat(0) default).
 GRIDS = {
@@ -85,7 +99,7 @@ class StudyConfig:
     n: int = 11
     t_final: float = 20.0
     tol: float = 0.01
-    estimators: tuple = ESTIMATOR_NAMES
+    estimators: tuple = DEFAULT_ESTIMATORS
     snr_db: tuple = (60.0, 40.0, 20.0)
     seeds: tuple = (1, 2, 3, 4)
     noise_t_final: float = 20.0
@@ -111,6 +125,27 @@ def _module(example: str):
     if example not in EXAMPLES:
         raise ValueError(f"example: expected one of {sorted(EXAMPLES)}, got {example!r}")
     return EXAMPLES[example]
+
+
+def filter_label(lam) -> str:
+    """The label of a filter of :data:`FILTERS` or :data:`OTHER_FILTERS`; ``repr`` of any other."""
+    for label, value in {**FILTERS, **OTHER_FILTERS}.items():
+        if value == lam:
+            return label
+    return repr(lam)
+
+
+def filters_of(module, name: str, cfg: StudyConfig) -> dict:
+    """The filters (label -> filter) the noise study runs estimator ``name`` with on one example.
+
+    IV-LS+D: its example's own filter (``EXAMPLE.filter_of("ivlsd")``); the others:
+    :data:`FILTERS`, restricted to ``cfg.extra["filters"]`` when given.
+    """
+    if name == "ivlsd":
+        lam = module.EXAMPLE.filter_of("ivlsd")
+        return {filter_label(lam): lam}
+    keep = cfg.extra.get("filters")
+    return {k: v for k, v in FILTERS.items() if keep is None or k in keep}
 
 
 def grid_starts(example: str, grid: str, n: int) -> list[dict]:
@@ -170,6 +205,8 @@ def run_start(module, name: str, start: dict, cfg: StudyConfig, engines=None, **
     bound = X_BOUND[module.EXAMPLE.name]
     if engines is None:
         engines = tuple(e for e in cfg.engines if e in ENGINES[module.EXAMPLE.name])
+        if name in SCIPY_ONLY:
+            engines = ("scipy",)
     for engine in engines:
         t0 = time.perf_counter()
         try:
@@ -219,17 +256,28 @@ def _summary(runs, gd_ok=None) -> dict:
     return s
 
 
-def convergence_study(example: str, grid: str, cfg: StudyConfig | None = None, progress=None) -> dict:
-    """Run every estimator from every start of one grid; return runs and summaries."""
+def convergence_study(example: str, grid: str, cfg: StudyConfig | None = None, progress=None,
+                      runs_file=None) -> dict:
+    """Run every estimator from every start of one grid; return runs and summaries.
+
+    ``runs_file``: a JSON file where each finished run is kept (atomically, keyed by
+    estimator and start) and from which it is read back on a re-run with the same
+    configuration, so an interrupted grid resumes where it stopped.
+    """
     cfg = StudyConfig() if cfg is None else cfg
     module = _module(example)
     starts = grid_starts(example, grid, cfg.n)
+    done = {k: _inf_back(v) for k, v in _load_rows(runs_file, cfg).items()}
     runs = {}
     names = [n for n in cfg.estimators if n != "gradient" or module.EXAMPLE.standard_lre is not None]
     for name in names:
         runs[name] = []
         for k, start in enumerate(starts):
-            runs[name].append(run_start(module, name, start, cfg, rtol=cfg.rtol, atol=cfg.atol))
+            key = f"{example}|{grid}|{name}|{k}"
+            if key not in done:
+                done[key] = run_start(module, name, start, cfg, rtol=cfg.rtol, atol=cfg.atol)
+                _save_rows(runs_file, cfg, done)
+            runs[name].append(done[key])
             if progress:
                 progress(f"{example}/{grid}/{name}: {k + 1}/{len(starts)}")
     if cfg.crosscheck_gd_scipy and "gd" in names and "scipy" in cfg.engines and runs["gd"] and \
@@ -269,16 +317,23 @@ def noise_study(example: str, cfg: StudyConfig | None = None, progress=None, row
         ref = module.simulate("gd", t_final=cfg.noise_t_final, n_points=cfg.n_points)
     rms = np.sqrt(np.mean(ref.x ** 2, axis=0))
     names = [n for n in cfg.estimators if n != "gradient" or module.EXAMPLE.standard_lre is not None]
+    per_name = {name: filters_of(module, name, cfg) for name in names}
+    filters = {}
+    for fs in per_name.values():
+        filters.update(fs)
+    filters = {k: filters[k] for k in [*FILTERS, *sorted(set(filters) - set(FILTERS))] if k in filters}
     rows = []
-    for fname, filt in FILTERS.items():
+    for fname, filt in filters.items():
         for snr in cfg.snr_db:
             sigma = rms / 10 ** (snr / 20)
             for name in names:
+                if fname not in per_name[name]:
+                    continue
                 key = f"{fname}|{snr:g}|{name}"
                 if key in done:
                     rows.append(done[key])
                     continue
-                finals, walls, fails = [], [], 0
+                finals, walls, fails, seeds_ok = [], [], 0, []
                 for seed in cfg.seeds:
                     noise = BandLimitedNoise(sigma, t_final=cfg.noise_t_final, rate=cfg.noise_rate, seed=seed)
                     t0 = time.perf_counter()
@@ -297,6 +352,7 @@ def noise_study(example: str, cfg: StudyConfig | None = None, progress=None, row
                         continue
                     est = r.theta_used if r.theta_used.shape[1] == theta.size else r.theta_hat
                     finals.append(est[-1] - theta)
+                    seeds_ok.append(seed)
                     if progress:
                         progress(f"{example}/noise/{fname}/{snr:g} dB/{name}: seed {seed}")
                 F = np.array(finals)
@@ -305,11 +361,13 @@ def noise_study(example: str, cfg: StudyConfig | None = None, progress=None, row
                                  bias=F.mean(axis=0).tolist() if len(F) else None,
                                  sd=F.std(axis=0, ddof=1).tolist() if len(F) > 1 else None,
                                  median_abs_error=float(np.median(np.abs(F).sum(axis=1))) if len(F) else None,
+                                 worst_abs_error=np.abs(F).max(axis=0).tolist() if len(F) else None,
+                                 errors=F.tolist(), seeds=seeds_ok,
                                  wall_s=float(sum(walls))))
                 done[key] = rows[-1]
                 _save_rows(rows_file, cfg, done)
     return dict(example=example, rms=rms.tolist(), t_final=cfg.noise_t_final, rate=cfg.noise_rate,
-                seeds=list(cfg.seeds), filters=list(FILTERS), rows=rows)
+                seeds=list(cfg.seeds), filters=list(filters), rows=rows)
 
 
 def robustness_study(example: str, cfg: StudyConfig | None = None, progress=None, checkpoint=None) -> dict:
@@ -321,9 +379,9 @@ def robustness_study(example: str, cfg: StudyConfig | None = None, progress=None
     """
     cfg = StudyConfig() if cfg is None else cfg
     t0 = time.perf_counter()
-    grids = {g: _checkpointed(checkpoint, f"{example}_{g}", cfg, lambda g=g: convergence_study(example, g, cfg,
-                                                                                               progress))
-             for g in cfg.grids}
+    grids = {g: _checkpointed(checkpoint, f"{example}_{g}", cfg, lambda g=g: convergence_study(
+        example, g, cfg, progress, None if checkpoint is None else f"{checkpoint}/{example}_{g}_runs.json"))
+        for g in cfg.grids}
     rows_file = None if checkpoint is None else f"{checkpoint}/{example}_noise_rows.json"
     noise = _checkpointed(checkpoint, f"{example}_noise", cfg,
                           lambda: noise_study(example, cfg, progress, rows_file)) if cfg.snr_db else None
@@ -335,48 +393,39 @@ def robustness_study(example: str, cfg: StudyConfig | None = None, progress=None
                             noise_t_final=cfg.noise_t_final, noise_rate=cfg.noise_rate, engines=list(cfg.engines)))
 
 
-def _load_rows(rows_file, cfg) -> dict:
-    import json
-    from pathlib import Path
+def _inf_back(run: dict) -> dict:
+    """A run read back from JSON: the infinite ``t1`` / ``err_final`` that JSON stores as null are inf again."""
+    return {k: (float("inf") if v is None and k in ("t1", "err_final") else v) for k, v in run.items()}
 
-    if rows_file is None or not Path(rows_file).exists():
+
+def _load_rows(rows_file, cfg) -> dict:
+    """Finished rows of an interrupted part; a corrupt or partial file is reported and recomputed (:mod:`.io`)."""
+    from .io import read_checkpoint
+
+    if rows_file is None:
         return {}
-    saved = json.loads(Path(rows_file).read_text())
-    return saved["rows"] if saved.get("config") == repr(cfg) else {}
+    return read_checkpoint(rows_file, repr(cfg)) or {}
 
 
 def _save_rows(rows_file, cfg, done) -> None:
-    if rows_file is None:
-        return
-    import json
-    from pathlib import Path
+    if rows_file is not None:
+        from .io import write_checkpoint
 
-    from .io import json_safe as _json_safe, write_atomic as _write_atomic
-
-    path = Path(rows_file)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(_json_safe(dict(config=repr(cfg), rows=done)), allow_nan=False)
-    _write_atomic(path, lambda fh: fh.write(text.encode()))
+        write_checkpoint(rows_file, repr(cfg), done)
 
 
 def _checkpointed(directory, stem, cfg, compute):
     if directory is None:
         return compute()
-    import json
     from pathlib import Path
 
-    from .io import json_safe as _json_safe, write_atomic as _write_atomic
+    from .io import read_checkpoint, write_checkpoint
 
     path = Path(directory) / f"{stem}.json"
-    key = repr(cfg)
-    if path.exists():
-        saved = json.loads(path.read_text())
-        if saved.get("config") == key:
-            return saved["part"]
-    part = compute()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(_json_safe(dict(config=key, part=part)), allow_nan=False)
-    _write_atomic(path, lambda fh: fh.write(text.encode()))
+    part = read_checkpoint(path, repr(cfg))
+    if part is None:
+        part = compute()
+        write_checkpoint(path, repr(cfg), part)
     return part
 
 

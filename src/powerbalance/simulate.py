@@ -19,6 +19,13 @@ Every result carries the outcome of the stall detector
 (:func:`powerbalance.diagnostics.detect_stall`, ``result.stall``), and a
 :class:`~powerbalance.diagnostics.StalledEstimatorWarning` is emitted when it fires.
 
+Hostile runs end in a clear error or a failed result, never in a silently wrong
+number: every option is checked before integrating; a user function returning
+the wrong shape raises ``ValueError`` naming it (with both shapes and ``t``);
+a signal that becomes non-finite (NaN or inf) during the run stops it with
+``status = -1`` (``success`` False), a message naming the signal and the time
+(``result.nonfinite``), and the outputs kept up to the last output time before it.
+
 An identification experiment runs the same loop open: pass an
 :class:`~powerbalance.inputs.OpenLoop` (e.g. :func:`~powerbalance.inputs.multisine`)
 in place of the controller; the estimator still runs, the input ignores it.
@@ -26,30 +33,74 @@ in place of the controller; the estimator still runs, the input ignores it.
 
 from __future__ import annotations
 
+import math
+import numbers
 import warnings
 from typing import Callable
 
 import numpy as np
-from scipy.integrate import solve_ivp
+from scipy.integrate import OdeSolver, solve_ivp
+from scipy.integrate._ivp.ivp import METHODS as _SCIPY_METHODS
 
 from ._validation import as_sources, as_vector, call_checked, positive_scalar, reject_unknown
-from .control import AbstractInput, CertaintyEquivalentController
+from .control import AbstractInput, CertaintyEquivalentController, integer_arg
 from .diagnostics import StallCriterion, StalledEstimatorWarning, check_stall
 from .estimators.base import AbstractEstimator
 from .inputs import OpenLoop
 from .model import Plant
 from .regression import FilteredRegression
-from .results import SimulationResult
+from .results import STATUS_INTEGRATOR, STATUS_NONFINITE, SimulationResult
 
 __all__ = ["ClosedLoop", "simulate"]
 
 _EXPLICIT = {"RK45", "RK23", "DOP853"}
+_STIFF = ("LSODA", "Radau", "BDF")
+_METHOD_NAMES = _STIFF + ("RK45", "RK23", "DOP853")
+
+#: Labels of the loop's signals, in data-flow order (the first non-finite one is reported).
+SIGNAL_LABELS = {
+    "x": "x (plant state)",
+    "z": "z (regression filter state)",
+    "e": "estimator state",
+    "estimate": "theta_hat (estimator output)",
+    "noise": "measurement_noise",
+    "u": "u (controller output)",
+    "E": "sources (E)",
+    "y_p": "y_p (plant output h + j u_p)",
+    "dx": "dx/dt (plant dynamics f(x, theta) + g(x, theta) u_p)",
+    "Y": "Y (regression output)",
+    "Omega": "Omega (regressor)",
+    "dz": "regression filter inputs (dz/dt)",
+    "de": "estimator rhs (d/dt of the estimator state)",
+}
+
+
+class _NonFiniteSignal(FloatingPointError):
+    """A signal of the loop became non-finite inside the right-hand side (caught by :func:`simulate`)."""
+
+    def __init__(self, signal: str, t: float):
+        self.signal, self.t = signal, float(t)
+        super().__init__(f"{signal} became non-finite (NaN or inf) at t = {self.t:.9g}")
+
+
+class _LoopShapeError(ValueError):
+    """A user function returned the wrong shape during the run (re-raised by :func:`simulate` without the
+    integrator's frames)."""
 
 
 class ClosedLoop:
     """Plant, regression, estimator and controller wired together (Proposition 3).
 
     The flat state is ``[x (n), filter states, estimator state]``.
+
+    Every evaluation checks the shapes of what the user's functions return
+    (``f``, ``g``, ``h``, ``j``, the controller, ``sources``,
+    ``measurement_noise``; a wrong shape raises ``ValueError`` naming the
+    function, the expected and the returned shape and ``t``), and :meth:`rhs`
+    checks that the field is finite: a non-finite field raises a
+    ``FloatingPointError`` naming the first non-finite signal in data-flow order
+    (``x``, filter state, estimator state, ``theta_hat``, noise, ``u``, sources,
+    ``y_p``, plant field, ``Y``, ``Omega``, filter and estimator fields) and ``t``.
 
     Parameters
     ----------
@@ -92,53 +143,218 @@ class ClosedLoop:
             call_checked("measurement_noise", measurement_noise, (0.0,), (plant.n,))
         self._noise = measurement_noise
         self._noisy_control = bool(noisy_control)
+        # f, g, h, j are called (and their shapes checked) here unless the plant overrides Plant's maps
+        self._plain_dynamics = type(plant).dynamics is Plant.dynamics
+        self._plain_output = type(plant).output is Plant.output
+        self._u_name = "beta (controller)" if isinstance(controller, CertaintyEquivalentController) else "controller"
+        xs = controller.x_star(0.0)
+        if xs is not None:
+            xs = np.asarray(xs, dtype=float)
+            if xs.shape != (self.n,):
+                raise ValueError(f"x_star: expected shape ({self.n},) (the plant state), got shape {xs.shape}")
 
     def measured(self, t, x) -> np.ndarray:
         """The state as measured at ``t``: ``x + v(t)`` (``x`` without measurement noise)."""
-        return x if self._noise is None else x + np.asarray(self._noise(t), dtype=float)
+        if self._noise is None:
+            return x
+        v = np.asarray(self._noise(t), dtype=float)
+        if v.shape != (self.n,):
+            raise _LoopShapeError(f"measurement_noise: expected it to return shape ({self.n},), got shape "
+                                  f"{v.shape} at t = {float(t):.6g}")
+        return x + v
 
     def sources(self, t) -> np.ndarray:
-        return np.atleast_1d(np.asarray(self._sources(t), dtype=float))
+        E = np.atleast_1d(np.asarray(self._sources(t), dtype=float))
+        if E.shape != (self.plant.n_sources,):
+            raise _LoopShapeError(f"sources: expected shape ({self.plant.n_sources},) (the plant's n_p - m "
+                                  f"external sources), got shape {E.shape} at t = {float(t):.6g}")
+        return E
 
     def _split(self, s):
         n, nz = self.n, self.nz
         return s[:n], s[n:n + nz], s[n + nz:]
 
-    def ports(self, t, x, e):
-        u = self.controller(x, self.estimator.output(e), t)
+    def _controls(self, t, x, estimate):
+        u = self.controller(x, estimate, t)
         if u.shape != (self.plant.m,):
-            raise ValueError(f"beta: expected it to return shape ({self.plant.m},), got {u.shape}")
+            raise _LoopShapeError(f"{self._u_name}: expected it to return shape ({self.plant.m},), got shape "
+                                  f"{u.shape} at t = {float(t):.6g}")
         return u, np.concatenate([u, self.sources(t)])
 
+    def ports(self, t, x, e):
+        """Controls ``u`` and ports ``u_p = col(u, E)`` at state ``x``, estimator state ``e`` and time ``t``."""
+        return self._controls(t, x, self.estimator.output(e))
+
+    def dynamics(self, t, x, u_p) -> np.ndarray:
+        """Plant field ``f(x, theta) + g(x, theta) u_p``, with the shapes of ``f`` and ``g`` checked."""
+        plant, n = self.plant, self.n
+        if not self._plain_dynamics:
+            dx = np.asarray(plant.dynamics(x, u_p, self.theta), dtype=float)
+            if dx.shape != (n,):
+                raise _LoopShapeError(f"plant.dynamics: expected shape ({n},), got shape {dx.shape} "
+                                      f"at t = {float(t):.6g}")
+            return dx
+        fx = np.asarray(plant.f(x, self.theta), dtype=float)
+        if fx.shape != (n,):
+            if not (n == 1 and fx.shape == ()):
+                raise _LoopShapeError(f"plant f: expected f(x, theta) to return shape ({n},), got shape "
+                                      f"{fx.shape} at t = {float(t):.6g}")
+        gx = np.asarray(plant.g(x, self.theta), dtype=float)
+        if gx.shape != (n, plant.n_p):
+            raise _LoopShapeError(f"plant g: expected g(x, theta) to return shape ({n}, {plant.n_p}), got shape "
+                                  f"{gx.shape} at t = {float(t):.6g}")
+        return fx + gx @ u_p
+
+    def output(self, t, x, u_p) -> np.ndarray:
+        """Port outputs ``y_p = h(x, theta) + j(x, theta) u_p``, with the shapes of ``h`` and ``j`` checked."""
+        plant, n_p = self.plant, self.plant.n_p
+        if not self._plain_output:
+            y = np.asarray(plant.output(x, u_p, self.theta), dtype=float)
+            if y.shape != (n_p,):
+                raise _LoopShapeError(f"plant.output: expected shape ({n_p},), got shape {y.shape} "
+                                      f"at t = {float(t):.6g}")
+            return y
+        if plant.h is None:
+            y = np.zeros(n_p)
+        else:
+            y = np.asarray(plant.h(x, self.theta), dtype=float)
+            if y.size != n_p:
+                raise _LoopShapeError(f"plant h: expected h(x, theta) to return shape ({n_p},), got shape "
+                                      f"{y.shape} at t = {float(t):.6g}")
+            y = y.reshape(n_p)
+        if plant.j is not None:
+            jx = np.asarray(plant.j(x, self.theta), dtype=float)
+            if jx.shape != (n_p, n_p):
+                raise _LoopShapeError(f"plant j: expected j(x, theta) to return shape ({n_p}, {n_p}), got shape "
+                                      f"{jx.shape} at t = {float(t):.6g}")
+            y = y + jx @ u_p
+        return y
+
     def initial_state(self, x0) -> np.ndarray:
-        """Flat state at t = 0, with the filters started so that the regression is exact."""
+        """Flat state at t = 0, with the filters started so that the regression is exact.
+
+        Raises ``ValueError`` naming the signal when one is non-finite at t = 0.
+        """
         x0 = as_vector("x0", x0, self.n)
         e0 = self.estimator.state
         xm = self.measured(0.0, x0)
-        u, u_p = self.ports(0.0, xm if self._noisy_control else x0, e0)
-        y_p = self.plant.output(xm, u_p, self.theta)
-        z0 = self.regression.initial_state(xm, u_p, y_p)
+        estimate = self.estimator.output(e0)
+        u, u_p = self._controls(0.0, xm if self._noisy_control else x0, estimate)
+        y_p = self.output(0.0, xm, u_p)
+        z0 = np.asarray(self.regression.initial_state(xm, u_p, y_p), dtype=float)
+        for key, val in (("e", e0), ("estimate", estimate), ("noise", xm), ("u", u), ("E", u_p), ("y_p", y_p),
+                         ("z", z0)):
+            if not np.all(np.isfinite(val)):
+                raise ValueError(f"{SIGNAL_LABELS[key]}: expected finite values at t = 0, got {np.asarray(val)!r}")
         return np.concatenate([x0, z0, e0])
 
     def rhs(self, t, s) -> np.ndarray:
-        """Closed-loop vector field."""
+        """Closed-loop vector field (raises ``FloatingPointError`` naming the signal when it is non-finite)."""
         x, z, e = self._split(s)
         xm = self.measured(t, x)
-        u, u_p = self.ports(t, xm if self._noisy_control else x, e)
-        y_p = self.plant.output(xm, u_p, self.theta)
-        dx = self.plant.dynamics(x, u_p, self.theta)
+        estimate = self.estimator.output(e)
+        u, u_p = self._controls(t, xm if self._noisy_control else x, estimate)
+        if not np.isfinite(u_p).all():   # before it spreads (and numpy warns about it)
+            self._raise_nonfinite(t, x, (("x", x), ("e", e), ("estimate", estimate), ("noise", xm), ("u", u),
+                                      ("E", u_p)))
+        y_p = self.output(t, xm, u_p)
+        dx = self.dynamics(t, x, u_p)
         dz, Y, Om = self.regression.evaluate(z, xm, u_p, y_p)
         de = self.estimator.rhs(e, Y, Om)
-        return np.concatenate([dx, dz, de])
+        ds = np.concatenate([dx, dz, de])
+        if not np.isfinite(ds).all():
+            self._raise_nonfinite(t, x, (("x", x), ("z", z), ("e", e), ("estimate", estimate), ("noise", xm),
+                                      ("y_p", y_p), ("dx", dx), ("Y", Y), ("Omega", Om), ("dz", dz), ("de", de)))
+        return ds
+
+    def _raise_nonfinite(self, t, x, pairs):
+        """Raise :class:`_NonFiniteSignal` for the first non-finite signal of ``pairs`` (data-flow order)."""
+        for key, val in pairs:
+            if not np.all(np.isfinite(val)):
+                raise _NonFiniteSignal(self._plant_label(x) if key == "dx" else SIGNAL_LABELS[key], t)
+        raise _NonFiniteSignal("the closed-loop field", t)
+
+    def _plant_label(self, x) -> str:
+        """Label of a non-finite plant field: which of ``f``, ``g`` is non-finite, when they can be told apart."""
+        if self._plain_dynamics:
+            if not np.all(np.isfinite(np.asarray(self.plant.f(x, self.theta), dtype=float))):
+                return "plant f(x, theta) (dx/dt)"
+            if not np.all(np.isfinite(np.asarray(self.plant.g(x, self.theta), dtype=float))):
+                return "plant g(x, theta) (dx/dt)"
+        return SIGNAL_LABELS["dx"]
+
+    def first_nonfinite(self, t, x, estimate) -> str | None:
+        """The first non-finite signal among those computable from ``x`` and the estimator output alone
+        (``u``, sources, ``y_p``, plant field) at ``t``; None when all are finite. Used by ``engine="fast"``."""
+        xm = self.measured(t, x)
+        u, u_p = self._controls(t, xm if self._noisy_control else x, estimate)
+        for key, val in (("x", x), ("estimate", estimate), ("u", u), ("E", u_p),
+                         ("y_p", self.output(t, xm, u_p)), ("dx", self.dynamics(t, x, u_p))):
+            if not np.all(np.isfinite(val)):
+                return self._plant_label(x) if key == "dx" else SIGNAL_LABELS[key]
+        return None
 
     def signals(self, t, s):
         """``u, theta_used, Y, Omega, Delta`` at one instant."""
         x, z, e = self._split(s)
         xm = self.measured(t, x)
         u, u_p = self.ports(t, xm if self._noisy_control else x, e)
-        y_p = self.plant.output(xm, u_p, self.theta)
+        y_p = self.output(t, xm, u_p)
         Y, Om = self.regression.signals(z, xm, u_p, y_p)
         return u, self.controller.parameters(self.estimator.output(e)), Y, Om, self.estimator.delta_of(e)
+
+
+# -- argument checks shared with engine="fast" ---------------------------------------------------------------
+def output_times(t_eval, n_points, t_final: float, *, from_zero: bool = False) -> np.ndarray:
+    """Validated output times: ``t_eval`` (finite, strictly increasing, inside ``[0, t_final]``, starting at 0
+    when ``from_zero``) or ``n_points`` (an integer >= 2) equally spaced points on ``[0, t_final]``."""
+    if t_eval is None:
+        return np.linspace(0.0, t_final, integer_arg("n_points", n_points, 2))
+    try:
+        te = np.array(t_eval, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"t_eval: expected a vector of output times, got {type(t_eval).__name__}") from exc
+    if te.ndim != 1 or te.size < 1:
+        raise ValueError(f"t_eval: expected a non-empty vector of output times, got an array of shape {te.shape}")
+    if not np.all(np.isfinite(te)):
+        raise ValueError("t_eval: expected finite output times, got NaN or inf")
+    if te.size > 1 and np.any(np.diff(te) <= 0.0):
+        k = int(np.argmax(np.diff(te) <= 0.0))
+        raise ValueError(f"t_eval: expected strictly increasing output times, got t_eval[{k}] = {float(te[k])!r} "
+                         f"followed by t_eval[{k + 1}] = {float(te[k + 1])!r}")
+    if te[0] < 0.0 or te[-1] > t_final:
+        raise ValueError(f"t_eval: expected output times inside [0, t_final = {t_final:g}], got "
+                         f"[{float(te[0])!r}, {float(te[-1])!r}]")
+    if from_zero and te[0] != 0.0:
+        raise ValueError(f"t_eval: expected the output times to start at 0, got t_eval[0] = {float(te[0])!r}")
+    return te
+
+
+def tolerance_arg(name: str, value, minimum: float = 0.0) -> float:
+    """A finite scalar tolerance > ``minimum`` (> 0)."""
+    v = positive_scalar(name, value)
+    if v < minimum:
+        raise ValueError(f"{name}: expected a value >= {minimum:.3g}, got {v!r}")
+    return v
+
+
+def max_step_arg(value) -> float:
+    """``max_step`` > 0 (``inf``: unbounded)."""
+    if np.ndim(value) == 0 and isinstance(value, numbers.Real) and value == math.inf:
+        return math.inf
+    return positive_scalar("max_step", value)
+
+
+def bound_arg(x0, x_bound) -> float | None:
+    """``x_bound`` > 0, refusing a start already beyond it."""
+    if x_bound is None:
+        return None
+    x_bound = positive_scalar("x_bound", x_bound)
+    x0_max = float(np.max(np.abs(x0)))
+    if x0_max > x_bound:
+        raise ValueError(f"x0: max |x0_i| = {x0_max:g} already exceeds x_bound = {x_bound:g}; expected a start "
+                         "inside the bound (or a larger x_bound)")
+    return x_bound
 
 
 def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEstimator,
@@ -167,11 +383,16 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
     sources : callable or array_like, optional
         External sources ``E``.
     t_eval : array_like, optional
-        Output times (default ``n_points`` equally spaced points).
+        Output times: finite, strictly increasing, inside ``[0, t_final]``
+        (default ``n_points`` equally spaced points on ``[0, t_final]``).
+    n_points : int >= 2
     method : {"LSODA", "Radau", "BDF"}
-        scipy integrator; stiff-capable methods only unless ``allow_explicit``.
+        scipy integrator; stiff-capable methods only unless ``allow_explicit``
+        (then also "RK45", "RK23", "DOP853").
     rtol, atol : float
-        Tolerances of the integrator.
+        Tolerances of the integrator: finite scalars, ``atol > 0`` and
+        ``rtol >= 100 eps`` (scipy would silently raise a smaller one).
+    max_step : float > 0 or inf
     theta_true_estimate : array_like, optional
         The true value of what the estimator estimates (``theta`` for G+D,
         ``C(theta)`` for the gradient on the standard LRE), for the result.
@@ -185,6 +406,7 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
         Stop the run (``status = 1``, outputs up to that time) when ``max |x_i|``
         exceeds it: certainty equivalence with a wrong estimate can destabilise
         the loop (Proposition 3 is local), and an exploding run is costly to integrate.
+        A start with ``max |x0_i| > x_bound`` raises ``ValueError`` (nothing to integrate).
     stall : StallCriterion or None
         Criterion of the stall detector (None: no check). The report is
         ``result.stall``; a :class:`~powerbalance.diagnostics.StalledEstimatorWarning`
@@ -193,53 +415,206 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
     Returns
     -------
     SimulationResult
+        ``status`` 0 (reached ``t_final``), 1 (stopped by ``x_bound``) or
+        negative (``success`` False): -1 when a signal of the loop became
+        non-finite -- the message names the first one in data-flow order
+        (``x``, ``theta_hat``, ``u (controller output)``, ``sources``, ``y_p``,
+        the plant field, ``Y``, ``Omega``, ...) and the time, ``result.nonfinite``
+        holds both, and the outputs end at the last output time before it;
+        -2 when the integrator failed (e.g. the step size underflowed).
+
+    Raises
+    ------
+    ValueError, TypeError
+        Malformed arguments (checked before integrating), a signal already
+        non-finite at t = 0, or a user function returning the wrong shape
+        during the run (the message names the function, both shapes and ``t``).
+
+    Notes
+    -----
+    A non-finite value of the field stops the integrator's step; the
+    integration is then restarted from the last accepted step with steps at
+    most half the distance to the failing evaluation, until that distance is
+    below ``1e-9 max(1, t)`` (a genuine blow-up or a time-triggered NaN: the
+    run fails) or the integration passes it (the NaN came from a trial stage
+    off the trajectory: the run continues, ``settings["nonfinite_restarts"]``
+    counts the restarts).
     """
     reject_unknown("simulate", kwargs)
     t_final = positive_scalar("t_final", t_final)
-    if method in _EXPLICIT and not allow_explicit:
-        raise ValueError(f"method: {method!r} is explicit and the adaptive loop is stiff (estimator modes up to "
-                         "gamma_g*|Omega|^2); expected 'LSODA', 'Radau' or 'BDF', or pass allow_explicit=True")
+    if isinstance(method, str):
+        if method not in _METHOD_NAMES:
+            raise ValueError(f"method: expected one of {', '.join(map(repr, _STIFF))} (or, with allow_explicit=True, "
+                             f"{', '.join(map(repr, sorted(_EXPLICIT)))}), got {method!r}")
+        if method in _EXPLICIT and not allow_explicit:
+            raise ValueError(f"method: {method!r} is explicit and the adaptive loop is stiff (estimator modes up to "
+                             "gamma_g*|Omega|^2); expected 'LSODA', 'Radau' or 'BDF', or pass allow_explicit=True")
+    elif not (isinstance(method, type) and issubclass(method, OdeSolver)):
+        raise TypeError(f"method: expected one of {', '.join(map(repr, _STIFF))} or a scipy OdeSolver subclass, "
+                        f"got {type(method).__name__}")
+    rtol = tolerance_arg("rtol", rtol, 100 * np.finfo(float).eps)
+    atol = tolerance_arg("atol", atol)
+    max_step = max_step_arg(max_step)
+    t_eval = output_times(t_eval, n_points, t_final)
+    if stall is not None and not isinstance(stall, StallCriterion):
+        raise TypeError(f"stall: expected a StallCriterion or None, got {type(stall).__name__}")
     loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources,
                       measurement_noise=measurement_noise, noisy_control=noisy_control)
     controller.check_horizon(t_final)
-    s0 = loop.initial_state(x0)
-    if t_eval is None:
-        t_eval = np.linspace(0.0, t_final, int(n_points))
-    t_eval = np.asarray(t_eval, dtype=float)
+    try:
+        s0 = loop.initial_state(x0)
+        loop.rhs(0.0, s0)
+    except _LoopShapeError as exc:
+        raise ValueError(str(exc)) from None
+    except _NonFiniteSignal as exc:
+        raise ValueError(f"{exc.signal}: expected finite values at t = 0, got NaN or inf") from None
+    x_bound = bound_arg(s0[:loop.n], x_bound)
     events = None
     if x_bound is not None:
-        x_bound = positive_scalar("x_bound", x_bound)
         n = loop.n
 
         def events(t, s):
             return x_bound - np.max(np.abs(s[:n]))
 
         events.terminal = True
-    sol = solve_ivp(loop.rhs, (0.0, t_final), s0, method=method, t_eval=t_eval, rtol=rtol, atol=atol,
-                    max_step=max_step, events=events)
-    message = str(sol.message)
-    if sol.status == 1:
-        message = f"stopped: max |x_i| exceeded x_bound = {x_bound:g} at t = {sol.t_events[0][0]:.6g}"
+    run = _integrate(loop, s0, t_final, t_eval, method, dict(rtol=rtol, atol=atol, max_step=max_step), events)
+    message = run.message
+    if run.status == 1:
+        message = f"stopped: max |x_i| exceeded x_bound = {x_bound:g} at t = {run.t_event:.6g}"
     extra = {} if measurement_noise is None else dict(measurement_noise=repr(measurement_noise),
                                                       noisy_control=bool(noisy_control))
     if x_bound is not None:
         extra["x_bound"] = x_bound
     if isinstance(controller, OpenLoop):
         extra["input"] = repr(controller)
-    result = _collect(loop, sol.t, sol.y.T, status=int(sol.status), message=message,
-                      counters=dict(nfev=int(sol.nfev), njev=int(sol.njev), nlu=int(sol.nlu), nsteps=0),
-                      engine=f"scipy-{method}", theta_true_estimate=theta_true_estimate,
-                      settings=dict(settings or {}, method=method, rtol=rtol, atol=atol, **extra))
+    if run.restarts:
+        extra["nonfinite_restarts"] = run.restarts
+    name = method if isinstance(method, str) else method.__name__
+    result = _collect(loop, run.t, run.S_of(s0.size), status=run.status, message=message,
+                      counters=dict(nfev=run.nfev, njev=run.njev, nlu=run.nlu, nsteps=0),
+                      engine=f"scipy-{name}", theta_true_estimate=theta_true_estimate,
+                      settings=dict(settings or {}, method=name, rtol=rtol, atol=atol, **extra),
+                      nonfinite=run.nonfinite, s0=s0)
     attach_stall_report(result, estimator, stall, stacklevel=3)
     return result
+
+
+class _Run:
+    """Outcome of :func:`_integrate`."""
+
+    def __init__(self):
+        self.ts, self.Ss = [], []
+        self.status, self.message, self.t_event = 0, "", None
+        self.nfev = self.njev = self.nlu = self.restarts = 0
+        self.nonfinite = None
+
+    @property
+    def t(self):
+        return np.concatenate(self.ts) if self.ts else np.zeros(0)
+
+    def S_of(self, size):
+        return np.concatenate(self.Ss) if self.Ss else np.zeros((0, size))
+
+
+#: restarts after a non-finite evaluation: at most this many in all, and the failing distance at which the
+#: non-finite value counts as reached by the trajectory (relative to max(1, t)).
+_MAX_RESTARTS = 200
+_NONFINITE_RTOL = 1e-9
+
+
+def _guarded(method, holder: dict):
+    """``method``'s solver class whose step fails cleanly (instead of raising) on a non-finite field."""
+    base = _SCIPY_METHODS[method] if isinstance(method, str) else method
+
+    class Guarded(base):
+        def __init__(self, *args, **kwargs):
+            holder["solver"] = self
+            super().__init__(*args, **kwargs)
+
+        def _step_impl(self):
+            try:
+                return super()._step_impl()
+            except _NonFiniteSignal as exc:
+                holder["bad"] = exc
+                return False, str(exc)
+
+    Guarded.__name__ = Guarded.__qualname__ = base.__name__
+    return Guarded
+
+
+def _integrate(loop: ClosedLoop, s0, t_final, t_eval, method, options, events) -> _Run:
+    """``solve_ivp`` of the loop on ``[0, t_final]``, restarted after non-finite evaluations (see :func:`simulate`)."""
+    run = _Run()
+    t0, y0 = 0.0, s0
+    k_done = 0                 # output times already produced
+    t_bound = t_final          # < t_final while closing in on a non-finite evaluation
+    bracket = None             # (t_last_accepted, t_failing) of the last non-finite evaluation
+    while True:
+        holder = {}
+        te = t_eval[k_done:]
+        te = te[(te >= t0) & (te <= t_bound)]
+        opts = dict(options)
+        if bracket is not None:
+            gap = bracket[1] - bracket[0]
+            opts["max_step"] = min(opts["max_step"], 0.5 * gap)
+            opts["first_step"] = min(0.25 * gap, t_bound - t0)
+        bad = None
+        try:
+            sol = solve_ivp(loop.rhs, (t0, t_bound), y0, method=_guarded(method, holder), t_eval=te, events=events,
+                            **opts)
+        except _NonFiniteSignal as exc:   # in the solver's set-up (first evaluations)
+            sol, bad = None, exc
+        except _LoopShapeError as exc:
+            raise ValueError(str(exc)) from None
+        solver = holder.get("solver")
+        if solver is not None:
+            run.nfev += int(solver.nfev)
+            run.njev += int(solver.njev)
+            run.nlu += int(solver.nlu)
+        if sol is not None:
+            bad = holder.get("bad")
+            if len(sol.t):
+                run.ts.append(np.asarray(sol.t, dtype=float))
+                run.Ss.append(np.asarray(sol.y, dtype=float).T)
+                k_done += len(sol.t)
+        if bad is None:
+            if sol.status == 1:
+                run.status, run.t_event = 1, float(sol.t_events[0][0])
+                break
+            if sol.status < 0:
+                run.status, run.message = STATUS_INTEGRATOR, f"stopped: {sol.message} (t = {solver.t:.6g})"
+                break
+            if t_bound >= t_final:
+                run.status, run.message = 0, str(sol.message)
+                break
+            # closed in on the failing time and passed it: the failing evaluation was off the trajectory
+            t0, y0, t_bound, bracket = float(solver.t), np.array(solver.y, dtype=float), t_final, None
+            continue
+        t_acc, y_acc = (t0, y0) if sol is None else (float(solver.t), np.array(solver.y, dtype=float))
+        if bad.t - t_acc <= _NONFINITE_RTOL * max(1.0, abs(bad.t)) or run.restarts >= _MAX_RESTARTS:
+            t_last = float(run.ts[-1][-1]) if run.ts else None
+            run.status = STATUS_NONFINITE
+            run.nonfinite = dict(signal=bad.signal, t=bad.t, t_last_step=t_acc)
+            kept = ("no output time reached" if t_last is None
+                    else f"outputs end at t = {t_last:.6g}, the last output time before it")
+            extra = "" if run.restarts < _MAX_RESTARTS else \
+                f" (non-finite evaluations recurred {_MAX_RESTARTS} times; last accepted step at t = {t_acc:.9g})"
+            run.message = f"stopped: {bad.signal} became non-finite (NaN or inf) at t = {bad.t:.6g}{extra}; {kept}"
+            break
+        run.restarts += 1
+        t0, y0, t_bound, bracket = t_acc, y_acc, bad.t, (t_acc, bad.t)
+    return run
 
 
 def attach_stall_report(result: SimulationResult, estimator: AbstractEstimator, criterion, *, stacklevel: int = 2):
     """Run the stall detector on ``result`` (gain from ``estimator``), store it in ``result.stall``, warn if stalled.
 
-    Shared by every engine; ``criterion`` None skips the check.
+    Shared by every engine; ``criterion`` None skips the check. On a failed run the check covers the
+    outputs kept (up to the failure); it is skipped when those hold a non-finite regressor or ``Delta``.
     """
     if criterion is None or result.t.size < 2:
+        return result
+    if not (np.all(np.isfinite(result.omega)) and (result.delta is None or np.all(np.isfinite(result.delta)))):
         return result
     result.stall = check_stall(result, criterion, gamma=estimator.gamma, warn=False)
     if result.stall.stalled:
@@ -247,10 +622,16 @@ def attach_stall_report(result: SimulationResult, estimator: AbstractEstimator, 
     return result
 
 
-def _collect(loop: ClosedLoop, t, S, *, status, message, counters, engine, theta_true_estimate, settings):
-    """Assemble a SimulationResult from states sampled at times ``t``."""
+def _collect(loop: ClosedLoop, t, S, *, status, message, counters, engine, theta_true_estimate, settings,
+             nonfinite=None, s0=None):
+    """Assemble a SimulationResult from states sampled at times ``t``.
+
+    Samples from the first one with a non-finite signal on are dropped (the run is then marked failed).
+    """
     N = t.shape[0]
     n = loop.n
+    if N == 0:
+        S = np.zeros((0, n + loop.nz + loop.ne))
     us, thu, Ys, Oms, ds = [], [], [], [], []
     for k in range(N):
         u, th, Y, Om, d = loop.signals(t[k], S[k])
@@ -260,12 +641,44 @@ def _collect(loop: ClosedLoop, t, S, *, status, message, counters, engine, theta
         Oms.append(Om)
         ds.append(d)
     est = np.array([loop.estimator.output(S[k, n + loop.nz:]) for k in range(N)])
-    delta = np.array(ds)
+    if N == 0:   # a run that failed before its first output time: empty outputs of the right widths
+        u, th, Y, Om, d = loop.signals(0.0, s0)
+        us, thu, Ys, Oms = (np.zeros((0,) + np.shape(a)) for a in (u, th, Y, Om))
+        est = np.zeros((0,) + np.shape(loop.estimator.output(loop.estimator.state)))
+    delta = np.array(ds, dtype=float)
+    arrays = dict(x=S[:, :n].copy(), u=np.asarray(us, dtype=float), theta_hat=est,
+                  theta_used=np.asarray(thu, dtype=float), y=np.asarray(Ys, dtype=float),
+                  omega=np.asarray(Oms, dtype=float))
+    if N and delta.size and not np.all(np.isnan(delta)):
+        arrays["delta"] = delta
+    labels = dict(x="x", u="u (controller output)", theta_hat="theta_hat", theta_used="theta_used (parameter of "
+                  "the controller)", y="Y", omega="Omega", delta="Delta")
+    finite = np.ones(N, dtype=bool)
+    first = None
+    for key, arr in arrays.items():
+        ok = np.all(np.isfinite(arr.reshape(N, -1)), axis=1) if N else finite
+        if not ok.all():
+            k_bad = int(np.argmin(ok))
+            if first is None or k_bad < first[1]:
+                first = (key, k_bad)
+            finite &= ok
+    if first is not None:
+        key, k_bad = first
+        keep = int(np.argmin(finite))
+        if status >= 0 or nonfinite is None:
+            nonfinite = dict(signal=labels[key], t=float(t[k_bad]), t_last_step=float(t[keep - 1]) if keep else 0.0)
+            message = (f"stopped: {labels[key]} became non-finite (NaN or inf) at the output time t = "
+                       f"{t[k_bad]:.6g}; outputs end at t = {t[keep - 1] if keep else 0.0:.6g}")
+            status = STATUS_NONFINITE
+        t, S = t[:keep], S[:keep]
+        arrays = {key: arr[:keep] for key, arr in arrays.items()}
+        N = keep
+    delta_out = arrays.get("delta")
     xs = None
     if loop.controller.x_star(0.0) is not None:
-        xs = np.array([loop.controller.x_star(tk) for tk in t])
+        xs = np.array([loop.controller.x_star(tk) for tk in t], dtype=float).reshape(N, n)
     return SimulationResult(
-        t=t, x=S[:, :n].copy(), u=np.array(us), theta_hat=est, theta_used=np.array(thu),
-        delta=None if np.all(np.isnan(delta)) else delta, y=np.array(Ys), omega=np.array(Oms), x_star=xs,
+        t=np.asarray(t, dtype=float), x=arrays["x"], u=arrays["u"], theta_hat=arrays["theta_hat"],
+        theta_used=arrays["theta_used"], delta=delta_out, y=arrays["y"], omega=arrays["omega"], x_star=xs,
         theta_true=None if theta_true_estimate is None else np.asarray(theta_true_estimate, dtype=float),
-        status=status, message=message, engine=engine, settings=settings, **counters)
+        status=status, message=message, engine=engine, settings=settings, nonfinite=nonfinite, **counters)

@@ -9,17 +9,21 @@ import numpy as np
 
 from ..control import CertaintyEquivalentController
 from ..diagnostics import StallCriterion
-from ..estimators import (DREMEstimator, GDEstimator, GradientEstimator, LSDEstimator, MixingEstimator,
-                          NormalizedGDEstimator)
+from ..estimators import (DREMEstimator, GDEstimator, GradientEstimator, IVLSDEstimator, LSDEstimator,
+                          MixingEstimator, NormalizedGDEstimator)
 from ..simulate import attach_stall_report
 from ..simulate import simulate as _simulate
 
-#: Estimator names accepted by :meth:`Example.simulate`; ``"default"`` selects ``Example.default_estimator``.
-ESTIMATORS = ("gd", "gradient", "lsd", "drem", "ngd", "default")
+#: Estimator names accepted by :meth:`Example.simulate`; ``"default"`` selects ``Example.default_estimator``
+#: (noise-free) or ``NOISE_ESTIMATOR`` (with ``measurement_noise``), see :meth:`Example.resolve`.
+ESTIMATORS = ("gd", "gradient", "lsd", "drem", "ngd", "ivlsd", "default")
 #: The estimators on the PBEP (mixing + second stage of Lemma 1), by name.
 MIXING = {"gd": GDEstimator, "lsd": LSDEstimator, "drem": DREMEstimator, "ngd": NormalizedGDEstimator}
 #: The library's recommended estimator (chosen by benchmarks/bench_robustness.py, see BENCHMARKS.md).
 RECOMMENDED = "lsd"
+#: What ``estimator="default"`` runs when ``measurement_noise`` is given (and the example has IV-LS+D settings):
+#: LS+D's first stage is biased under measurement noise (errors in variables), IV-LS+D's is not.
+NOISE_ESTIMATOR = "ivlsd"
 # Gains used for an estimator an example gives no settings for (taken with T, P, gamma, theta0 of its G+D).
 FALLBACK = {"lsd": dict(f0=1e4), "drem": dict(a=0.0, mu=1.0), "ngd": dict(mu=1e-2)}
 
@@ -38,7 +42,25 @@ class Example:
     :class:`~powerbalance.NormalizedGDEstimator`: keyword arguments of the
     constructor, without ``G``); when one is None, ``T``, ``P``, ``gamma``,
     ``theta0`` (and ``theta_g0``, ``gamma_g``) come from ``gd`` and the gains
-    from ``FALLBACK``. ``default_estimator`` is what ``estimator="default"`` runs.
+    from ``FALLBACK``.
+
+    ``ivlsd`` holds the settings of :class:`~powerbalance.IVLSDEstimator`
+    (keyword arguments of the constructor without ``G``, ``G_jacobian``,
+    ``plant``, ``regression``, ``controller``, ``x0`` and ``sources``, which
+    the example supplies; the auxiliary model starts at the run's ``x0``), and
+    ``ivlsd_lam`` the filter it runs with when ``lam`` is not given (None: ``lam``).
+    None means the example has no IV-LS+D configuration: ``"ivlsd"`` is refused
+    and ``"default"`` never selects it. IV-LS+D runs only with ``engine="scipy"``
+    (there is no compiled IV-LS+D step).
+
+    ``estimator="default"`` runs ``default_estimator`` (LS+D) on noise-free runs
+    and ``"ivlsd"`` when ``measurement_noise`` is given (:meth:`resolve`). Why:
+    under measurement noise LS+D's least-squares moments collect products of the
+    noise (errors in variables), so its estimate is biased whatever its gains
+    (circuit, 40 dB: theta2 off by 1e2 %), while IV-LS+D's instrumented moments are
+    consistent (within 1 % there); noise-free, LS+D converges ~15x faster on
+    the circuit (median time to 1 % over the theta_hat(0) grid 0.3 s against
+    4.65 s; §5.1: both ~0.4-0.65 s), BENCHMARKS.md.
     """
 
     name: str
@@ -63,6 +85,8 @@ class Example:
     lsd: dict | None = None
     drem: dict | None = None
     ngd: dict | None = None
+    ivlsd: dict | None = None
+    ivlsd_lam: object = None
     default_estimator: str = RECOMMENDED
     _parts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -76,27 +100,65 @@ class Example:
         return self._parts[key]
 
     def settings_of(self, estimator: str) -> dict:
-        """Default constructor settings of a PBEP estimator (``"gd"``, ``"lsd"``, ``"drem"``, ``"ngd"``)."""
+        """Default constructor settings of a PBEP estimator (``"gd"``, ``"lsd"``, ``"drem"``, ``"ngd"``,
+        ``"ivlsd"``)."""
         own = getattr(self, estimator)
         if own is not None:
             return dict(own)
+        if estimator == "ivlsd":
+            raise ValueError(f"estimator: 'ivlsd' is not available for the {self.name} example (it gives no "
+                             f"IV-LS+D settings); use 'lsd'")
         gd = self.gd
         cfg = dict(T=gd["T"], P=gd["P"], gamma=gd["gamma"], theta0=gd["theta0"], **FALLBACK[estimator])
         if estimator == "ngd":
             cfg.update(gamma_g=gd["gamma_g"], theta_g0=gd["theta_g0"])
         return cfg
 
-    def resolve(self, estimator: str) -> str:
-        """The estimator name ``estimator`` stands for (``"default"`` -> ``default_estimator``)."""
-        if estimator not in ESTIMATORS:
-            raise ValueError(f"estimator: expected one of {ESTIMATORS}, got {estimator!r}")
-        return self.default_estimator if estimator == "default" else estimator
+    def resolve(self, estimator: str, *, noisy: bool = False) -> str:
+        """The estimator name ``estimator`` stands for.
 
-    def build(self, estimator: str, *, theta0=None, theta_g0=None, lam=None, **gains):
-        """Regression, estimator and controller of one scheme with its defaults overridden."""
-        name = self.resolve(estimator)
-        lam = self.lam if lam is None else lam
-        if name in MIXING:
+        ``"default"`` is ``NOISE_ESTIMATOR`` (``"ivlsd"``) when ``noisy`` (the run has
+        measurement noise) and the example has IV-LS+D settings, else ``default_estimator``.
+        """
+        if not isinstance(estimator, str) or estimator not in ESTIMATORS:
+            raise ValueError(f"estimator: expected one of {ESTIMATORS}, got {estimator!r}")
+        if estimator != "default":
+            return estimator
+        if noisy and getattr(self, NOISE_ESTIMATOR) is not None:
+            return NOISE_ESTIMATOR
+        return self.default_estimator
+
+    def filter_of(self, estimator: str):
+        """The filter ``lam`` an estimator runs with by default (IV-LS+D: ``ivlsd_lam``, if given)."""
+        if estimator == "ivlsd" and self.ivlsd_lam is not None:
+            return self.ivlsd_lam
+        return self.lam
+
+    def build(self, estimator: str, *, theta0=None, theta_g0=None, lam=None, x0=None, noisy: bool = False,
+              **gains):
+        """Regression, estimator and controller of one scheme with its defaults overridden.
+
+        ``x0`` is the run's initial state (the start of IV-LS+D's auxiliary model;
+        default ``self.x0``); ``noisy`` tells :meth:`resolve` whether the run has
+        measurement noise.
+        """
+        name = self.resolve(estimator, noisy=noisy)
+        lam = self.filter_of(name) if lam is None else lam
+        if name == "ivlsd":
+            cfg = dict(self.settings_of(name), **gains)
+            th0 = cfg.pop("theta0") if theta0 is None else theta0
+            cfg.pop("theta0", None)
+            if theta_g0 is not None:
+                cfg["theta_g0"] = theta_g0
+            x0 = self.x0 if x0 is None else x0
+            reg = self._part("pbep", lam, lambda: self.pbep(lam))
+            ctrl = self._part("ctrl", 0.0, lambda: CertaintyEquivalentController(self.beta, m=self.plant.m,
+                                                                                 x_star=self.x_star))
+            est = IVLSDEstimator(G=self.G, G_jacobian=self.G_jacobian, plant=self.plant, regression=reg,
+                                 controller=ctrl, x0=np.asarray(x0, dtype=float), sources=self.sources,
+                                 theta0=th0, **cfg)
+            truth = self.theta
+        elif name in MIXING:
             cfg = dict(self.settings_of(name), **gains)
             th0 = cfg.pop("theta0") if theta0 is None else theta0
             cfg.pop("theta0", None)
@@ -137,15 +199,28 @@ class Example:
                  stall: StallCriterion | None = StallCriterion(), x_bound: float | None = None, **gains):
         """Closed-loop run of one scheme; see the example module's ``simulate``.
 
-        ``estimator`` is one of ``ESTIMATORS`` (``"default"``: ``default_estimator``).
+        ``estimator`` is one of ``ESTIMATORS``. ``"default"`` runs ``default_estimator``
+        (LS+D) without ``measurement_noise`` and IV-LS+D (``"ivlsd"``, where the
+        example has its settings) with it: LS+D is biased under measurement noise
+        (errors in variables: its moments hold products of the noise), IV-LS+D is
+        consistent, and noise-free LS+D converges ~15x faster. The choice is
+        recorded as ``settings["estimator"]`` with ``settings["estimator_requested"] = "default"``.
+        ``"ivlsd"`` runs with the example's ``ivlsd_lam`` unless ``lam`` is given,
+        and with ``engine="scipy"`` only (``"fast"`` raises ValueError).
         Integrator options left at None take the engine's defaults (scipy:
         LSODA, rtol 1e-9, atol 1e-11; fast: see :func:`powerbalance.fast.simulate_fast`).
         ``dt`` (fixed step) is for ``engine="fast"`` only. ``measurement_noise``,
         ``noisy_control``, ``x_bound`` (scipy only) and ``stall`` are those of :func:`powerbalance.simulate`.
         """
-        reg, est, ctrl, truth, settings = self.build(estimator, theta0=theta0, theta_g0=theta_g0, lam=lam, **gains)
-        t_final = self.t_final if t_final is None else t_final
+        noisy = measurement_noise is not None
+        if engine == "fast" and self.resolve(estimator, noisy=noisy) == "ivlsd":
+            raise ValueError("engine: 'fast' has no compiled IV-LS+D (its auxiliary model runs in Python); "
+                             "use engine='scipy' for estimator 'ivlsd'"
+                             + (" (what 'default' selects with measurement_noise)" if estimator == "default" else ""))
         x0 = self.x0 if x0 is None else np.asarray(x0, dtype=float)
+        reg, est, ctrl, truth, settings = self.build(estimator, theta0=theta0, theta_g0=theta_g0, lam=lam, x0=x0,
+                                                     noisy=noisy, **gains)
+        t_final = self.t_final if t_final is None else t_final
         settings.update(example=self.name, t_final=float(t_final), x0=np.asarray(x0, float).tolist(),
                         theta_true=self.theta.tolist(), engine=engine, **self.notes)
         if engine == "scipy":

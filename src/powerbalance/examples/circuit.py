@@ -44,13 +44,13 @@ goes to 1.5 whatever happens, and the loop then regulates. G+D from
 ``x(0) = 0`` converges for ``theta2_hat(0) <= 1`` and stalls (Delta ~ 1e-3)
 from larger starts; this is the paper's estimator, not a numerical artefact.
 
-Example settings of the other estimators (``simulate("lsd" | "drem" | "ngd" | "default")``)
------------------------------------------------------------------------------------------
+Example settings of the other estimators (``simulate("lsd" | "drem" | "ngd" | "ivlsd" | "default")``)
+---------------------------------------------------------------------------------------------------
 Same ``T``, ``P``, ``theta_hat(0)`` and second-stage gain ``gamma = 50`` as G+D;
 chosen on six corner starts, then measured on the grids of BENCHMARKS.md
 ("Robustness (issue 4)"):
 
-* ``"lsd"`` (the recommended ``"default"``): ``f0 = 1e4``, no forgetting. Then
+* ``"lsd"`` (the recommended ``"default"`` without measurement noise): ``f0 = 1e4``, no forgetting. Then
   ``1 / f0 = 1e-4`` is far below the transient's excitation (``Omega_3 ~ 225``)
   and far above the rounding floor of ``M = int Omega Omega^T``
   (``eps |M| ~ 1e-10``, so ``f0`` up to ~1e7 is safe); converges from every
@@ -62,6 +62,23 @@ chosen on six corner starts, then measured on the grids of BENCHMARKS.md
 * ``"ngd"``: ``gamma_g = 1e4``, ``mu = 1`` (first-stage rates at most 1e4 1/s
   instead of G+D's 5e6); it stalls where G+D stalls: a faster gradient first
   stage makes ``Phi`` follow the turning regressor instead of decaying.
+* ``"ivlsd"`` (:class:`~powerbalance.IVLSDEstimator`; what ``"default"`` runs when
+  ``measurement_noise`` is given): LS+D's settings plus :data:`IVLSD_EXTRA`, on the
+  filter :data:`IVLSD_FILTER` ``F2' = 25/(p+5)^2`` (not the default ``lam = 10``) unless
+  ``lam`` is given; chosen in ``benchmarks/bench_online_noise.py``. ``T`` may move
+  along ``T_span`` (``T G = (theta1 + c theta1^2, theta2)``, ``0 <= c <= 10``, chosen
+  from the data), the auxiliary model follows ``theta_hat`` low-passed with
+  ``tau_m = 1`` s and clipped to ``[0.05, 10]^2`` (``f`` divides by ``theta1^alpha``),
+  ``psi`` starts at ``1e4`` and decays with ``tau_psi = 0.3`` s (the first ~0.5 s
+  from ``x(0) = 0`` hold mostly noise), and ``theta_hat`` is projected onto
+  ``theta_hat >= 0`` where that ``T`` family is monotone. Under noise it is
+  consistent where LS+D is biased (4 seeds: worst 0.7 % / 0.16 % at 40 dB, 7.5 % /
+  1.6 % at 20 dB; LS+D with ``F1``: 50 % / 1.4e4 %); noise-free it converges from
+  120/121 (theta grid) and 121/121 (x0 grid) starts, ~15x slower than LS+D (median time
+  to 1 % 4.65 s and 1.4 s against 0.3 s and 0.15 s): the instruments come from a model
+  that is wrong while ``theta_hat`` is. It misses ``theta_hat(0) = (0, 1.5)``: with the
+  exact ``theta_hat2`` the loop regulates at once, ``Delta`` stays ~0.03 and
+  ``theta_hat1`` is 0.72 at 20 s (0.96 at 40 s). ``engine="scipy"`` only.
 """
 
 from __future__ import annotations
@@ -69,6 +86,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ..estimators import Box
 from ..model import Plant, PowerBalance
 from ..regression import PBEP, StandardLRE
 from ._common import Example
@@ -199,6 +217,15 @@ def standard_lre(lam=10.0) -> StandardLRE:
     return StandardLRE(w_f=w_f, phi_g=phi_g, C=C, n=2, n_p=2, n_w=3, q=2, filter=lam, theta=THETA)
 
 
+#: The example's LS+D settings (``simulate("lsd")``, and ``"default"`` without measurement noise).
+LSD = dict(T=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), P=np.eye(2), f0=1e4, gamma=50.0,
+           theta0=np.array([0.5, 0.5]))
+#: IV-LS+D's settings beyond LS+D's (``simulate("ivlsd")``, and ``"default"`` with measurement noise).
+IVLSD_EXTRA = dict(T_span=[[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]], c_max=[10.0, 0.0], tau_m=1.0, psi0=1e4, tau_psi=0.3,
+                   model_lower=[0.05, 0.05], model_upper=[10.0, 10.0], projection=Box([0.0, 0.0], [np.inf, np.inf]))
+#: IV-LS+D's filter, ``F2' = 25/(p+5)^2`` (numerator, denominator).
+IVLSD_FILTER = ([25.0], [1.0, 10.0, 25.0])
+
 EXAMPLE = Example(
     name="circuit", plant=plant, theta=THETA, beta=beta, G=G, G_jacobian=G_jacobian, C=C,
     pbep=pbep, standard_lre=standard_lre, recover=recover,
@@ -206,8 +233,7 @@ EXAMPLE = Example(
     gd=dict(T=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), P=np.eye(2), gamma_g=100.0, gamma=50.0,
             theta0=np.array([0.5, 0.5]), theta_g0=np.zeros(3)),
     gradient=dict(gamma=30.0, theta0=np.zeros(3)),
-    lsd=dict(T=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), P=np.eye(2), f0=1e4, gamma=50.0,
-             theta0=np.array([0.5, 0.5])),
+    lsd=LSD, ivlsd=dict(LSD, **IVLSD_EXTRA), ivlsd_lam=IVLSD_FILTER,
     drem=dict(T=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), P=np.eye(2), a=0.0, mu=1.0, scale=30.0, gamma=50.0,
               theta0=np.array([0.5, 0.5])),
     ngd=dict(T=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), P=np.eye(2), gamma_g=1e4, mu=1.0, gamma=50.0,
@@ -226,19 +252,25 @@ def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta
 
     Parameters
     ----------
-    estimator : {"gd", "gradient", "lsd", "drem", "ngd", "default"}
-        ``"default"`` is the recommended estimator (``"lsd"``).
+    estimator : {"gd", "gradient", "lsd", "drem", "ngd", "ivlsd", "default"}
+        ``"default"`` is the recommended estimator: ``"lsd"`` without
+        ``measurement_noise``, ``"ivlsd"`` with it (LS+D is biased under
+        measurement noise, errors in variables; IV-LS+D is consistent, and
+        noise-free LS+D converges ~15x faster). ``settings["estimator"]`` records
+        the choice, ``settings["estimator_requested"]`` the request.
     t_final : float, default 20
     x0 : array_like (2,), default (0, 0)
     theta0 : array_like
         ``theta_hat(0)`` (2,) for G+D, default (0.5, 0.5); ``Theta_hat(0)`` (3,)
         for the gradient, default 0.
     theta_g0 : array_like (3,), default 0 (G+D, normalised G+D, LS+D)
-    lam : float or filter, default 10
+    lam : float or filter, default 10 (``"ivlsd"``: ``F2' = 25/(p+5)^2``, :data:`IVLSD_FILTER`)
     engine : {"scipy", "fast"}
+        ``"fast"`` does not run ``"ivlsd"`` (ValueError).
     **kwargs
         Gains (``gamma``, ``gamma_g``, ``T``, ``P``, ``f0``, ``beta``, ``a``, ``mu``,
-        ``scale``, ``projection`` as the estimator takes them), integrator options
+        ``scale``, ``projection``, and IV-LS+D's ``T_span``, ``c_max``, ``tau_m``, ... as the
+        estimator takes them), integrator options
         (``method``, ``rtol``, ``atol``, ``n_points``) and ``measurement_noise``,
         ``noisy_control``, ``stall``, ``x_bound`` (see :func:`powerbalance.simulate`).
 

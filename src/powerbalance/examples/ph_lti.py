@@ -30,19 +30,32 @@ From ``x(0) = (1, 0)`` G+D is less robust (``Delta`` settles at 0.48 and
 it stalls for some starts). ``theta_hat`` stays between 2 and 4 in both
 schemes, away from the singularity of ``beta`` at 0.
 
-Example settings of the other estimators (``simulate("lsd" | "drem" | "ngd" | "default")``)
------------------------------------------------------------------------------------------
+Example settings of the other estimators (``simulate("lsd" | "drem" | "ngd" | "ivlsd" | "default")``)
+---------------------------------------------------------------------------------------------------
 Same ``T``, ``P``, ``theta_hat(0) = 4`` and ``gamma = 10`` as G+D, and a projection
 onto ``theta_hat >= 0.1`` (:class:`~powerbalance.estimators.Box`) that keeps
 ``beta = -x1 / theta_hat - x2`` defined whatever the noise does; chosen on a
 5 x 5 grid, measured in BENCHMARKS.md ("Robustness (issue 4)"):
 
-* ``"lsd"`` (the recommended ``"default"``): ``f0 = 1e6``. The excitation
+* ``"lsd"`` (the recommended ``"default"`` without measurement noise): ``f0 = 1e6``. The excitation
   scales as ``|x(0)|^4`` (``Omega = -F[u x]``); ``1 / f0 = 1e-6`` lets starts
   with smaller ``|x(0)|`` converge (with ``f0 = 1e4`` it stalls from ``|x(0)| = 0.1``);
 * ``"drem"``: ``a = 0``, ``mu = 1``, ``scale = 1000`` (``Delta = det(1000 Omega_e)``:
   the transient's ``int Omega Omega^T`` is ~1e-3..1);
 * ``"ngd"``: ``gamma_g = 1000`` (G+D's), ``mu = 1``.
+* ``"ivlsd"`` (:class:`~powerbalance.IVLSDEstimator`; what ``"default"`` runs when
+  ``measurement_noise`` is given): LS+D's settings (with its projection) plus
+  :data:`IVLSD_EXTRA`: ``T`` moves along ``T_span`` (``theta + c theta^2``,
+  ``0 <= c <= 10``, chosen from the data), the auxiliary model follows
+  ``theta_hat`` low-passed with ``tau_m = 1`` s and clipped to ``theta_m >= 0.1``,
+  ``f0 = 1e7``; filter ``F1`` (the default ``lam = 10``). With LS+D's ``f0 = 1e6``
+  it missed 2 of 120 x0 starts (``x(0) = (+-0.2, 0)``: the instrumented moment is
+  weaker there, ``Delta`` ~0.085 at 20 s); with ``f0 = 1e7`` it converges from
+  121/121 (theta grid) and 120/120 (x0 grid) starts, median time to 1 % 0.35 s and
+  0.4 s (LS+D 0.6 s, 0.65 s). Under noise (4 seeds) it ends within 0.35 % at 40 dB
+  and 3.5 % at 20 dB; LS+D is as accurate on §5.1 (0.28 %, 2.8 %: the noise biases
+  it little here), and IV-LS+D is what ``"default"`` runs under noise for
+  uniformity with the circuit. ``engine="scipy"`` only.
 
 A wrong ``theta_hat`` can make the certainty-equivalent loop unstable
 (``theta_hat(0) = 0.25`` from ``x(0) = (cos phi, sin phi)``, ``phi = 3 pi / 5``: ``|x|`` grows like
@@ -152,6 +165,14 @@ def standard_lre(lam=10.0) -> StandardLRE:
     return StandardLRE(w_f=w_f, b_f=b_f, phi_g=phi_g, C=G, n=2, n_p=1, n_w=2, q=1, filter=lam, theta=THETA)
 
 
+#: The example's LS+D settings (``simulate("lsd")``, and ``"default"`` without measurement noise).
+LSD = dict(T=np.array([[1.0, 0.0]]), P=np.eye(1), f0=1e6, gamma=10.0, theta0=np.array([4.0]),
+           projection=Box([THETA_MIN], [np.inf]))
+#: IV-LS+D's settings beyond LS+D's (``simulate("ivlsd")``, and ``"default"`` with measurement noise).
+IVLSD_EXTRA = dict(T_span=[[0.0, 1.0]], c_max=[10.0], tau_m=1.0, model_lower=[0.1], f0=1e7)
+#: IV-LS+D's filter: the example's ``F1 = 10/(p+10)``.
+IVLSD_FILTER = 10.0
+
 EXAMPLE = Example(
     name="ph", plant=plant, theta=THETA, beta=beta, G=G, G_jacobian=G_jacobian, C=G,
     pbep=pbep, standard_lre=standard_lre, recover=recover,
@@ -159,8 +180,7 @@ EXAMPLE = Example(
     gd=dict(T=np.array([[1.0, 0.0]]), P=np.eye(1), gamma_g=1000.0, gamma=10.0,
             theta0=np.array([4.0]), theta_g0=np.zeros(2)),
     gradient=dict(gamma=10.0, theta0=np.array([4.0, 16.0])),
-    lsd=dict(T=np.array([[1.0, 0.0]]), P=np.eye(1), f0=1e6, gamma=10.0, theta0=np.array([4.0]),
-             projection=Box([THETA_MIN], [np.inf])),
+    lsd=LSD, ivlsd=dict(LSD, **IVLSD_EXTRA), ivlsd_lam=IVLSD_FILTER,
     drem=dict(T=np.array([[1.0, 0.0]]), P=np.eye(1), a=0.0, mu=1.0, scale=1000.0, gamma=10.0, theta0=np.array([4.0]),
               projection=Box([THETA_MIN], [np.inf])),
     ngd=dict(T=np.array([[1.0, 0.0]]), P=np.eye(1), gamma_g=1000.0, mu=1.0, gamma=10.0, theta0=np.array([4.0]),
@@ -176,8 +196,10 @@ def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta
 
     Parameters
     ----------
-    estimator : {"gd", "gradient", "lsd", "drem", "ngd", "default"}
-        ``"default"`` is the recommended estimator (``"lsd"``).
+    estimator : {"gd", "gradient", "lsd", "drem", "ngd", "ivlsd", "default"}
+        ``"default"`` is the recommended estimator: ``"lsd"`` without
+        ``measurement_noise``, ``"ivlsd"`` with it (see
+        :func:`powerbalance.examples.circuit.simulate`).
     t_final : float, default 20
     x0 : array_like (2,), default (0, 1)
     theta0 : array_like
@@ -186,6 +208,7 @@ def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta
     theta_g0 : array_like (2,), default 0 (G+D only)
     lam : float or filter, default 10
     engine : {"scipy", "fast"}
+        ``"fast"`` does not run ``"ivlsd"`` (ValueError).
     **kwargs
         Gains and integrator options, as for :func:`powerbalance.examples.circuit.simulate`.
 
