@@ -74,7 +74,7 @@ for rank, units in enumerate([
         ["_validation", "io", "linalg"],
         ["filters", "filterbank", "model", "estimators", "control", "inputs", "noise", "diagnostics", "_into"],
         ["regression"],
-        ["simulate", "results"],
+        ["loop", "simulate", "results"],
         ["fast", "identification", "symbolic", "modelfile", "examples", "robustness"],
         ["plotting"],
         ["cli", "__main__"]]):
