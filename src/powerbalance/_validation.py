@@ -7,6 +7,8 @@ rejected where it enters the library and never travels on as NaN.
 
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Callable
 
 import numpy as np
@@ -22,6 +24,11 @@ __all__ = [
     "call_checked",
     "reject_unknown",
     "as_sources",
+    "integer_arg",
+    "output_times",
+    "tolerance_arg",
+    "max_step_arg",
+    "bound_arg",
 ]
 
 
@@ -206,3 +213,71 @@ def as_sources(sources, n_sources: int):
         return sources
     E = as_vector("sources", sources, n_sources)
     return lambda t: E
+
+
+# --- integers and the options of an integration (shared by both simulation engines) ---
+
+def integer_arg(name: str, value, minimum: int) -> int:
+    """``value`` as an int >= ``minimum``; bools, strings, non-finite values and floats with a fractional
+    part are refused (``TypeError`` for a non-number, ``ValueError`` otherwise)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name}: expected an integer >= {minimum}, got {value!r} ({type(value).__name__})")
+    if not isinstance(value, numbers.Integral):
+        v = float(value)
+        if not math.isfinite(v) or v != math.floor(v):
+            raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    if int(value) < minimum:
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def output_times(t_eval, n_points, t_final: float, *, from_zero: bool = False) -> np.ndarray:
+    """Validated output times: ``t_eval`` (finite, strictly increasing, inside ``[0, t_final]``, starting at 0
+    when ``from_zero``) or ``n_points`` (an integer >= 2) equally spaced points on ``[0, t_final]``."""
+    if t_eval is None:
+        return np.linspace(0.0, t_final, integer_arg("n_points", n_points, 2))
+    try:
+        te = np.array(t_eval, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"t_eval: expected a vector of output times, got {type(t_eval).__name__}") from exc
+    if te.ndim != 1 or te.size < 1:
+        raise ValueError(f"t_eval: expected a non-empty vector of output times, got an array of shape {te.shape}")
+    if not np.all(np.isfinite(te)):
+        raise ValueError("t_eval: expected finite output times, got NaN or inf")
+    if te.size > 1 and np.any(np.diff(te) <= 0.0):
+        k = int(np.argmax(np.diff(te) <= 0.0))
+        raise ValueError(f"t_eval: expected strictly increasing output times, got t_eval[{k}] = {float(te[k])!r} "
+                         f"followed by t_eval[{k + 1}] = {float(te[k + 1])!r}")
+    if te[0] < 0.0 or te[-1] > t_final:
+        raise ValueError(f"t_eval: expected output times inside [0, t_final = {t_final:g}], got "
+                         f"[{float(te[0])!r}, {float(te[-1])!r}]")
+    if from_zero and te[0] != 0.0:
+        raise ValueError(f"t_eval: expected the output times to start at 0, got t_eval[0] = {float(te[0])!r}")
+    return te
+
+
+def tolerance_arg(name: str, value, minimum: float = 0.0) -> float:
+    """A finite scalar tolerance > ``minimum`` (> 0)."""
+    v = positive_scalar(name, value)
+    if v < minimum:
+        raise ValueError(f"{name}: expected a value >= {minimum:.3g}, got {v!r}")
+    return v
+
+
+def max_step_arg(value) -> float:
+    """``max_step`` > 0 (``inf``: unbounded)."""
+    if np.ndim(value) == 0 and isinstance(value, numbers.Real) and value == math.inf:
+        return math.inf
+    return positive_scalar("max_step", value)
+
+
+def bound_arg(x0, x_bound) -> float | None:
+    """``x_bound`` > 0, refusing a start already beyond it."""
+    if x_bound is None:
+        return None
+    x_bound = positive_scalar("x_bound", x_bound)
+    x0_max = float(np.max(np.abs(x0)))
+    if x0_max > x_bound:
+        raise ValueError(f"x0: max |x0_i| = {x0_max:g} already exceeds x_bound = {x_bound:g}; expected a start "
+                         "inside the bound (or a larger x_bound)")
+    return x_bound

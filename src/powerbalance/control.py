@@ -7,30 +7,14 @@ from its input; the certainty-equivalent controller is one,
 
 from __future__ import annotations
 
-import math
-import numbers
 from abc import ABC, abstractmethod
 from typing import Callable
 
 import numpy as np
 
-from ._validation import as_vector, reject_unknown
+from ._validation import as_vector, integer_arg, reject_unknown
 
 __all__ = ["AbstractInput", "CertaintyEquivalentController"]
-
-
-def integer_arg(name: str, value, minimum: int) -> int:
-    """``value`` as an int >= ``minimum``; bools, strings, non-finite values and floats with a fractional
-    part are refused (``TypeError`` for a non-number, ``ValueError`` otherwise)."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name}: expected an integer >= {minimum}, got {value!r} ({type(value).__name__})")
-    if not isinstance(value, numbers.Integral):
-        v = float(value)
-        if not math.isfinite(v) or v != math.floor(v):
-            raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
-    if int(value) < minimum:
-        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 class AbstractInput(ABC):

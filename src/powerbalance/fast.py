@@ -95,8 +95,9 @@ from numba.core.errors import NumbaError, NumbaExperimentalFeatureWarning
 from numba.core.registry import CPUDispatcher
 
 from ._into import into_variant
-from ._validation import nonnegative_scalar, positive_scalar, reject_unknown
-from .control import CertaintyEquivalentController, integer_arg
+from ._validation import (integer_arg, max_step_arg, nonnegative_scalar, output_times, positive_scalar,
+                          reject_unknown, tolerance_arg)
+from .control import CertaintyEquivalentController
 from .estimators import _kernels as K
 from .estimators.base import AbstractEstimator
 from .estimators.gd import GDEstimator
@@ -105,7 +106,7 @@ from .linalg import det_adj_into, det_adj_small_into
 from .model import Plant
 from .regression import PBEP, FilteredRegression, StandardLRE
 from .results import SimulationResult
-from .simulate import ClosedLoop, _LoopShapeError, _NonFiniteSignal, max_step_arg, output_times, tolerance_arg
+from .loop import ClosedLoop, _LoopShapeError, _NonFiniteSignal
 
 __all__ = ["FastCompileError", "simulate_fast", "ROS34PW2", "RODAS4", "RODAS5P"]
 

@@ -33,15 +33,13 @@ in place of the controller; the estimator still runs, the input ignores it.
 
 from __future__ import annotations
 
-import math
-import numbers
 import warnings
 
 import numpy as np
 from scipy.integrate import BDF, DOP853, LSODA, RK23, RK45, OdeSolver, Radau, solve_ivp
 
-from ._validation import positive_scalar, reject_unknown
-from .control import CertaintyEquivalentController, integer_arg
+from ._validation import bound_arg, max_step_arg, output_times, positive_scalar, reject_unknown, tolerance_arg
+from .control import CertaintyEquivalentController
 from .diagnostics import StallCriterion, StalledEstimatorWarning, check_stall
 from .estimators.base import AbstractEstimator
 from .inputs import OpenLoop
@@ -56,58 +54,6 @@ _EXPLICIT = {"RK45", "RK23", "DOP853"}
 _SCIPY_METHODS = {"RK23": RK23, "RK45": RK45, "DOP853": DOP853, "Radau": Radau, "BDF": BDF, "LSODA": LSODA}
 _STIFF = ("LSODA", "Radau", "BDF")
 _METHOD_NAMES = _STIFF + ("RK45", "RK23", "DOP853")
-
-def output_times(t_eval, n_points, t_final: float, *, from_zero: bool = False) -> np.ndarray:
-    """Validated output times: ``t_eval`` (finite, strictly increasing, inside ``[0, t_final]``, starting at 0
-    when ``from_zero``) or ``n_points`` (an integer >= 2) equally spaced points on ``[0, t_final]``."""
-    if t_eval is None:
-        return np.linspace(0.0, t_final, integer_arg("n_points", n_points, 2))
-    try:
-        te = np.array(t_eval, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"t_eval: expected a vector of output times, got {type(t_eval).__name__}") from exc
-    if te.ndim != 1 or te.size < 1:
-        raise ValueError(f"t_eval: expected a non-empty vector of output times, got an array of shape {te.shape}")
-    if not np.all(np.isfinite(te)):
-        raise ValueError("t_eval: expected finite output times, got NaN or inf")
-    if te.size > 1 and np.any(np.diff(te) <= 0.0):
-        k = int(np.argmax(np.diff(te) <= 0.0))
-        raise ValueError(f"t_eval: expected strictly increasing output times, got t_eval[{k}] = {float(te[k])!r} "
-                         f"followed by t_eval[{k + 1}] = {float(te[k + 1])!r}")
-    if te[0] < 0.0 or te[-1] > t_final:
-        raise ValueError(f"t_eval: expected output times inside [0, t_final = {t_final:g}], got "
-                         f"[{float(te[0])!r}, {float(te[-1])!r}]")
-    if from_zero and te[0] != 0.0:
-        raise ValueError(f"t_eval: expected the output times to start at 0, got t_eval[0] = {float(te[0])!r}")
-    return te
-
-
-def tolerance_arg(name: str, value, minimum: float = 0.0) -> float:
-    """A finite scalar tolerance > ``minimum`` (> 0)."""
-    v = positive_scalar(name, value)
-    if v < minimum:
-        raise ValueError(f"{name}: expected a value >= {minimum:.3g}, got {v!r}")
-    return v
-
-
-def max_step_arg(value) -> float:
-    """``max_step`` > 0 (``inf``: unbounded)."""
-    if np.ndim(value) == 0 and isinstance(value, numbers.Real) and value == math.inf:
-        return math.inf
-    return positive_scalar("max_step", value)
-
-
-def bound_arg(x0, x_bound) -> float | None:
-    """``x_bound`` > 0, refusing a start already beyond it."""
-    if x_bound is None:
-        return None
-    x_bound = positive_scalar("x_bound", x_bound)
-    x0_max = float(np.max(np.abs(x0)))
-    if x0_max > x_bound:
-        raise ValueError(f"x0: max |x0_i| = {x0_max:g} already exceeds x_bound = {x_bound:g}; expected a start "
-                         "inside the bound (or a larger x_bound)")
-    return x_bound
-
 
 def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEstimator,
              controller: CertaintyEquivalentController | OpenLoop, *, theta, x0, t_final: float, sources=None,
