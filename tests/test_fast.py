@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from numba import njit
@@ -312,3 +314,42 @@ def test_gd_with_p4_matches_scipy():
     assert np.abs(ref.theta_hat[-1] - ref.theta_hat[0]).min() > 1e-2   # and the estimate moves
     assert np.abs(res.delta - ref.delta).max() < 1e-6 * ref.delta.max()
     assert np.abs(res.x - ref.x).max() < 1e-4
+
+
+# ------------------------------------------------------------------ disk cache of the generated code
+def test_generated_file_key_covers_code_and_data(tmp_path, monkeypatch):
+    from powerbalance.fast import _generated_file
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+
+    def f1(x):
+        return x + 1.0
+
+    def f2(x):
+        return x + 2.0
+
+    src = "def model(x):\n    return _g(x)\n"
+    a = _generated_file(src, {"_g": f1, "_c": np.array([1.0, 2.0])})
+    assert a == _generated_file(src, {"_g": f1, "_c": np.array([1.0, 2.0])})
+    assert open(a).read() == src and a.startswith(str(tmp_path))
+    assert a != _generated_file(src, {"_g": f2, "_c": np.array([1.0, 2.0])})        # other code
+    assert a != _generated_file(src, {"_g": f1, "_c": np.array([1.0, 3.0])})        # other data
+    assert a != _generated_file(src + "\n", {"_g": f1, "_c": np.array([1.0, 2.0])})  # other source
+
+
+@pytest.mark.slow
+def test_second_process_loads_the_cached_model(tmp_path):
+    """A model seen before (same NUMBA_CACHE_DIR) is loaded, not compiled, and gives the same run."""
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, time; from powerbalance.examples import circuit; t0 = time.perf_counter(); "
+            "r = circuit.simulate('gd', engine='fast', t_final=2.0); "
+            "print(json.dumps([time.perf_counter() - t0, r.theta_hat[-1].tolist(), r.x[-1].tolist()]))")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    runs = [json.loads(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                                      check=True).stdout.strip().splitlines()[-1]) for _ in range(2)]
+    assert runs[0][1:] == runs[1][1:]
+    assert runs[1][0] < 0.5 * runs[0][0]
+    assert list((tmp_path / "powerbalance-fast").glob("pbfast_*.py"))
