@@ -83,6 +83,33 @@ class NumpyGD:
         return self.theta.copy()
 
 
+class LeanGD:
+    """The lean loop a user would write: exact first stage, explicit 3x3 adjugate, explicit-Euler second stage."""
+
+    def __init__(self, G, G_jacobian, T, P, gamma_g, gamma, theta_g0, theta0):
+        self.G = G
+        self.PT = np.asarray(P, float) @ np.asarray(T, float)
+        self.gamma_g, self.gamma = float(gamma_g), float(gamma)
+        self.theta_g0 = np.array(theta_g0, float)
+        self.theta_g = self.theta_g0.copy()
+        self.Phi = np.eye(3)
+        self.theta = np.array(theta0, float)
+
+    def update(self, y, omega, dt):
+        n2 = omega @ omega
+        if n2 > 0.0:
+            c = -np.expm1(-self.gamma_g * dt * n2) / n2
+            self.theta_g = self.theta_g - c * omega * (omega @ self.theta_g - y)
+            self.Phi = self.Phi - c * np.outer(omega, omega @ self.Phi)
+        a, b, cc, d, e, f, g, h, i = (np.eye(3) - self.Phi).ravel()
+        adj = np.array([[e * i - f * h, cc * h - b * i, b * f - cc * e], [f * g - d * i, a * i - cc * g, cc * d - a * f],
+                        [d * h - e * g, b * g - a * h, a * e - b * d]])
+        delta = a * (e * i - f * h) - b * (d * i - f * g) + cc * (d * h - e * g)
+        calY = adj @ (self.theta_g - self.Phi @ self.theta_g0)
+        self.theta = self.theta + dt * self.gamma * delta * (self.PT @ (calY - delta * self.G(self.theta)))
+        return self.theta.copy()
+
+
 def signals(n_calls, dt):
     """(Y, Omega) of the circuit along the first n_calls * dt seconds of a closed-loop run."""
     from powerbalance.examples import circuit
@@ -135,7 +162,30 @@ def main(argv=None):
     for _ in range(args.repeat):
         t_lib.append(run_lib()[0])
         t_np.append(run_np()[0])
+    def G_plain(th):
+        return np.array([th[0], th[0] ** 2, th[1]])
+
+    def timed(make):
+        est = make()
+        t0 = time.perf_counter()
+        for k in range(args.calls):
+            est.update(Ys[k], Oms[k], dt)
+        return time.perf_counter() - t0
+
+    lean_kw = dict(kw, G=G_plain, G_jacobian=None)
+    timed(lambda: GDEstimator(**lean_kw))
+    t_lean, t_plain = [], []
+    for _ in range(args.repeat):
+        t_lean.append(timed(lambda: LeanGD(**lean_kw)))
+        t_plain.append(timed(lambda: GDEstimator(**lean_kw)))
     ml, mn = float(np.median(t_lib)), float(np.median(t_np))
+    mlean, mplain = float(np.median(t_lean)), float(np.median(t_plain))
+    print(f"lean numpy loop (explicit adjugate, explicit Euler): {args.calls / mlean:10.0f} calls/s "
+          f"({mlean / args.calls * 1e6:6.2f} us/call)")
+    print(f"GDEstimator.update, plain-Python G:                 {args.calls / mplain:10.0f} calls/s "
+          f"({mplain / args.calls * 1e6:6.2f} us/call)")
+    print(f"ratios against the lean loop: compiled G {mlean / ml:.1f}x, plain-Python G {mlean / mplain:.1f}x "
+          "(issue 11 target >= 10x with a plain-Python G)")
     print(f"GDEstimator.update (numba kernel):  {args.calls / ml:10.0f} calls/s  ({ml / args.calls * 1e6:6.2f} us/call)")
     print(f"numpy + scipy.linalg.expm baseline: {args.calls / mn:10.0f} calls/s  ({mn / args.calls * 1e6:6.2f} us/call)")
     print(f"ratio: {mn / ml:.1f}x (target >= 10x); medians of {args.repeat} runs of {args.calls} calls, same process")

@@ -189,7 +189,7 @@ def test_only_plotting_imports_matplotlib():
     src = Path(__file__).resolve().parents[1] / "src" / "powerbalance"
     importers = sorted(str(p.relative_to(src)) for p in src.rglob("*.py")
                        if "import matplotlib" in p.read_text() or "from matplotlib" in p.read_text())
-    assert importers == ["plotting.py"]
+    assert importers == ["plotting.py", "sweeps/figures.py"]     # the sweep report's figures: lazily, inside functions
     code = ("import sys, powerbalance, powerbalance.examples, powerbalance.cli; "
             "sys.exit('matplotlib' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0

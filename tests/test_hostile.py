@@ -264,3 +264,36 @@ def test_update_failure_keeps_state():
         with pytest.raises((TypeError, ValueError)):
             est.update(y, om, 0.01)
         assert np.array_equal(est.state, before)
+
+
+def test_singular_plant_stops_on_the_evaluation_budget():
+    """A finite-time blow-up is not integrated for ever: status -2 and a message once max_nfev is spent."""
+    def f(x, th):
+        return np.array([1.0 / (1.0 - x[0]), 0.0])
+
+    plant = pb.Plant(f, circuit.g, n=2, m=1, q=2, n_p=2)
+    ctrl = pb.CertaintyEquivalentController(circuit.beta, m=1)
+    r = pb.simulate(plant, circuit.pbep(10.0), gd(), ctrl, theta=circuit.THETA, x0=[0.0, 0.0], t_final=2.0,
+                    sources=[15.0], stall=None, max_nfev=20000)
+    assert r.status == -2 and not r.success and "max_nfev" in r.message
+
+
+@pytest.mark.parametrize("label,bad,exc,match", [
+    ("controller raises", lambda x, th, t: 1.0 / 0.0 if t > 0.05 else np.array([0.0]), ArithmeticError,
+     r"beta \(controller\) raised ZeroDivisionError"),
+    ("controller returns complex", lambda x, th, t: np.array([1.0 + 1.0j]), TypeError, r"beta \(controller\): .*complex"),
+    ("controller returns text", lambda x, th, t: "1.0", TypeError, r"beta \(controller\): .*string"),
+    ("controller returns None", lambda x, th, t: None, TypeError, r"beta \(controller\): .*None"),
+])
+def test_controller_values_checked_at_run_time(label, bad, exc, match):
+    ctrl = pb.CertaintyEquivalentController(bad, m=1)
+    with pytest.raises(exc, match=match):
+        pb.simulate(circuit.plant, circuit.pbep(10.0), gd(), ctrl, theta=circuit.THETA, x0=[0.0, 0.0],
+                    t_final=0.2, sources=[15.0], stall=None)
+
+
+def test_recover_of_the_wrong_shape_is_named():
+    ctrl = pb.CertaintyEquivalentController(circuit.beta, m=1, recover=lambda est: est[:1])
+    with pytest.raises(ValueError, match=r"recover: the controller needs theta of shape \(2,\)"):
+        pb.simulate(circuit.plant, circuit.pbep(10.0), gd(), ctrl, theta=circuit.THETA, x0=[0.0, 0.0],
+                    t_final=0.2, sources=[15.0], stall=None)

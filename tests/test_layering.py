@@ -75,7 +75,7 @@ for rank, units in enumerate([
         ["filters", "filterbank", "model", "estimators", "control", "inputs", "noise", "diagnostics", "_into"],
         ["regression"],
         ["loop", "simulate", "results"],
-        ["fast", "identification", "symbolic", "modelfile", "examples", "robustness"],
+        ["fast", "identification", "symbolic", "modelfile", "examples", "robustness", "sweeps"],
         ["plotting"],
         ["cli", "__main__"]]):
     for u in units:
@@ -132,7 +132,9 @@ def test_every_unit_has_a_layer():
 
 def test_only_plotting_and_cli_import_matplotlib():
     users = sorted(a for a, deps in _graph().items() if "matplotlib" in deps)
-    assert all(_top(a) in ("powerbalance.plotting", "powerbalance.cli") for a in users), users
+    # powerbalance.sweeps.figures: the sweep report's figures, matplotlib imported inside sweep_figures only
+    allowed = ("powerbalance.plotting", "powerbalance.cli")
+    assert all(_top(a) in allowed or a == "powerbalance.sweeps.figures" for a in users), users
 
 
 def test_estimators_see_only_the_bottom_layer():

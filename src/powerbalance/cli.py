@@ -4,6 +4,8 @@
 
     powerbalance reproduce circuit [--out DIR] [--json] [--engine scipy|fast] [--t-final T]
     powerbalance robustness circuit|ph [--out DIR] [--quick] [--json]
+    powerbalance sweep CONFIG.toml [--executor local|processes|dask] [--scheduler ADDR] [--workers N]
+                       [--out DIR] [--resume | --no-resume] [--json] [--no-figures]
     powerbalance --version
 
 ``reproduce`` simulates the G+D scheme (PBEP, Lemma 1) and the gradient scheme (standard
@@ -25,6 +27,13 @@ over grids of starts, measurement noise with two filters, every estimator) and w
 (minutes for the circuit, well under one for ``ph``). The full study takes about an hour
 per example on one core (see BENCHMARKS.md); each finished part (a grid, the noise study) is
 kept in ``DIR/parts`` and reused when the same command is run again after an interruption.
+
+``sweep`` runs the study a TOML file describes (:mod:`powerbalance.sweeps`: an example, axes as
+grids, values or random draws, zipped or crossed) on one of the executors, keeps every finished run
+in ``DIR`` (default ``./out/sweep-<config name>``) and resumes from there when run again; it writes
+``results.parquet``, ``summary.json`` and the figures ``DIR/figures/*.png|svg``, and prints the
+counts (``--json``: ``n_runs``, ``n_done``, ``n_failed``, ``n_converged``, ...). Failed runs are
+outcomes of the study: they are counted, not an error.
 
 Exit codes: 0 success; 1 an integration failed (outputs are still written, with its
 status and message); 2 bad arguments (unknown example, ``--out`` not a writable directory,
@@ -140,7 +149,35 @@ def _parser() -> argparse.ArgumentParser:
     mk.add_argument("--seed", type=int, default=0)
     mk.add_argument("--t-final", type=_positive_float, default=60.0, metavar="T", help="length in seconds (60)")
     mk.add_argument("--rate", type=_positive_float, default=1000.0, metavar="HZ", help="sampling rate (1000)")
+    swp = sub.add_parser("sweep", help="run a study (grids, random draws, noise) of an example; resumable",
+                         description="Run every point of the study described by CONFIG.toml, keep each finished "
+                                     "run in DIR (rerun to resume), write results.parquet, summary.json and "
+                                     "figures.")
+    swp.add_argument("config", type=Path, metavar="CONFIG.toml",
+                     help="the study: example, estimator, t_final, [axes], zip, [params], ... (see powerbalance.sweeps)")
+    swp.add_argument("--executor", choices=("local", "processes", "dask"), default=None,
+                     help="where runs are computed: this process (default), a process pool, dask.distributed")
+    swp.add_argument("--scheduler", default=None, metavar="ADDR",
+                     help="address of a Dask scheduler (tcp://host:8786); implies --executor dask")
+    swp.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                     help="worker processes of the pool or of the LocalCluster (default: CPUs)")
+    swp.add_argument("--out", type=Path, default=None, metavar="DIR",
+                     help="output directory (default ./out/sweep-<config name>)")
+    swp.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
+                     help="keep the runs already in DIR (default) or start over")
+    swp.add_argument("--json", action="store_true", help="print the summary as JSON; no progress bar")
+    swp.add_argument("--no-figures", action="store_true", help="do not write the figures")
     return parser
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
 
 
 def main(argv=None) -> int:
@@ -153,7 +190,8 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help(sys.stderr)
         return 2
-    handlers = {"robustness": _robustness, "reproduce": _reproduce, "identify": _identify, "make-log": _make_log}
+    handlers = {"robustness": _robustness, "reproduce": _reproduce, "identify": _identify, "make-log": _make_log,
+                "sweep": _sweep}
     try:
         return handlers[args.command](args)
     except BrokenPipeError:   # e.g. `powerbalance identify ... | head`: the reader has gone, nothing to report
@@ -435,4 +473,56 @@ def _make_log(args) -> int:
     else:
         _write_atomic(args.out, lambda fh: df.to_parquet(fh, index=False))
     print(f"wrote {len(df)} rows of rig {args.rig!r} to {args.out}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- sweep
+
+def _sweep(args) -> int:
+    from .sweeps import SpecError, SweepError, SweepSpec, sweep, sweep_figures
+
+    start = time.perf_counter()
+    executor = args.executor or ("dask" if args.scheduler else "local")
+    if args.scheduler and executor != "dask":
+        raise UsageError(f"argument --scheduler: a scheduler is used by --executor dask only, not {executor!r}")
+    try:
+        spec = SweepSpec.from_toml(args.config)
+    except SpecError as exc:
+        text = str(exc)
+        prefix = "" if text.startswith(repr(str(args.config))) else f"{str(args.config)!r}: "
+        print(f"powerbalance sweep: error: {prefix}{text}", file=sys.stderr)
+        return 2
+    out = Path("out", f"sweep-{args.config.stem}") if args.out is None else args.out
+    try:
+        ds = sweep(spec, out=out, executor=executor, scheduler=args.scheduler, workers=args.workers,
+                   resume=args.resume, progress=not args.json)
+    except SweepError as exc:
+        text = str(exc).replace("out: ", "argument --out: ", 1) if str(exc).startswith("out: ") else str(exc)
+        text = text.replace("scheduler ", "argument --scheduler: ", 1) if text.startswith("scheduler ") else text
+        print(f"powerbalance sweep: error: {text}", file=sys.stderr)
+        return 2
+    figures = []
+    if not args.no_figures:
+        try:
+            written = sweep_figures(ds, out)
+        except OSError as exc:
+            raise UsageError(f"argument --out: cannot write in {str(out)!r}: {exc.strerror or exc}") from None
+        figures = [str(p.relative_to(out)) for paths in written.values() for p in paths]
+    a = ds.attrs
+    summary = {"n_runs": a["n_runs"], "n_done": a["n_done"], "n_failed": a["n_failed"],
+               "n_converged": a["n_converged"], "n_stalled": int((ds["stalled"] & ds["done"]).sum()),
+               "out": str(out), "executor": executor, "key": a["key"], "figures": figures,
+               "wall_time_s": time.perf_counter() - start, "version": __version__}
+    text = json.dumps(_json_safe(summary), indent=1, allow_nan=False)
+    try:
+        _write_atomic(out / "summary.json", (text + "\n").encode())
+    except OSError as exc:
+        raise UsageError(f"argument --out: cannot write in {str(out)!r}: {exc.strerror or exc}") from None
+    if args.json:
+        print(text)
+    else:
+        print(f"powerbalance sweep {args.config}: {summary['n_done']}/{summary['n_runs']} runs, "
+              f"{summary['n_converged']} converged, {summary['n_failed']} failed, {summary['n_stalled']} stalled "
+              f"({executor}, {summary['wall_time_s']:.1f} s); results, summary.json"
+              f"{' and ' + str(len(figures)) + ' figure files' if figures else ''} in {out}")
     return 0

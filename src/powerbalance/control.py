@@ -12,7 +12,7 @@ from typing import Callable
 
 import numpy as np
 
-from ._validation import as_vector, integer_arg, reject_unknown
+from ._validation import as_vector, integer_arg, real_array, reject_unknown
 
 __all__ = ["AbstractInput", "CertaintyEquivalentController"]
 
@@ -87,12 +87,18 @@ class CertaintyEquivalentController(AbstractInput):
 
     def __call__(self, x, estimate, t) -> np.ndarray:
         """``u = beta(x, theta_hat, t)``."""
-        return np.atleast_1d(np.asarray(self.beta(x, self.parameters(estimate), t), dtype=float))
+        u = self.beta(x, self.parameters(estimate), t)
+        if type(u) is np.ndarray and u.dtype == np.float64:
+            return np.atleast_1d(u)
+        return np.atleast_1d(real_array("beta (controller)", u))
 
     def x_star(self, t):
         """Desired state at time ``t`` (None when not given)."""
         if self._x_star is None:
             return None
         if callable(self._x_star):
-            return np.asarray(self._x_star(t), dtype=float)
+            xs = real_array("x_star", self._x_star(t))
+            if not np.all(np.isfinite(xs)):
+                raise ValueError(f"x_star: expected a finite desired state, got {xs.tolist()} at t = {float(t):.6g}")
+            return xs
         return np.asarray(self._x_star, dtype=float)

@@ -466,12 +466,26 @@ class _Codegen:
                 ns[nm] = out[nm]
             return out
 
+        def build_any(nrt):
+            nonlocal path
+            try:
+                return build(nrt)
+            except NumbaError:
+                raise
+            except Exception as exc:   # an unreadable disk-cache entry: compile without the disk cache
+                if path is None:
+                    raise
+                warnings.warn(f"engine='fast': the cached compiled model {path} could not be loaded "
+                              f"({type(exc).__name__}: {exc}); compiling it again", RuntimeWarning, stacklevel=4)
+                path = None
+                return build(nrt)
+
         if not self.allocating:
             try:
-                return build({"_nrt": False}), src
+                return build_any({"_nrt": False}), src
             except NumbaError:      # the generated code itself needs reference counting
                 pass
-        return build({}), src
+        return build_any({}), src
 
 
 def _fingerprint(obj) -> str:
@@ -501,6 +515,10 @@ def _fingerprint(obj) -> str:
     return type(obj).__qualname__
 
 
+#: Part of every generated file's key: bump it when the way the file is written or loaded changes.
+_CACHE_FORMAT = "pbfast-2"
+
+
 def _generated_file(src: str, globals_: dict) -> str | None:
     """Write the generated source to a file keyed by its content and its globals, for numba's disk cache.
 
@@ -521,7 +539,7 @@ def _generated_file(src: str, globals_: dict) -> str | None:
     from .io import write_atomic
 
     h = hashlib.sha256()
-    for part in (src, numba.__version__, np.__version__, __version__,
+    for part in (_CACHE_FORMAT, src, numba.__version__, np.__version__, __version__,
                  *(f"{k}:{_fingerprint(v)}" for k, v in sorted(globals_.items()))):
         h.update(part.encode())
         h.update(b"\0")

@@ -14,14 +14,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import as_sources, as_vector, call_checked, reject_unknown
+from ._validation import as_sources, as_vector, call_checked, real_array, reject_unknown
 from .control import AbstractInput, CertaintyEquivalentController
 from .estimators.base import AbstractEstimator
 from .inputs import OpenLoop
 from .model import Plant
 from .regression import FilteredRegression
 
-__all__ = ["ClosedLoop", "SIGNAL_LABELS"]
+__all__ = ["ClosedLoop", "SIGNAL_LABELS", "UserFunctionError"]
 
 
 #: Labels of the loop's signals, in data-flow order (the first non-finite one is reported).
@@ -53,6 +53,39 @@ class _NonFiniteSignal(FloatingPointError):
 class _LoopShapeError(ValueError):
     """A user function returned the wrong shape during the run (re-raised by :func:`simulate` without the
     integrator's frames)."""
+
+
+class UserFunctionError(ValueError):
+    """A user function (plant, controller, sources, noise) raised during the run; the message names it and ``t``."""
+
+
+class _UserArithmeticError(UserFunctionError, ArithmeticError):
+    """:class:`UserFunctionError` from an arithmetic error (a study may count those as failed runs)."""
+
+
+def _real(name: str, out, t):
+    """A user function's value as a float array: the fast path for float64 arrays, else the validation layer."""
+    if type(out) is np.ndarray and out.dtype == np.float64:
+        return out
+    try:
+        return real_array(name, out)
+    except TypeError as exc:
+        raise TypeError(f"{exc} at t = {float(t):.6g}") from None
+
+
+def _called(name: str, func, args, t):
+    """``func(*args)``; an exception from the user's code is re-raised naming ``name`` and ``t``."""
+    try:
+        return func(*args)
+    except (_NonFiniteSignal, _LoopShapeError, UserFunctionError):
+        raise
+    except (TypeError, ValueError) as exc:
+        if str(exc).startswith(f"{name}:"):       # already a message of the validation layer naming it
+            raise type(exc)(f"{exc} at t = {float(t):.6g}") from None
+        raise UserFunctionError(f"{name} raised {type(exc).__name__}: {exc} at t = {float(t):.6g}") from exc
+    except Exception as exc:  # the user's code failed: say which function, where and when
+        cls = _UserArithmeticError if isinstance(exc, ArithmeticError) else UserFunctionError
+        raise cls(f"{name} raised {type(exc).__name__}: {exc} at t = {float(t):.6g}") from exc
 
 
 class ClosedLoop:
@@ -119,19 +152,27 @@ class ClosedLoop:
             xs = np.asarray(xs, dtype=float)
             if xs.shape != (self.n,):
                 raise ValueError(f"x_star: expected shape ({self.n},) (the plant state), got shape {xs.shape}")
+        if isinstance(controller, CertaintyEquivalentController):
+            est0 = estimator.output(estimator.state)
+            th_used = np.asarray(_called("recover" if controller.recover is not None else "estimator output",
+                                         controller.parameters, (est0,), 0.0))
+            if th_used.shape != (plant.q,):
+                who = "recover" if controller.recover is not None else "estimator"
+                raise ValueError(f"{who}: the controller needs theta of shape ({plant.q},) (the plant's q), got "
+                                 f"shape {th_used.shape} from the estimator's initial output")
 
     def measured(self, t, x) -> np.ndarray:
         """The state as measured at ``t``: ``x + v(t)`` (``x`` without measurement noise)."""
         if self._noise is None:
             return x
-        v = np.asarray(self._noise(t), dtype=float)
+        v = _real("measurement_noise", _called("measurement_noise", self._noise, (t,), t), t)
         if v.shape != (self.n,):
             raise _LoopShapeError(f"measurement_noise: expected it to return shape ({self.n},), got shape "
                                   f"{v.shape} at t = {float(t):.6g}")
         return x + v
 
     def sources(self, t) -> np.ndarray:
-        E = np.atleast_1d(np.asarray(self._sources(t), dtype=float))
+        E = np.atleast_1d(_real("sources", _called("sources", self._sources, (t,), t), t))
         if E.shape != (self.plant.n_sources,):
             raise _LoopShapeError(f"sources: expected shape ({self.plant.n_sources},) (the plant's n_p - m "
                                   f"external sources), got shape {E.shape} at t = {float(t):.6g}")
@@ -142,7 +183,7 @@ class ClosedLoop:
         return s[:n], s[n:n + nz], s[n + nz:]
 
     def _controls(self, t, x, estimate):
-        u = self.controller(x, estimate, t)
+        u = _called(self._u_name, self.controller, (x, estimate, t), t)
         if u.shape != (self.plant.m,):
             raise _LoopShapeError(f"{self._u_name}: expected it to return shape ({self.plant.m},), got shape "
                                   f"{u.shape} at t = {float(t):.6g}")
@@ -156,17 +197,17 @@ class ClosedLoop:
         """Plant field ``f(x, theta) + g(x, theta) u_p``, with the shapes of ``f`` and ``g`` checked."""
         plant, n = self.plant, self.n
         if not self._plain_dynamics:
-            dx = np.asarray(plant.dynamics(x, u_p, self.theta), dtype=float)
+            dx = _real("plant.dynamics", _called("plant.dynamics", plant.dynamics, (x, u_p, self.theta), t), t)
             if dx.shape != (n,):
                 raise _LoopShapeError(f"plant.dynamics: expected shape ({n},), got shape {dx.shape} "
                                       f"at t = {float(t):.6g}")
             return dx
-        fx = np.asarray(plant.f(x, self.theta), dtype=float)
+        fx = _real("plant f", _called("plant f", plant.f, (x, self.theta), t), t)
         if fx.shape != (n,):
             if not (n == 1 and fx.shape == ()):
                 raise _LoopShapeError(f"plant f: expected f(x, theta) to return shape ({n},), got shape "
                                       f"{fx.shape} at t = {float(t):.6g}")
-        gx = np.asarray(plant.g(x, self.theta), dtype=float)
+        gx = _real("plant g", _called("plant g", plant.g, (x, self.theta), t), t)
         if gx.shape != (n, plant.n_p):
             raise _LoopShapeError(f"plant g: expected g(x, theta) to return shape ({n}, {plant.n_p}), got shape "
                                   f"{gx.shape} at t = {float(t):.6g}")
@@ -176,7 +217,7 @@ class ClosedLoop:
         """Port outputs ``y_p = h(x, theta) + j(x, theta) u_p``, with the shapes of ``h`` and ``j`` checked."""
         plant, n_p = self.plant, self.plant.n_p
         if not self._plain_output:
-            y = np.asarray(plant.output(x, u_p, self.theta), dtype=float)
+            y = _real("plant.output", _called("plant.output", plant.output, (x, u_p, self.theta), t), t)
             if y.shape != (n_p,):
                 raise _LoopShapeError(f"plant.output: expected shape ({n_p},), got shape {y.shape} "
                                       f"at t = {float(t):.6g}")
@@ -184,13 +225,13 @@ class ClosedLoop:
         if plant.h is None:
             y = np.zeros(n_p)
         else:
-            y = np.asarray(plant.h(x, self.theta), dtype=float)
+            y = _real("plant h", _called("plant h", plant.h, (x, self.theta), t), t)
             if y.size != n_p:
                 raise _LoopShapeError(f"plant h: expected h(x, theta) to return shape ({n_p},), got shape "
                                       f"{y.shape} at t = {float(t):.6g}")
             y = y.reshape(n_p)
         if plant.j is not None:
-            jx = np.asarray(plant.j(x, self.theta), dtype=float)
+            jx = _real("plant j", _called("plant j", plant.j, (x, self.theta), t), t)
             if jx.shape != (n_p, n_p):
                 raise _LoopShapeError(f"plant j: expected j(x, theta) to return shape ({n_p}, {n_p}), got shape "
                                       f"{jx.shape} at t = {float(t):.6g}")

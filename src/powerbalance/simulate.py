@@ -38,7 +38,7 @@ import warnings
 import numpy as np
 from scipy.integrate import BDF, DOP853, LSODA, RK23, RK45, OdeSolver, Radau, solve_ivp
 
-from ._validation import bound_arg, max_step_arg, output_times, positive_scalar, reject_unknown, tolerance_arg
+from ._validation import bound_arg, integer_arg, max_step_arg, output_times, positive_scalar, reject_unknown, tolerance_arg
 from .control import CertaintyEquivalentController
 from .diagnostics import StallCriterion, StalledEstimatorWarning, check_stall
 from .estimators.base import AbstractEstimator
@@ -61,7 +61,7 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
              max_step: float = np.inf, allow_explicit: bool = False, theta_true_estimate=None,
              settings: dict | None = None, measurement_noise=None, noisy_control: bool = False,
              stall: StallCriterion | None = StallCriterion(), x_bound: float | None = None,
-             **kwargs) -> SimulationResult:
+             max_nfev: int = 1_000_000, **kwargs) -> SimulationResult:
     """Simulate the adaptive closed loop of Proposition 3 in continuous time.
 
     Parameters
@@ -105,6 +105,9 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
         exceeds it: certainty equivalence with a wrong estimate can destabilise
         the loop (Proposition 3 is local), and an exploding run is costly to integrate.
         A start with ``max |x0_i| > x_bound`` raises ``ValueError`` (nothing to integrate).
+    max_nfev : int >= 1
+        Budget of evaluations of the loop's field (restarts included); when it is spent the run
+        stops with ``status = -2`` and a message (the circuit's 20 s G+D run takes ~22 000).
     stall : StallCriterion or None
         Criterion of the stall detector (None: no check). The report is
         ``result.stall``; a :class:`~powerbalance.diagnostics.StalledEstimatorWarning`
@@ -140,6 +143,7 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
     """
     reject_unknown("simulate", kwargs)
     t_final = positive_scalar("t_final", t_final)
+    max_nfev = integer_arg("max_nfev", max_nfev, 1)
     if isinstance(method, str):
         if method not in _METHOD_NAMES:
             raise ValueError(f"method: expected one of {', '.join(map(repr, _STIFF))} (or, with allow_explicit=True, "
@@ -175,7 +179,8 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
             return x_bound - np.max(np.abs(s[:n]))
 
         events.terminal = True
-    run = _integrate(loop, s0, t_final, t_eval, method, dict(rtol=rtol, atol=atol, max_step=max_step), events)
+    run = _integrate(loop, s0, t_final, t_eval, method, dict(rtol=rtol, atol=atol, max_step=max_step), events,
+                     max_nfev=max_nfev)
     message = run.message
     if run.status == 1:
         message = f"stopped: max |x_i| exceeded x_bound = {x_bound:g} at t = {run.t_event:.6g}"
@@ -230,6 +235,9 @@ def _guarded(method, holder: dict):
             super().__init__(*args, **kwargs)
 
         def _step_impl(self):
+            if self.nfev > holder.get("budget", np.inf):
+                holder["budget_hit"] = True
+                return False, "evaluation budget exhausted"
             try:
                 return super()._step_impl()
             except _NonFiniteSignal as exc:
@@ -240,15 +248,20 @@ def _guarded(method, holder: dict):
     return Guarded
 
 
-def _integrate(loop: ClosedLoop, s0, t_final, t_eval, method, options, events) -> _Run:
-    """``solve_ivp`` of the loop on ``[0, t_final]``, restarted after non-finite evaluations (see :func:`simulate`)."""
+def _integrate(loop: ClosedLoop, s0, t_final, t_eval, method, options, events, max_nfev=np.inf) -> _Run:
+    """``solve_ivp`` of the loop on ``[0, t_final]``, restarted after non-finite evaluations (see :func:`simulate`).
+
+    At most ``max_nfev`` evaluations of the field in all (restarts included): a run that would need more
+    (a finite-time blow-up that the step control approaches ever more slowly, an absurd ``t_final``)
+    stops with ``status = -2`` and says so, instead of running for hours.
+    """
     run = _Run()
     t0, y0 = 0.0, s0
     k_done = 0                 # output times already produced
     t_bound = t_final          # < t_final while closing in on a non-finite evaluation
     bracket = None             # (t_last_accepted, t_failing) of the last non-finite evaluation
     while True:
-        holder = {}
+        holder = {"budget": max_nfev - run.nfev}
         te = t_eval[k_done:]
         te = te[(te >= t0) & (te <= t_bound)]
         opts = dict(options)
@@ -275,6 +288,14 @@ def _integrate(loop: ClosedLoop, s0, t_final, t_eval, method, options, events) -
                 run.ts.append(np.asarray(sol.t, dtype=float))
                 run.Ss.append(np.asarray(sol.y, dtype=float).T)
                 k_done += len(sol.t)
+        if holder.get("budget_hit"):
+            t_at = float(solver.t)
+            run.status = STATUS_INTEGRATOR
+            run.message = (f"stopped: {run.nfev} evaluations of the loop (max_nfev = {max_nfev:g}) reached at "
+                           f"t = {t_at:.6g} of t_final = {t_final:g}; the step size collapsed (a finite-time "
+                           "blow-up or a singularity of the model?) or t_final is far too long; raise max_nfev "
+                           "to go on")
+            break
         if bad is None:
             if sol.status == 1:
                 run.status, run.t_event = 1, float(sol.t_events[0][0])
