@@ -232,7 +232,9 @@ def test_from_data_accepts_one_dimensional_columns_when_the_count_is_one():
                           b_s=lambda x, u, y: u[0] * y[0])
     reg = pb.PBEP(bal, 10.0)
     assert (reg.n, reg.n_p) == (1, 1)
-    Y1, O1 = reg.from_data(t, x[:, 0], u[:, 0])
+    with pytest.raises(ValueError, match=r"y_p: the regression's maps read the port outputs"):
+        reg.from_data(t, x[:, 0], u[:, 0])          # the supply reads y_p: no silent zeros
+    Y1, O1 = reg.from_data(t, x[:, 0], u[:, 0], np.zeros(200))
     Y2, O2 = reg.from_data(t, x[:, :1], u, np.zeros((200, 1)))
     assert Y1.shape == (200, 1) and O1.shape == (200, 1, 1)
     np.testing.assert_array_equal(Y1, Y2)

@@ -15,12 +15,12 @@ def _data(N=400, seed=0):
     return t, x, u_p
 
 
-def _loop(reg, t, x, u_p):
+def _loop(reg, t, x, u_p, y_p=None):
     """The row-by-row path (what from_data did before), for the reference."""
     original = reg.inputs_many
     reg.inputs_many = lambda *a: None
     try:
-        return reg.from_data(t, x, u_p)
+        return reg.from_data(t, x, u_p, y_p)
     finally:
         reg.inputs_many = original
 
@@ -28,9 +28,10 @@ def _loop(reg, t, x, u_p):
 def test_circuit_numba_maps_broadcast_and_match_the_loop():
     reg = circuit.pbep(10.0)
     t, x, u_p = _data()
-    assert reg.inputs_many(x, u_p, np.zeros_like(u_p)) is not None
-    Y, Om = reg.from_data(t, x, u_p)
-    Y0, Om0 = _loop(reg, t, x, u_p)
+    y_p = np.column_stack([np.zeros(len(t)), x[:, 0]])
+    assert reg.inputs_many(x, u_p, y_p) is not None
+    Y, Om = reg.from_data(t, x, u_p, y_p)
+    Y0, Om0 = _loop(reg, t, x, u_p, y_p)
     np.testing.assert_allclose(Y, Y0, rtol=1e-13, atol=1e-13)
     np.testing.assert_allclose(Om, Om0, rtol=1e-13, atol=1e-13)
 
@@ -81,8 +82,9 @@ def test_from_data_60k_rows_is_fast():
     t = np.linspace(0.0, 60.0, N)
     x = np.column_stack([1 + np.sin(t), 2 + np.cos(t)])
     u_p = np.column_stack([np.sin(3 * t), np.full(N, 15.0)])
-    reg.from_data(t[:50], x[:50], u_p[:50])
-    best = min(_timed(lambda: reg.from_data(t, x, u_p)) for _ in range(3))
+    y_p = np.column_stack([np.zeros(N), x[:, 0]])
+    reg.from_data(t[:50], x[:50], u_p[:50], y_p[:50])
+    best = min(_timed(lambda: reg.from_data(t, x, u_p, y_p)) for _ in range(3))
     assert best < 0.25, best      # measured ~9 ms; the row loop took ~0.7 s
 
 

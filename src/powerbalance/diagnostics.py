@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ._validation import positive_scalar, reject_unknown
+from ._validation import finite_array, positive_scalar, real_array, reject_unknown
 
 __all__ = ["StalledEstimatorWarning", "StallCriterion", "StallReport", "ExcitationDiagnostics",
            "windowed_gram", "cumulative_gram", "lambda_min_window", "excitation_time", "effective_rate",
@@ -249,11 +249,16 @@ def detect_stall(t, rate, criterion: StallCriterion | None = None) -> StallRepor
     lost excitation (e.g. DREM with forgetting after regulation) from counting.
     """
     crit = StallCriterion() if criterion is None else criterion
-    t = np.asarray(t, dtype=float)
-    r = np.asarray(rate, dtype=float)
+    t = finite_array("t", t)
+    r = real_array("rate", rate)
     if t.ndim != 1 or r.shape != t.shape or t.size < 2:
         raise ValueError(f"t, rate: expected two vectors of the same length >= 2, got {t.shape} and {r.shape}")
-    r = np.where(np.isfinite(r), r, 0.0)
+    if np.any(np.diff(t) <= 0):
+        k = int(np.argmax(np.diff(t) <= 0))
+        raise ValueError(f"t: expected strictly increasing times, got t[{k + 1}] = {t[k + 1]!r} <= t[{k}] = {t[k]!r}")
+    if not np.any(np.isfinite(r)):
+        raise ValueError("rate: expected finite values, got none (all NaN or inf): nothing to judge a stall by")
+    r = np.where(np.isfinite(r), r, 0.0)      # a few undefined rows (e.g. Delta at a singular instant) count as 0
     budget = float(np.sum(0.5 * (r[1:] + r[:-1]) * np.diff(t)))
     above = np.nonzero(r >= crit.rate_threshold)[0]
     if above.size == 0:

@@ -104,7 +104,9 @@ def det_adj_small_into(A, adj):
 
 def adjugate(A) -> np.ndarray:
     """Adjugate of a square matrix (finite when singular); see :func:`det_adj`."""
-    A = np.ascontiguousarray(A, dtype=float)
+    from ._validation import finite_array
+
+    A = np.ascontiguousarray(finite_array("A", A))
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise ValueError(f"A: expected a square matrix, got shape {A.shape}")
     return det_adj(A)[1]

@@ -47,6 +47,9 @@ class BandLimitedNoise:
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
             raise TypeError(f"seed: expected an int, got {type(seed).__name__}")
         self.seed = int(seed)
+        if self.t_final * self.rate > 1e8:
+            raise ValueError(f"t_final, rate: t_final * rate = {self.t_final * self.rate:.3g} noise samples (more than "
+                             "1e8 would not fit in memory); shorten t_final or lower rate")
         n = int(np.ceil(self.t_final * self.rate)) + 3
         self._t = np.arange(n) / self.rate
         self._v = np.random.default_rng(self.seed).standard_normal((n, self.sigma.size)) * self.sigma

@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from ._validation import as_vector, call_checked, real_array, reject_unknown
+from ._validation import as_vector, call_checked, integer_arg, real_array, reject_unknown
 from .filterbank import check_rows, check_times, filter_bank, foh_matrices
 from .filters import LTIFilter, as_filter
 from .model import PowerBalance
@@ -120,6 +120,18 @@ class FilteredRegression:
         _, Y, Omega = self.evaluate(z, x, u_p, y_p)
         return Y, Omega
 
+    def _reads_outputs(self) -> bool:
+        """Whether the filter inputs change with ``y_p`` (probed once at x = 1, u_p = 1, y_p = 0 and 1)."""
+        if not hasattr(self, "_reads_y"):
+            try:
+                x, u = np.ones(self.n), np.ones(self.n_p)
+                a = np.concatenate(self.inputs(x, u, np.zeros(self.n_p)))
+                b = np.concatenate(self.inputs(x, u, np.ones(self.n_p)))
+                self._reads_y = bool(np.any(np.abs(a - b) > 1e-14 * (1.0 + np.abs(a))))
+            except Exception:        # the maps fail at the probe point: cannot tell, keep the documented default
+                self._reads_y = False
+        return self._reads_y
+
     def inputs_many(self, x, u_p, y_p):
         """Filter inputs at N rows at once ``(V_low (N, n_low), V_high (N, n_high))``, or None to loop over rows.
 
@@ -177,6 +189,9 @@ class FilteredRegression:
         N = t.shape[0]
         x = _columns("x", x, N, self.n, "n", "states")
         u_p = _columns("u_p", u_p, N, self.n_p, "n_p", "ports")
+        if y_p is None and self._reads_outputs():
+            raise ValueError("y_p: the regression's maps read the port outputs y_p (e.g. the supply s = u_p^T y_p), "
+                             "so y_p cannot default to zeros; pass the measured y_p (N, n_p)")
         y_p = np.zeros((N, self.n_p)) if y_p is None else _columns("y_p", y_p, N, self.n_p, "n_p", "ports")
         nl, nh = self.n_low, self.n_high
         many = self.inputs_many(x, u_p, y_p)
@@ -295,14 +310,17 @@ class SampledRegression:
         """
         if self._z is None:
             raise RuntimeError("step: call start(x0, u_p0, y_p0) with the first sample before step")
-        if isinstance(dt, (str, bytes)):
-            raise TypeError(f"dt: expected a positive float, got {type(dt).__name__}")
+        if isinstance(dt, (str, bytes, bool, np.bool_)):
+            raise TypeError(f"dt: expected a positive float, got {type(dt).__name__} {dt!r}")
         try:
             h = float(np.asarray(dt, dtype=float).reshape(()))
         except (TypeError, ValueError) as exc:
             raise TypeError(f"dt: expected a positive float, got {type(dt).__name__}") from exc
         if not (h > 0.0 and h < np.inf):
             raise ValueError(f"dt: expected a finite step length > 0, got {h!r}")
+        for name, arr in (("x", x), ("u_p", u_p), ("y_p", y_p)):       # as start() does
+            if not np.all(np.isfinite(real_array(name, arr))):
+                raise ValueError(f"{name}: expected finite values, got {np.asarray(arr).tolist()!r} (NaN or inf)")
         v = self._inputs(x, u_p, y_p)
         key = round(h, 15)
         if key not in self._cache:
@@ -415,7 +433,8 @@ class StandardLRE(FilteredRegression):
     def __init__(self, *, w_f: Callable, C: Callable, n: int, n_p: int, n_w: int, q: int, filter,
                  b_f=None, phi_g=None, B_g=None, theta=None, **kwargs):
         reject_unknown("StandardLRE", kwargs)
-        self.n, self.n_p, self.n_w, self.q = int(n), int(n_p), int(n_w), int(q)
+        self.n, self.n_p = integer_arg("n", n, 1), integer_arg("n_p", n_p, 1)
+        self.n_w, self.q = integer_arg("n_w", n_w, 1), integer_arg("q", q, 1)
         self.filter = as_filter(filter)
         x0 = np.zeros(self.n)
         th = np.ones(self.q) if theta is None else as_vector("theta", theta, self.q)

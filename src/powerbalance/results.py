@@ -88,6 +88,8 @@ class SimulationResult:
         """A ``pandas.DataFrame`` indexed by ``t`` with one column per scalar signal."""
         import pandas as pd
 
+        if self.t.size == 0:          # a run that failed before its first output time
+            return pd.DataFrame(index=pd.Index(np.zeros(0), name="t"))
         cols = {}
         for name, arr in (("x", self.x), ("u", self.u), ("theta_hat", self.theta_hat), ("y", self.y)):
             for i in range(arr.shape[1]):

@@ -81,7 +81,7 @@ class AbstractEstimator:
 
     @state.setter
     def state(self, value) -> None:
-        value = np.asarray(value, dtype=float)
+        value = real_array("state", value)
         if value.shape != self._state.shape:
             raise ValueError(f"state: expected shape {self._state.shape}, got {value.shape}")
         if not np.all(np.isfinite(value)):
@@ -218,6 +218,9 @@ class AbstractEstimator:
         """
         t, Y, Omega = real_array("t", t), real_array("Y", Y), real_array("Omega", Omega)
         N = t.shape[0] if t.ndim else 0
+        if t.ndim == 1 and not np.all(np.isfinite(t)):
+            k = int(np.argmax(~np.isfinite(t)))
+            raise ValueError(f"t: expected finite times, got {t[k]!r} at row {k}")
         if t.ndim != 1 or N < 1 or np.any(np.diff(t) <= 0):
             raise ValueError(f"t: expected a strictly increasing vector, got shape {t.shape}")
         if Y.shape[0] != N or Omega.shape[0] != N:

@@ -7,6 +7,7 @@ from typing import Callable
 
 import numpy as np
 
+from .._validation import as_vector
 from ..control import CertaintyEquivalentController
 from ..diagnostics import StallCriterion
 from ..estimators import (DREMEstimator, GDEstimator, GradientEstimator, IVLSDEstimator, LSDEstimator,
@@ -217,9 +218,17 @@ class Example:
             raise ValueError("engine: 'fast' has no compiled IV-LS+D (its auxiliary model runs in Python); "
                              "use engine='scipy' for estimator 'ivlsd'"
                              + (" (what 'default' selects with measurement_noise)" if estimator == "default" else ""))
-        x0 = self.x0 if x0 is None else np.asarray(x0, dtype=float)
-        reg, est, ctrl, truth, settings = self.build(estimator, theta0=theta0, theta_g0=theta_g0, lam=lam, x0=x0,
-                                                     noisy=noisy, **gains)
+        x0 = self.x0 if x0 is None else as_vector("x0", x0, self.x0.size)
+        try:
+            reg, est, ctrl, truth, settings = self.build(estimator, theta0=theta0, theta_g0=theta_g0, lam=lam, x0=x0,
+                                                         noisy=noisy, **gains)
+        except TypeError as exc:
+            if "unexpected keyword argument" not in str(exc):
+                raise
+            raise TypeError(f"simulate: unexpected keyword argument(s) {sorted(gains)}: the example's simulate "
+                            "takes estimator, t_final, x0, theta0, theta_g0, lam, engine, method, rtol, atol, dt, "
+                            "n_points, measurement_noise, noisy_control, stall, x_bound, and passes the rest to the "
+                            f"estimator, which refused them ({exc})") from None
         t_final = self.t_final if t_final is None else t_final
         settings.update(example=self.name, t_final=float(t_final), x0=np.asarray(x0, float).tolist(),
                         theta_true=self.theta.tolist(), engine=engine, **self.notes)

@@ -440,11 +440,27 @@ def check_monotone(G, box, T=None, P=None, *, params=None, jacobian: Callable | 
     >>> r.ok, r.certified, round(r.rho, 9), r.T.tolist()
     (True, True, 1.0, [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     """
+    from .._validation import integer_arg
+
+    n_samples = integer_arg("n_samples", n_samples, 1)
+    max_cells = integer_arg("max_cells", max_cells, 1)
+    n_certify = integer_arg("n_certify", n_certify, 1)
+    seed = integer_arg("seed", seed, 0)
+    if isinstance(G, (list, tuple)):
+        for k, e in enumerate(G):
+            if isinstance(e, (str, bytes)):
+                raise TypeError(f"G[{k}]: expected a sympy expression or a number, got the string {e!r}; text is "
+                                "never evaluated (build it from sympy symbols or powerbalance.parse_expression)")
     prob = _Problem(G, box, params, jacobian)
     p, q = prob.p, prob.q
     rng = np.random.default_rng(seed)
     pts = _samples(prob.box, n_samples, rng)
     Js = prob.J(pts)
+    bad = ~np.all(np.isfinite(Js.reshape(Js.shape[0], -1)), axis=1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ValueError(f"G: its Jacobian is not finite at theta = {np.asarray(pts[k]).tolist()} inside the box "
+                         f"{prob.box.tolist()}; A4 needs G differentiable on the whole box (shrink the box)")
     J0 = Js[0]
     if T is not None:
         T = np.asarray(T, dtype=float)
