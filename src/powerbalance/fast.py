@@ -2127,8 +2127,11 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         ``|x - ref| < 1e-5`` on the paper's circuit (BENCHMARKS.md).
     dt : float, optional
         Fixed step instead of error control (the outputs are interpolated as
-        in the adaptive mode). Both methods are L-stable, so any ``dt`` is
-        stable; the coupling of the two blocks makes the error third order in ``dt``.
+        in the adaptive mode). Both methods are L-stable for linear problems, but
+        the loop is nonlinear: a fixed ``dt`` too large for its transients can make
+        the Newton iterations fail and the run end non-finite (measured on the
+        circuit: ``dt = 0.02`` runs, ``dt = 0.1`` fails); the coupling of the two blocks
+        makes the error third order in ``dt``. Prefer the adaptive mode.
     first_step, max_step, min_step : float
         Step-size bounds of the adaptive mode.
     corr_tol : float

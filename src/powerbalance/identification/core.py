@@ -207,6 +207,9 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
                "is then exact)" if clean and method == "auto" else
                "" if problem.has_dynamics else
                " (the model has no dynamics: instruments and output error need them)")}
+    if not np.any(np.abs(Omega) > 0.0):
+        raise IdentificationError(f"data: the regressor Omega is zero over the whole log (a log without motion or "
+                                  f"input?): nothing identifies {list(problem.params)}; excite the system")
     gscale = np.maximum(np.abs(fit.G), 1e-12 * max(1.0, float(np.max(np.abs(fit.G)))))
     weak_G, sv_G, worst_G = _unidentified(fit.info, gscale, list(problem.G_names), IDENTIFIABILITY_TOL)
     theta = second_stage(problem, fit, default_starts(problem, fit))

@@ -145,10 +145,15 @@ def read_log(data, *, states, ports, outputs=(), time="t", columns=None, gaps: s
     for c in need:
         col = df[c]
         if not (pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col)):
-            bad = pd.to_numeric(col, errors="coerce").isna() & col.notna()
-            row = int(np.flatnonzero(bad.to_numpy())[0]) if bad.any() else 0
-            raise LogError(f"data: column {c!r} is not numeric (dtype {col.dtype}); first bad value {col.iloc[row]!r} "
-                           f"at row {row}")
+            parsed = pd.to_numeric(col, errors="coerce") if not pd.api.types.is_bool_dtype(col) else None
+            bad = (parsed.isna() & col.notna()) if parsed is not None else col.notna()
+            if parsed is not None and not bad.any() and (pd.api.types.is_object_dtype(col) or pd.api.types.is_string_dtype(col)):
+                col = parsed                # numbers stored as text (a CSV written with quotes): read them
+                notes.append(f"column {c!r} held numbers as text; read as numbers")
+            else:
+                row = int(np.flatnonzero(bad.to_numpy())[0]) if bad.any() else 0
+                raise LogError(f"data: column {c!r} is not numeric (dtype {col.dtype}); first bad value "
+                               f"{col.iloc[row]!r} at row {row}")
         if pd.api.types.is_complex_dtype(col):
             raise LogError(f"data: column {c!r} holds complex numbers; expected real values")
         arr = col.to_numpy(dtype=float)
