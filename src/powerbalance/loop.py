@@ -253,6 +253,10 @@ class ClosedLoop:
         for key, val in (("e", e0), ("estimate", estimate), ("noise", xm), ("u", u), ("E", u_p), ("y_p", y_p),
                          ("z", z0)):
             if not np.all(np.isfinite(val)):
+                if key == "z":
+                    raise ValueError(f"x0: the regression's maps overflow at x0 = {x0.tolist()} (the filter start "
+                                     f"{SIGNAL_LABELS['z']} is {np.asarray(val).tolist()}); expected a start where "
+                                     "phi(x0) is finite (rescale the model's units?)")
                 raise ValueError(f"{SIGNAL_LABELS[key]}: expected finite values at t = 0, got {np.asarray(val)!r}")
         return np.concatenate([x0, z0, e0])
 
