@@ -96,6 +96,7 @@ from numba.core.errors import NumbaError, NumbaExperimentalFeatureWarning
 from numba.core.registry import CPUDispatcher
 
 from ._into import into_variant
+from ._numba_compat import cache_wrapper_address
 from ._validation import (integer_arg, max_step_arg, nonnegative_scalar, output_times, positive_scalar,
                           reject_unknown, tolerance_arg)
 from .control import CertaintyEquivalentController
@@ -987,26 +988,10 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     funcs, src = cg.compile(names, inline=("model_eval", "control", "high_inputs", "plant_rows", "control_at",
                                            "signals", "signals_rate", "est_rows"),
                             signatures={"model": model_t.signature})
-    _cache_wrapper_address(funcs["model"], model_t.signature)
+    cache_wrapper_address(funcs["model"], model_t.signature)
     info = dict(zero_channels=zero, E0=E0, source=src, th_used0=th_used0,
                 autonomous=_time_invariant(beta, x0, th_used0, sources if callable(sources) and nE else None))
     return funcs, L, info
-
-
-def _cache_wrapper_address(disp, sig):
-    """Give ``disp`` the ``__wrapper_address__`` that numba looks up on every call passing it as a first-class function.
-
-    Numba otherwise re-derives that address (a compile-result and symbol
-    lookup, ~0.2 ms) on each call of the driver. The address of the function's
-    jitted body, which carries exceptions, is still obtained the usual way.
-    """
-    from numba.experimental.function_type import _get_wrapper_address
-
-    try:
-        addr = _get_wrapper_address(disp, sig)
-    except Exception:  # numba internals moved: keep numba's own lookup
-        return
-    disp.__wrapper_address__ = lambda: addr
 
 
 def _time_invariant(beta, x0, th0, sources) -> bool:
