@@ -448,13 +448,17 @@ class _Codegen:
         """
         src = "\n".join(self.lines)
         signatures = signatures or {}
-        path = _generated_file(src, self.globals)
+        disk = {"on": True}
 
         def build(nrt):
+            # one file (hence one disk-cache entry) per reference-counting setting: numba's cache index does
+            # not record it, and code compiled with counting must never be loaded into a dispatcher without it
+            text = f"{src}\n# _nrt = {nrt.get('_nrt', True)}\n"
+            path = _generated_file(text, self.globals) if disk["on"] else None
             ns = dict(self.globals)
             # numba rebuilds a cached function's environment by importing its module: name a real one
             ns["__name__"] = __name__
-            exec(compile(src, path or "<powerbalance.fast generated>", "exec"), ns)
+            exec(compile(text, path or "<powerbalance.fast generated>", "exec"), ns)
             out = {}
             cache = {"cache": True} if path else {}
             for nm in names:  # the functions share ``ns`` as globals: each sees the others' dispatchers
@@ -468,17 +472,16 @@ class _Codegen:
             return out
 
         def build_any(nrt):
-            nonlocal path
             try:
                 return build(nrt)
             except NumbaError:
                 raise
             except Exception as exc:   # an unreadable disk-cache entry: compile without the disk cache
-                if path is None:
+                if not disk["on"]:
                     raise
-                warnings.warn(f"engine='fast': the cached compiled model {path} could not be loaded "
+                warnings.warn(f"engine='fast': a cached compiled model could not be loaded "
                               f"({type(exc).__name__}: {exc}); compiling it again", RuntimeWarning, stacklevel=4)
-                path = None
+                disk["on"] = False
                 return build(nrt)
 
         if not self.allocating:
@@ -517,7 +520,7 @@ def _fingerprint(obj) -> str:
 
 
 #: Part of every generated file's key: bump it when the way the file is written or loaded changes.
-_CACHE_FORMAT = "pbfast-2"
+_CACHE_FORMAT = "pbfast-3"
 
 
 def _generated_file(src: str, globals_: dict) -> str | None:
