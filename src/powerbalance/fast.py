@@ -108,7 +108,7 @@ from .linalg import det_adj_into, det_adj_small_into
 from .model import Plant
 from .regression import PBEP, FilteredRegression, StandardLRE
 from .results import SimulationResult
-from .loop import ClosedLoop, _LoopShapeError, _NonFiniteSignal
+from .loop import ClosedLoop
 
 __all__ = ["FastCompileError", "simulate_fast", "ROS34PW2", "RODAS4", "RODAS5P"]
 
@@ -2188,13 +2188,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         raise FastCompileError(f"engine='fast': estimator of type {type(estimator).__name__} is not supported "
                                "(GDEstimator and GradientEstimator are); use engine='scipy'")
     loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources)
-    try:
-        s0 = loop.initial_state(x0)
-        loop.rhs(0.0, s0)
-    except _LoopShapeError as exc:
-        raise ValueError(str(exc)) from None
-    except _NonFiniteSignal as exc:
-        raise ValueError(f"{exc.signal}: expected finite values at t = 0, got NaN or inf") from None
+    s0 = loop.start(x0)
     n = plant.n
     x0 = s0[:n]
     e0 = estimator.state

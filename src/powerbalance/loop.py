@@ -260,6 +260,18 @@ class ClosedLoop:
                 raise ValueError(f"{SIGNAL_LABELS[key]}: expected finite values at t = 0, got {np.asarray(val)!r}")
         return np.concatenate([x0, z0, e0])
 
+    def start(self, x0) -> np.ndarray:
+        """:meth:`initial_state` and one evaluation of :meth:`rhs` at t = 0; a bad shape or a non-finite
+        signal there is a ``ValueError`` naming it (both engines call this before integrating)."""
+        try:
+            s0 = self.initial_state(x0)
+            self.rhs(0.0, s0)
+        except _LoopShapeError as exc:
+            raise ValueError(str(exc)) from None
+        except _NonFiniteSignal as exc:
+            raise ValueError(f"{exc.signal}: expected finite values at t = 0, got NaN or inf") from None
+        return s0
+
     def rhs(self, t, s) -> np.ndarray:
         """Closed-loop vector field (raises ``FloatingPointError`` naming the signal when it is non-finite)."""
         x, z, e = self._split(s)

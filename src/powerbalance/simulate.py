@@ -163,13 +163,7 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
     loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources,
                       measurement_noise=measurement_noise, noisy_control=noisy_control)
     controller.check_horizon(t_final)
-    try:
-        s0 = loop.initial_state(x0)
-        loop.rhs(0.0, s0)
-    except _LoopShapeError as exc:
-        raise ValueError(str(exc)) from None
-    except _NonFiniteSignal as exc:
-        raise ValueError(f"{exc.signal}: expected finite values at t = 0, got NaN or inf") from None
+    s0 = loop.start(x0)
     x_bound = bound_arg(s0[:loop.n], x_bound)
     events = None
     if x_bound is not None:

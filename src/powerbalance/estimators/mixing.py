@@ -43,13 +43,13 @@ from numba.core.registry import CPUDispatcher
 from .._validation import as_matrix, as_vector, call_checked, positive_definite, positive_scalar, real_array
 from . import _kernels as K
 from . import _kernels_ext as KX
-from .base import AbstractEstimator
+from .base import _SAFE_MAGNITUDE, AbstractEstimator
 from .projection import Box, _check_inside, as_projection, project_checked, tangent_checked
 
 __all__ = ["MixingEstimator"]
 
 _STEP_CACHE: dict = {}
-_SAFE = 1e75                 # |y|, |omega_i| above this: the general path's overflow message (base._SAFE_MAGNITUDE)
+_SAFE = _SAFE_MAGNITUDE      # |y|, |omega_i| above this: the general path, which names the overflow
 _SAFE2 = _SAFE * _SAFE
 
 

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from .model import DissipativeModel, ModelDefinitionError, _symbols
+from .model import DissipativeModel, ModelDefinitionError, _constants, _symbols
 from .separation import _finite_rows, _independent_set, evaluate, separate
-from .values import rationalise, to_expr, to_matrix, to_number
+from .values import rationalise, to_expr, to_matrix
 
 __all__ = ["PortHamiltonianModel", "EulerLagrangeModel", "InverseDynamicsRegressor", "port_hamiltonian",
            "euler_lagrange", "coriolis_matrix", "inverse_dynamics_regressor"]
@@ -35,18 +35,6 @@ def _mat(name, v, shape=None):
     if shape is not None and M.shape != shape:
         raise ModelDefinitionError(f"{name}: expected shape {shape}, got {M.shape}")
     return M
-
-
-def _constants(constants) -> dict:
-    out = {}
-    for k, v in (constants or {}).items():
-        if not isinstance(k, sp.Symbol):
-            raise TypeError(f"constants: expected Symbol keys, got {k!r}")
-        try:
-            out[k] = to_number(f"constants[{k}]", v)
-        except ValueError as exc:
-            raise ModelDefinitionError(str(exc)) from None
-    return out
 
 
 def _subs_const(M, constants):

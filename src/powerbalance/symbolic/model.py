@@ -197,6 +197,19 @@ def _symbols(name: str, value, allow_empty: bool) -> list:
 _rationalise = rationalise
 
 
+def _constants(constants) -> dict:
+    """The ``constants`` table ``{Symbol: number}`` with each value a real number (text refused, :mod:`.values`)."""
+    out = {}
+    for k, v in (constants or {}).items():
+        if not isinstance(k, sp.Symbol):
+            raise TypeError(f"constants: expected Symbol keys, got {k!r}")
+        try:
+            out[k] = to_number(f"constants[{k}]", v)
+        except ValueError as exc:
+            raise ModelDefinitionError(str(exc)) from None
+    return out
+
+
 def _expr(name: str, value):
     e = to_expr(name, value)
     if isinstance(e, sp.MatrixBase):
@@ -310,14 +323,7 @@ class DissipativeModel:
         self._numba = bool(numba)
         self._seed = int(seed)
         self._G_override = G
-        consts = {}
-        for k, v in (constants or {}).items():
-            if not isinstance(k, sp.Symbol):
-                raise TypeError(f"constants: expected Symbol keys, got {k!r}")
-            try:
-                consts[k] = to_number(f"constants[{k}]", v)
-            except ValueError as exc:
-                raise ModelDefinitionError(str(exc)) from None
+        consts = _constants(constants)
         self.constants = consts
         groups = [("states", self.states), ("controls", self.controls), ("sources", self.sources),
                   ("params", self.params), ("constants", list(consts))]
