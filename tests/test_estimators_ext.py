@@ -205,7 +205,8 @@ def test_lsd_mixing_identity_delta_bounded_and_monotone(rng, dt):
         est.update(float(om @ Gt), om, dt)
         d = est.delta
         assert 0.0 <= d <= 1.0
-        assert d >= d_prev * (1 - 1e-12)
+        # non-decreasing, up to the factor a rounding-level eigenvalue of M (eps ||M||) contributes
+        assert d >= d_prev * (1 - 1e-12) - 4 * np.finfo(float).eps * est.f0 * np.linalg.norm(est.information, 2)
         d_prev = d
         # accuracy floor of the mixing: rounding of M in a barely excited direction, divided by psi = 1/f0
         floor = 1e-13 * est.f0 * np.linalg.norm(est.information, 2) * np.abs(Gt).max()

@@ -21,6 +21,8 @@ TOLERANCES = {
     ("circuit", "gradient"): (1e-5, 1e-4),
     ("ph", "gd"): (1e-5, 1e-4),
     ("ph", "gradient"): (1e-4, 1e-4),      # Theta_hat ~ 10 there
+    ("circuit", "lsd"): (1e-6, 1e-3),      # estimators inside the Rosenbrock block (compiled_field)
+    ("circuit", "drem"): (1e-6, 1e-3),
 }
 
 
@@ -51,10 +53,10 @@ def test_fast_matches_tight_scipy_reference(references, example, estimator):
     assert np.abs(res.theta_hat - ref.theta_hat).max() < tol_theta
     assert np.abs(res.x - ref.x).max() < tol_x
     assert np.abs(res.u - ref.u).max() < 100 * tol_x
-    if estimator == "gd":
-        assert np.abs(res.delta - ref.delta).max() < 10 * tol_theta
-    else:
+    if estimator == "gradient":
         assert res.delta is None
+    else:      # Delta relative (DREM's det(s Omega_e) reaches 1.6e5 on the circuit)
+        assert (np.abs(res.delta - ref.delta) / np.maximum(1.0, np.abs(ref.delta))).max() < 10 * tol_theta
     for arr in (res.x, res.u, res.theta_hat, res.theta_used, res.y, res.omega):
         assert np.all(np.isfinite(arr))
     assert res.nsteps > 0 and res.nfev > res.nsteps and res.njev > 0
@@ -66,6 +68,48 @@ def test_fast_is_cheap_in_steps_for_the_circuit(references):
     res = circuit.simulate("gd", engine="fast", stall=None)
     assert res.nsteps < 600
     assert res.nfev < 10_000
+
+
+@pytest.mark.parametrize("estimator", ["lsd", "drem"])
+def test_block_scheme_reports_the_estimate_and_its_delta(estimator):
+    """The block scheme integrates the whole estimator state; the result holds theta_hat (q) and Delta."""
+    res = circuit.simulate(estimator, engine="fast", stall=None, t_final=2.0, n_points=21)
+    assert res.settings["scheme"] == "estimator in the Rosenbrock block"
+    assert res.theta_hat.shape == (21, 2) and res.delta.shape == (21,)
+    assert res.delta[0] == 0.0 and res.delta[-1] > 0.0
+    _, est, _, _, _ = circuit.EXAMPLE.build(estimator)
+    field, mix, params, n1 = est.compiled_field()
+    assert n1 == est.n_states - 2 and params.size == est._params.size
+
+
+def test_block_field_kernel_equals_the_estimator_rhs():
+    """The compiled field the engine integrates is MixingEstimator.rhs (first stage and eq. (thet))."""
+    from powerbalance.estimators._fields import check_field
+
+    rng = np.random.default_rng(3)
+    for kind in ("lsd", "drem"):
+        _, est, _, _, _ = circuit.EXAMPLE.build(kind)
+        field, mix, params, n1 = est.compiled_field()
+        for _ in range(5):
+            state = est.initial_state()
+            A = rng.normal(size=(3, 3))
+            state[:9] = (A @ A.T).ravel()
+            state[9:12] = rng.normal(size=3)
+            state[n1:] = rng.uniform(0.2, 2.0, size=2)
+            y, om = rng.normal(size=1), rng.normal(size=(3, 1))
+            delta, out = check_field(field, state, y, om, params, 3, 1, 2, circuit.G(state[n1:]))
+            np.testing.assert_allclose(out, est.rhs(state, y, om), rtol=1e-10, atol=1e-12)
+            assert delta == pytest.approx(est.delta_of(state), rel=1e-12)
+
+
+def test_projection_and_iv_estimators_are_refused():
+    from powerbalance.estimators import Box
+
+    reg, est, ctrl, _, _ = circuit.EXAMPLE.build("lsd")
+    with pytest.raises(FastCompileError, match="projection"):
+        est.projection = Box([0.1, 0.1], [5.0, 5.0])
+        simulate_fast(circuit.plant, reg, est, ctrl, theta=circuit.THETA, x0=np.zeros(2), t_final=0.1,
+                      sources=circuit.EXAMPLE.sources)
 
 
 def test_regression_identity_holds_along_the_fast_run():

@@ -43,7 +43,9 @@ _MODELFILE = {"load_model": "modelfile", "ModelFileError": "modelfile", "parse_e
               "default_filter": "identification", "filter_bank": "filterbank",
               # studies at scale (issue 12): xarray, dask and tqdm imported on first use
               "sweep": "sweeps", "load_sweep": "sweeps", "sweep_figures": "sweeps", "SweepSpec": "sweeps",
-              "SweepError": "sweeps", "SpecError": "sweeps"}
+              "SweepError": "sweeps", "SpecError": "sweeps",
+              # real robots (issue 13): Pinocchio imported on first use
+              "robot_model": "robots"}
 __all__ += list(_MODELFILE)
 
 

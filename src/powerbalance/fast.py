@@ -100,6 +100,7 @@ from ._numba_compat import cache_wrapper_address
 from ._validation import (integer_arg, max_step_arg, nonnegative_scalar, output_times, positive_scalar,
                           reject_unknown, tolerance_arg)
 from .control import CertaintyEquivalentController
+from .estimators import _fields
 from .estimators import _kernels as K
 from .estimators.base import AbstractEstimator
 from .estimators.gd import GDEstimator
@@ -520,7 +521,7 @@ def _fingerprint(obj) -> str:
 
 
 #: Part of every generated file's key: bump it when the way the file is written or loaded changes.
-_CACHE_FORMAT = "pbfast-3"
+_CACHE_FORMAT = "pbfast-4"
 
 
 def _generated_file(src: str, globals_: dict) -> str | None:
@@ -699,8 +700,10 @@ def _assembly_maps(regression: FilteredRegression):
 class _Layout:
     """Sizes and offsets of the state ``a``, the constants ``P`` and the work array ``W``."""
 
-    def __init__(self, plant, regression, gd, n_est, q_used, ch_src, ch_high):
-        """``n_est``: size of the estimate carried in ``a`` (``q`` for G+D, ``p`` for the gradient)."""
+    def __init__(self, plant, regression, gd, n_est, q_used, ch_src, ch_high, n_params=2, o_out=0):
+        """``n_est``: size of the estimator state carried in ``a`` (``q`` for G+D, ``p`` for the gradient,
+        the whole state for an estimator inside the block); ``n_params``: its constants in ``P`` (G+D: set
+        here); ``o_out``: offset of the estimate (what the controller sees) within it."""
         self.n, self.m, self.n_p, self.nE = plant.n, plant.m, plant.n_p, plant.n_sources
         self.q_pl = plant.q
         self.r = regression.filter.order
@@ -712,6 +715,7 @@ class _Layout:
         self.gd = gd
         self.q = n_est if gd else 0
         self.ne = n_est                                    # estimate held in a
+        self.o_out = o_out
         self.nb = self.p + self.p ** 2 if gd else 0        # first stage (theta_g, Phi)
         self.na = self.n + self.nz + self.ne
         self.q_used = q_used
@@ -722,7 +726,7 @@ class _Layout:
         self.o_B = o; o += self.r
         self.o_C = o; o += self.r
         self.o_est = o
-        o += (2 + self.q * self.p + self.p) if gd else 2
+        o += (2 + self.q * self.p + self.p) if gd else n_params
         self.nP = o
         w = 0
         self.o_u = w; w += self.m
@@ -737,7 +741,7 @@ class _Layout:
         self.nW = w
 
 
-def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map):
+def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map, field=None):
     """Generate and compile the model, filter and assembly code for these objects.
 
     Functions (structure as literals, numbers in the constant array ``P``):
@@ -749,7 +753,10 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     * ``signals(y, out, P, W)`` -- ``F[.]``, ``pF[.]`` and the assembly of ``(Y, Omega)``;
     * ``signals_rate(y, F, P, sd)`` -- ``d/dt (Y, Omega)`` along the field ``F``;
     * ``est_rows(y, P, bd, W, out)`` -- the estimate rows (eq. (thet) with
-      ``bd = (Delta, calY)``, or eq. (graest));
+      ``bd = (Delta, calY)``, eq. (graest), or the whole field of an estimator
+      inside the block, ``field = (kernel, mix, params, n1)`` of
+      :meth:`~powerbalance.estimators.mixing.MixingEstimator.compiled_field`);
+    * ``delta_at(y, P, W, out)`` -- ``Delta`` of the estimator state into ``out[0]``;
     * ``model(op, t, y, P, bd, W, out)`` -- the single entry the driver calls,
       dispatching on ``op`` to the functions above (compiled with an explicit
       signature; the others are inlined into it).
@@ -858,9 +865,13 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     used[zero] = False
     ch_src = np.flatnonzero(used).astype(np.int64)
     ch_high = ch_src >= regression.n_low
-    est_size = est0.size
-    L = _Layout(plant, regression, gd, est_size, th_used0.size, ch_src, ch_high)
+    if field is None:
+        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high)
+    else:
+        L = _Layout(plant, regression, gd, field[3] + est0.size, th_used0.size, ch_src, ch_high,
+                    n_params=field[2].size, o_out=field[3])
     r, nz, ne = L.r, L.nz, L.ne
+    o_e = n + nz + L.o_out                 # the estimate (controller's input) in y
 
     def sl(name, o, k):
         return f"{name}[{o}:{o + k}]"
@@ -868,7 +879,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     # plant_rows
     cg.emit("", 0)
     cg.emit("def plant_rows(t, y, P, W, out):", 0)
-    cg.emit(f"model_eval(t, y[0:{n}], y[{n + nz}:{n + nz + ne}], {sl('P', L.o_theta, L.q_pl)}, {sl('P', L.o_E, nE)}, "
+    cg.emit(f"model_eval(t, y[0:{n}], y[{o_e}:{n + nz + ne}], {sl('P', L.o_theta, L.q_pl)}, {sl('P', L.o_E, nE)}, "
             f"{sl('W', L.o_u, m)}, {sl('W', L.o_up, n_p)}, {sl('W', L.o_yp, n_p)}, {sl('W', L.o_dx, n)}, "
             f"{sl('W', L.o_v, L.nch_full)}, {sl('W', L.o_thu, L.q_used)}, W)")
     cg.emit(f"for _i in range({n}):")
@@ -885,7 +896,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
 
     cg.emit("", 0)
     cg.emit("def control_at(t, y, P, W):", 0)
-    cg.emit(f"control(t, y[0:{n}], y[{n + nz}:{n + nz + ne}], {sl('W', L.o_u, m)}, {sl('W', L.o_thu, L.q_used)}, W)")
+    cg.emit(f"control(t, y[0:{n}], y[{o_e}:{n + nz + ne}], {sl('W', L.o_u, m)}, {sl('W', L.o_thu, L.q_used)}, W)")
     cg.emit("return")
 
     # signals: filtered values and assembly
@@ -959,10 +970,31 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
             cg.emit("_Gh = np.asarray(_Gh, dtype=np.float64)")
         cg.emit(f"_second_stage_field_into(bd[0], bd[1:{1 + p}], _Gh, P[{L.o_est + 2}:{L.o_est + 2 + q * p}], "
                 f"{q}, P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
-    else:
+    elif field is None:
         cg.const("_gradient_field_into", K.gradient_field_into)
         cg.emit(f"_gradient_field_into(y[{n + nz}:{n + nz + ne}], W[{L.o_Y}:{L.o_Y + my}], "
                 f"W[{L.o_Om}:{L.o_Om + p * my}], {my}, P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
+    else:
+        q_e = est0.size
+        cg.const("_est_field", field[0])
+        G0 = _probe("G", G_disp, (est0.copy(),))
+        cg.emit("_S = W")
+        if not cg.value("_Gh", "G", G_disp, f"y[{o_e}:{n + nz + ne}]", _probes((est0.copy(),)), G0):
+            cg.emit("_Gh = np.asarray(_Gh, dtype=np.float64)")
+        cg.emit(f"_est_field(y[{n + nz}:{n + nz + ne}], W[{L.o_Y}:{L.o_Y + my}], W[{L.o_Om}:{L.o_Om + p * my}], "
+                f"{sl('P', L.o_est, field[2].size)}, {p}, {my}, {q_e}, _Gh, {cg.buffer('mix', _fields.SCRATCH(p))}, "
+                f"out[{n + nz}:{n + nz + ne}])")
+    cg.emit("return")
+
+    cg.emit("", 0)
+    cg.emit("def delta_at(y, P, W, out):", 0)
+    if field is None:
+        cg.emit("out[0] = 0.0")
+    else:
+        cg.const("_est_mix", field[1])
+        cg.emit("_S = W")
+        cg.emit(f"out[0] = _est_mix(y[{n + nz}:{n + nz + ne}], {sl('P', L.o_est, field[2].size)}, {p}, "
+                f"{est0.size}, {cg.buffer('mix_d', _fields.SCRATCH(p))})")
     cg.emit("return")
 
     # the one function the driver calls: model(op, t, y, P, bd, W, out)
@@ -980,16 +1012,18 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     cg.emit("est_rows(y, P, bd, W, out)", 2)
     cg.emit("elif op == 4:      # d/dt (Y, Omega) into out, along the field passed as bd")
     cg.emit("signals_rate(y, bd, P, W, out)", 2)
+    cg.emit("elif op == 6:      # Delta of the estimator state into out[0]")
+    cg.emit("delta_at(y, P, W, out)", 2)
     cg.emit("else:              # control and th_used into W")
     cg.emit("control_at(t, y, P, W)", 2)
     cg.emit("return")
     _, model_t = _driver_signature()
     names = ["model_eval", "control", "high_inputs", "plant_rows", "control_at", "signals", "signals_rate", "est_rows",
-             "model"]
+             "delta_at", "model"]
     cg.const("_SCR0", L.nW)            # scratch buffers of the allocation-free calls follow the fixed layout
     L.nW += cg.scratch_size
     funcs, src = cg.compile(names, inline=("model_eval", "control", "high_inputs", "plant_rows", "control_at",
-                                           "signals", "signals_rate", "est_rows"),
+                                           "signals", "signals_rate", "est_rows", "delta_at"),
                             signatures={"model": model_t.signature})
     cache_wrapper_address(funcs["model"], model_t.signature)
     info = dict(zero_channels=zero, E0=E0, source=src, th_used0=th_used0,
@@ -1699,7 +1733,11 @@ def _write_outputs(model, gd, t, h, t_new, k_out, t_eval, a, a1, F0, F1, U, Hd, 
                 out_thu[k_out, i] = thu_end[i]
             for i in range(nsg):
                 sgbuf[i] = sig_end[i]
-            out_delta[k_out] = bd[0]
+            if gd:
+                out_delta[k_out] = bd[0]
+            else:
+                model(6, t_new, Ys, P, W, W, Ft)
+                out_delta[k_out] = Ft[0]
         else:
             if not prepared:
                 _dense_prepare(Hd, U, na, Kd)
@@ -1718,6 +1756,8 @@ def _write_outputs(model, gd, t, h, t_new, k_out, t_eval, a, a1, F0, F1, U, Hd, 
                 model(2, 0.0, Ys, P, W, W, Ft)
                 for i in range(nsg):
                     sgbuf[i] = W[dims[14] + i]
+                model(6, to, Ys, P, W, W, Ft)
+                out_delta[k_out] = Ft[0]
         out_t[k_out] = to
         for i in range(n):
             out_x[k_out, i] = Ys[i]
@@ -1739,15 +1779,16 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
     gd = dims[20] != 0
     ns = tv.shape[1]
     na = n + nz + ne
-    nc = n + ne
+    o_out = dims[21 + dims[9]]            # the first o_out estimator states feed only the estimate's rows
+    nc = n + ne - o_out
     theta_g0 = P[o_est + 2 + q * p:o_est + 2 + q * p + p].copy() if gd else np.zeros(p)
     nsg = my + p * my
 
     core = np.empty(nc, dtype=np.int64)
     for i in range(n):
         core[i] = i
-    for i in range(ne):
-        core[n + i] = n + nz + i
+    for i in range(ne - o_out):
+        core[n + i] = n + nz + o_out + i
     a = y0.copy()
     b = b0.copy()
     F0 = np.empty(na)
@@ -1823,7 +1864,7 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
     autonomous = opts[11] != 0.0
     ns = tm.shape[0]
     na = n + nz + ne
-    nc = n + ne
+    nc = core.shape[0]
     N = t_eval.shape[0]
     gamma_g = P[o_est]
     nsg = my + p * my
@@ -2085,7 +2126,8 @@ _PREDICTOR_POINTS = 4  # points of the first-stage predictor (the last collocati
 
 def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: AbstractEstimator,
                   controller: CertaintyEquivalentController, *, theta, x0, t_final: float, sources=None,
-                  t_eval=None, n_points: int = 2001, rtol: float = 3e-7, atol: float = 3e-9, dt: float | None = None,
+                  t_eval=None, n_points: int = 2001, rtol: float | None = None, atol: float | None = None,
+                  dt: float | None = None,
                   first_step: float = 1e-5, max_step: float = np.inf, min_step: float = 1e-12,
                   corr_tol: float = 0.3, method: str = "rodas5p", max_steps: int = 10_000_000,
                   theta_true_estimate=None, settings: dict | None = None, **kwargs) -> SimulationResult:
@@ -2108,11 +2150,14 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     t_eval : array_like, optional
         Output times (finite, strictly increasing, from 0, at most ``t_final``);
         default ``n_points`` (an integer >= 2) equally spaced on ``[0, t_final]``.
-    rtol, atol : float
+    rtol, atol : float, optional
         Tolerances of the local error estimates (smooth block, first stage and
         the prediction of the first stage inside a step), on every state
-        component. The defaults give ``|theta_hat - ref| < 5e-7`` and
-        ``|x - ref| < 1e-5`` on the paper's circuit (BENCHMARKS.md).
+        component. Defaults: ``3e-7, 3e-9`` (G+D, gradient), ``3e-8, 3e-10`` for
+        an estimator in the Rosenbrock block (LS+D, DREM: their Jacobian leaves
+        out the first stage's effect on ``theta_hat``, which costs accuracy per
+        step). They give ``|theta_hat - ref| < 5e-7`` and ``|x - ref| < 1e-5``
+        on the paper's circuit (BENCHMARKS.md).
     dt : float, optional
         Fixed step instead of error control (the outputs are interpolated as
         in the adaptive mode). Both methods are L-stable for linear problems, but
@@ -2161,8 +2206,9 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     """
     reject_unknown("simulate_fast", kwargs)
     t_final = positive_scalar("t_final", t_final)
-    rtol = tolerance_arg("rtol", rtol)
-    atol = tolerance_arg("atol", atol)
+    in_block = not isinstance(estimator, (GDEstimator, GradientEstimator))
+    rtol = tolerance_arg("rtol", (3e-8 if in_block else 3e-7) if rtol is None else rtol)
+    atol = tolerance_arg("atol", (3e-10 if in_block else 3e-9) if atol is None else atol)
     first_step = positive_scalar("first_step", first_step)
     max_step = max_step_arg(max_step)
     min_step = nonnegative_scalar("min_step", min_step)
@@ -2180,13 +2226,18 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     if getattr(estimator, "projection", None) is not None:
         raise FastCompileError("engine='fast': the estimator's parameter projection is not implemented in the "
                                "compiled loop; use engine='scipy' or projection=None")
+    field = None
     if isinstance(estimator, GDEstimator):
         gd = True
     elif isinstance(estimator, GradientEstimator):
         gd = False
     else:
-        raise FastCompileError(f"engine='fast': estimator of type {type(estimator).__name__} is not supported "
-                               "(GDEstimator and GradientEstimator are); use engine='scipy'")
+        gd = False
+        try:
+            field = estimator.compiled_field()
+        except (AttributeError, TypeError) as exc:
+            raise FastCompileError(f"engine='fast': estimator of type {type(estimator).__name__} is not supported "
+                                   f"({exc}); use engine='scipy'") from None
     loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources)
     s0 = loop.start(x0)
     n = plant.n
@@ -2195,7 +2246,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     est0 = estimator.output(e0).copy()
 
     t_build = time.perf_counter()
-    funcs, L, info = _build(plant, regression, estimator, controller, sources, est0, x0, loop.theta, gd)
+    funcs, L, info = _build(plant, regression, estimator, controller, sources, est0, x0, loop.theta, gd, field)
     t_build = time.perf_counter() - t_build
 
     p, my, r = L.p, L.my, L.r
@@ -2217,12 +2268,14 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     P[L.o_C:L.o_C + r] = F.C
     if gd:
         P[L.o_est:L.o_est + estimator._params.size] = estimator._params
+    elif field is not None:
+        P[L.o_est:L.o_est + field[2].size] = field[2]
     else:
         P[L.o_est:L.o_est + 2] = (0.0, estimator.gamma)
     W = np.zeros(L.nW)
     dims = np.array([n, L.nz, L.ne, L.nb, p, L.q, L.m, my, L.q_used, L.nch, r, max_steps,
                      L.o_u, L.o_thu, L.o_Y, L.o_Om, L.o_v, L.nch_full, L.o_est, L.o_A, int(gd)]
-                    + L.ch_src.tolist(), dtype=np.int64)
+                    + L.ch_src.tolist() + [L.o_out], dtype=np.int64)
     opts = np.array([tab.gamma, rtol, atol, first_step, min(max_step, t_final), min_step,
                      0.0 if dt is None else dt, 0.0, corr_tol, _RADAU_U1, 1.0 / (tab.order_err + 1),
                      1.0 if info["autonomous"] else 0.0, float(_PREDICTOR_POINTS)])
@@ -2271,8 +2324,11 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
             nonfinite = dict(signal="state or estimate", t=float(sl["t"][-1]) if k else 0.0,
                              t_last_step=float(sl["t"][-1]) if k else 0.0)
     xs = _x_star_on(controller, sl["t"], n)
+    if field is not None:           # the estimator's whole state was integrated: report its estimate
+        sl["est"] = sl["est"][:, L.o_out:]
     settings = dict(settings or {}, engine="fast",
                     method=f"{tab.name} (x, z, estimate) + Radau IIA (first stage)" if gd else tab.name,
+                    scheme="partitioned G+D" if gd else "estimator in the Rosenbrock block",
                     rtol=rtol, atol=atol, dt=dt, first_step=first_step, max_step=max_step, min_step=min_step,
                     corr_tol=corr_tol,
                     h_min_used=float(fstate[1]) if np.isfinite(fstate[1]) else None, h_max_used=float(fstate[2]),
@@ -2280,7 +2336,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
                     build_seconds=t_build, run_seconds=t_run)
     return SimulationResult(
         t=sl["t"], x=sl["x"], u=sl["u"], theta_hat=sl["est"], theta_used=sl["thu"],
-        delta=sl["delta"] if gd else None, y=sl["y"], omega=sl["om"].reshape(-1, p, my), x_star=xs,
+        delta=sl["delta"] if gd or field is not None else None, y=sl["y"], omega=sl["om"].reshape(-1, p, my), x_star=xs,
         theta_true=None if theta_true_estimate is None else np.asarray(theta_true_estimate, dtype=float),
         status=status, message=message, nfev=int(counters[2]), njev=int(counters[3]), nlu=int(counters[4]),
         nsteps=int(counters[0]), engine="fast", settings=settings, nonfinite=nonfinite)
@@ -2351,21 +2407,22 @@ def _regression_key(regression):
     return ("other", id(regression))
 
 
-def _build(plant, regression, estimator, controller, sources, est0, x0, theta, gd):
+def _build(plant, regression, estimator, controller, sources, est0, x0, theta, gd, field=None):
     """Generated and compiled model code, cached on the identity of the user's functions and the structure."""
-    G = estimator.G if gd else None
+    G = estimator.G if gd or field is not None else None
+    kernels = None if field is None else (field[0], field[1], field[2].size, field[3])
     src_key = sources if callable(sources) else ("const", None if sources is None else np.size(sources))
     key = (plant.f, plant.g, plant.h, plant.j, plant.n, plant.m, plant.n_p, plant.q, controller.beta,
            controller.recover, src_key, _regression_key(regression), regression.filter.order,
-           regression.n_low, regression.n_high, regression.p, regression.m, G, gd, est0.size, estimator.p)
+           regression.n_low, regression.n_high, regression.p, regression.m, G, gd, est0.size, estimator.p, kernels)
     hit = _DRIVER_CACHE.get(key)
     if hit is None:
         Om_map, Y_map = _assembly_maps(regression)
         G_disp = None
-        if gd:
+        if G is not None:
             G_disp = _as_dispatcher("G", G)
             _probe("G", G_disp, (est0.copy(),))
-        hit = _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map)
+        hit = _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map, field)
         _DRIVER_CACHE[key] = hit
     funcs, L, info = hit
     info = dict(info)

@@ -20,6 +20,7 @@ __all__ = [
     "phi1_times",
     "lu_factor_inplace",
     "lu_solve_inplace",
+    "sym_eig_into",
 ]
 
 
@@ -311,3 +312,63 @@ def lu_solve_inplace(LU, piv, b):
         for j in range(i + 1, n):
             s -= LU[i, j] * b[j]
         b[i] = s / LU[i, i]
+
+
+@njit(cache=True)
+def sym_eig_into(A, p, lam, V):
+    """Eigen-decomposition ``A = V diag(lam) V^T`` of a small symmetric matrix by cyclic Jacobi rotations.
+
+    ``A`` flat (p*p, row major) is overwritten (it ends diagonal); ``lam`` (p)
+    receives the eigenvalues (unordered) and ``V`` flat (p*p) the orthonormal
+    eigenvectors as columns. Allocation-free, so it runs inside code compiled
+    without reference counting. Jacobi's method is backward stable and
+    determines small eigenvalues of a positive semidefinite matrix to high
+    relative accuracy (Demmel & Veselic, SIAM J. Matrix Anal. Appl. 13, 1992),
+    which the mixing of LS+D and DREM needs in barely excited directions.
+    Sweeps stop when the off-diagonal mass is below ``(eps ||A||_F)^2`` (at most 60).
+    """
+    for i in range(p):
+        for j in range(p):
+            V[i * p + j] = 1.0 if i == j else 0.0
+    for _sweep in range(60):
+        off = 0.0
+        tot = 0.0
+        for i in range(p):
+            tot += A[i * p + i] * A[i * p + i]
+            for j in range(i + 1, p):
+                off += A[i * p + j] * A[i * p + j]
+        if off <= 1.2e-32 * (tot + 2.0 * off):
+            break
+        for i in range(p - 1):
+            for j in range(i + 1, p):
+                apq = A[i * p + j]
+                if apq == 0.0:
+                    continue
+                tau = (A[j * p + j] - A[i * p + i]) / (2.0 * apq)
+                if abs(tau) > 1e150:
+                    t = 0.5 / tau
+                else:
+                    t = 1.0 / (abs(tau) + np.sqrt(1.0 + tau * tau))
+                    if tau < 0.0:
+                        t = -t
+                c = 1.0 / np.sqrt(1.0 + t * t)
+                s = t * c
+                for k in range(p):
+                    aki = A[k * p + i]
+                    akj = A[k * p + j]
+                    A[k * p + i] = c * aki - s * akj
+                    A[k * p + j] = s * aki + c * akj
+                for k in range(p):
+                    aik = A[i * p + k]
+                    ajk = A[j * p + k]
+                    A[i * p + k] = c * aik - s * ajk
+                    A[j * p + k] = s * aik + c * ajk
+                A[i * p + j] = 0.0
+                A[j * p + i] = 0.0
+                for k in range(p):
+                    vki = V[k * p + i]
+                    vkj = V[k * p + j]
+                    V[k * p + i] = c * vki - s * vkj
+                    V[k * p + j] = s * vki + c * vkj
+    for i in range(p):
+        lam[i] = A[i * p + i]

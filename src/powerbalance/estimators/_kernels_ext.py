@@ -28,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ._fields import spectral_mixing_flat
 from ._kernels import (BAD_INPUT, BAD_RESULT, OK, all_finite, gd_first_stage, gd_second_stage,
                        gradient_update, make_jacobian, mixing)
 
@@ -195,43 +196,18 @@ def spectral_mixing(M, N, s, psi, saturate, calY):
 
     Both are ``calY = sum_i c_i v_i v_i^T N`` with ``c_i lambda_i = Delta``, so
     ``N = M G`` gives ``calY = Delta G`` to rounding. The eigen-decomposition is
-    accurate to ``eps ||M||`` in each eigenvalue, where cofactors of an
-    ill-conditioned ``M`` would lose ``Delta`` entirely (error ``eps ||M||^p``).
-    A vanishing denominator (``psi`` underflowed with ``M`` singular) gives
-    ``Delta = 0``, ``calY = 0``: no update, never NaN.
+    Jacobi's (:func:`powerbalance.linalg.sym_eig_into`), accurate to rounding
+    *relative* to each eigenvalue of a positive semidefinite ``M``: measured on
+    graded 1x1..8x8 matrices, ``Delta`` to 2e-11 relative against 60-digit
+    arithmetic, where LAPACK's ``eigh`` (error ``eps ||M||`` per eigenvalue) was
+    off by up to 2.4 %, and cofactors of an ill-conditioned ``M`` lose ``Delta``
+    entirely. A vanishing denominator (``psi`` underflowed with ``M`` singular)
+    gives ``Delta = 0``, ``calY = 0``: no update, never NaN. The arithmetic is
+    :func:`._fields.spectral_mixing_flat`, shared with the compiled engine.
     """
     p = M.shape[0]
-    lam, V = np.linalg.eigh(M)
-    r = np.empty(p)
-    d = np.empty(p)
-    for i in range(p):
-        mu = s * lam[i]
-        if mu < 0.0:
-            mu = 0.0
-        if saturate:
-            d[i] = mu + psi
-            r[i] = mu / d[i] if d[i] > 0.0 else 0.0
-        else:
-            d[i] = 1.0
-            r[i] = mu
-    delta = 1.0
-    for i in range(p):
-        delta *= r[i]
-    for i in range(p):
-        calY[i] = 0.0
-    for i in range(p):
-        if not d[i] > 0.0:
-            continue
-        c = s / d[i]
-        for j in range(p):
-            if j != i:
-                c *= r[j]
-        vN = 0.0
-        for k in range(p):
-            vN += V[k, i] * N[k]
-        for k in range(p):
-            calY[k] += c * vN * V[k, i]
-    return delta
+    return spectral_mixing_flat(np.ascontiguousarray(M).ravel(), N, s, psi, saturate, p, calY,
+                                np.empty(2 * p * p + 2 * p))
 
 
 # ----------------------------------------------------------------------------- first stages

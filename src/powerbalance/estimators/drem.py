@@ -7,6 +7,7 @@ from typing import Callable
 import numpy as np
 
 from .._validation import nonnegative_scalar, positive_scalar, reject_unknown
+from . import _fields as FK
 from . import _kernels_ext as KX
 from .mixing import MixingEstimator
 
@@ -80,6 +81,8 @@ class DREMEstimator(MixingEstimator):
 
     _first_stage_kernel = staticmethod(KX.drem_first_stage)
     _mix_kernel = staticmethod(KX.drem_mix)
+    _field_kernel = staticmethod(FK.drem_field)
+    _field_mix = staticmethod(FK.drem_mix)
 
     def __init__(self, *, G: Callable, T, P, a, gamma, theta0, mu=1.0, scale=None,
                  G_jacobian: Callable | None = None, projection=None, **kwargs):

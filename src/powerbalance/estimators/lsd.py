@@ -7,6 +7,7 @@ from typing import Callable
 import numpy as np
 
 from .._validation import as_vector, nonnegative_scalar, positive_scalar, reject_unknown
+from . import _fields as FK
 from . import _kernels_ext as KX
 from .mixing import MixingEstimator
 
@@ -107,6 +108,8 @@ class LSDEstimator(MixingEstimator):
 
     _first_stage_kernel = staticmethod(KX.lsd_first_stage)
     _mix_kernel = staticmethod(KX.lsd_mix)
+    _field_kernel = staticmethod(FK.lsd_field)
+    _field_mix = staticmethod(FK.lsd_mix)
 
     def __init__(self, *, G: Callable, T, P, f0, gamma, theta0, beta=0.0, theta_g0=None,
                  G_jacobian: Callable | None = None, projection=None, **kwargs):

@@ -205,6 +205,32 @@ class MixingEstimator(AbstractEstimator):
             d_th = tangent_checked(self.projection, th, d_th, self._W)
         return np.concatenate([d_first, d_th])
 
+    #: compiled continuous field and mixing of the state (:mod:`._fields`), None where the engine has none
+    _field_kernel = None
+    _field_mix = None
+
+    def compiled_field(self):
+        """``(field, mix, params, n1)``: the compiled continuous field the compiled engine integrates.
+
+        ``field(state, y, omega, params, p, m, q, G_hat, scratch, out) -> Delta``
+        writes :meth:`rhs` (first stage and eq. (thet)) into ``out`` and
+        ``mix(state, params, p, q, scratch) -> Delta`` (signatures and scratch size in
+        :mod:`powerbalance.estimators._fields`); ``params`` is a copy of the
+        estimator's constants and ``n1`` the size of the first stage (``theta_hat``
+        is ``state[n1:]``).
+
+        Raises
+        ------
+        TypeError
+            The estimator has no compiled field (G+D runs in its own partitioned
+            scheme) or has a parameter projection.
+        """
+        if self._field_kernel is None:
+            raise TypeError(f"{type(self).__name__} has no compiled continuous field")
+        if self.projection is not None:
+            raise TypeError("the parameter projection is not part of the compiled field")
+        return self._field_kernel, self._field_mix, self._params.copy(), self._n1
+
     # -- sampled-data face ---------------------------------------------
     def _box_offset(self) -> int:
         return self._params.size if type(self.projection) is Box else -1
