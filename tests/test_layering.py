@@ -75,7 +75,7 @@ for rank, units in enumerate([
         ["filters", "filterbank", "model", "estimators", "control", "inputs", "noise", "diagnostics", "_into"],
         ["regression"],
         ["loop", "simulate", "results"],
-        ["fast", "identification", "symbolic", "modelfile", "examples", "robustness", "sweeps"],
+        ["fast", "identification", "symbolic", "modelfile", "examples", "robustness", "sweeps", "robots"],
         ["plotting"],
         ["cli", "__main__"]]):
     for u in units:
