@@ -78,3 +78,53 @@ def test_expm_small_and_phi1(rng):
     np.testing.assert_allclose(phi1_times(J, v, h), ref, rtol=1e-12)
     # singular J: phi1(0) = 1
     np.testing.assert_allclose(phi1_times(np.zeros((2, 2)), v, h), h * v, rtol=1e-15)
+
+
+@pytest.mark.parametrize("p", [1, 2, 3, 5, 8])
+def test_sym_eig_into_decomposes_graded_psd_matrices(p):
+    from powerbalance.linalg import sym_eig_into
+
+    rng = np.random.default_rng(p)
+    for _ in range(20):
+        B = rng.standard_normal((p, p)) * rng.lognormal(0, 3, size=(p, 1))
+        A = B @ B.T
+        a, lam, V = A.ravel().copy(), np.zeros(p), np.zeros(p * p)
+        sym_eig_into(a, p, lam, V)
+        V = V.reshape(p, p)
+        assert np.abs(V.T @ V - np.eye(p)).max() < 1e-13
+        assert np.abs(V @ np.diag(lam) @ V.T - A).max() < 1e-13 * np.abs(A).max()
+
+
+def test_spectral_mixing_is_accurate_on_graded_matrices():
+    """Delta = det M / det(M + psi I) against 60-digit arithmetic (LAPACK's eigh was off by up to 2.4 % here)."""
+    mp = pytest.importorskip("mpmath")
+    from powerbalance.estimators import _kernels_ext as KX
+
+    mp.mp.dps = 60
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for p in (2, 3, 5, 8):
+        for _ in range(10):
+            B = rng.standard_normal((p, p)) * rng.lognormal(0, 3, size=(p, 1))
+            A = B @ B.T
+            d = KX.spectral_mixing(A, rng.standard_normal(p), 1.0, 1e-3, True, np.zeros(p))
+            Am = mp.matrix(A.tolist())
+            exact = mp.det(Am) / mp.det(Am + mp.mpf("1e-3") * mp.eye(p))
+            worst = max(worst, float(abs(d - exact) / abs(exact)))
+    assert worst < 1e-9
+
+
+def test_spectral_mixing_large_p_path_agrees():
+    """Above p = 12 the sampled face mixes through LAPACK; on a well-conditioned M both paths agree."""
+    from powerbalance.estimators import _fields as F
+    from powerbalance.estimators import _kernels_ext as KX
+
+    rng = np.random.default_rng(1)
+    p = 16
+    B = rng.standard_normal((p, 3 * p))
+    A, N = B @ B.T, rng.standard_normal(p)
+    c1, c2 = np.zeros(p), np.zeros(p)
+    d1 = KX.spectral_mixing(A, N, 1.0, 0.5, True, c1)
+    d2 = F.spectral_mixing_flat(A.ravel(), N, 1.0, 0.5, True, p, c2, np.zeros(F.SCRATCH(p)))
+    assert d1 == pytest.approx(d2, rel=1e-10)
+    np.testing.assert_allclose(c1, c2, rtol=1e-8, atol=1e-12)

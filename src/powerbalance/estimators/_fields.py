@@ -67,25 +67,34 @@ def spectral_mixing_flat(M, N, s, psi, saturate, p, calY, scratch):
         for j in range(p):
             A[i * p + j] = 0.5 * (M[i * p + j] + M[j * p + i])
     sym_eig_into(A, p, lam, V)
+    return mix_from_eig(lam, V, N, s, psi, saturate, p, calY, A)
+
+
+@njit(cache=True)
+def mix_from_eig(lam, V, N, s, psi, saturate, p, calY, d):
+    """``Delta`` and ``calY`` from the eigenpairs ``(lam, V)`` (V flat, eigenvectors as columns) of ``M``.
+
+    ``lam`` is overwritten with the factors ``r_i``; ``d`` (p) is scratch.
+    """
     delta = 1.0
     for i in range(p):
         mu = s * lam[i]
         if mu < 0.0:
             mu = 0.0
         if saturate:
-            d = mu + psi
-            lam[i] = mu / d if d > 0.0 else 0.0        # r_i
-            A[i] = d                                   # d_i (A is free after the decomposition)
+            dd = mu + psi
+            lam[i] = mu / dd if dd > 0.0 else 0.0      # r_i
+            d[i] = dd
         else:
             lam[i] = mu
-            A[i] = 1.0
+            d[i] = 1.0
         delta *= lam[i]
     for k in range(p):
         calY[k] = 0.0
     for i in range(p):
-        if not A[i] > 0.0:
+        if not d[i] > 0.0:
             continue
-        c = s / A[i]
+        c = s / d[i]
         for j in range(p):
             if j != i:
                 c *= lam[j]

@@ -28,9 +28,11 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._fields import spectral_mixing_flat
+from ._fields import mix_from_eig, spectral_mixing_flat
 from ._kernels import (BAD_INPUT, BAD_RESULT, OK, all_finite, gd_first_stage, gd_second_stage,
                        gradient_update, make_jacobian, mixing)
+
+_JACOBI_MAX = 12      # largest p mixed through Jacobi's eigen-decomposition in the sampled face
 
 # ----------------------------------------------------------------------------- second stage + projection
 
@@ -204,10 +206,15 @@ def spectral_mixing(M, N, s, psi, saturate, calY):
     entirely. A vanishing denominator (``psi`` underflowed with ``M`` singular)
     gives ``Delta = 0``, ``calY = 0``: no update, never NaN. The arithmetic is
     :func:`._fields.spectral_mixing_flat`, shared with the compiled engine.
+    Above ``p = 12`` LAPACK's ``eigh`` is used instead (Jacobi's sweeps cost
+    ~5 ms at ``p = 60`` against 0.5 ms; measured).
     """
     p = M.shape[0]
-    return spectral_mixing_flat(np.ascontiguousarray(M).ravel(), N, s, psi, saturate, p, calY,
-                                np.empty(2 * p * p + 2 * p))
+    if p <= _JACOBI_MAX:
+        return spectral_mixing_flat(np.ascontiguousarray(M).ravel(), N, s, psi, saturate, p, calY,
+                                    np.empty(2 * p * p + 2 * p))
+    lam, V = np.linalg.eigh(0.5 * (M + M.T))
+    return mix_from_eig(lam, np.ascontiguousarray(V).ravel(), N, s, psi, saturate, p, calY, np.empty(p))
 
 
 # ----------------------------------------------------------------------------- first stages
