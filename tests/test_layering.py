@@ -75,7 +75,7 @@ for rank, units in enumerate([
         ["filters", "filterbank", "model", "estimators", "control", "inputs", "noise", "diagnostics", "_into"],
         ["regression"],
         ["loop", "simulate", "results"],
-        ["fast", "identification", "symbolic", "modelfile", "examples", "robustness", "sweeps", "robots"],
+        ["fast", "identification", "symbolic", "modelfile", "examples", "robustness", "sweeps", "robots", "pycontrol"],
         ["plotting"],
         ["cli", "__main__"]]):
     for u in units:
@@ -86,6 +86,7 @@ for rank, units in enumerate([
 LAZY_CONVENIENCE = {
     ("powerbalance.results", "powerbalance.plotting"): "SimulationResult.plot() delegates to plotting",
     ("powerbalance.identification.result", "powerbalance.plotting"): "Identification.plot() delegates to plotting",
+    ("powerbalance.results", "powerbalance.pycontrol"): "SimulationResult.to_control() delegates to pycontrol",
 }
 
 

@@ -45,7 +45,11 @@ _MODELFILE = {"load_model": "modelfile", "ModelFileError": "modelfile", "parse_e
               "sweep": "sweeps", "load_sweep": "sweeps", "sweep_figures": "sweeps", "SweepSpec": "sweeps",
               "SweepError": "sweeps", "SpecError": "sweeps",
               # real robots (issue 13): Pinocchio imported on first use
-              "robot_model": "robots"}
+              "robot_model": "robots",
+              # dynamic certainty-equivalent controllers (remark P1) and QSR supply rates (remark P2), issue 13
+              "DynamicController": "control",
+              "qsr_supply": "model",
+              "QSRSupply": "model"}
 __all__ += list(_MODELFILE)
 
 

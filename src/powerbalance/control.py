@@ -1,8 +1,10 @@
-"""Certainty-equivalent control ``u = beta(x, theta_hat, t)`` (Proposition 3).
+"""Certainty-equivalent control ``u = beta(x, theta_hat, t)`` (Proposition 3), static or dynamic (remark P1).
 
 :class:`AbstractInput` is what the loop of :mod:`powerbalance.simulate` takes
 from its input; the certainty-equivalent controller is one,
-:class:`powerbalance.inputs.OpenLoop` (an identification experiment) another.
+:class:`DynamicController` (a controller with its own state, e.g. integral
+action) another, :class:`powerbalance.inputs.OpenLoop` (an identification
+experiment) a third.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import numpy as np
 
 from ._validation import as_vector, integer_arg, real_array, reject_unknown
 
-__all__ = ["AbstractInput", "CertaintyEquivalentController"]
+__all__ = ["AbstractInput", "CertaintyEquivalentController", "DynamicController"]
 
 
 class AbstractInput(ABC):
@@ -102,3 +104,89 @@ class CertaintyEquivalentController(AbstractInput):
                 raise ValueError(f"x_star: expected a finite desired state, got {xs.tolist()} at t = {float(t):.6g}")
             return xs
         return np.asarray(self._x_star, dtype=float)
+
+
+class DynamicController(AbstractInput):
+    """Dynamic certainty-equivalent controller of remark P1: a controller with its own state ``xc``.
+
+    ``xc' = f_c(t, x, xc, theta_hat)``, ``u = h_c(t, x, xc, theta_hat)``: the
+    known-parameter dynamic law (e.g. PI, with ``xc`` the integral of the
+    error) applied with the estimate in place of ``theta``, as eq. (errsysada)
+    does for the static law ("follows verbatim", remark P1). The closed loop of
+    :func:`powerbalance.simulate` appends ``xc`` to its state; the result holds
+    it as ``result.xc`` (N, n_c). Only the scipy engine runs it (the compiled
+    ``engine="fast"`` loop has no controller state).
+
+    Parameters
+    ----------
+    f_c : callable ``(t, x, xc, theta) -> (n_c,)``
+        Controller dynamics.
+    h_c : callable ``(t, x, xc, theta) -> (m,)``
+        Controller output (the plant's controls).
+    n_c : int >= 1
+        Number of controller states.
+    xc0 : array_like (n_c,), optional
+        Initial controller state (default zeros).
+    m : int, optional
+        Number of controls; default the plant's (``h_c``'s shape is checked at every call).
+    x_star : callable ``t -> (n,)`` or array_like (n,), optional
+        Desired trajectory or set point (for results), as for
+        :class:`CertaintyEquivalentController`.
+    recover : callable, optional
+        Map from the estimator's output to the ``theta`` the laws take (identity by default).
+    names : sequence of str, optional
+        Names of the controller states (default ``xc[0]``, ...).
+    """
+
+    dynamic = True
+
+    def __init__(self, f_c: Callable, h_c: Callable, *, n_c: int, xc0=None, m: int | None = None, x_star=None,
+                 recover: Callable | None = None, names=None, **kwargs):
+        reject_unknown("DynamicController", kwargs)
+        for name, func, sig in (("f_c", f_c, "(t, x, xc, theta) -> (n_c,)"), ("h_c", h_c, "(t, x, xc, theta) -> (m,)")):
+            if not callable(func):
+                raise TypeError(f"{name}: expected a callable {sig}, got {type(func).__name__}")
+        self.n_c = integer_arg("n_c", n_c, 1)
+        self.m = None if m is None else integer_arg("m", m, 0)
+        self.xc0 = np.zeros(self.n_c) if xc0 is None else as_vector("xc0", xc0, self.n_c)
+        if not np.all(np.isfinite(self.xc0)):
+            raise ValueError(f"xc0: expected finite values, got {self.xc0.tolist()}")
+        if names is None:
+            names = [f"xc[{i}]" for i in range(self.n_c)]
+        elif isinstance(names, str) or len(names) != self.n_c or not all(isinstance(v, str) for v in names):
+            raise ValueError(f"names: expected {self.n_c} strings (one per controller state), got {names!r}")
+        self.names = list(names)
+        # x_star and recover are checked and stored exactly as for the static controller
+        self._static = CertaintyEquivalentController(lambda x, th, t: np.zeros(0), m=0, x_star=x_star,
+                                                     recover=recover)
+        self.f_c, self.h_c, self.recover = f_c, h_c, recover
+
+    def parameters(self, estimate) -> np.ndarray:
+        """The ``theta`` passed to ``f_c`` and ``h_c`` for a given estimator output."""
+        return self._static.parameters(estimate)
+
+    def x_star(self, t):
+        """Desired state at time ``t`` (None when not given)."""
+        return self._static.x_star(t)
+
+    def output(self, t, x, xc, estimate) -> np.ndarray:
+        """``u = h_c(t, x, xc, theta_hat)``."""
+        u = self.h_c(t, x, xc, self.parameters(estimate))
+        if type(u) is np.ndarray and u.dtype == np.float64:
+            return np.atleast_1d(u)
+        return np.atleast_1d(real_array("h_c (controller output)", u))
+
+    def derivative(self, t, x, xc, estimate) -> np.ndarray:
+        """``xc' = f_c(t, x, xc, theta_hat)``."""
+        d = self.f_c(t, x, xc, self.parameters(estimate))
+        if type(d) is np.ndarray and d.dtype == np.float64:
+            return np.atleast_1d(d)
+        return np.atleast_1d(real_array("f_c (controller dynamics)", d))
+
+    def __call__(self, x, estimate, t, xc=None) -> np.ndarray:
+        """``u = h_c(t, x, xc, theta_hat)``; ``xc`` is required (the control depends on the controller state)."""
+        if xc is None:
+            raise TypeError("DynamicController: the control depends on the controller state xc; call "
+                            "controller(x, theta_hat, t, xc=...) or output(t, x, xc, theta_hat), or run it in a "
+                            "loop that integrates xc (powerbalance.simulate)")
+        return self.output(t, x, as_vector("xc", xc, self.n_c), estimate)

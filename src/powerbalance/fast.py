@@ -2221,8 +2221,9 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     tab = _METHODS[method]
     t_eval = np.ascontiguousarray(output_times(t_eval, n_points, t_final, from_zero=True))
     if not isinstance(controller, CertaintyEquivalentController):
-        raise FastCompileError(f"engine='fast': an input of type {type(controller).__name__} (open loop) is not "
-                               "implemented in the compiled loop; use engine='scipy'")
+        what = ("a DynamicController (a controller with its own state, remark P1)"
+                if hasattr(controller, "n_c") else f"an input of type {type(controller).__name__} (open loop)")
+        raise FastCompileError(f"engine='fast': {what} is not implemented in the compiled loop; use engine='scipy'")
     if getattr(estimator, "projection", None) is not None:
         raise FastCompileError("engine='fast': the estimator's parameter projection is not implemented in the "
                                "compiled loop; use engine='scipy' or projection=None")

@@ -1,7 +1,8 @@
 """The adaptive closed loop as one vector field: plant, regression filters, estimator, controller (Proposition 3).
 
-:class:`ClosedLoop` stacks ``s = (x, z, e)`` (plant state, filter states,
-estimator state) and evaluates ``s' = F(t, s)`` along the data flow
+:class:`ClosedLoop` stacks ``s = (x, z, e, xc)`` (plant state, filter states,
+estimator state, and the state of a dynamic controller of remark P1, if any) and
+evaluates ``s' = F(t, s)`` along the data flow
 ``x -> (Y, Omega) -> estimator -> estimate -> controller -> plant input``.
 It checks, at every evaluation, the shapes returned by the user's functions
 (a wrong one raises ``ValueError`` naming the function, both shapes and ``t``)
@@ -15,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._validation import as_sources, as_vector, call_checked, real_array, reject_unknown
-from .control import AbstractInput, CertaintyEquivalentController
+from .control import AbstractInput, CertaintyEquivalentController, DynamicController
 from .estimators.base import AbstractEstimator
 from .inputs import OpenLoop
 from .model import Plant
@@ -31,6 +32,7 @@ SIGNAL_LABELS = {
     "e": "estimator state",
     "estimate": "theta_hat (estimator output)",
     "noise": "measurement_noise",
+    "xc": "xc (controller state)",
     "u": "u (controller output)",
     "E": "sources (E)",
     "y_p": "y_p (plant output h + j u_p)",
@@ -39,6 +41,7 @@ SIGNAL_LABELS = {
     "Omega": "Omega (regressor)",
     "dz": "regression filter inputs (dz/dt)",
     "de": "estimator rhs (d/dt of the estimator state)",
+    "dxc": "controller dynamics f_c (d/dt of the controller state)",
 }
 
 
@@ -91,7 +94,9 @@ def _called(name: str, func, args, t):
 class ClosedLoop:
     """Plant, regression, estimator and controller wired together (Proposition 3).
 
-    The flat state is ``[x (n), filter states, estimator state]``.
+    The flat state is ``[x (n), filter states, estimator state, controller state (n_c)]``; ``n_c = 0``
+    except for a :class:`~powerbalance.control.DynamicController` (remark P1), whose state follows
+    ``xc' = f_c(t, x, xc, theta_hat)`` and starts at its ``xc0``.
 
     Every evaluation checks the shapes of what the user's functions return
     (``f``, ``g``, ``h``, ``j``, the controller, ``sources``,
@@ -107,8 +112,9 @@ class ClosedLoop:
     plant : Plant
     regression : FilteredRegression  (PBEP or StandardLRE)
     estimator : AbstractEstimator    started from its current state
-    controller : CertaintyEquivalentController or OpenLoop (any AbstractInput)
-        The certainty-equivalent law, or a prescribed open-loop input (identification experiment).
+    controller : CertaintyEquivalentController, DynamicController or OpenLoop (any AbstractInput)
+        The certainty-equivalent law (static, or dynamic as in remark P1), or a prescribed open-loop
+        input (identification experiment).
     theta : array_like (q,)          true plant parameters
     sources : callable ``t -> (n_p - m,)`` or array_like, optional
         External sources ``E`` (remark on ports ``u_p = col(u, E)``).
@@ -132,13 +138,15 @@ class ClosedLoop:
         if estimator.p != regression.p:
             raise ValueError(f"estimator: expected a regressor of length p = {regression.p} "
                              f"(from the regression), got an estimator for p = {estimator.p}")
-        if controller.m != plant.m:
+        self._dynamic = isinstance(controller, DynamicController)
+        if controller.m != plant.m and not (self._dynamic and controller.m is None):
             raise ValueError(f"controller: expected m = {plant.m} controls, got m = {controller.m}")
         self.plant, self.regression, self.estimator, self.controller = plant, regression, estimator, controller
         self.theta = as_vector("theta", theta, plant.q)
         self._sources = as_sources(sources, plant.n_sources)
         self.n, self.nz = plant.n, regression.n_states
         self.ne = estimator.n_states
+        self.nc = controller.n_c if self._dynamic else 0
         if measurement_noise is not None:
             call_checked("measurement_noise", measurement_noise, (0.0,), (plant.n,))
         self._noise = measurement_noise
@@ -146,13 +154,14 @@ class ClosedLoop:
         # f, g, h, j are called (and their shapes checked) here unless the plant overrides Plant's maps
         self._plain_dynamics = type(plant).dynamics is Plant.dynamics
         self._plain_output = type(plant).output is Plant.output
-        self._u_name = "beta (controller)" if isinstance(controller, CertaintyEquivalentController) else "controller"
+        self._u_name = ("beta (controller)" if isinstance(controller, CertaintyEquivalentController) else
+                        "h_c (controller output)" if self._dynamic else "controller")
         xs = controller.x_star(0.0)
         if xs is not None:
             xs = np.asarray(xs, dtype=float)
             if xs.shape != (self.n,):
                 raise ValueError(f"x_star: expected shape ({self.n},) (the plant state), got shape {xs.shape}")
-        if isinstance(controller, CertaintyEquivalentController):
+        if isinstance(controller, (CertaintyEquivalentController, DynamicController)):
             est0 = estimator.output(estimator.state)
             th_used = np.asarray(_called("recover" if controller.recover is not None else "estimator output",
                                          controller.parameters, (est0,), 0.0))
@@ -180,18 +189,35 @@ class ClosedLoop:
 
     def _split(self, s):
         n, nz = self.n, self.nz
-        return s[:n], s[n:n + nz], s[n + nz:]
+        return s[:n], s[n:n + nz], s[n + nz:n + nz + self.ne]
 
-    def _controls(self, t, x, estimate):
-        u = _called(self._u_name, self.controller, (x, estimate, t), t)
+    def controller_state(self, s) -> np.ndarray:
+        """The dynamic controller's state ``xc`` in a flat state (empty for a static controller)."""
+        return s[self.n + self.nz + self.ne:]
+
+    def _controls(self, t, x, estimate, xc=None):
+        if self._dynamic:
+            u = _called(self._u_name, self.controller.output, (t, x, xc, estimate), t)
+        else:
+            u = _called(self._u_name, self.controller, (x, estimate, t), t)
         if u.shape != (self.plant.m,):
             raise _LoopShapeError(f"{self._u_name}: expected it to return shape ({self.plant.m},), got shape "
                                   f"{u.shape} at t = {float(t):.6g}")
         return u, np.concatenate([u, self.sources(t)])
 
-    def ports(self, t, x, e):
-        """Controls ``u`` and ports ``u_p = col(u, E)`` at state ``x``, estimator state ``e`` and time ``t``."""
-        return self._controls(t, x, self.estimator.output(e))
+    def ports(self, t, x, e, xc=None):
+        """Controls ``u`` and ports ``u_p = col(u, E)`` at state ``x``, estimator state ``e`` (and controller
+        state ``xc``, for a dynamic controller) and time ``t``."""
+        return self._controls(t, x, self.estimator.output(e), xc)
+
+    def _controller_field(self, t, x, xc, estimate) -> np.ndarray:
+        """``xc' = f_c(t, x, xc, theta_hat)`` with its shape checked."""
+        dxc = _real("f_c (controller dynamics)", _called("f_c (controller dynamics)", self.controller.derivative,
+                                                          (t, x, xc, estimate), t), t)
+        if dxc.shape != (self.nc,):
+            raise _LoopShapeError(f"f_c (controller dynamics): expected it to return shape ({self.nc},), got shape "
+                                  f"{dxc.shape} at t = {float(t):.6g}")
+        return dxc
 
     def dynamics(self, t, x, u_p) -> np.ndarray:
         """Plant field ``f(x, theta) + g(x, theta) u_p``, with the shapes of ``f`` and ``g`` checked."""
@@ -245,9 +271,10 @@ class ClosedLoop:
         """
         x0 = as_vector("x0", x0, self.n)
         e0 = self.estimator.state
+        xc0 = self.controller.xc0 if self._dynamic else np.zeros(0)
         xm = self.measured(0.0, x0)
         estimate = self.estimator.output(e0)
-        u, u_p = self._controls(0.0, xm if self._noisy_control else x0, estimate)
+        u, u_p = self._controls(0.0, xm if self._noisy_control else x0, estimate, xc0)
         y_p = self.output(0.0, xm, u_p)
         z0 = np.asarray(self.regression.initial_state(xm, u_p, y_p), dtype=float)
         for key, val in (("e", e0), ("estimate", estimate), ("noise", xm), ("u", u), ("E", u_p), ("y_p", y_p),
@@ -258,7 +285,7 @@ class ClosedLoop:
                                      f"{SIGNAL_LABELS['z']} is {np.asarray(val).tolist()}); expected a start where "
                                      "phi(x0) is finite (rescale the model's units?)")
                 raise ValueError(f"{SIGNAL_LABELS[key]}: expected finite values at t = 0, got {np.asarray(val)!r}")
-        return np.concatenate([x0, z0, e0])
+        return np.concatenate([x0, z0, e0, xc0])
 
     def start(self, x0) -> np.ndarray:
         """:meth:`initial_state` and one evaluation of :meth:`rhs` at t = 0; a bad shape or a non-finite
@@ -275,20 +302,28 @@ class ClosedLoop:
     def rhs(self, t, s) -> np.ndarray:
         """Closed-loop vector field (raises ``FloatingPointError`` naming the signal when it is non-finite)."""
         x, z, e = self._split(s)
+        xc = self.controller_state(s) if self._dynamic else None
         xm = self.measured(t, x)
         estimate = self.estimator.output(e)
-        u, u_p = self._controls(t, xm if self._noisy_control else x, estimate)
+        xu = xm if self._noisy_control else x
+        u, u_p = self._controls(t, xu, estimate, xc)
         if not np.isfinite(u_p).all():   # before it spreads (and numpy warns about it)
-            self._raise_nonfinite(t, x, (("x", x), ("e", e), ("estimate", estimate), ("noise", xm), ("u", u),
-                                      ("E", u_p)))
+            self._raise_nonfinite(t, x, (("x", x), ("e", e), ("xc", np.zeros(0) if xc is None else xc),
+                                      ("estimate", estimate), ("noise", xm), ("u", u), ("E", u_p)))
         y_p = self.output(t, xm, u_p)
         dx = self.dynamics(t, x, u_p)
         dz, Y, Om = self.regression.evaluate(z, xm, u_p, y_p)
         de = self.estimator.rhs(e, Y, Om)
-        ds = np.concatenate([dx, dz, de])
+        if self._dynamic:
+            dxc = self._controller_field(t, xu, xc, estimate)
+            ds = np.concatenate([dx, dz, de, dxc])
+        else:
+            dxc = np.zeros(0)
+            ds = np.concatenate([dx, dz, de])
         if not np.isfinite(ds).all():
-            self._raise_nonfinite(t, x, (("x", x), ("z", z), ("e", e), ("estimate", estimate), ("noise", xm),
-                                      ("y_p", y_p), ("dx", dx), ("Y", Y), ("Omega", Om), ("dz", dz), ("de", de)))
+            self._raise_nonfinite(t, x, (("x", x), ("z", z), ("e", e), ("xc", np.zeros(0) if xc is None else xc),
+                                      ("estimate", estimate), ("noise", xm), ("y_p", y_p), ("dx", dx), ("Y", Y),
+                                      ("Omega", Om), ("dz", dz), ("de", de), ("dxc", dxc)))
         return ds
 
     def _raise_nonfinite(self, t, x, pairs):
@@ -322,7 +357,7 @@ class ClosedLoop:
         """``u, theta_used, Y, Omega, Delta`` at one instant."""
         x, z, e = self._split(s)
         xm = self.measured(t, x)
-        u, u_p = self.ports(t, xm if self._noisy_control else x, e)
+        u, u_p = self.ports(t, xm if self._noisy_control else x, e, self.controller_state(s) if self._dynamic else None)
         y_p = self.output(t, xm, u_p)
         Y, Om = self.regression.signals(z, xm, u_p, y_p)
         return u, self.controller.parameters(self.estimator.output(e)), Y, Om, self.estimator.delta_of(e)

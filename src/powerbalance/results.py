@@ -63,6 +63,7 @@ class SimulationResult:
     settings: dict = field(default_factory=dict)
     stall: object = None
     nonfinite: dict | None = None
+    xc: np.ndarray | None = None
 
     @property
     def success(self) -> bool:
@@ -91,9 +92,16 @@ class SimulationResult:
         if self.t.size == 0:          # a run that failed before its first output time
             return pd.DataFrame(index=pd.Index(np.zeros(0), name="t"))
         cols = {}
-        for name, arr in (("x", self.x), ("u", self.u), ("theta_hat", self.theta_hat), ("y", self.y)):
+        names = self.settings.get("names") or {}
+        hat = [f"{nm}_hat" for nm in names["theta"]] if "theta" in names else None
+        for name, arr, given in (("x", self.x, names.get("x")), ("u", self.u, names.get("u")),
+                                 ("theta_hat", self.theta_hat, hat), ("y", self.y, None),
+                                 ("xc", self.xc, names.get("xc"))):
+            if arr is None:
+                continue
+            ok = given is not None and len(given) == arr.shape[1]
             for i in range(arr.shape[1]):
-                cols[f"{name}{i + 1}"] = arr[:, i]
+                cols[given[i] if ok else f"{name}{i + 1}"] = arr[:, i]
         if self.delta is not None:
             cols["delta"] = self.delta
         om = self.omega.reshape(self.omega.shape[0], -1)
@@ -102,6 +110,12 @@ class SimulationResult:
             for j in range(m):
                 cols[f"omega{i + 1}" + (f"_{j + 1}" if m > 1 else "")] = om[:, i * m + j]
         return pd.DataFrame(cols, index=pd.Index(self.t, name="t"))
+
+    def to_control(self):
+        """The run as a ``control.TimeResponseData`` (:func:`powerbalance.pycontrol.to_time_response`)."""
+        from .pycontrol import to_time_response
+
+        return to_time_response(self)
 
     def plot(self, **kwargs):
         """Estimates and states against time; see :func:`powerbalance.plotting.plot_result`."""

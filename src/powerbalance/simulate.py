@@ -68,6 +68,10 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
     ----------
     plant, regression, estimator, controller
         The layers; the estimator starts from its current state and is not modified.
+        ``controller`` may be a :class:`~powerbalance.control.DynamicController`
+        (remark P1): its state ``xc`` is integrated with the loop, starts at its
+        ``xc0`` and is returned as ``result.xc`` (N, n_c), named in
+        ``settings["names"]["xc"]``.
         ``controller`` may be an :class:`~powerbalance.inputs.OpenLoop` input
         (an identification experiment): the estimator runs, the input ignores its
         estimate; ``result.x_star`` is then None, ``result.theta_used`` the estimate
@@ -344,7 +348,7 @@ def _collect(loop: ClosedLoop, t, S, *, status, message, counters, engine, theta
     N = t.shape[0]
     n = loop.n
     if N == 0:
-        S = np.zeros((0, n + loop.nz + loop.ne))
+        S = np.zeros((0, n + loop.nz + loop.ne + loop.nc))
     us, thu, Ys, Oms, ds = [], [], [], [], []
     for k in range(N):
         u, th, Y, Om, d = loop.signals(t[k], S[k])
@@ -353,7 +357,7 @@ def _collect(loop: ClosedLoop, t, S, *, status, message, counters, engine, theta
         Ys.append(Y)
         Oms.append(Om)
         ds.append(d)
-    est = np.array([loop.estimator.output(S[k, n + loop.nz:]) for k in range(N)])
+    est = np.array([loop.estimator.output(S[k, n + loop.nz:n + loop.nz + loop.ne]) for k in range(N)])
     if N == 0:   # a run that failed before its first output time: empty outputs of the right widths
         u, th, Y, Om, d = loop.signals(0.0, s0)
         us, thu, Ys, Oms = (np.zeros((0,) + np.shape(a)) for a in (u, th, Y, Om))
@@ -387,11 +391,31 @@ def _collect(loop: ClosedLoop, t, S, *, status, message, counters, engine, theta
         arrays = {key: arr[:keep] for key, arr in arrays.items()}
         N = keep
     delta_out = arrays.get("delta")
+    names = _names(loop)
+    if names:
+        settings = dict(settings, names=names)
     xs = None
     if loop.controller.x_star(0.0) is not None:
         xs = np.array([loop.controller.x_star(tk) for tk in t], dtype=float).reshape(N, n)
-    return SimulationResult(
+    result = SimulationResult(
         t=np.asarray(t, dtype=float), x=arrays["x"], u=arrays["u"], theta_hat=arrays["theta_hat"],
         theta_used=arrays["theta_used"], delta=delta_out, y=arrays["y"], omega=arrays["omega"], x_star=xs,
         theta_true=None if theta_true_estimate is None else np.asarray(theta_true_estimate, dtype=float),
-        status=status, message=message, engine=engine, settings=settings, nonfinite=nonfinite, **counters)
+        status=status, message=message, engine=engine, settings=settings, nonfinite=nonfinite, **counters,
+        xc=np.asarray(S[:, n + loop.nz + loop.ne:], dtype=float).reshape(N, loop.nc).copy() if loop.nc else None)
+    return result
+
+
+def _names(loop: ClosedLoop) -> dict:
+    """Names of the run's signals from the plant (``state_names``, ``param_names``, ``port_names``) and a
+    dynamic controller (``names``), for ``settings["names"]``; empty when the plant has none."""
+    plant, out = loop.plant, {}
+    for key, attr in (("x", "state_names"), ("theta", "param_names"), ("u_p", "port_names")):
+        val = getattr(plant, attr, None)
+        if val is not None:
+            out[key] = list(val)
+    if "u_p" in out:
+        out["u"] = out["u_p"][:plant.m]
+    if loop.nc:
+        out["xc"] = list(loop.controller.names)
+    return out
