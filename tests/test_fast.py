@@ -71,15 +71,49 @@ def test_fast_is_cheap_in_steps_for_the_circuit(references):
 
 
 @pytest.mark.parametrize("estimator", ["lsd", "drem"])
-def test_block_scheme_reports_the_estimate_and_its_delta(estimator):
-    """The block scheme integrates the whole estimator state; the result holds theta_hat (q) and Delta."""
-    res = circuit.simulate(estimator, engine="fast", stall=None, t_final=2.0, n_points=21)
-    assert res.settings["scheme"] == "estimator in the Rosenbrock block"
-    assert res.theta_hat.shape == (21, 2) and res.delta.shape == (21,)
-    assert res.delta[0] == 0.0 and res.delta[-1] > 0.0
-    _, est, _, _, _ = circuit.EXAMPLE.build(estimator)
-    field, mix, params, n1 = est.compiled_field()
-    assert n1 == est.n_states - 2 and params.size == est._params.size
+def test_both_schemes_report_the_estimate_and_its_delta(references, estimator):
+    """Partitioned (default) and block schemes integrate the same loop; the result holds theta_hat (q) and Delta."""
+    ref = references("circuit", estimator)
+    reg, est, ctrl, _, _ = circuit.EXAMPLE.build(estimator)
+    kw = dict(theta=circuit.THETA, x0=np.zeros(2), t_final=20.0, sources=circuit.EXAMPLE.sources)
+    runs = {scheme: simulate_fast(circuit.plant, reg, est, ctrl, scheme=scheme, **kw)
+            for scheme in ("partitioned", "block")}
+    for scheme, res in runs.items():
+        assert res.settings["scheme"].startswith(scheme)
+        assert res.status == 0 and res.theta_hat.shape == (2001, 2) and res.delta.shape == (2001,)
+        assert res.delta[0] == 0.0 and res.delta[-1] > 0.0
+        assert np.abs(res.theta_hat - ref.theta_hat).max() < 1e-6
+    assert runs["partitioned"].nsteps < runs["block"].nsteps / 4      # why partitioned is the default
+    field = est.compiled_field()
+    assert field.n1 == est.n_states - 2 and field.first_step is not None
+
+
+def test_scheme_argument_is_checked():
+    reg, est, ctrl, _, _ = circuit.EXAMPLE.build("gd")
+    kw = dict(theta=circuit.THETA, x0=np.zeros(2), t_final=0.1, sources=circuit.EXAMPLE.sources)
+    with pytest.raises(ValueError, match="scheme: expected"):
+        simulate_fast(circuit.plant, reg, est, ctrl, scheme="split", **kw)
+    with pytest.raises(ValueError, match="scheme: G\\+D runs only in the partitioned"):
+        simulate_fast(circuit.plant, reg, est, ctrl, scheme="block", **kw)
+
+
+def test_information_first_step_is_exact_quadrature():
+    """With beta = 0 and node data of a quintic, the Radau step of M' = Omega Omega^T integrates it exactly."""
+    from powerbalance.estimators._fields import information_first_step
+    from powerbalance.fast import _RADAU_A, _RADAU_C, _RADAU_DD, _RADAU_U1
+
+    p, m, h = 2, 1, 0.3
+    om = lambda t: np.array([[1.0 + t], [2.0 - t * t]])            # Omega Omega^T: degree <= 4
+    nodes = np.concatenate([np.concatenate([om(c * h).ravel() for c in _RADAU_C]), np.zeros(3 * m),
+                            om(0.0).ravel(), np.zeros(m)])
+    n1 = p * p + p + 1
+    b0 = np.concatenate([np.eye(p).ravel(), np.zeros(p), [0.5]])
+    out = np.zeros(4 * n1)
+    information_first_step(b0, h, nodes, p, m, n1, 0.0, 0.0, _RADAU_A, _RADAU_DD, _RADAU_U1, out)
+    ts = np.linspace(0.0, h, 20001)
+    exact = np.eye(p) + np.trapezoid([om(t) @ om(t).T for t in ts], ts, axis=0)
+    np.testing.assert_allclose(out[2 * n1:2 * n1 + p * p].reshape(p, p), exact, rtol=1e-8)
+    assert out[2 * n1 + p * p + p] == 0.5                            # psi' = 0 without forgetting
 
 
 def test_block_field_kernel_equals_the_estimator_rhs():
@@ -89,7 +123,7 @@ def test_block_field_kernel_equals_the_estimator_rhs():
     rng = np.random.default_rng(3)
     for kind in ("lsd", "drem"):
         _, est, _, _, _ = circuit.EXAMPLE.build(kind)
-        field, mix, params, n1 = est.compiled_field()
+        field, mix, params, n1, _ = est.compiled_field()
         for _ in range(5):
             state = est.initial_state()
             A = rng.normal(size=(3, 3))

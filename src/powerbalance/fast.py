@@ -38,6 +38,17 @@ interpolant (``Y``, ``Omega``) and the collocation polynomial (``Delta``).
 For the gradient estimator (eq. (graest)) the estimate is part of ``a`` and
 each step is a single Rosenbrock step of the whole loop.
 
+Every other mixing estimator (LS+D, DREM) gives the engine its compiled
+faces (:meth:`~powerbalance.estimators.mixing.MixingEstimator.compiled_field`):
+its first stage is then partitioned like G+D's, with the estimator's own
+collocation step (:func:`powerbalance.estimators._fields.information_first_step`:
+the first stages of LS+D and DREM are linear with a constant Jacobian, so the
+Radau IIA step is a weighted quadrature of the interpolated signals) and
+mixing (ops 8 and 7 of the generated model), or, with ``scheme="block"``,
+the whole estimator state rides in the Rosenbrock block (measured on the
+circuit: 226 steps, 1.9 ms partitioned against 2080 steps, 36 ms in the block
+for the same accuracy; BENCHMARKS.md).
+
 Why not the held-``(Y, Omega)`` exact step of :mod:`powerbalance.linalg`? It is
 exact for a sampled-data loop, but as an integrator of the continuous-time
 G+D it is only first-order accurate where ``gamma_g |Omega|^2 h >> 1`` and
@@ -700,10 +711,11 @@ def _assembly_maps(regression: FilteredRegression):
 class _Layout:
     """Sizes and offsets of the state ``a``, the constants ``P`` and the work array ``W``."""
 
-    def __init__(self, plant, regression, gd, n_est, q_used, ch_src, ch_high, n_params=2, o_out=0):
+    def __init__(self, plant, regression, gd, n_est, q_used, ch_src, ch_high, n_params=2, o_out=0, nb=None):
         """``n_est``: size of the estimator state carried in ``a`` (``q`` for G+D, ``p`` for the gradient,
         the whole state for an estimator inside the block); ``n_params``: its constants in ``P`` (G+D: set
-        here); ``o_out``: offset of the estimate (what the controller sees) within it."""
+        here); ``o_out``: offset of the estimate (what the controller sees) within it; ``nb``: size of
+        a partitioned first stage (G+D: ``p + p^2``)."""
         self.n, self.m, self.n_p, self.nE = plant.n, plant.m, plant.n_p, plant.n_sources
         self.q_pl = plant.q
         self.r = regression.filter.order
@@ -716,7 +728,7 @@ class _Layout:
         self.q = n_est if gd else 0
         self.ne = n_est                                    # estimate held in a
         self.o_out = o_out
-        self.nb = self.p + self.p ** 2 if gd else 0        # first stage (theta_g, Phi)
+        self.nb = (self.p + self.p ** 2 if nb is None else nb) if gd else 0    # first stage, e.g. (theta_g, Phi)
         self.na = self.n + self.nz + self.ne
         self.q_used = q_used
         o = 0
@@ -726,7 +738,7 @@ class _Layout:
         self.o_B = o; o += self.r
         self.o_C = o; o += self.r
         self.o_est = o
-        o += (2 + self.q * self.p + self.p) if gd else n_params
+        o += (2 + self.q * self.p + self.p) if gd and nb is None else n_params
         self.nP = o
         w = 0
         self.o_u = w; w += self.m
@@ -867,9 +879,12 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     ch_high = ch_src >= regression.n_low
     if field is None:
         L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high)
-    else:
-        L = _Layout(plant, regression, gd, field[3] + est0.size, th_used0.size, ch_src, ch_high,
-                    n_params=field[2].size, o_out=field[3])
+    elif gd:       # partitioned: the estimator's first stage outside the block (ops 7, 8)
+        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high,
+                    n_params=field.params.size, nb=field.n1)
+    else:          # the whole estimator state in the block
+        L = _Layout(plant, regression, gd, field.n1 + est0.size, th_used0.size, ch_src, ch_high,
+                    n_params=field.params.size, o_out=field.n1)
     r, nz, ne = L.r, L.nz, L.ne
     o_e = n + nz + L.o_out                 # the estimate (controller's input) in y
 
@@ -987,8 +1002,27 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     cg.emit("return")
 
     cg.emit("", 0)
+    cg.emit("def first_stage(op, t, y, P, bd, W, out):", 0)
+    if field is not None and gd:
+        npar = field.params.size
+        cg.const("_fs_mix", field.mix)
+        cg.const("_fs_step", field.first_step)
+        cg.const("_RA", _RADAU_A)
+        cg.const("_RDD", _RADAU_DD)
+        cg.emit("_S = W")
+        cg.emit("if op == 7:")
+        buf = cg.buffer("fs_mix", _fields.SCRATCH(p))
+        cg.emit(f"out[0] = _fs_mix(y, {sl('P', L.o_est, npar)}, {p}, {est0.size}, {buf})", 2)
+        cg.emit(f"for _i in range({p}):", 2)
+        cg.emit(f"out[1 + _i] = {buf}[{2 * p * p + p} + _i]", 3)
+        cg.emit("else:")
+        cg.emit(f"_fs_step(y, t, bd, {sl('P', L.o_est, npar)}, {p}, {my}, {est0.size}, _RA, _RDD, "
+                f"{_RADAU_U1!r}, out)", 2)
+    cg.emit("return")
+
+    cg.emit("", 0)
     cg.emit("def delta_at(y, P, W, out):", 0)
-    if field is None:
+    if field is None or gd:
         cg.emit("out[0] = 0.0")
     else:
         cg.const("_est_mix", field[1])
@@ -1014,16 +1048,18 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     cg.emit("signals_rate(y, bd, P, W, out)", 2)
     cg.emit("elif op == 6:      # Delta of the estimator state into out[0]")
     cg.emit("delta_at(y, P, W, out)", 2)
+    cg.emit("elif op == 7 or op == 8:   # partitioned first stage: mixing of b = y / Radau step of length t")
+    cg.emit("first_stage(op, t, y, P, bd, W, out)", 2)
     cg.emit("else:              # control and th_used into W")
     cg.emit("control_at(t, y, P, W)", 2)
     cg.emit("return")
     _, model_t = _driver_signature()
     names = ["model_eval", "control", "high_inputs", "plant_rows", "control_at", "signals", "signals_rate", "est_rows",
-             "delta_at", "model"]
+             "first_stage", "delta_at", "model"]
     cg.const("_SCR0", L.nW)            # scratch buffers of the allocation-free calls follow the fixed layout
     L.nW += cg.scratch_size
     funcs, src = cg.compile(names, inline=("model_eval", "control", "high_inputs", "plant_rows", "control_at",
-                                           "signals", "signals_rate", "est_rows", "delta_at"),
+                                           "signals", "signals_rate", "est_rows", "first_stage", "delta_at"),
                             signatures={"model": model_t.signature})
     cache_wrapper_address(funcs["model"], model_t.signature)
     info = dict(zero_channels=zero, E0=E0, source=src, th_used0=th_used0,
@@ -1572,12 +1608,15 @@ def _err_norm(err, y0, y1, atol, rtol, lo, hi):
 @_hot
 def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g, Om0, Y0, Om_nodes,
                       Y_nodes, p, my, hz, hcoef, hQ, sgbuf, Bst, rwork, err_b, cts, cvals, cdc, theta_g0, mwork, atol,
-                      rtol):
+                      rtol, model, fs, P, W, nodebuf, fsout):
     """Radau IIA step of the first stage with ``(Y, Omega)`` interpolated (Hermite) from the signal history.
 
     ``hist_*[2]`` holds the end of the step. Fills the collocation polynomial
     ``(cts, cvals)`` and ``(Delta, calY)`` at its nodes (``cdc``, the start ``bd``
-    given); returns the scaled error estimate (1e300 on failure).
+    given); returns the scaled error estimate (1e300 on failure). ``fs = 1``:
+    G+D's first stage (:func:`_radau_first_stage`, eq. (aydelt)); ``fs = 2``: the
+    estimator's own step and mixing, ops 8 and 7 of the generated model
+    (``nodebuf``, ``fsout`` their flat buffers).
     """
     nb = b.shape[0]
     k0 = 2 - n_hist
@@ -1595,8 +1634,26 @@ def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, 
     for i in range(p):
         for k in range(my):
             Om_nodes[2, i, k] = hist_v[2, my + i * my + k]
-    if not _radau_first_stage(b, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, RDD, U1, Bst, err_b, rwork):
-        return 1e300
+    if fs == 1:
+        if not _radau_first_stage(b, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, RDD, U1, Bst, err_b, rwork):
+            return 1e300
+    else:
+        npm = p * my
+        for node in range(3):
+            for i in range(npm):
+                nodebuf[node * npm + i] = Om_nodes[node, i // my, i % my]
+            for i in range(my):
+                nodebuf[3 * npm + node * my + i] = Y_nodes[node, i]
+        for i in range(npm):
+            nodebuf[3 * npm + 3 * my + i] = Om0[i // my, i % my]
+        for i in range(my):
+            nodebuf[4 * npm + 3 * my + i] = Y0[i]
+        model(8, h, b, P, nodebuf, W, fsout)
+        for node in range(3):
+            for i in range(nb):
+                Bst[node, i] = fsout[node * nb + i]
+        for i in range(nb):
+            err_b[i] = fsout[3 * nb + i]
     if not _all_finite(Bst[2]):
         return 1e300
     cts[0] = t
@@ -1608,7 +1665,10 @@ def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, 
         cts[1 + node] = t + RC[node] * h
         for i in range(nb):
             cvals[1 + node, i] = Bst[node, i]
-        _delta_calY(Bst[node], p, theta_g0, cdc[1 + node], mwork)
+        if fs == 1:
+            _delta_calY(Bst[node], p, theta_g0, cdc[1 + node], mwork)
+        else:
+            model(7, 0.0, Bst[node], P, W, W, cdc[1 + node])
     return _err_norm(err_b, b, Bst[2], atol, rtol, 0, nb)
 
 
@@ -1776,13 +1836,15 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
     n, nz, ne, nb, p, q = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]
     m, my, q_used, nv, r = dims[6], dims[7], dims[8], dims[17], dims[10]
     o_est = dims[18]
-    gd = dims[20] != 0
+    fs = dims[20]
     ns = tv.shape[1]
     na = n + nz + ne
     o_out = dims[21 + dims[9]]            # the first o_out estimator states feed only the estimate's rows
     nc = n + ne - o_out
-    theta_g0 = P[o_est + 2 + q * p:o_est + 2 + q * p + p].copy() if gd else np.zeros(p)
+    theta_g0 = P[o_est + 2 + q * p:o_est + 2 + q * p + p].copy() if fs == 1 else np.zeros(p)
     nsg = my + p * my
+    nodebuf = np.empty(4 * p * my + 4 * my)
+    fsout = np.empty(4 * max(nb, 1))
 
     core = np.empty(nc, dtype=np.int64)
     for i in range(n):
@@ -1838,7 +1900,7 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
                  out_delta, out_y, out_om, counters, fstate, model,
                  theta_g0, core, a, b, F0, F1, Fs, Ft, Ys, U, a1, err, J, Jz, S, piv, wk, v_cur, bd, bd_s, bd_t,
                  mwork, Kd, pts_all, pdc_all, cts, cvals, cdc, Om0, Y0, Om_nodes, Y_nodes, Bst, rwork, err_b, hist_t,
-                 hist_v, hist_d, hz, hcoef, hQ, sgbuf, sig_end, u_end, thu_end, v_end)
+                 hist_v, hist_d, hz, hcoef, hQ, sgbuf, sig_end, u_end, thu_end, v_end, nodebuf, fsout)
 
 
 @_hot
@@ -1846,7 +1908,7 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
           out_delta, out_y, out_om, counters, fstate, model,
           theta_g0, core, a, b, F0, F1, Fs, Ft, Ys, U, a1, err, J, Jz, S, piv, wk, v_cur, bd, bd_s, bd_t, mwork, Kd,
           pts_all, pdc_all, cts, cvals, cdc, Om0, Y0, Om_nodes, Y_nodes, Bst, rwork, err_b, hist_t, hist_v, hist_d,
-          hz, hcoef, hQ, sgbuf, sig_end, u_end, thu_end, v_end):
+          hz, hcoef, hQ, sgbuf, sig_end, u_end, thu_end, v_end, nodebuf, fsout):
     """The integration loop of :func:`_run` (see :func:`simulate_fast`); returns the status."""
     n, nz, ne, nb, p, q = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]
     m, my, q_used, nch = dims[6], dims[7], dims[8], dims[9]
@@ -1854,7 +1916,8 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
     o_u, o_thu, o_Y, o_Om, o_v, nv = dims[12], dims[13], dims[14], dims[15], dims[16], dims[17]
     o_est, o_A = dims[18], dims[19]
     r = dims[10]
-    gd = dims[20] != 0
+    fs = dims[20]               # first stage: 0 inside the block, 1 G+D's, 2 the estimator's (ops 7, 8)
+    gd = fs != 0                # partitioned scheme
     tm, tme, tct, tgs = tv[0], tv[1], tv[2], tv[3]
     gam = opts[0]
     rtol, atol, h_first, h_max, h_min, dt_fixed = opts[1], opts[2], opts[3], opts[4], opts[5], opts[6]
@@ -1885,8 +1948,10 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
     hmax_used = 0.0
 
     t = t_eval[0]
-    if gd:
+    if fs == 1:
         _delta_calY(b, p, theta_g0, bd, mwork)
+    elif fs == 2:
+        model(7, 0.0, b, P, W, W, bd)
     model(0, t, a, P, bd, W, F0)
     nfev += 1
     for i in range(nv):
@@ -1976,7 +2041,7 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
             hist_t[2] = t + h_try
             eb = _first_stage_step(b, bd, t, h_try, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g,
                                    Om0, Y0, Om_nodes, Y_nodes, p, my, hz, hcoef, hQ, sgbuf, Bst, rwork, err_b, cts,
-                                   cvals, cdc, theta_g0, mwork, atol, rtol)
+                                   cvals, cdc, theta_g0, mwork, atol, rtol, model, fs, P, W, nodebuf, fsout)
             errn = max(errn, eb)
             if eb >= 1e300:
                 break
@@ -2130,7 +2195,8 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
                   dt: float | None = None,
                   first_step: float = 1e-5, max_step: float = np.inf, min_step: float = 1e-12,
                   corr_tol: float = 0.3, method: str = "rodas5p", max_steps: int = 10_000_000,
-                  theta_true_estimate=None, settings: dict | None = None, **kwargs) -> SimulationResult:
+                  scheme: str = "auto", theta_true_estimate=None, settings: dict | None = None,
+                  **kwargs) -> SimulationResult:
     """Simulate the adaptive closed loop with the compiled partitioned scheme (see the module docstring).
 
     Same inputs and result as :func:`powerbalance.simulate`; the integrator
@@ -2153,11 +2219,11 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     rtol, atol : float, optional
         Tolerances of the local error estimates (smooth block, first stage and
         the prediction of the first stage inside a step), on every state
-        component. Defaults: ``3e-7, 3e-9`` (G+D, gradient), ``3e-8, 3e-10`` for
-        an estimator in the Rosenbrock block (LS+D, DREM: their Jacobian leaves
-        out the first stage's effect on ``theta_hat``, which costs accuracy per
-        step). They give ``|theta_hat - ref| < 5e-7`` and ``|x - ref| < 1e-5``
-        on the paper's circuit (BENCHMARKS.md).
+        component. Defaults: ``3e-7, 3e-9`` (G+D, gradient), ``1e-7, 1e-9``
+        (LS+D, DREM partitioned), ``3e-8, 3e-10`` for LS+D, DREM in the block
+        (whose Jacobian leaves out the first stage's effect on ``theta_hat``).
+        They give ``|theta_hat - ref| < 5e-7`` and ``|x - ref| < 1e-5`` on the
+        paper's circuit (BENCHMARKS.md).
     dt : float, optional
         Fixed step instead of error control (the outputs are interpolated as
         in the adaptive mode). Both methods are L-stable for linear problems, but
@@ -2173,6 +2239,13 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     method : {"rodas5p", "rodas4", "ros34pw2"}
         Rosenbrock method of the smooth block.
     max_steps : int
+    scheme : {"auto", "partitioned", "block"}
+        Where the estimator's first stage is integrated: ``"partitioned"`` -- its
+        own collocation step outside the Rosenbrock block, driven by the
+        interpolated signals (G+D always; LS+D and DREM through
+        ``compiled_field().first_step``), ``"block"`` -- the whole estimator
+        state inside the block (the gradient always; LS+D, DREM on request).
+        ``"auto"``: partitioned where the estimator offers it.
     theta_true_estimate : array_like, optional
         True value of what the estimator estimates, stored in the result.
     settings : dict, optional
@@ -2206,9 +2279,32 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     """
     reject_unknown("simulate_fast", kwargs)
     t_final = positive_scalar("t_final", t_final)
-    in_block = not isinstance(estimator, (GDEstimator, GradientEstimator))
-    rtol = tolerance_arg("rtol", (3e-8 if in_block else 3e-7) if rtol is None else rtol)
-    atol = tolerance_arg("atol", (3e-10 if in_block else 3e-9) if atol is None else atol)
+    if scheme not in ("auto", "partitioned", "block"):
+        raise ValueError(f"scheme: expected 'auto', 'partitioned' or 'block', got {scheme!r}")
+    field = None
+    if isinstance(estimator, GDEstimator):
+        fs = 1
+        if scheme == "block":
+            raise ValueError("scheme: G+D runs only in the partitioned scheme (its first stage is too stiff for the "
+                             "block); use scheme='auto'")
+    elif isinstance(estimator, GradientEstimator):
+        fs = 0
+        if scheme == "partitioned":
+            raise ValueError("scheme: the gradient estimator has no first stage to partition; use scheme='auto'")
+    else:
+        try:
+            field = estimator.compiled_field()
+        except (AttributeError, TypeError) as exc:
+            raise FastCompileError(f"engine='fast': estimator of type {type(estimator).__name__} is not supported "
+                                   f"({exc}); use engine='scipy'") from None
+        fs = 2 if field.first_step is not None and scheme != "block" else 0
+        if scheme == "partitioned" and fs == 0:
+            raise ValueError(f"scheme: {type(estimator).__name__} offers no separate first-stage step; "
+                             "use scheme='auto'")
+    gd = fs != 0
+    rtol_default = {0: 3e-8 if field is not None else 3e-7, 1: 3e-7, 2: 1e-7}[fs]
+    rtol = tolerance_arg("rtol", rtol_default if rtol is None else rtol)
+    atol = tolerance_arg("atol", rtol_default * 1e-2 if atol is None else atol)
     first_step = positive_scalar("first_step", first_step)
     max_step = max_step_arg(max_step)
     min_step = nonnegative_scalar("min_step", min_step)
@@ -2227,18 +2323,6 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     if getattr(estimator, "projection", None) is not None:
         raise FastCompileError("engine='fast': the estimator's parameter projection is not implemented in the "
                                "compiled loop; use engine='scipy' or projection=None")
-    field = None
-    if isinstance(estimator, GDEstimator):
-        gd = True
-    elif isinstance(estimator, GradientEstimator):
-        gd = False
-    else:
-        gd = False
-        try:
-            field = estimator.compiled_field()
-        except (AttributeError, TypeError) as exc:
-            raise FastCompileError(f"engine='fast': estimator of type {type(estimator).__name__} is not supported "
-                                   f"({exc}); use engine='scipy'") from None
     loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources)
     s0 = loop.start(x0)
     n = plant.n
@@ -2247,7 +2331,8 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     est0 = estimator.output(e0).copy()
 
     t_build = time.perf_counter()
-    funcs, L, info = _build(plant, regression, estimator, controller, sources, est0, x0, loop.theta, gd, field)
+    funcs, L, info = _build(plant, regression, estimator, controller, sources, est0, x0, loop.theta, gd, field,
+                            fs)
     t_build = time.perf_counter() - t_build
 
     p, my, r = L.p, L.my, L.r
@@ -2267,7 +2352,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     P[L.o_A:L.o_A + r * r] = np.asarray(F.A, dtype=float).ravel()
     P[L.o_B:L.o_B + r] = F.B
     P[L.o_C:L.o_C + r] = F.C
-    if gd:
+    if fs == 1:
         P[L.o_est:L.o_est + estimator._params.size] = estimator._params
     elif field is not None:
         P[L.o_est:L.o_est + field[2].size] = field[2]
@@ -2275,7 +2360,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         P[L.o_est:L.o_est + 2] = (0.0, estimator.gamma)
     W = np.zeros(L.nW)
     dims = np.array([n, L.nz, L.ne, L.nb, p, L.q, L.m, my, L.q_used, L.nch, r, max_steps,
-                     L.o_u, L.o_thu, L.o_Y, L.o_Om, L.o_v, L.nch_full, L.o_est, L.o_A, int(gd)]
+                     L.o_u, L.o_thu, L.o_Y, L.o_Om, L.o_v, L.nch_full, L.o_est, L.o_A, fs]
                     + L.ch_src.tolist() + [L.o_out], dtype=np.int64)
     opts = np.array([tab.gamma, rtol, atol, first_step, min(max_step, t_final), min_step,
                      0.0 if dt is None else dt, 0.0, corr_tol, _RADAU_U1, 1.0 / (tab.order_err + 1),
@@ -2325,11 +2410,11 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
             nonfinite = dict(signal="state or estimate", t=float(sl["t"][-1]) if k else 0.0,
                              t_last_step=float(sl["t"][-1]) if k else 0.0)
     xs = _x_star_on(controller, sl["t"], n)
-    if field is not None:           # the estimator's whole state was integrated: report its estimate
+    if field is not None and not gd:     # the estimator's whole state was integrated: report its estimate
         sl["est"] = sl["est"][:, L.o_out:]
     settings = dict(settings or {}, engine="fast",
                     method=f"{tab.name} (x, z, estimate) + Radau IIA (first stage)" if gd else tab.name,
-                    scheme="partitioned G+D" if gd else "estimator in the Rosenbrock block",
+                    scheme=("partitioned" if gd else "block") + f" ({type(estimator).__name__})",
                     rtol=rtol, atol=atol, dt=dt, first_step=first_step, max_step=max_step, min_step=min_step,
                     corr_tol=corr_tol,
                     h_min_used=float(fstate[1]) if np.isfinite(fstate[1]) else None, h_max_used=float(fstate[2]),
@@ -2408,10 +2493,10 @@ def _regression_key(regression):
     return ("other", id(regression))
 
 
-def _build(plant, regression, estimator, controller, sources, est0, x0, theta, gd, field=None):
+def _build(plant, regression, estimator, controller, sources, est0, x0, theta, gd, field=None, fs=None):
     """Generated and compiled model code, cached on the identity of the user's functions and the structure."""
     G = estimator.G if gd or field is not None else None
-    kernels = None if field is None else (field[0], field[1], field[2].size, field[3])
+    kernels = None if field is None else (field.field, field.mix, field.params.size, field.n1, field.first_step, fs)
     src_key = sources if callable(sources) else ("const", None if sources is None else np.size(sources))
     key = (plant.f, plant.g, plant.h, plant.j, plant.n, plant.m, plant.n_p, plant.q, controller.beta,
            controller.recover, src_key, _regression_key(regression), regression.filter.order,

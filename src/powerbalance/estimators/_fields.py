@@ -21,13 +21,33 @@ up to the rounding of the eigen-decomposition (Jacobi here, LAPACK there).
 
 from __future__ import annotations
 
+from typing import Callable, NamedTuple
+
 import numpy as np
 from numba import njit
 
 from ..linalg import sym_eig_into
 from ._kernels import second_stage_field_into
 
-__all__ = ["SCRATCH", "lsd_field", "lsd_mix", "drem_field", "drem_mix"]
+__all__ = ["SCRATCH", "CompiledField", "lsd_field", "lsd_mix", "lsd_first_step", "drem_field", "drem_mix",
+           "drem_first_step"]
+
+
+class CompiledField(NamedTuple):
+    """What an estimator gives the compiled engine (:meth:`MixingEstimator.compiled_field`).
+
+    ``field`` and ``mix`` have the signatures of this module's docstring;
+    ``first_step(b0, h, nodes, params, p, m, q, RA, DD, U1, out)`` is the
+    Radau IIA step of the first stage alone (the engine's partitioned scheme,
+    see :func:`information_first_step`), or None where the engine has to
+    integrate the whole state in one block.
+    """
+
+    field: Callable
+    mix: Callable
+    params: np.ndarray
+    n1: int
+    first_step: Callable | None = None
 
 
 def SCRATCH(p: int) -> int:
@@ -159,3 +179,131 @@ def check_field(kernel, state, y, omega, params, p, m, q, G_hat) -> tuple[float,
                    np.ascontiguousarray(omega, dtype=float).ravel(), np.ascontiguousarray(params, dtype=float),
                    p, m, q, np.ascontiguousarray(G_hat, dtype=float), np.zeros(SCRATCH(p)), out)
     return float(delta), out
+
+
+# ----------------------------------------------------------------------------- first stages, partitioned scheme
+
+
+@njit(cache=True)
+def information_first_step(b0, h, nodes, p, m, n1, beta, mu, RA, DD, U1, out):
+    """One 3-stage Radau IIA step (order 5) of the information first stage ``b' = -beta b + f(t)``.
+
+    ``b = [M (p*p), N (p), psi]`` (LS+D, ``n1 = p*p + p + 1``) or ``[Omega_e, Y_e]``
+    (DREM, ``n1 = p*p + p``) with the forcing ``f = w [Omega Omega^T, Omega Y, 0]``,
+    ``w = 1 / (1 + mu |Omega|_F^2)``, taken at the collocation nodes from
+    ``nodes = [Omega (3, p, m), Y (3, m), Omega_0 (p, m), Y_0 (m)]`` (flat; the
+    last two at the start of the step). The field is linear with the constant
+    Jacobian ``-beta I``, so the collocation equations ``(I + h beta A) B = 1 b0^T + h A F``
+    are one 3x3 solve shared by every component, and the step is the exact
+    weighted quadrature of the interpolated signals (the identity ``N = M G``
+    holds at the nodes whenever ``Y = Omega^T G`` does there). Writes the stage
+    values ``B`` (3, n1) and the RADAU5 error estimate (Hairer & Wanner,
+    *Solving ODEs II*, §IV.8, with the refinement at ``b0 + err``) into
+    ``out = [B (3 n1), err (n1)]``.
+    """
+    pp = p * p
+    om0 = 3 * p * m
+    oy = om0
+    oO0 = oy + 3 * m
+    oY0 = oO0 + p * m
+    hb = h * beta
+    # inverse of C = I + h beta A (3x3) by cofactors
+    c00 = 1.0 + hb * RA[0, 0]
+    c01 = hb * RA[0, 1]
+    c02 = hb * RA[0, 2]
+    c10 = hb * RA[1, 0]
+    c11 = 1.0 + hb * RA[1, 1]
+    c12 = hb * RA[1, 2]
+    c20 = hb * RA[2, 0]
+    c21 = hb * RA[2, 1]
+    c22 = 1.0 + hb * RA[2, 2]
+    k00 = c11 * c22 - c12 * c21
+    k01 = c02 * c21 - c01 * c22
+    k02 = c01 * c12 - c02 * c11
+    k10 = c12 * c20 - c10 * c22
+    k11 = c00 * c22 - c02 * c20
+    k12 = c02 * c10 - c00 * c12
+    k20 = c10 * c21 - c11 * c20
+    k21 = c01 * c20 - c00 * c21
+    k22 = c00 * c11 - c01 * c10
+    det = c00 * k00 + c01 * k10 + c02 * k20
+    w0 = 1.0
+    w1 = 1.0
+    w2 = 1.0
+    if mu > 0.0:
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        for i in range(p * m):
+            s0 += nodes[i] * nodes[i]
+            s1 += nodes[p * m + i] * nodes[p * m + i]
+            s2 += nodes[2 * p * m + i] * nodes[2 * p * m + i]
+        w0 = 1.0 / (1.0 + mu * s0)
+        w1 = 1.0 / (1.0 + mu * s1)
+        w2 = 1.0 / (1.0 + mu * s2)
+    err = out[3 * n1:4 * n1]
+    for c in range(n1):
+        # forcing of component c at the nodes and at the start
+        if c < pp:
+            i = c // p
+            j = c - i * p
+            f0 = 0.0
+            f1 = 0.0
+            f2 = 0.0
+            fs = 0.0
+            for k in range(m):
+                f0 += nodes[i * m + k] * nodes[j * m + k]
+                f1 += nodes[p * m + i * m + k] * nodes[p * m + j * m + k]
+                f2 += nodes[2 * p * m + i * m + k] * nodes[2 * p * m + j * m + k]
+                fs += nodes[oO0 + i * m + k] * nodes[oO0 + j * m + k]
+        elif c < pp + p:
+            i = c - pp
+            f0 = 0.0
+            f1 = 0.0
+            f2 = 0.0
+            fs = 0.0
+            for k in range(m):
+                f0 += nodes[i * m + k] * nodes[oy + k]
+                f1 += nodes[p * m + i * m + k] * nodes[oy + m + k]
+                f2 += nodes[2 * p * m + i * m + k] * nodes[oy + 2 * m + k]
+                fs += nodes[oO0 + i * m + k] * nodes[oY0 + k]
+        else:
+            f0 = 0.0
+            f1 = 0.0
+            f2 = 0.0
+            fs = 0.0
+        f0 *= w0
+        f1 *= w1
+        f2 *= w2
+        if mu > 0.0:
+            s = 0.0
+            for i in range(p * m):
+                s += nodes[oO0 + i] * nodes[oO0 + i]
+            fs /= 1.0 + mu * s
+        b = b0[c]
+        r0 = b + h * (RA[0, 0] * f0 + RA[0, 1] * f1 + RA[0, 2] * f2)
+        r1 = b + h * (RA[1, 0] * f0 + RA[1, 1] * f1 + RA[1, 2] * f2)
+        r2 = b + h * (RA[2, 0] * f0 + RA[2, 1] * f1 + RA[2, 2] * f2)
+        B0 = (k00 * r0 + k01 * r1 + k02 * r2) / det
+        B1 = (k10 * r0 + k11 * r1 + k12 * r2) / det
+        B2 = (k20 * r0 + k21 * r1 + k22 * r2) / det
+        out[c] = B0
+        out[n1 + c] = B1
+        out[2 * n1 + c] = B2
+        base = (DD[0] * (B0 - b) + DD[1] * (B1 - b) + DD[2] * (B2 - b)) / h
+        al = U1 / h + beta
+        e = (fs - beta * b + base) / al
+        e = (fs - beta * (b + e) + base) / al
+        err[c] = e
+
+
+@njit(cache=True)
+def lsd_first_step(b0, h, nodes, params, p, m, q, RA, DD, U1, out):
+    """LS+D's first stage ``(M, N, psi)``: :func:`information_first_step` with ``beta``, ``w = 1``."""
+    information_first_step(b0, h, nodes, p, m, p * p + p + 1, params[0], 0.0, RA, DD, U1, out)
+
+
+@njit(cache=True)
+def drem_first_step(b0, h, nodes, params, p, m, q, RA, DD, U1, out):
+    """DREM's first stage ``(Omega_e, Y_e)``: :func:`information_first_step` with ``a``, ``mu``."""
+    information_first_step(b0, h, nodes, p, m, p * p + p, params[0], params[2 + q * p], RA, DD, U1, out)

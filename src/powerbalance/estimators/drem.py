@@ -83,6 +83,7 @@ class DREMEstimator(MixingEstimator):
     _mix_kernel = staticmethod(KX.drem_mix)
     _field_kernel = staticmethod(FK.drem_field)
     _field_mix = staticmethod(FK.drem_mix)
+    _field_first_step = staticmethod(FK.drem_first_step)
 
     def __init__(self, *, G: Callable, T, P, a, gamma, theta0, mu=1.0, scale=None,
                  G_jacobian: Callable | None = None, projection=None, **kwargs):

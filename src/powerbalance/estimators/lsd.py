@@ -110,6 +110,7 @@ class LSDEstimator(MixingEstimator):
     _mix_kernel = staticmethod(KX.lsd_mix)
     _field_kernel = staticmethod(FK.lsd_field)
     _field_mix = staticmethod(FK.lsd_mix)
+    _field_first_step = staticmethod(FK.lsd_first_step)
 
     def __init__(self, *, G: Callable, T, P, f0, gamma, theta0, beta=0.0, theta_g0=None,
                  G_jacobian: Callable | None = None, projection=None, **kwargs):

@@ -41,6 +41,7 @@ import numpy as np
 from numba.core.registry import CPUDispatcher
 
 from .._validation import as_matrix, as_vector, call_checked, positive_definite, positive_scalar, real_array
+from . import _fields as FK
 from . import _kernels as K
 from . import _kernels_ext as KX
 from .base import _SAFE_MAGNITUDE, AbstractEstimator
@@ -208,16 +209,18 @@ class MixingEstimator(AbstractEstimator):
     #: compiled continuous field and mixing of the state (:mod:`._fields`), None where the engine has none
     _field_kernel = None
     _field_mix = None
+    _field_first_step = None
 
     def compiled_field(self):
-        """``(field, mix, params, n1)``: the compiled continuous field the compiled engine integrates.
+        """:class:`~powerbalance.estimators._fields.CompiledField`: what the compiled engine integrates.
 
         ``field(state, y, omega, params, p, m, q, G_hat, scratch, out) -> Delta``
-        writes :meth:`rhs` (first stage and eq. (thet)) into ``out`` and
-        ``mix(state, params, p, q, scratch) -> Delta`` (signatures and scratch size in
-        :mod:`powerbalance.estimators._fields`); ``params`` is a copy of the
-        estimator's constants and ``n1`` the size of the first stage (``theta_hat``
-        is ``state[n1:]``).
+        writes :meth:`rhs` (first stage and eq. (thet)) into ``out``,
+        ``mix(state, params, p, q, scratch) -> Delta`` leaves ``calY`` in the
+        scratch, and ``first_step`` is the collocation step of the first stage
+        alone (signatures and scratch size in :mod:`powerbalance.estimators._fields`);
+        ``params`` is a copy of the estimator's constants and ``n1`` the size
+        of the first stage (``theta_hat`` is ``state[n1:]``).
 
         Raises
         ------
@@ -229,7 +232,8 @@ class MixingEstimator(AbstractEstimator):
             raise TypeError(f"{type(self).__name__} has no compiled continuous field")
         if self.projection is not None:
             raise TypeError("the parameter projection is not part of the compiled field")
-        return self._field_kernel, self._field_mix, self._params.copy(), self._n1
+        return FK.CompiledField(self._field_kernel, self._field_mix, self._params.copy(), self._n1,
+                                self._field_first_step)
 
     # -- sampled-data face ---------------------------------------------
     def _box_offset(self) -> int:
