@@ -423,11 +423,34 @@ def test_second_process_loads_the_cached_model(tmp_path):
     import sys
 
     code = ("import json, time; from powerbalance.examples import circuit; t0 = time.perf_counter(); "
-            "r = circuit.simulate('gd', engine='fast', t_final=2.0); "
-            "print(json.dumps([time.perf_counter() - t0, r.theta_hat[-1].tolist(), r.x[-1].tolist()]))")
+            "r = circuit.simulate('lsd', engine='fast', t_final=2.0); "
+            "print(json.dumps([time.perf_counter() - t0, r.theta_hat[-1].tolist(), r.x[-1].tolist(), "
+            "r.settings['build_seconds']]))")
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
-    runs = [json.loads(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                                      check=True).stdout.strip().splitlines()[-1]) for _ in range(2)]
-    assert runs[0][1:] == runs[1][1:]
+    runs, files = [], []
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+        runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        files.append(sorted(p.name for p in (tmp_path / "powerbalance-fast").iterdir()))
+    assert runs[0][1:3] == runs[1][1:3]
     assert runs[1][0] < 0.5 * runs[0][0]
-    assert list((tmp_path / "powerbalance-fast").glob("pbfast_*.py"))
+    assert any(f.startswith("pbfast_") for f in files[0])
+    # the model and the allocation-free variants of the user's functions are loaded, not generated again: the
+    # key of a function must not depend on the process (marshal.dumps of the same code differs between two)
+    assert files[1] == files[0]
+    assert runs[1][3] < 0.5                    # build: measured 0.03 s loaded, 3-6 s compiled
+
+
+
+def test_function_fingerprint_is_the_same_in_two_processes(tmp_path):
+    """The disk-cache key of generated code (user-function variants) must not depend on the process."""
+    import subprocess
+    import sys
+
+    src = tmp_path / "gen.py"
+    src.write_text("def f(x, out):\n    for i in range(x.shape[0]):\n        out[i] = 2.0 * x[i] + 1.5\n")
+    code = (f"ns = {{}}\nexec(compile(open({str(src)!r}).read(), {str(src)!r}, 'exec'), ns)\n"
+            "from powerbalance._gencache import fingerprint\nprint(fingerprint(ns['f']))\n")
+    keys = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+            for _ in range(3)}
+    assert len(keys) == 1

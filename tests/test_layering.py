@@ -71,7 +71,7 @@ def _top(name: str) -> str:
 
 LAYER = {}
 for rank, units in enumerate([
-        ["_validation", "io", "linalg", "_numba_compat"],
+        ["_validation", "io", "linalg", "_numba_compat", "_gencache"],
         ["filters", "filterbank", "model", "estimators", "control", "inputs", "noise", "diagnostics", "_into"],
         ["regression"],
         ["loop", "simulate", "results"],

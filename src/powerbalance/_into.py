@@ -39,6 +39,8 @@ import numpy as np
 from numba import njit
 from numba.core.registry import CPUDispatcher
 
+from ._gencache import generated_file
+
 __all__ = ["into_variant"]
 
 _OUT = "__pb_out"
@@ -266,20 +268,27 @@ def into_variant(disp: CPUDispatcher, probes: Sequence[tuple], ref_shape: tuple[
             except ValueError:          # unbound cell
                 return None
     try:
-        exec(compile(src, f"<powerbalance into-variant of {py.__qualname__}>", "exec"), ns)
-    except Exception:
+        tree = ast.parse(src)
+    except SyntaxError:
         return None
+    used = {nd.id for nd in ast.walk(tree) if isinstance(nd, ast.Name)}
+    key_globals = {k: ns[k] for k in sorted(used) if k in ns and k != name}
     opts = {k: v for k, v in getattr(disp, "targetoptions", {}).items() if k not in ("cache", "nopython", "boundscheck")}
     shape = tuple(ref_shape)
     # Without reference counting if it compiles so: a function that allocates nothing has nothing to
     # count, and the count costs two atomic calls per array argument per call. If the body calls other
     # compiled functions, a counted compile goes first: compiled first from uncounted code they would
     # inherit that and, if they allocate, fail and be left unusable for the rest of the process.
-    calls_compiled = any(isinstance(ns.get(nd.id), CPUDispatcher) for nd in ast.walk(ast.parse(src))
-                         if isinstance(nd, ast.Name))
+    calls_compiled = any(isinstance(ns.get(nd), CPUDispatcher) for nd in used)
+
     def compiled(**flags):
+        # from a file keyed by content (one per counting setting), so numba's disk cache keeps the compile
+        text = f"{src}\n# _nrt = {flags.get('_nrt', True)} {sorted(opts.items())!r}\n"
+        path = generated_file(text, key_globals)
+        env = dict(ns)
         try:
-            var = njit(**opts, **flags)(ns[name])
+            exec(compile(text, path or f"<powerbalance into-variant of {py.__qualname__}>", "exec"), env)
+            var = njit(**opts, **flags, **({"cache": True} if path else {}))(env[name])
             return var if _check(disp, var, probes, shape) else None
         except Exception:
             return None

@@ -106,6 +106,7 @@ from numba import njit, types
 from numba.core.errors import NumbaError, NumbaExperimentalFeatureWarning
 from numba.core.registry import CPUDispatcher
 
+from ._gencache import generated_file as _generated_file
 from ._into import into_variant
 from ._numba_compat import cache_wrapper_address
 from ._validation import (integer_arg, max_step_arg, nonnegative_scalar, output_times, positive_scalar,
@@ -502,74 +503,6 @@ class _Codegen:
             except NumbaError:      # the generated code itself needs reference counting
                 pass
         return build_any({}), src
-
-
-def _fingerprint(obj) -> str:
-    """What a global of the generated code contributes to its cache key (code and data, not identity)."""
-    import hashlib
-    import inspect
-    import marshal
-
-    if isinstance(obj, np.ndarray):
-        return f"array{obj.dtype}{obj.shape}:{hashlib.sha256(np.ascontiguousarray(obj).tobytes()).hexdigest()}"
-    if isinstance(obj, (bool, int, float, complex, str, bytes, type(None), np.generic)):
-        return repr(obj)
-    py = getattr(obj, "py_func", obj)
-    code = getattr(py, "__code__", None)
-    if code is not None:
-        parts = [getattr(py, "__module__", ""), py.__qualname__, hashlib.sha256(marshal.dumps(code)).hexdigest()]
-        try:      # an edit anywhere in the defining file (a helper it calls) changes the key too
-            st = os.stat(inspect.getfile(py))
-            parts.append(f"{st.st_mtime_ns}:{st.st_size}")
-        except (TypeError, OSError):
-            pass
-        for name in code.co_names:             # the values of the globals it reads (constants, other functions)
-            g = getattr(py, "__globals__", {}).get(name)
-            if isinstance(g, (np.ndarray, bool, int, float)) and not isinstance(g, type):
-                parts.append(f"{name}={_fingerprint(g)}")
-        return "|".join(parts)
-    return type(obj).__qualname__
-
-
-#: Part of every generated file's key: bump it when the way the file is written or loaded changes.
-_CACHE_FORMAT = "pbfast-4"
-
-
-def _generated_file(src: str, globals_: dict) -> str | None:
-    """Write the generated source to a file keyed by its content and its globals, for numba's disk cache.
-
-    numba caches a function only if its source is a real file. The key covers
-    the generated text, every global it uses (the user's functions by their
-    byte code, defining file's stamp and the constants they read; arrays by
-    content), and the versions of numba, numpy and powerbalance, so a model seen
-    before (in any process) loads its compiled entry point instead of compiling
-    it (BENCHMARKS.md, "cold start"). The directory is ``NUMBA_CACHE_DIR``'s
-    ``powerbalance-fast/`` when that is set, else ``~/.cache/powerbalance/fast``
-    (``XDG_CACHE_HOME`` honoured); None (no disk cache) if it cannot be written.
-    """
-    import hashlib
-
-    import numba
-
-    from . import __version__
-    from .io import write_atomic
-
-    h = hashlib.sha256()
-    for part in (_CACHE_FORMAT, src, numba.__version__, np.__version__, __version__,
-                 *(f"{k}:{_fingerprint(v)}" for k, v in sorted(globals_.items()))):
-        h.update(part.encode())
-        h.update(b"\0")
-    base = os.environ.get("NUMBA_CACHE_DIR")
-    root = (os.path.join(base, "powerbalance-fast") if base else
-            os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "powerbalance", "fast"))
-    path = os.path.join(root, f"pbfast_{h.hexdigest()[:32]}.py")
-    try:
-        if not os.path.exists(path):
-            os.makedirs(root, exist_ok=True)
-            write_atomic(path, src.encode())
-    except OSError:
-        return None
-    return path
 
 
 def _b_name(pb, func) -> str:

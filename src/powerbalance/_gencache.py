@@ -1,0 +1,92 @@
+"""Generated source files keyed by content, so numba's disk cache can keep what is compiled from them.
+
+numba caches a function only when its source is a real file; the compiled
+engine's model code (:mod:`powerbalance.fast`) and the allocation-free variants
+of user functions (:mod:`powerbalance._into`) are generated at run time, so
+each is written once to a file named by the hash of its text and of every
+global it uses (:func:`fingerprint`), and compiled from there with
+``cache=True``: a later process finds both the file and numba's entry.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+__all__ = ["CACHE_FORMAT", "fingerprint", "generated_file"]
+
+
+def _code_key(code) -> str:
+    """A text of a code object that is the same in every process (``marshal.dumps`` is not: it records
+    which objects happen to be shared, measured to differ for the same source compiled in two processes)."""
+    consts = [_code_key(c) if hasattr(c, "co_code") else repr(c) for c in code.co_consts]
+    return "|".join([code.co_code.hex(), repr(code.co_names), repr(code.co_varnames), repr(code.co_freevars),
+                     repr(code.co_cellvars), str(code.co_argcount), str(code.co_flags), *consts])
+
+
+def fingerprint(obj) -> str:
+    """What a global of the generated code contributes to its cache key (code and data, not identity)."""
+    import hashlib
+    import inspect
+
+    if isinstance(obj, np.ndarray):
+        return f"array{obj.dtype}{obj.shape}:{hashlib.sha256(np.ascontiguousarray(obj).tobytes()).hexdigest()}"
+    if isinstance(obj, (bool, int, float, complex, str, bytes, type(None), np.generic)):
+        return repr(obj)
+    py = getattr(obj, "py_func", obj)
+    code = getattr(py, "__code__", None)
+    if code is not None:
+        parts = [getattr(py, "__module__", ""), py.__qualname__, hashlib.sha256(_code_key(code).encode()).hexdigest()]
+        try:      # an edit anywhere in the defining file (a helper it calls) changes the key too
+            st = os.stat(inspect.getfile(py))
+            parts.append(f"{st.st_mtime_ns}:{st.st_size}")
+        except (TypeError, OSError):
+            pass
+        for name in code.co_names:             # the values of the globals it reads (constants, other functions)
+            g = getattr(py, "__globals__", {}).get(name)
+            if isinstance(g, (np.ndarray, bool, int, float)) and not isinstance(g, type):
+                parts.append(f"{name}={fingerprint(g)}")
+        return "|".join(parts)
+    return type(obj).__qualname__
+
+
+#: Part of every generated file's key: bump it when the way the file is written or loaded changes.
+CACHE_FORMAT = "pbfast-4"
+
+
+def generated_file(src: str, globals_: dict) -> str | None:
+    """Write the generated source to a file keyed by its content and its globals, for numba's disk cache.
+
+    numba caches a function only if its source is a real file. The key covers
+    the generated text, every global it uses (the user's functions by their
+    byte code, defining file's stamp and the constants they read; arrays by
+    content), and the versions of numba, numpy and powerbalance, so a model seen
+    before (in any process) loads its compiled entry point instead of compiling
+    it (BENCHMARKS.md, "cold start"). The directory is ``NUMBA_CACHE_DIR``'s
+    ``powerbalance-fast/`` when that is set, else ``~/.cache/powerbalance/fast``
+    (``XDG_CACHE_HOME`` honoured); None (no disk cache) if it cannot be written.
+    """
+    import hashlib
+
+    import numba
+
+    from . import __version__
+    from .io import write_atomic
+
+    h = hashlib.sha256()
+    for part in (CACHE_FORMAT, src, numba.__version__, np.__version__, __version__,
+                 *(f"{k}:{fingerprint(v)}" for k, v in sorted(globals_.items()))):
+        h.update(part.encode())
+        h.update(b"\0")
+    base = os.environ.get("NUMBA_CACHE_DIR")
+    root = (os.path.join(base, "powerbalance-fast") if base else
+            os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "powerbalance", "fast"))
+    path = os.path.join(root, f"pbfast_{h.hexdigest()[:32]}.py")
+    try:
+        if not os.path.exists(path):
+            os.makedirs(root, exist_ok=True)
+            write_atomic(path, src.encode())
+    except OSError:
+        return None
+    return path
