@@ -37,7 +37,7 @@ def fingerprint(obj) -> str:
     py = getattr(obj, "py_func", obj)
     code = getattr(py, "__code__", None)
     if code is not None:
-        parts = [getattr(py, "__module__", ""), py.__qualname__, hashlib.sha256(_code_key(code).encode()).hexdigest()]
+        parts = [str(getattr(py, "__module__", "") or ""), py.__qualname__, hashlib.sha256(_code_key(code).encode()).hexdigest()]
         try:      # an edit anywhere in the defining file (a helper it calls) changes the key too
             st = os.stat(inspect.getfile(py))
             parts.append(f"{st.st_mtime_ns}:{st.st_size}")
