@@ -23,6 +23,7 @@ TOLERANCES = {
     ("ph", "gradient"): (1e-4, 1e-4),      # Theta_hat ~ 10 there
     ("circuit", "lsd"): (1e-6, 1e-3),      # estimators inside the Rosenbrock block (compiled_field)
     ("circuit", "drem"): (1e-6, 1e-3),
+    ("circuit", "ngd"): (1e-6, 1e-3),      # G+D's partitioned scheme with the normalised gain at the nodes
 }
 
 
@@ -294,7 +295,7 @@ def test_radau_first_stage_keeps_the_gd_identity():
     for k in range(20):
         Om = rng.standard_normal((3, p, m)) * 10.0
         Y = np.einsum("jpm,p->jm", Om, G)
-        assert _radau_first_stage(b, 1.0, Om, Y, Om[0].copy(), Y[0].copy(), 100.0, _RADAU_A, _RADAU_DD, _RADAU_U1,
+        assert _radau_first_stage(b, 1.0, Om, Y, Om[0].copy(), Y[0].copy(), 100.0, 0.0, _RADAU_A, _RADAU_DD, _RADAU_U1,
                                   B, err, work)
         b = B[2].copy()
     tg, Phi = b[:p], b[p:].reshape(p, p)

@@ -115,7 +115,7 @@ from .control import CertaintyEquivalentController
 from .estimators import _fields
 from .estimators import _kernels as K
 from .estimators.base import AbstractEstimator
-from .estimators.gd import GDEstimator
+from .estimators.gd import GDEstimator, NormalizedGDEstimator
 from .estimators.gradient import GradientEstimator
 from .linalg import det_adj_into, det_adj_small_into
 from .model import Plant
@@ -686,7 +686,8 @@ class _Layout:
         self.nW = w
 
 
-def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map, field=None):
+def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map, field=None,
+              n_params=None):
     """Generate and compile the model, filter and assembly code for these objects.
 
     Functions (structure as literals, numbers in the constant array ``P``):
@@ -810,7 +811,10 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     used[zero] = False
     ch_src = np.flatnonzero(used).astype(np.int64)
     ch_high = ch_src >= regression.n_low
-    if field is None:
+    if field is None and n_params is not None:    # normalised G+D: G+D's layout and params, then mu
+        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high, n_params=n_params,
+                    nb=regression.p + regression.p ** 2)
+    elif field is None:
         L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high)
     elif gd:       # partitioned: the estimator's first stage outside the block (ops 7, 8)
         L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high,
@@ -1253,8 +1257,12 @@ def _radau_work(p, m):
 
 
 @_hot
-def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B, err, work):
-    """One Radau IIA step of ``b' = -gamma_g Omega Omega^T b + gamma_g Omega Y`` for ``b = (theta_g, Phi)``.
+def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, mu, RA, DD, U1, B, err, work):
+    """One Radau IIA step of ``b' = -g Omega Omega^T b + g Omega Y`` for ``b = (theta_g, Phi)``.
+
+    ``g = gamma_g`` (G+D) or the normalised gain ``gamma_g / (1 + mu |Omega|_F^2)``
+    of normalised G+D, taken at each node (the collocation of the time-varying
+    linear field; ``mu = 0`` is G+D's arithmetic exactly).
 
     ``Om_nodes[i]`` (p, m) and ``Y_nodes[i]`` (m,) are the data at the three
     collocation nodes; ``Om0``, ``Y0`` at the start (for the error estimate).
@@ -1275,6 +1283,22 @@ def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B
     ncol = p + 1
     nK = 3 * m
     hg = h * gamma_g
+    hw0, hw1, hw2, g0 = hg, hg, hg, gamma_g
+    if mu > 0.0:
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        s3 = 0.0
+        for i in range(p):
+            for al in range(m):
+                s0 += Om_nodes[0, i, al] ** 2
+                s1 += Om_nodes[1, i, al] ** 2
+                s2 += Om_nodes[2, i, al] ** 2
+                s3 += Om0[i, al] ** 2
+        hw0 = hg / (1.0 + mu * s0)
+        hw1 = hg / (1.0 + mu * s1)
+        hw2 = hg / (1.0 + mu * s2)
+        g0 = gamma_g / (1.0 + mu * s3)
     # columns of b: 0 = theta_g, c = Phi[:, c - 1]
     for i in range(p):
         Wc[i, 0] = b0[i]
@@ -1284,7 +1308,7 @@ def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B
     for k in range(3):
         for al in range(m):
             for j in range(3):
-                w = hg * RA[k, j]
+                w = (hw0 if j == 0 else (hw1 if j == 1 else hw2)) * RA[k, j]
                 for be in range(m):
                     g = 0.0
                     for i in range(p):
@@ -1308,7 +1332,7 @@ def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B
                     Rv[row, c] += o * Wc[i, c]
             f = 0.0
             for j in range(3):
-                w = hg * RA[k, j]
+                w = (hw0 if j == 0 else (hw1 if j == 1 else hw2)) * RA[k, j]
                 for be in range(m):
                     f += w * Gr[row, j * m + be] * Y_nodes[j, be]
             Rv[row, 0] += f
@@ -1329,7 +1353,7 @@ def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B
             for c in range(ncol):
                 Bc[i3, i, c] = Wc[i, c]
             for j in range(3):
-                w = hg * RA[i3, j]
+                w = (hw0 if j == 0 else (hw1 if j == 1 else hw2)) * RA[i3, j]
                 for be in range(m):
                     o = w * Om_nodes[j, i, be]
                     for c in range(ncol):
@@ -1348,7 +1372,7 @@ def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B
             g = 0.0
             for i in range(p):
                 g += Om0[i, k] * Om0[i, l]
-            Wm[k, l] = gamma_g / al_ * g
+            Wm[k, l] = g0 / al_ * g
         Wm[k, k] += 1.0
     if not _lu_factor_at(Wm, 0, m, pw):
         return False
@@ -1361,7 +1385,7 @@ def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B
             base[i, c] = acc / h
             E[i, c] = 0.0
     for sweep in range(2):
-        # Cw = gamma_g (c Y0 - Om0^T (w + e)), the field at the start
+        # Cw = g0 (c Y0 - Om0^T (w + e)), the field at the start
         for k in range(m):
             for c in range(ncol):
                 Cw[k, c] = 0.0
@@ -1371,7 +1395,7 @@ def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B
                     Cw[k, c] -= o * (Wc[i, c] + E[i, c])
             Cw[k, 0] += Y0[k]
             for c in range(ncol):
-                Cw[k, c] *= gamma_g
+                Cw[k, c] *= g0
         for i in range(p):
             for c in range(ncol):
                 acc = base[i, c]
@@ -1395,7 +1419,7 @@ def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, DD, U1, B
             for c in range(ncol):
                 acc = T[i, c]
                 for k in range(m):
-                    acc -= gamma_g * Om0[i, k] * Cw[k, c]
+                    acc -= g0 * Om0[i, k] * Cw[k, c]
                 E[i, c] = acc / al_
     for i in range(p):
         err[i] = E[i, 0]
@@ -1539,15 +1563,16 @@ def _err_norm(err, y0, y1, atol, rtol, lo, hi):
 
 
 @_hot
-def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g, Om0, Y0, Om_nodes,
+def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g, mu, Om0, Y0, Om_nodes,
                       Y_nodes, p, my, hz, hcoef, hQ, sgbuf, Bst, rwork, err_b, cts, cvals, cdc, theta_g0, mwork, atol,
                       rtol, model, fs, P, W, nodebuf, fsout):
     """Radau IIA step of the first stage with ``(Y, Omega)`` interpolated (Hermite) from the signal history.
 
     ``hist_*[2]`` holds the end of the step. Fills the collocation polynomial
     ``(cts, cvals)`` and ``(Delta, calY)`` at its nodes (``cdc``, the start ``bd``
-    given); returns the scaled error estimate (1e300 on failure). ``fs = 1``:
-    G+D's first stage (:func:`_radau_first_stage`, eq. (aydelt)); ``fs = 2``: the
+    given); returns the scaled error estimate (1e300 on failure). ``fs = 1, 3``:
+    G+D's first stage, normalised for ``fs = 3`` (:func:`_radau_first_stage`,
+    eq. (aydelt)); ``fs = 2``: the
     estimator's own step and mixing, ops 8 and 7 of the generated model
     (``nodebuf``, ``fsout`` their flat buffers).
     """
@@ -1567,8 +1592,8 @@ def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, 
     for i in range(p):
         for k in range(my):
             Om_nodes[2, i, k] = hist_v[2, my + i * my + k]
-    if fs == 1:
-        if not _radau_first_stage(b, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, RA, RDD, U1, Bst, err_b, rwork):
+    if fs != 2:
+        if not _radau_first_stage(b, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, mu, RA, RDD, U1, Bst, err_b, rwork):
             return 1e300
     else:
         npm = p * my
@@ -1598,7 +1623,7 @@ def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, 
         cts[1 + node] = t + RC[node] * h
         for i in range(nb):
             cvals[1 + node, i] = Bst[node, i]
-        if fs == 1:
+        if fs != 2:
             _delta_calY(Bst[node], p, theta_g0, cdc[1 + node], mwork)
         else:
             model(7, 0.0, Bst[node], P, W, W, cdc[1 + node])
@@ -1774,7 +1799,7 @@ def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, o
     na = n + nz + ne
     o_out = dims[21 + dims[9]]            # the first o_out estimator states feed only the estimate's rows
     nc = n + ne - o_out
-    theta_g0 = P[o_est + 2 + q * p:o_est + 2 + q * p + p].copy() if fs == 1 else np.zeros(p)
+    theta_g0 = P[o_est + 2 + q * p:o_est + 2 + q * p + p].copy() if fs == 1 or fs == 3 else np.zeros(p)
     nsg = my + p * my
     nodebuf = np.empty(4 * p * my + 4 * my)
     fsout = np.empty(4 * max(nb, 1))
@@ -1849,7 +1874,7 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
     o_u, o_thu, o_Y, o_Om, o_v, nv = dims[12], dims[13], dims[14], dims[15], dims[16], dims[17]
     o_est, o_A = dims[18], dims[19]
     r = dims[10]
-    fs = dims[20]               # first stage: 0 inside the block, 1 G+D's, 2 the estimator's (ops 7, 8)
+    fs = dims[20]               # first stage: 0 inside the block, 1 G+D's, 2 the estimator's (ops 7, 8), 3 nG+D's
     gd = fs != 0                # partitioned scheme
     tm, tme, tct, tgs = tv[0], tv[1], tv[2], tv[3]
     gam = opts[0]
@@ -1863,6 +1888,7 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
     nc = core.shape[0]
     N = t_eval.shape[0]
     gamma_g = P[o_est]
+    mu = P[o_est + 2 + q * p + p] if fs == 3 else 0.0
     nsg = my + p * my
     n_pred_max = int(opts[12])
     n_pred = 0
@@ -1881,7 +1907,7 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
     hmax_used = 0.0
 
     t = t_eval[0]
-    if fs == 1:
+    if fs == 1 or fs == 3:
         _delta_calY(b, p, theta_g0, bd, mwork)
     elif fs == 2:
         model(7, 0.0, b, P, W, W, bd)
@@ -1972,7 +1998,7 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
                 hist_v[2, i] = sig_end[i]
             model(4, 0.0, a1, P, F1, W, hist_d[2])
             hist_t[2] = t + h_try
-            eb = _first_stage_step(b, bd, t, h_try, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g,
+            eb = _first_stage_step(b, bd, t, h_try, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g, mu,
                                    Om0, Y0, Om_nodes, Y_nodes, p, my, hz, hcoef, hQ, sgbuf, Bst, rwork, err_b, cts,
                                    cvals, cdc, theta_g0, mwork, atol, rtol, model, fs, P, W, nodebuf, fsout)
             errn = max(errn, eb)
@@ -2215,8 +2241,8 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     if scheme not in ("auto", "partitioned", "block"):
         raise ValueError(f"scheme: expected 'auto', 'partitioned' or 'block', got {scheme!r}")
     field = None
-    if isinstance(estimator, GDEstimator):
-        fs = 1
+    if isinstance(estimator, (GDEstimator, NormalizedGDEstimator)):
+        fs = 1 if isinstance(estimator, GDEstimator) else 3
         if scheme == "block":
             raise ValueError("scheme: G+D runs only in the partitioned scheme (its first stage is too stiff for the "
                              "block); use scheme='auto'")
@@ -2235,7 +2261,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
             raise ValueError(f"scheme: {type(estimator).__name__} offers no separate first-stage step; "
                              "use scheme='auto'")
     gd = fs != 0
-    rtol_default = {0: 3e-8 if field is not None else 3e-7, 1: 3e-7, 2: 1e-7}[fs]
+    rtol_default = {0: 3e-8 if field is not None else 3e-7, 1: 3e-7, 2: 1e-7, 3: 3e-7}[fs]
     rtol = tolerance_arg("rtol", rtol_default if rtol is None else rtol)
     atol = tolerance_arg("atol", rtol_default * 1e-2 if atol is None else atol)
     first_step = positive_scalar("first_step", first_step)
@@ -2285,7 +2311,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     P[L.o_A:L.o_A + r * r] = np.asarray(F.A, dtype=float).ravel()
     P[L.o_B:L.o_B + r] = F.B
     P[L.o_C:L.o_C + r] = F.C
-    if fs == 1:
+    if fs == 1 or fs == 3:
         P[L.o_est:L.o_est + estimator._params.size] = estimator._params
     elif field is not None:
         P[L.o_est:L.o_est + field[2].size] = field[2]
@@ -2429,11 +2455,11 @@ def _regression_key(regression):
 def _build(plant, regression, estimator, controller, sources, est0, x0, theta, gd, field=None, fs=None):
     """Generated and compiled model code, cached on the identity of the user's functions and the structure."""
     G = estimator.G if gd or field is not None else None
-    kernels = None if field is None else (field.field, field.mix, field.params.size, field.n1, field.first_step, fs)
+    kernels = None if field is None else (field.field, field.mix, field.params.size, field.n1, field.first_step)
     src_key = sources if callable(sources) else ("const", None if sources is None else np.size(sources))
     key = (plant.f, plant.g, plant.h, plant.j, plant.n, plant.m, plant.n_p, plant.q, controller.beta,
            controller.recover, src_key, _regression_key(regression), regression.filter.order,
-           regression.n_low, regression.n_high, regression.p, regression.m, G, gd, est0.size, estimator.p, kernels)
+           regression.n_low, regression.n_high, regression.p, regression.m, G, gd, est0.size, estimator.p, kernels, fs)
     hit = _DRIVER_CACHE.get(key)
     if hit is None:
         Om_map, Y_map = _assembly_maps(regression)
@@ -2441,7 +2467,8 @@ def _build(plant, regression, estimator, controller, sources, est0, x0, theta, g
         if G is not None:
             G_disp = _as_dispatcher("G", G)
             _probe("G", G_disp, (est0.copy(),))
-        hit = _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map, field)
+        hit = _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map, field,
+                        estimator._params.size if fs == 3 else None)
         _DRIVER_CACHE[key] = hit
     funcs, L, info = hit
     info = dict(info)
