@@ -596,11 +596,9 @@ def test_circuit_examples_by_name(name):
         assert r.settings["estimator_requested"] == "default"
 
 
-def test_example_rejects_theta_g0_for_drem_and_fast_with_projection():
+def test_example_rejects_theta_g0_for_drem_and_bad_names():
     with pytest.raises(ValueError, match=r"theta_g0: the DREM estimator has no theta_g0"):
         circuit.simulate("drem", theta_g0=np.zeros(3))
-    with pytest.raises(ValueError, match=r"engine: 'fast' does not implement the parameter projection"):
-        circuit.simulate("gd", engine="fast", projection=Box([0.1, 0.1], [5.0, 5.0]), t_final=0.1)
     with pytest.raises(ValueError, match=r"estimator: expected one of"):
         circuit.simulate("rls")
 

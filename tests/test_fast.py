@@ -137,12 +137,72 @@ def test_block_field_kernel_equals_the_estimator_rhs():
             assert delta == pytest.approx(est.delta_of(state), rel=1e-12)
 
 
-def test_projection_and_iv_estimators_are_refused():
+@pytest.mark.parametrize("estimator", ["lsd", "drem", "ngd"])
+def test_box_projection_runs_compiled_and_matches_scipy(estimator):
+    """ph's examples project LS+D, DREM and normalised G+D onto a box: the compiled engine applies the same
+    smooth projection (box_tangent_flat) to the estimate's field."""
+    ref = ph_lti.simulate(estimator, rtol=1e-11, atol=1e-12, stall=None, t_final=5.0, n_points=501)
+    res = ph_lti.simulate(estimator, engine="fast", stall=None, t_final=5.0, n_points=501)
+    assert res.status == 0, res.message
+    assert np.abs(res.theta_hat - ref.theta_hat).max() < 1e-5 * max(1.0, np.abs(ref.theta_hat).max())
+    assert np.abs(res.x - ref.x).max() < 1e-4
+
+
+def _box_tangent_reference(theta, v, lower, upper, layer, P):
+    """Pomet-Praly smooth projection written plainly (active set grown until no face is left outward)."""
+    q = theta.size
+    f, v = v.copy(), v.copy()
+    s, side = np.ones(q), np.zeros(q)
+    for i in range(q):
+        if theta[i] < lower[i] + layer[i]:
+            s[i], side[i] = max(0.0, (theta[i] - lower[i]) / layer[i]), -1.0
+        elif theta[i] > upper[i] - layer[i]:
+            s[i], side[i] = max(0.0, (upper[i] - theta[i]) / layer[i]), 1.0
+    active = np.zeros(q, dtype=bool)
+    for _ in range(q):
+        new = (~active) & (side * v > 0.0)
+        if not new.any():
+            break
+        active |= new
+        idx = np.flatnonzero(active)
+        lam = np.linalg.solve(P[np.ix_(idx, idx)], (1.0 - s[idx]) * f[idx])
+        v = f - P[:, idx] @ lam
+    return v
+
+
+def test_box_tangent_flat_equals_the_sampled_face():
     from powerbalance.estimators import Box
+    from powerbalance.estimators._fields import PROJ_SCRATCH, box_tangent_flat
+
+    rng = np.random.default_rng(5)
+    box = Box([0.1, -1.0, 0.0], [5.0, 1.0, 2.0], layer=[0.2, 0.1, 0.3])
+    W = np.diag([1.0, 2.0, 0.5])
+    for _ in range(200):
+        th = rng.uniform([0.0, -1.1, -0.1], [5.1, 1.1, 2.1])
+        v = rng.normal(size=3)
+        want = _box_tangent_reference(th, v, box.lower, box.upper, box.layer, np.linalg.inv(W))
+        np.testing.assert_allclose(box.tangent(th, v, W), want, rtol=1e-12, atol=1e-14)
+        got = v.copy()
+        box_tangent_flat(th, got, box.continuous_tail(W), 3, np.zeros(PROJ_SCRATCH(3)))
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
+
+
+def test_non_box_projection_is_refused():
+    from powerbalance.estimators import ConvexSet
+
+    class Ball(ConvexSet):
+        def contains(self, theta):
+            return float(np.sum(np.square(theta))) <= 100.0
+
+        def project(self, z, W):
+            return z
+
+        def tangent(self, theta, v, W):
+            return v
 
     reg, est, ctrl, _, _ = circuit.EXAMPLE.build("lsd")
+    est.projection = Ball()
     with pytest.raises(FastCompileError, match="projection"):
-        est.projection = Box([0.1, 0.1], [5.0, 5.0])
         simulate_fast(circuit.plant, reg, est, ctrl, theta=circuit.THETA, x0=np.zeros(2), t_final=0.1,
                       sources=circuit.EXAMPLE.sources)
 

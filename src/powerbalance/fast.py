@@ -687,7 +687,7 @@ class _Layout:
 
 
 def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map, field=None,
-              n_params=None):
+              n_params=None, n_proj=0):
     """Generate and compile the model, filter and assembly code for these objects.
 
     Functions (structure as literals, numbers in the constant array ``P``):
@@ -811,17 +811,23 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     used[zero] = False
     ch_src = np.flatnonzero(used).astype(np.int64)
     ch_high = ch_src >= regression.n_low
-    if field is None and n_params is not None:    # normalised G+D: G+D's layout and params, then mu
-        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high, n_params=n_params,
-                    nb=regression.p + regression.p ** 2)
-    elif field is None:
-        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high)
+    pq = regression.p
+    if field is None and gd:    # G+D: [gamma_g, gamma, PT, theta_g0]; normalised G+D: then mu
+        base = n_params if n_params is not None else 2 + est0.size * pq + pq
+        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high, n_params=base + n_proj,
+                    nb=pq + pq * pq)
+    elif field is None:         # gradient: [unused, gamma]
+        base = 2
+        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high, n_params=base + n_proj)
     elif gd:       # partitioned: the estimator's first stage outside the block (ops 7, 8)
+        base = field.params.size
         L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high,
-                    n_params=field.params.size, nb=field.n1)
+                    n_params=base + n_proj, nb=field.n1)
     else:          # the whole estimator state in the block
+        base = field.params.size
         L = _Layout(plant, regression, gd, field.n1 + est0.size, th_used0.size, ch_src, ch_high,
-                    n_params=field.params.size, o_out=field.n1)
+                    n_params=base + n_proj, o_out=field.n1)
+    L.o_proj = L.o_est + base               # the projection's constants (compiled_projection) follow
     r, nz, ne = L.r, L.nz, L.ne
     o_e = n + nz + L.o_out                 # the estimate (controller's input) in y
 
@@ -922,6 +928,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
             cg.emit("_Gh = np.asarray(_Gh, dtype=np.float64)")
         cg.emit(f"_second_stage_field_into(bd[0], bd[1:{1 + p}], _Gh, P[{L.o_est + 2}:{L.o_est + 2 + q * p}], "
                 f"{q}, P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
+        th_rows = (n + nz, n + nz + ne)
     elif field is None:
         cg.const("_gradient_field_into", K.gradient_field_into)
         cg.emit(f"_gradient_field_into(y[{n + nz}:{n + nz + ne}], W[{L.o_Y}:{L.o_Y + my}], "
@@ -936,6 +943,12 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
         cg.emit(f"_est_field(y[{n + nz}:{n + nz + ne}], W[{L.o_Y}:{L.o_Y + my}], W[{L.o_Om}:{L.o_Om + p * my}], "
                 f"{sl('P', L.o_est, field[2].size)}, {p}, {my}, {q_e}, _Gh, {cg.buffer('mix', _fields.SCRATCH(p))}, "
                 f"out[{n + nz}:{n + nz + ne}])")
+        th_rows = (o_e, n + nz + ne)
+    if n_proj:     # the smooth projection of the estimate's field (Box.tangent), as in MixingEstimator.rhs
+        q_e = est0.size
+        cg.const("_box_tangent", _fields.box_tangent_flat)
+        cg.emit(f"_box_tangent(y[{th_rows[0]}:{th_rows[1]}], out[{th_rows[0]}:{th_rows[1]}], "
+                f"{sl('P', L.o_proj, n_proj)}, {q_e}, {cg.buffer('proj', _fields.PROJ_SCRATCH(q_e))})")
     cg.emit("return")
 
     cg.emit("", 0)
@@ -2279,9 +2292,13 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         what = ("a DynamicController (a controller with its own state, remark P1)"
                 if hasattr(controller, "n_c") else f"an input of type {type(controller).__name__} (open loop)")
         raise FastCompileError(f"engine='fast': {what} is not implemented in the compiled loop; use engine='scipy'")
+    proj = None
     if getattr(estimator, "projection", None) is not None:
-        raise FastCompileError("engine='fast': the estimator's parameter projection is not implemented in the "
-                               "compiled loop; use engine='scipy' or projection=None")
+        try:
+            proj = estimator.compiled_projection()
+        except (AttributeError, TypeError) as exc:
+            raise FastCompileError(f"engine='fast': the estimator's parameter projection is not implemented in the "
+                                   f"compiled loop ({exc}); use engine='scipy', a Box or projection=None") from None
     loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources)
     s0 = loop.start(x0)
     n = plant.n
@@ -2291,7 +2308,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
 
     t_build = time.perf_counter()
     funcs, L, info = _build(plant, regression, estimator, controller, sources, est0, x0, loop.theta, gd, field,
-                            fs)
+                            fs, 0 if proj is None else proj.size)
     t_build = time.perf_counter() - t_build
 
     p, my, r = L.p, L.my, L.r
@@ -2317,6 +2334,8 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         P[L.o_est:L.o_est + field[2].size] = field[2]
     else:
         P[L.o_est:L.o_est + 2] = (0.0, estimator.gamma)
+    if proj is not None:
+        P[L.o_proj:L.o_proj + proj.size] = proj
     W = np.zeros(L.nW)
     dims = np.array([n, L.nz, L.ne, L.nb, p, L.q, L.m, my, L.q_used, L.nch, r, max_steps,
                      L.o_u, L.o_thu, L.o_Y, L.o_Om, L.o_v, L.nch_full, L.o_est, L.o_A, fs]
@@ -2452,14 +2471,15 @@ def _regression_key(regression):
     return ("other", id(regression))
 
 
-def _build(plant, regression, estimator, controller, sources, est0, x0, theta, gd, field=None, fs=None):
+def _build(plant, regression, estimator, controller, sources, est0, x0, theta, gd, field=None, fs=None, n_proj=0):
     """Generated and compiled model code, cached on the identity of the user's functions and the structure."""
     G = estimator.G if gd or field is not None else None
     kernels = None if field is None else (field.field, field.mix, field.params.size, field.n1, field.first_step)
     src_key = sources if callable(sources) else ("const", None if sources is None else np.size(sources))
     key = (plant.f, plant.g, plant.h, plant.j, plant.n, plant.m, plant.n_p, plant.q, controller.beta,
            controller.recover, src_key, _regression_key(regression), regression.filter.order,
-           regression.n_low, regression.n_high, regression.p, regression.m, G, gd, est0.size, estimator.p, kernels, fs)
+           regression.n_low, regression.n_high, regression.p, regression.m, G, gd, est0.size, estimator.p, kernels, fs,
+           n_proj)
     hit = _DRIVER_CACHE.get(key)
     if hit is None:
         Om_map, Y_map = _assembly_maps(regression)
@@ -2468,7 +2488,7 @@ def _build(plant, regression, estimator, controller, sources, est0, x0, theta, g
             G_disp = _as_dispatcher("G", G)
             _probe("G", G_disp, (est0.copy(),))
         hit = _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map, field,
-                        estimator._params.size if fs == 3 else None)
+                        estimator._params.size if fs == 3 else None, n_proj)
         _DRIVER_CACHE[key] = hit
     funcs, L, info = hit
     info = dict(info)

@@ -29,7 +29,7 @@ from numba import njit
 from ..linalg import sym_eig_into
 from ._kernels import second_stage_field_into
 
-__all__ = ["SCRATCH", "CompiledField", "lsd_field", "lsd_mix", "lsd_first_step", "drem_field", "drem_mix",
+__all__ = ["SCRATCH", "PROJ_SCRATCH", "box_tangent_flat", "CompiledField", "lsd_field", "lsd_mix", "lsd_first_step", "drem_field", "drem_mix",
            "drem_first_step"]
 
 
@@ -307,3 +307,91 @@ def lsd_first_step(b0, h, nodes, params, p, m, q, RA, DD, U1, out):
 def drem_first_step(b0, h, nodes, params, p, m, q, RA, DD, U1, out):
     """DREM's first stage ``(Omega_e, Y_e)``: :func:`information_first_step` with ``a``, ``mu``."""
     information_first_step(b0, h, nodes, p, m, p * p + p, params[0], params[2 + q * p], RA, DD, U1, out)
+
+
+# ----------------------------------------------------------------------------- projection (continuous face)
+
+
+def PROJ_SCRATCH(q: int) -> int:
+    """Entries of ``scratch`` :func:`box_tangent_flat` needs for ``q`` parameters."""
+    return 6 * q + q * q
+
+
+@njit(cache=True)
+def box_tangent_flat(theta, v, consts, q, scratch):
+    """Smooth projection of the field ``v`` at ``theta`` for a box, in place, allocation-free.
+
+    ``consts = [lower (q), upper (q), layer (q), P (q*q)]``; the arithmetic of
+    :func:`powerbalance.estimators._kernels_ext.box_tangent` (Pomet and Praly's
+    smooth projection, boundary layers of width ``layer``), with the small
+    active-set systems solved by Gaussian elimination with partial pivoting in
+    ``scratch`` (:func:`PROJ_SCRATCH` entries).
+    """
+    lower = consts[:q]
+    upper = consts[q:2 * q]
+    layer = consts[2 * q:3 * q]
+    P = consts[3 * q:3 * q + q * q]
+    f = scratch[:q]
+    s = scratch[q:2 * q]
+    side = scratch[2 * q:3 * q]
+    act = scratch[3 * q:4 * q]
+    idx = scratch[4 * q:5 * q]
+    r = scratch[5 * q:6 * q]
+    A = scratch[6 * q:6 * q + q * q]
+    for i in range(q):
+        f[i] = v[i]
+        s[i] = 1.0
+        side[i] = 0.0
+        act[i] = 0.0
+        if theta[i] < lower[i] + layer[i]:
+            s[i] = max(0.0, (theta[i] - lower[i]) / layer[i])
+            side[i] = -1.0
+        elif theta[i] > upper[i] - layer[i]:
+            s[i] = max(0.0, (upper[i] - theta[i]) / layer[i])
+            side[i] = 1.0
+    for _ in range(q):
+        added = False
+        for i in range(q):
+            if act[i] == 0.0 and side[i] * v[i] > 0.0:
+                act[i] = 1.0
+                added = True
+        if not added:
+            return
+        k = 0
+        for i in range(q):
+            if act[i] != 0.0:
+                idx[k] = i
+                k += 1
+        for a in range(k):
+            ia = int(idx[a])
+            r[a] = (1.0 - s[ia]) * f[ia]
+            for b in range(k):
+                A[a * k + b] = P[ia * q + int(idx[b])]
+        for c in range(k):                      # forward elimination with partial pivoting
+            piv = c
+            for i in range(c + 1, k):
+                if abs(A[i * k + c]) > abs(A[piv * k + c]):
+                    piv = i
+            if piv != c:
+                for j in range(k):
+                    tmp = A[c * k + j]
+                    A[c * k + j] = A[piv * k + j]
+                    A[piv * k + j] = tmp
+                tmp = r[c]
+                r[c] = r[piv]
+                r[piv] = tmp
+            for i in range(c + 1, k):
+                l = A[i * k + c] / A[c * k + c]
+                for j in range(c, k):
+                    A[i * k + j] -= l * A[c * k + j]
+                r[i] -= l * r[c]
+        for c in range(k - 1, -1, -1):
+            acc = r[c]
+            for j in range(c + 1, k):
+                acc -= A[c * k + j] * r[j]
+            r[c] = acc / A[c * k + c]
+        for j in range(q):
+            acc = f[j]
+            for a in range(k):
+                acc -= P[j * q + int(idx[a])] * r[a]
+            v[j] = acc

@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._fields import mix_from_eig, spectral_mixing_flat
+from ._fields import box_tangent_flat, mix_from_eig, spectral_mixing_flat
 from ._kernels import (BAD_INPUT, BAD_RESULT, OK, all_finite, gd_first_stage, gd_second_stage,
                        gradient_update, make_jacobian, mixing)
 
@@ -96,39 +96,8 @@ def box_tangent(theta, v, lower, upper, layer, P):
     beyond the layer. A face that the removal turns outward joins the active set.
     """
     q = theta.shape[0]
-    f = v.copy()
-    s = np.ones(q)
-    out = np.zeros(q)      # -1: lower face, +1: upper face, 0: inactive
-    for i in range(q):
-        if theta[i] < lower[i] + layer[i]:
-            s[i] = max(0.0, (theta[i] - lower[i]) / layer[i])
-            out[i] = -1.0
-        elif theta[i] > upper[i] - layer[i]:
-            s[i] = max(0.0, (upper[i] - theta[i]) / layer[i])
-            out[i] = 1.0
-    active = np.zeros(q, dtype=np.bool_)
-    for _ in range(q):
-        added = False
-        for i in range(q):
-            if not active[i] and out[i] * v[i] > 0.0:
-                active[i] = True
-                added = True
-        if not added:
-            return
-        idx = np.nonzero(active)[0]
-        k = idx.size
-        A = np.empty((k, k))
-        r = np.empty(k)
-        for a in range(k):
-            r[a] = (1.0 - s[idx[a]]) * f[idx[a]]
-            for b in range(k):
-                A[a, b] = P[idx[a], idx[b]]
-        lam = np.linalg.solve(A, r)
-        for j in range(q):
-            acc = f[j]
-            for a in range(k):
-                acc -= P[j, idx[a]] * lam[a]
-            v[j] = acc
+    consts = np.concatenate((lower, upper, layer, np.ascontiguousarray(P).ravel()))
+    box_tangent_flat(theta, v, consts, q, np.empty(6 * q + q * q))
 
 
 # ----------------------------------------------------------------------------- information accumulation

@@ -230,10 +230,26 @@ class MixingEstimator(AbstractEstimator):
         """
         if self._field_kernel is None:
             raise TypeError(f"{type(self).__name__} has no compiled continuous field")
-        if self.projection is not None:
-            raise TypeError("the parameter projection is not part of the compiled field")
         return FK.CompiledField(self._field_kernel, self._field_mix, self._params.copy(), self._n1,
                                 self._field_first_step)
+
+    def compiled_projection(self):
+        """Constants of the projection's continuous face for the compiled engine, or None without one.
+
+        ``[lower, upper, layer, P]`` of a :class:`~.projection.Box`, applied to
+        the field of ``theta_hat`` by :func:`._fields.box_tangent_flat` exactly
+        as :meth:`rhs` applies :meth:`Box.tangent`.
+
+        Raises
+        ------
+        TypeError
+            A projection set other than a Box (it runs from Python).
+        """
+        if self.projection is None:
+            return None
+        if type(self.projection) is not Box:
+            raise TypeError(f"the projection {self.projection!r} has no compiled face (a Box has)")
+        return self.projection.continuous_tail(self._W)
 
     # -- sampled-data face ---------------------------------------------
     def _box_offset(self) -> int:

@@ -145,6 +145,12 @@ class Box(ConvexSet):
         KX.box_tangent(np.asarray(theta, dtype=float), out, self.lower, self.upper, self.layer, P)
         return out
 
+    def continuous_tail(self, W) -> np.ndarray:
+        """``[lower, upper, layer, W^{-1}]``: the constants of the continuous face
+        (:func:`._fields.box_tangent_flat`), as the compiled engine takes them."""
+        P = np.linalg.inv(np.asarray(W, dtype=float))
+        return np.concatenate([self.lower, self.upper, self.layer, P.ravel()])
+
     def tail(self, W) -> np.ndarray:
         """``[lower, upper, W]``: the projection tail of a compiled step's params."""
         return np.concatenate([self.lower, self.upper, np.asarray(W, dtype=float).ravel()])

@@ -244,9 +244,6 @@ class Example:
         if engine == "fast":
             from ..fast import simulate_fast
 
-            if isinstance(est, MixingEstimator) and est.projection is not None:
-                raise ValueError("engine: 'fast' does not implement the parameter projection; "
-                                 "use engine='scipy' or projection=None")
             if measurement_noise is not None or x_bound is not None:
                 raise ValueError("measurement_noise, x_bound: not available with engine='fast'; use engine='scipy'")
             options = {k: v for k, v in (("method", method), ("rtol", rtol), ("atol", atol), ("dt", dt))
