@@ -53,8 +53,8 @@ _SIMULATE = ("estimator", "t_final", "x0", "theta0", "theta_g0", "lam", "engine"
              "n_points", "noisy_control", "x_bound")
 _NOT_GAINS = ("G", "G_jacobian", "theta0", "plant", "regression", "controller", "x0", "sources", "projection",
               "kwargs")
-#: Estimators the compiled engine runs (``engine="auto"`` picks it for them, on the examples that allow it).
-FAST_ESTIMATORS = ("gd", "gradient")
+#: Estimators the compiled engine runs (``engine="auto"`` picks it for them).
+FAST_ESTIMATORS = ("gd", "gradient", "lsd", "drem", "ngd")
 
 
 def example_arguments(example: str) -> set:
@@ -147,9 +147,9 @@ def noise_rms(example: str, t_final: float | None, n_points: int) -> list:
 class ExampleRun:
     """``powerbalance.examples.<example>.simulate(estimator, **point)`` with the spec's settings.
 
-    Engine ``"auto"``: the compiled engine for the estimators it runs (G+D, gradient)
-    on the examples whose study uses it (:data:`powerbalance.robustness.ENGINES`),
-    without measurement noise; LSODA (``rtol``, ``atol``, ``x_bound`` of the example)
+    Engine ``"auto"``: the compiled engine for the estimators it runs (G+D, gradient,
+    LS+D, DREM, normalised G+D, with their box projections), without measurement
+    noise; LSODA (``rtol``, ``atol``, ``x_bound`` of the example)
     otherwise, and when the compiled run fails or raises (``engine`` records which ran). ``"fast"`` / ``"scipy"``: that engine only.
     """
 
@@ -164,7 +164,7 @@ class ExampleRun:
 
     def __call__(self, index: int, point: dict) -> dict:
         from ..examples import EXAMPLES
-        from ..robustness import ENGINES, GRADIENT_THETA1_FLOOR, X_BOUND
+        from ..robustness import GRADIENT_THETA1_FLOOR, X_BOUND
 
         module = EXAMPLES[self.example]
         ex = module.EXAMPLE
@@ -186,8 +186,7 @@ class ExampleRun:
                 th[0] = max(th[0], GRADIENT_THETA1_FLOOR)
             kw["theta0"] = np.asarray(ex.C(th), dtype=float)
         if s["engine"] == "auto":
-            fast_ok = name in FAST_ESTIMATORS and noise is None and "fast" in ENGINES.get(self.example, ()) \
-                and "x_bound" not in kw
+            fast_ok = name in FAST_ESTIMATORS and noise is None and "x_bound" not in kw
             engines = ("fast", "scipy") if fast_ok else ("scipy",)
         else:
             engines = (s["engine"],)
