@@ -286,7 +286,12 @@ def bench_estimator(kind, args) -> dict:
     cscan, chosen = [], None
     for rtol, atol in CASADI_TOLS:
         cl = CL.CasadiLoop(kind, rtol=rtol, atol=atol)
-        (_, S), el, _, _ = timed(cl.run)
+        try:
+            (_, S), el, _, _ = timed(cl.run)
+        except RuntimeError as exc:     # CVODES gives up (measured: LS+D at rtol 1e-9, "CV_TOO_MUCH_WORK")
+            cscan.append({"rtol": rtol, "atol": atol, "failed": str(exc).strip().splitlines()[-1][-160:]})
+            print(f"CVODES rtol={rtol:.0e} atol={atol:.0e}: failed ({cscan[-1]['failed']})", flush=True)
+            continue
         acc = accuracy(cl.x(S), cl.theta_hat(S), ref)
         ok = meets(acc, target_theta)
         cscan.append({"rtol": rtol, "atol": atol, "seconds": el, "meets": ok, **cl.stats(), **acc})
@@ -367,7 +372,8 @@ def bench_estimator(kind, args) -> dict:
             print(f"cold {k:26s} {v.get('process_s', float('nan')):8.2f} s  {v.get('error', '')}", flush=True)
 
     # batch
-    res["batch"] = bench_batch(kind, args.batch_n, rtol_c, atol_c, fast.get("supported"))
+    res["batch"] = (bench_batch(kind, args.batch_n, rtol_c, atol_c, fast.get("supported")) if not args.no_batch
+                    else {"note": "not run (--no-batch)"})
     res["load_end"] = load()
     return res
 
@@ -535,6 +541,9 @@ def table(res) -> str:
         if not fast.get("supported"):
             lines.append(f"| fast | not supported: {fast.get('error', fast.get('note'))} | | | | | | | | |")
         b = r["batch"]
+        if "n_runs" not in b:
+            lines += ["", f"Batch: {b.get('note', 'not run')}", ""]
+            continue
         lines += ["", f"Batch, {b['n_runs']} runs ({b['grid']}, theta_hat(0) grid, {b['n_points']} output points):", ""]
         lines.append("| batch engine | wall | runs/s | load | notes |")
         lines.append("|---|---|---|---|---|")
@@ -576,6 +585,7 @@ def main(argv=None):
     ap.add_argument("--batch-n", type=int, default=None, help="grid side of the batch (default 32, quick 6)")
     ap.add_argument("--estimators", default=",".join(ESTIMATORS))
     ap.add_argument("--no-cold", action="store_true")
+    ap.add_argument("--no-batch", action="store_true", help="skip the 1024-run batch")
     ap.add_argument("--no-empty-cache", action="store_true", help="skip the empty-NUMBA_CACHE_DIR cold run (~100 s)")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "engines"))
     ap.add_argument("--table-only", action="store_true", help="rewrite table.md from engines.json and stop")
@@ -599,7 +609,12 @@ def main(argv=None):
                        "casadi": casadi.__version__, "processor": platform.processor() or platform.machine()},
            "load_start": load(), "estimators": {}}
     suffix = "_quick" if args.quick else ""
-    for kind in args.estimators.split(","):
+    kinds = args.estimators.split(",")
+    previous = os.path.join(args.out, f"engines{suffix}.json")
+    if set(kinds) != set(ESTIMATORS) and os.path.exists(previous):   # a partial run updates the stored one
+        with open(previous) as fh:
+            res["estimators"] = json.load(fh).get("estimators", {})
+    for kind in kinds:
         try:
             res["estimators"][kind] = bench_estimator(kind, args)
         except Exception as exc:  # noqa: BLE001 -- record and go on with the next estimator

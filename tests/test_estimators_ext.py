@@ -283,6 +283,7 @@ def test_sampled_approaches_continuous_as_dt_shrinks(kind):
 @pytest.mark.parametrize("kind", KINDS)
 def test_numba_and_python_backends_agree(rng, kind):
     a, b = make(kind, G=G_circuit), make(kind, G=G_circuit_py)
+    b.compile_G = False                  # keep the Python face (a plain G is compiled at the first update)
     assert (a.backend, b.backend) == ("numba", "python")
     for _ in range(300):
         om = rng.normal(size=3)
@@ -486,6 +487,38 @@ class Disk(ConvexSet):
             th = np.linalg.solve(W + m * np.eye(2), W @ z + m * self.c)
             lo, hi = (m, hi) if np.linalg.norm(th - self.c) > self.r else (lo, m)
         return np.linalg.solve(W + hi * np.eye(2), W @ z + hi * self.c)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_plain_python_G_is_compiled_at_the_first_update(rng, kind):
+    a, b = make(kind, G=G_circuit), make(kind, G=G_circuit_py)
+    assert b.backend == "python"
+    for _ in range(50):
+        om = rng.normal(size=3)
+        y = float(om @ G_circuit(THETA))
+        a.update(y, om, 0.01)
+        b.update(y, om, 0.01)
+    assert b.backend == "numba"
+    np.testing.assert_allclose(a.theta_hat, b.theta_hat, rtol=1e-12, atol=1e-12)
+
+
+def test_uncompilable_G_warns_and_runs_from_python():
+    from powerbalance.estimators.mixing import CompileFallbackWarning
+
+    from types import SimpleNamespace
+
+    cfg = SimpleNamespace(k=1.0)            # a Python object numba cannot type
+
+    def G_py(th):
+        return np.array([cfg.k * th[0], th[0], th[1]])
+
+    est = LSDEstimator(G=G_py, T=[[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], P=np.eye(2), f0=1e3, gamma=5.0,
+                       theta0=[0.5, 0.5])
+    with pytest.warns(CompileFallbackWarning, match="G could not be compiled by numba"):
+        est.update(1.0, np.array([1.0, 0.5, 0.2]), 0.01)
+    assert est.backend == "python"
+    est.update(1.0, np.array([1.0, 0.5, 0.2]), 0.01)          # warned once
+    assert np.all(np.isfinite(est.theta_hat))
 
 
 def test_convex_set_hook_runs_from_python_and_converges():

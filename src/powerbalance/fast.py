@@ -2191,7 +2191,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     rtol, atol : float, optional
         Tolerances of the local error estimates (smooth block, first stage and
         the prediction of the first stage inside a step), on every state
-        component. Defaults: ``3e-7, 3e-9`` (G+D, gradient), ``1e-7, 1e-9``
+        component. Defaults: ``3e-7, 3e-9`` (G+D, normalised G+D, gradient), ``1.5e-7, 1.5e-9``
         (LS+D, DREM partitioned), ``3e-8, 3e-10`` for LS+D, DREM in the block
         (whose Jacobian leaves out the first stage's effect on ``theta_hat``).
         They give ``|theta_hat - ref| < 5e-7`` and ``|x - ref| < 1e-5`` on the
@@ -2274,7 +2274,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
             raise ValueError(f"scheme: {type(estimator).__name__} offers no separate first-stage step; "
                              "use scheme='auto'")
     gd = fs != 0
-    rtol_default = {0: 3e-8 if field is not None else 3e-7, 1: 3e-7, 2: 1e-7, 3: 3e-7}[fs]
+    rtol_default = {0: 3e-8 if field is not None else 3e-7, 1: 3e-7, 2: 1.5e-7, 3: 3e-7}[fs]
     rtol = tolerance_arg("rtol", rtol_default if rtol is None else rtol)
     atol = tolerance_arg("atol", rtol_default * 1e-2 if atol is None else atol)
     first_step = positive_scalar("first_step", first_step)

@@ -18,8 +18,9 @@ from .gd import GDEstimator, NormalizedGDEstimator
 from .gradient import GradientEstimator
 from .ivlsd import IVLSDEstimator
 from .lsd import LSDEstimator
-from .mixing import MixingEstimator
+from .mixing import CompileFallbackWarning, MixingEstimator
 from .projection import Box, ConvexSet
 
-__all__ = ["AbstractEstimator", "BatchResult", "Box", "ConvexSet", "DREMEstimator", "GDEstimator",
-           "GradientEstimator", "IVLSDEstimator", "LSDEstimator", "MixingEstimator", "NormalizedGDEstimator"]
+__all__ = ["AbstractEstimator", "BatchResult", "Box", "CompileFallbackWarning", "ConvexSet", "DREMEstimator",
+           "GDEstimator", "GradientEstimator", "IVLSDEstimator", "LSDEstimator", "MixingEstimator",
+           "NormalizedGDEstimator"]

@@ -47,7 +47,11 @@ from . import _kernels_ext as KX
 from .base import _SAFE_MAGNITUDE, AbstractEstimator
 from .projection import Box, _check_inside, as_projection, project_checked, tangent_checked
 
-__all__ = ["MixingEstimator"]
+__all__ = ["MixingEstimator", "CompileFallbackWarning"]
+
+
+class CompileFallbackWarning(UserWarning):
+    """A plain-Python ``G`` could not be compiled for ``update``: the sampled face runs from Python."""
 
 _STEP_CACHE: dict = {}
 _SAFE = _SAFE_MAGNITUDE      # |y|, |omega_i| above this: the general path, which names the overflow
@@ -86,6 +90,9 @@ class MixingEstimator(AbstractEstimator):
     effective_rate : float      ``gamma Delta^2``, the rate of the second stage (times rho of A4)
     projection : ConvexSet or None
     backend : {"numba", "python"}
+        ``"python"`` until the first :meth:`update` compiles a plain-Python ``G``
+        (see :meth:`_auto_compile`; ``compile_G = False`` keeps Python).
+    compile_G : bool
     """
 
     _n1: int
@@ -139,6 +146,10 @@ class MixingEstimator(AbstractEstimator):
             self.G_jacobian is None or isinstance(self.G_jacobian, CPUDispatcher))
         compiled_set = self.projection is None or type(self.projection) is Box
         self.backend = "numba" if compiled_G and compiled_set else "python"
+        self._G_kernels = (self.G, self.G_jacobian)      # what the compiled step calls
+        #: compile a plain-Python ``G`` (and ``G_jacobian``) with numba at the first ``update`` (False: keep Python)
+        self.compile_G = True
+        self._auto_pending = not compiled_G and compiled_set
         self._compiled = None
         self._fast = None            # (kernel, params) of the fast path of update, set by the first compiled step
 
@@ -274,10 +285,11 @@ class MixingEstimator(AbstractEstimator):
                             "@njit and no projection or a Box; this one runs from Python (backend 'python')")
         if self._compiled is None:
             box_offset = self._box_offset()
-            key = (self._first_stage_kernel, self._n1, self.p, self.q, self.G, self.G_jacobian, box_offset)
+            G, G_jac = self._G_kernels
+            key = (self._first_stage_kernel, self._n1, self.p, self.q, G, G_jac, box_offset)
             if key not in _STEP_CACHE:
-                _STEP_CACHE[key] = KX.make_mixing_step(self._first_stage_kernel, self._n1, self.p, self.q, self.G,
-                                                       self.G_jacobian, box_offset)
+                _STEP_CACHE[key] = KX.make_mixing_step(self._first_stage_kernel, self._n1, self.p, self.q, G, G_jac,
+                                                       box_offset)
             params = self._params if box_offset < 0 else np.concatenate([self._params, self.projection.tail(self._W)])
             self._compiled = (_STEP_CACHE[key], np.ascontiguousarray(params))
         kernel, params = self._compiled
@@ -304,7 +316,50 @@ class MixingEstimator(AbstractEstimator):
                 return work[self._n1:].copy()
         return super().update(y, omega, dt)
 
+    def _auto_compile(self) -> None:
+        """Compile a plain-Python ``G`` (and ``G_jacobian``) with numba for the sampled face, once.
+
+        Accepted only where the compiled function returns what the user's does
+        (to 1e-12 relative) at ``theta0`` and two points around it; otherwise, or
+        when numba cannot compile it, :class:`CompileFallbackWarning` says so and
+        ``update`` runs from Python (~4x slower). The continuous face
+        (:meth:`rhs`) keeps calling the user's functions.
+        """
+        self._auto_pending = False
+        if not self.compile_G:
+            return
+        from numba import njit
+
+        th0 = self.theta0
+        pts = [th0, th0 * (1.0 + 1e-3) + 1e-3, th0 * (1.0 - 2e-3) - 1e-3]
+        compiled = []
+        for label, fn in (("G", self.G), ("G_jacobian", self.G_jacobian)):
+            if fn is None or isinstance(fn, CPUDispatcher):
+                compiled.append(fn)
+                continue
+            try:
+                disp = njit(fn)
+                for th in pts:
+                    want = np.asarray(fn(th.copy()), dtype=float)
+                    got = np.asarray(disp(th.copy()), dtype=float)
+                    if got.shape != want.shape or not np.allclose(got, want, rtol=1e-12, atol=1e-300):
+                        raise ValueError(f"the compiled {label} returns {got.tolist()} at {th.tolist()}, "
+                                         f"the function {want.tolist()}")
+            except Exception as exc:  # noqa: BLE001 -- any refusal of numba's: run from Python, say why
+                import warnings
+
+                warnings.warn(f"{type(self).__name__}.update: {label} could not be compiled by numba "
+                              f"({type(exc).__name__}: {str(exc).splitlines()[0][:200]}); update runs from "
+                              "Python. Decorate it with numba.njit, or set compile_G = False to silence this",
+                              CompileFallbackWarning, stacklevel=4)
+                return
+            compiled.append(disp)
+        self._G_kernels = (compiled[0], compiled[1])
+        self.backend = "numba"
+
     def _step(self, y, omega, dt) -> int:
+        if self._auto_pending:
+            self._auto_compile()
         work = self._state.copy()
         p, q, n1 = self.p, self.q, self._n1
         if self.backend == "numba":
