@@ -35,6 +35,7 @@ projection in one call and leaves ``aux = [Delta, calY (p)]``.
 
 from __future__ import annotations
 
+import weakref
 from typing import Callable
 
 import numpy as np
@@ -54,6 +55,7 @@ class CompileFallbackWarning(UserWarning):
     """A plain-Python ``G`` could not be compiled for ``update``: the sampled face runs from Python."""
 
 _STEP_CACHE: dict = {}
+_AUTO_COMPILED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()   # plain G -> its numba compile
 _SAFE = _SAFE_MAGNITUDE      # |y|, |omega_i| above this: the general path, which names the overflow
 _SAFE2 = _SAFE * _SAFE
 
@@ -338,7 +340,9 @@ class MixingEstimator(AbstractEstimator):
                 compiled.append(fn)
                 continue
             try:
-                disp = njit(fn)
+                disp = _AUTO_COMPILED.get(fn)
+                if disp is None:
+                    disp = njit(fn)
                 for th in pts:
                     want = np.asarray(fn(th.copy()), dtype=float)
                     got = np.asarray(disp(th.copy()), dtype=float)
@@ -354,6 +358,10 @@ class MixingEstimator(AbstractEstimator):
                               CompileFallbackWarning, stacklevel=4)
                 return
             compiled.append(disp)
+            try:
+                _AUTO_COMPILED[fn] = disp        # one compile per function for every estimator using it
+            except TypeError:                    # not weak-referenceable
+                pass
         self._G_kernels = (compiled[0], compiled[1])
         self.backend = "numba"
 
