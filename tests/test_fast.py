@@ -101,7 +101,7 @@ def test_scheme_argument_is_checked():
 def test_information_first_step_is_exact_quadrature():
     """With beta = 0 and node data of a quintic, the Radau step of M' = Omega Omega^T integrates it exactly."""
     from powerbalance.estimators._fields import information_first_step
-    from powerbalance.fast import _RADAU_A, _RADAU_C, _RADAU_DD, _RADAU_U1
+    from powerbalance.compiled.tableaus import _RADAU_A, _RADAU_C, _RADAU_DD, _RADAU_U1
 
     p, m, h = 2, 1, 0.3
     om = lambda t: np.array([[1.0 + t], [2.0 - t * t]])            # Omega Omega^T: degree <= 4
@@ -342,7 +342,8 @@ def test_rosenbrock_tableaus_reach_their_order(tab):
 
 def test_radau_first_stage_keeps_the_gd_identity():
     """With Y = Omega^T G, theta_g - Phi theta_g0 = (I - Phi) G survives stiff steps (gamma_g |Omega|^2 h ~ 1e4)."""
-    from powerbalance.fast import _RADAU_A, _RADAU_DD, _RADAU_U1, _radau_first_stage, _radau_work
+    from powerbalance.compiled.first_stage import _radau_first_stage, _radau_work
+    from powerbalance.compiled.tableaus import _RADAU_A, _RADAU_DD, _RADAU_U1
 
     rng = np.random.default_rng(7)
     p, m = 3, 1
@@ -363,7 +364,7 @@ def test_radau_first_stage_keeps_the_gd_identity():
 
 
 def test_hermite_interpolation_reproduces_quintics():
-    from powerbalance.fast import _hermite_newton, _newton_eval
+    from powerbalance.compiled.kernels import _hermite_newton, _newton_eval
 
     c = np.array([0.3, -1.0, 2.0, 0.5, -0.7, 0.2])
     ts = np.array([-0.5, 0.0, 0.8])
@@ -457,7 +458,7 @@ def test_gd_with_p4_matches_scipy():
 
 # ------------------------------------------------------------------ disk cache of the generated code
 def test_generated_file_key_covers_code_and_data(tmp_path, monkeypatch):
-    from powerbalance.fast import _generated_file
+    from powerbalance.compiled.codegen import _generated_file
 
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
 

@@ -9,7 +9,8 @@ from numba import njit
 from powerbalance import CertaintyEquivalentController, Plant
 from powerbalance._into import into_variant
 from powerbalance.examples import circuit
-from powerbalance.fast import _DRIVER_CACHE, simulate_fast
+from powerbalance.compiled.api import _DRIVER_CACHE
+from powerbalance.fast import simulate_fast
 
 SCALE = 3.0
 
@@ -240,7 +241,7 @@ def _run_model(funcs, y):
 
 def test_generated_code_calls_a_probed_allocating_function_without_counting_itself():
     """The callee is compiled (counted) before, as the code generator's probes do; the model itself is lean."""
-    from powerbalance.fast import _Codegen
+    from powerbalance.compiled.codegen import _Codegen
 
     assert _helper_allocating(np.array([1.0])) == 3.0            # the probe: compiled with reference counting
     cg = _Codegen()
@@ -254,7 +255,7 @@ def test_generated_code_calls_a_probed_allocating_function_without_counting_itse
 
 
 def test_generated_code_that_allocates_itself_keeps_reference_counting():
-    from powerbalance.fast import _Codegen
+    from powerbalance.compiled.codegen import _Codegen
 
     cg = _Codegen()
     cg.emit("def model(op, t, y, P, bd, W, out):", 0)

@@ -75,7 +75,8 @@ for rank, units in enumerate([
         ["filters", "filterbank", "model", "estimators", "control", "inputs", "noise", "diagnostics", "_into"],
         ["regression"],
         ["loop", "simulate", "results"],
-        ["fast", "identification", "symbolic", "modelfile", "examples", "robustness", "sweeps", "robots", "pycontrol"],
+        ["fast", "compiled", "identification", "symbolic", "modelfile", "examples", "robustness", "sweeps", "robots",
+         "pycontrol"],
         ["plotting"],
         ["cli", "__main__"]]):
     for u in units:

@@ -21,7 +21,7 @@ BUILTINS = {"eval", "exec", "compile", "__import__"}
 SYMPY = {"sympify", "parse_expr", "S", "simplify_logic", "lambdastr"}
 ALLOWED = {
     # generated source printed from sympy expressions or by the compiled engine (never user text)
-    ("symbolic/codegen.py", "exec"), ("symbolic/codegen.py", "compile"), ("fast.py", "exec"), ("fast.py", "compile"),
+    ("symbolic/codegen.py", "exec"), ("symbolic/codegen.py", "compile"), ("compiled/codegen.py", "exec"), ("compiled/codegen.py", "compile"),
     # the user's own Python function, rewritten by AST (a function object, not a string)
     ("_into.py", "exec"), ("_into.py", "compile"),
     # sympify(strict=True) on a value that is already a real number (text refused before)

@@ -1,0 +1,365 @@
+""":func:`simulate_fast`: checks, the build of a loop's compiled model, the run, and the result."""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import numpy as np
+from numba.core.errors import NumbaExperimentalFeatureWarning
+
+from .._validation import (integer_arg, max_step_arg, nonnegative_scalar, output_times, positive_scalar,
+                           reject_unknown, tolerance_arg)
+from ..control import CertaintyEquivalentController
+from ..estimators.base import AbstractEstimator
+from ..estimators.gd import GDEstimator, NormalizedGDEstimator
+from ..estimators.gradient import GradientEstimator
+from ..loop import ClosedLoop
+from ..model import Plant
+from ..regression import FilteredRegression, PBEP, StandardLRE
+from ..results import SimulationResult
+from .codegen import _as_dispatcher, _probe
+from .driver import _driver
+from .model import _assembly_maps, _generate
+from .status import FastCompileError, _MESSAGES, _NONFINITE
+from .tableaus import _METHODS, _RADAU_A, _RADAU_C, _RADAU_DD, _RADAU_U1
+
+
+_DRIVER_CACHE: dict = {}
+_PREDICTOR_POINTS = 4  # points of the first-stage predictor (the last collocation polynomial; more extrapolate worse)
+
+
+def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: AbstractEstimator,
+                  controller: CertaintyEquivalentController, *, theta, x0, t_final: float, sources=None,
+                  t_eval=None, n_points: int = 2001, rtol: float | None = None, atol: float | None = None,
+                  dt: float | None = None,
+                  first_step: float = 1e-5, max_step: float = np.inf, min_step: float = 1e-12,
+                  corr_tol: float = 0.3, method: str = "rodas5p", max_steps: int = 10_000_000,
+                  scheme: str = "auto", theta_true_estimate=None, settings: dict | None = None,
+                  **kwargs) -> SimulationResult:
+    """Simulate the adaptive closed loop with the compiled partitioned scheme (see the module docstring).
+
+    Same inputs and result as :func:`powerbalance.simulate`; the integrator
+    options differ.
+
+    Parameters
+    ----------
+    plant, regression, estimator, controller
+        The layers (``PBEP`` or ``StandardLRE``; ``GDEstimator`` or
+        ``GradientEstimator``); their functions must be numba-compilable.
+        The estimator starts from its current state and is not modified.
+    theta : array_like (q,)
+        True plant parameters.
+    x0 : array_like (n,)
+    t_final : float > 0
+    sources : callable ``t -> (n_p - m,)`` (compilable) or array_like, optional
+    t_eval : array_like, optional
+        Output times (finite, strictly increasing, from 0, at most ``t_final``);
+        default ``n_points`` (an integer >= 2) equally spaced on ``[0, t_final]``.
+    rtol, atol : float, optional
+        Tolerances of the local error estimates (smooth block, first stage and
+        the prediction of the first stage inside a step), on every state
+        component. Defaults: ``3e-7, 3e-9`` (G+D, normalised G+D, gradient), ``1.5e-7, 1.5e-9``
+        (LS+D, DREM partitioned), ``3e-8, 3e-10`` for LS+D, DREM in the block
+        (whose Jacobian leaves out the first stage's effect on ``theta_hat``).
+        They give ``|theta_hat - ref| < 5e-7`` and ``|x - ref| < 1e-5`` on the
+        paper's circuit (BENCHMARKS.md).
+    dt : float, optional
+        Fixed step instead of error control (the outputs are interpolated as
+        in the adaptive mode). Both methods are L-stable for linear problems, but
+        the loop is nonlinear: a fixed ``dt`` too large for its transients can make
+        the Newton iterations fail and the run end non-finite (measured on the
+        circuit: ``dt = 0.02`` runs, ``dt = 0.1`` fails); the coupling of the two blocks
+        makes the error third order in ``dt``. Prefer the adaptive mode.
+    first_step, max_step, min_step : float
+        Step-size bounds of the adaptive mode.
+    corr_tol : float
+        Redo a smooth step with the new first-stage polynomial when the
+        prediction error exceeds ``corr_tol`` times the tolerance.
+    method : {"rodas5p", "rodas4", "ros34pw2"}
+        Rosenbrock method of the smooth block.
+    max_steps : int
+    scheme : {"auto", "partitioned", "block"}
+        Where the estimator's first stage is integrated: ``"partitioned"`` -- its
+        own collocation step outside the Rosenbrock block, driven by the
+        interpolated signals (G+D always; LS+D and DREM through
+        ``compiled_field().first_step``), ``"block"`` -- the whole estimator
+        state inside the block (the gradient always; LS+D, DREM on request).
+        ``"auto"``: partitioned where the estimator offers it.
+    theta_true_estimate : array_like, optional
+        True value of what the estimator estimates, stored in the result.
+    settings : dict, optional
+        Merged into ``result.settings``.
+
+    Returns
+    -------
+    SimulationResult
+        ``engine="fast"``; ``nsteps`` accepted steps, ``nfev`` evaluations of the
+        smooth block's field (finite-difference columns included), ``njev``
+        Jacobians, ``nlu`` factorisations; ``settings`` records the method,
+        tolerances, step sizes used, rejected and corrected steps, build and run
+        times. ``status < 0`` with a message if the run stopped early (state or
+        signals non-finite, step size too small, ``max_steps``, an exception in
+        a user function); the outputs then end at the last output time reached
+        and never contain NaN. When the step size collapsed on a non-finite
+        field (status -1) the message names the signal where it can be told
+        from the last accepted ``(x, estimate)`` (``u (controller output)``,
+        ``sources``, ``y_p``, ``plant f``/``g``), else "non-finite state or
+        estimate", and the time; ``result.nonfinite`` holds both.
+
+        All options (tolerances, step bounds, ``n_points``, ``t_eval``,
+        ``max_steps``, ``method``) are checked before anything is compiled, and
+        the signals at t = 0 must be finite (``ValueError`` naming the signal).
+
+    Raises
+    ------
+    FastCompileError
+        A user function cannot be compiled by numba (the message names it), or
+        an estimator / regression type is not supported.
+    """
+    reject_unknown("simulate_fast", kwargs)
+    t_final = positive_scalar("t_final", t_final)
+    if scheme not in ("auto", "partitioned", "block"):
+        raise ValueError(f"scheme: expected 'auto', 'partitioned' or 'block', got {scheme!r}")
+    field = None
+    if isinstance(estimator, (GDEstimator, NormalizedGDEstimator)):
+        fs = 1 if isinstance(estimator, GDEstimator) else 3
+        if scheme == "block":
+            raise ValueError("scheme: G+D runs only in the partitioned scheme (its first stage is too stiff for the "
+                             "block); use scheme='auto'")
+    elif isinstance(estimator, GradientEstimator):
+        fs = 0
+        if scheme == "partitioned":
+            raise ValueError("scheme: the gradient estimator has no first stage to partition; use scheme='auto'")
+    else:
+        try:
+            field = estimator.compiled_field()
+        except (AttributeError, TypeError) as exc:
+            raise FastCompileError(f"engine='fast': estimator of type {type(estimator).__name__} is not supported "
+                                   f"({exc}); use engine='scipy'") from None
+        fs = 2 if field.first_step is not None and scheme != "block" else 0
+        if scheme == "partitioned" and fs == 0:
+            raise ValueError(f"scheme: {type(estimator).__name__} offers no separate first-stage step; "
+                             "use scheme='auto'")
+    gd = fs != 0
+    rtol_default = {0: 3e-8 if field is not None else 3e-7, 1: 3e-7, 2: 1.5e-7, 3: 3e-7}[fs]
+    rtol = tolerance_arg("rtol", rtol_default if rtol is None else rtol)
+    atol = tolerance_arg("atol", rtol_default * 1e-2 if atol is None else atol)
+    first_step = positive_scalar("first_step", first_step)
+    max_step = max_step_arg(max_step)
+    min_step = nonnegative_scalar("min_step", min_step)
+    corr_tol = positive_scalar("corr_tol", corr_tol)
+    if dt is not None:
+        dt = positive_scalar("dt", dt)
+    max_steps = integer_arg("max_steps", max_steps, 1)
+    if not isinstance(method, str) or method not in _METHODS:
+        raise ValueError(f"method: expected one of {sorted(_METHODS)}, got {method!r}")
+    tab = _METHODS[method]
+    t_eval = np.ascontiguousarray(output_times(t_eval, n_points, t_final, from_zero=True))
+    if not isinstance(controller, CertaintyEquivalentController):
+        what = ("a DynamicController (a controller with its own state, remark P1)"
+                if hasattr(controller, "n_c") else f"an input of type {type(controller).__name__} (open loop)")
+        raise FastCompileError(f"engine='fast': {what} is not implemented in the compiled loop; use engine='scipy'")
+    proj = None
+    if getattr(estimator, "projection", None) is not None:
+        try:
+            proj = estimator.compiled_projection()
+        except (AttributeError, TypeError) as exc:
+            raise FastCompileError(f"engine='fast': the estimator's parameter projection is not implemented in the "
+                                   f"compiled loop ({exc}); use engine='scipy', a Box or projection=None") from None
+    loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources)
+    s0 = loop.start(x0)
+    n = plant.n
+    x0 = s0[:n]
+    e0 = estimator.state
+    est0 = estimator.output(e0).copy()
+
+    t_build = time.perf_counter()
+    funcs, L, info = _build(plant, regression, estimator, controller, sources, est0, x0, loop.theta, gd, field,
+                            fs, 0 if proj is None else proj.size)
+    t_build = time.perf_counter() - t_build
+
+    p, my, r = L.p, L.my, L.r
+    Z0 = s0[n:n + regression.n_states].reshape(r, L.nch_full)
+    z0 = np.ascontiguousarray(Z0[:, L.ch_src].T).ravel()          # channel-major
+    if gd:
+        b0 = e0[:L.nb].copy()
+        y0 = np.concatenate([x0, z0, est0])
+    else:
+        b0 = np.zeros(1)
+        y0 = np.concatenate([x0, z0, e0])
+    F = regression.filter
+    P = np.zeros(L.nP)
+    P[L.o_theta:L.o_theta + L.q_pl] = loop.theta
+    if L.nE:
+        P[L.o_E:L.o_E + L.nE] = info["E0"] if not callable(sources) else 0.0
+    P[L.o_A:L.o_A + r * r] = np.asarray(F.A, dtype=float).ravel()
+    P[L.o_B:L.o_B + r] = F.B
+    P[L.o_C:L.o_C + r] = F.C
+    if fs == 1 or fs == 3:
+        P[L.o_est:L.o_est + estimator._params.size] = estimator._params
+    elif field is not None:
+        P[L.o_est:L.o_est + field[2].size] = field[2]
+    else:
+        P[L.o_est:L.o_est + 2] = (0.0, estimator.gamma)
+    if proj is not None:
+        P[L.o_proj:L.o_proj + proj.size] = proj
+    W = np.zeros(L.nW)
+    dims = np.array([n, L.nz, L.ne, L.nb, p, L.q, L.m, my, L.q_used, L.nch, r, max_steps,
+                     L.o_u, L.o_thu, L.o_Y, L.o_Om, L.o_v, L.nch_full, L.o_est, L.o_A, fs]
+                    + L.ch_src.tolist() + [L.o_out], dtype=np.int64)
+    opts = np.array([tab.gamma, rtol, atol, first_step, min(max_step, t_final), min_step,
+                     0.0 if dt is None else dt, 0.0, corr_tol, _RADAU_U1, 1.0 / (tab.order_err + 1),
+                     1.0 if info["autonomous"] else 0.0, float(_PREDICTOR_POINTS)])
+    N = t_eval.size
+    out = dict(t=np.zeros(N), x=np.zeros((N, n)), u=np.zeros((N, L.m)), est=np.zeros((N, est0.size if gd else L.ne)),
+               thu=np.zeros((N, L.q_used)), delta=np.zeros(N), y=np.zeros((N, my)), om=np.zeros((N, p * my)))
+    counters = np.zeros(8, dtype=np.int64)
+    fstate = np.zeros(3 + y0.size)      # t, h_min and h_max used, the last accepted smooth state
+    t_run = time.perf_counter()
+    error = None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)  # first-class functions, see _driver
+            _driver()(t_eval, y0, b0, P, W, dims, opts, tab.a, tab.C, np.vstack([tab.m, tab.e, tab.c, tab.d]),
+                      np.ascontiguousarray(tab.H), _RADAU_C, _RADAU_A, _RADAU_DD, out["t"], out["x"], out["u"],
+                      out["est"], out["thu"], out["delta"], out["y"], out["om"], counters, fstate, funcs["model"])
+        status = int(counters[6])
+    except (ArithmeticError, ValueError) as exc:  # e.g. ZeroDivisionError raised in a user function
+        error = exc
+        status = _NONFINITE
+    t_run = time.perf_counter() - t_run
+    k = int(counters[5])
+    nonfinite = None
+    if error is not None:
+        message = (f"stopped: {type(error).__name__} raised inside the compiled loop ({error}); "
+                   f"outputs end at t = {out['t'][max(k - 1, 0)]:.6g}")
+    elif status == _NONFINITE:
+        nonfinite = _diagnose_nonfinite(loop, estimator, gd, fstate, n, z0.size, min_step)
+        what = (f"{nonfinite['signal']} became non-finite (NaN or inf)" if nonfinite["signal"] != _UNKNOWN
+                else f"non-finite {_UNKNOWN} (NaN or inf)")
+        message = (f"stopped: {what} at t = {nonfinite['t']:.6g} (the step size collapsed there); "
+                   f"outputs end at t = {out['t'][max(k - 1, 0)]:.6g}, the last output time before it")
+    else:
+        message = _MESSAGES[status].format(t=fstate[0], hmin=min_step, max_steps=max_steps)
+    sl = {key: val[:k] for key, val in out.items()}
+    rows = ("x", "u", "est", "thu", "y", "om")
+    if not all(np.isfinite(sl[key]).all() for key in rows + ("delta",)):
+        finite = np.isfinite(sl["delta"])
+        for key in rows:
+            finite &= np.all(np.isfinite(sl[key]), axis=1)
+        k = int(np.argmin(finite))
+        sl = {key: val[:k] for key, val in sl.items()}
+        status = min(status, _NONFINITE)
+        if error is None and nonfinite is None and status == _NONFINITE:
+            message = _MESSAGES[_NONFINITE].format(t=sl["t"][-1] if k else 0.0)
+            nonfinite = dict(signal="state or estimate", t=float(sl["t"][-1]) if k else 0.0,
+                             t_last_step=float(sl["t"][-1]) if k else 0.0)
+    xs = _x_star_on(controller, sl["t"], n)
+    if field is not None and not gd:     # the estimator's whole state was integrated: report its estimate
+        sl["est"] = sl["est"][:, L.o_out:]
+    settings = dict(settings or {}, engine="fast",
+                    method=f"{tab.name} (x, z, estimate) + Radau IIA (first stage)" if gd else tab.name,
+                    scheme=("partitioned" if gd else "block") + f" ({type(estimator).__name__})",
+                    rtol=rtol, atol=atol, dt=dt, first_step=first_step, max_step=max_step, min_step=min_step,
+                    corr_tol=corr_tol,
+                    h_min_used=float(fstate[1]) if np.isfinite(fstate[1]) else None, h_max_used=float(fstate[2]),
+                    n_rejected=int(counters[1]), n_corrected=int(counters[7]),
+                    build_seconds=t_build, run_seconds=t_run)
+    return SimulationResult(
+        t=sl["t"], x=sl["x"], u=sl["u"], theta_hat=sl["est"], theta_used=sl["thu"],
+        delta=sl["delta"] if gd or field is not None else None, y=sl["y"], omega=sl["om"].reshape(-1, p, my), x_star=xs,
+        theta_true=None if theta_true_estimate is None else np.asarray(theta_true_estimate, dtype=float),
+        status=status, message=message, nfev=int(counters[2]), njev=int(counters[3]), nlu=int(counters[4]),
+        nsteps=int(counters[0]), engine="fast", settings=settings, nonfinite=nonfinite)
+
+
+_UNKNOWN = "state or estimate (or the regression signals Y, Omega)"
+
+
+def _diagnose_nonfinite(loop: ClosedLoop, estimator, gd: bool, fstate, n: int, nz: int, min_step: float) -> dict:
+    """Which signal made the compiled loop's step collapse just after its last accepted time ``fstate[0]``.
+
+    The kernel only knows that the field of the trial steps was non-finite for every step size down to
+    ``min_step``; the signals that can be computed from ``(x, estimate)`` alone (``u``, sources, ``y_p``,
+    the plant field) are evaluated at the last accepted state and just after it (the last step sizes
+    tried, ``x`` frozen and Euler-extrapolated); when none is non-finite there the state, the estimate
+    or the regression signals are blamed together.
+    """
+    t = float(fstate[0])
+    a = np.asarray(fstate[3:], dtype=float)
+    x = a[:n]
+    tail = a[n + nz:]
+    found = None
+    try:
+        estimate = tail if gd else np.asarray(estimator.output(tail), dtype=float)
+        found = loop.first_nonfinite(t, x, estimate)
+        if found is None:
+            _, u_p = loop._controls(t, x, estimate)
+            dx = loop.dynamics(t, x, u_p)
+            # the step sizes the kernel tried last (it gave up below min_step, reducing by at most 5x) up to
+            # the time increment of its finite-difference Jacobian, at the last state and its Euler extrapolation
+            dl = 1.4901161193847656e-08 * max(abs(t), 1e-3)
+            h, hs = max(min_step, 4.0 * np.finfo(float).eps * max(1.0, abs(t))), []
+            while h < 2.0 * dl:
+                hs.append(h)
+                h *= 5.0
+            for h in sorted(hs + [dl]):
+                for xk in (x, x + h * dx):
+                    found = loop.first_nonfinite(t + h, xk, estimate)
+                    if found is not None:
+                        break
+                if found is not None:
+                    break
+    except Exception:   # the diagnosis must not mask the failure (a user function refusing the probe)
+        found = None
+    if found is None:
+        found = _UNKNOWN
+    return dict(signal=found, t=t, t_last_step=t)
+
+
+def _x_star_on(controller: CertaintyEquivalentController, t: np.ndarray, n: int):
+    """Desired state at the output times (None without one); a constant set point is broadcast."""
+    x0 = controller.x_star(0.0 if t.size == 0 else float(t[0]))
+    if x0 is None:
+        return None
+    if not callable(controller._x_star):
+        return np.broadcast_to(np.asarray(x0, dtype=float).reshape(n), (t.size, n)).copy()
+    return np.array([controller.x_star(tk) for tk in t]).reshape(t.size, n)
+
+
+def _regression_key(regression):
+    if isinstance(regression, PBEP):
+        pb = regression.power_balance
+        return ("pbep", tuple((t.name, t.phi, t.G, t.size, t.sign, t.highpass, t.args) for t in pb.terms),
+                tuple(pb._b_low), pb.b_S, pb.combined_form)
+    if isinstance(regression, StandardLRE):
+        return ("lre", regression.w_f, regression.b_f, regression.phi_g, regression.B_g, regression.n,
+                regression.n_p, regression.n_w)
+    return ("other", id(regression))
+
+
+def _build(plant, regression, estimator, controller, sources, est0, x0, theta, gd, field=None, fs=None, n_proj=0):
+    """Generated and compiled model code, cached on the identity of the user's functions and the structure."""
+    G = estimator.G if gd or field is not None else None
+    kernels = None if field is None else (field.field, field.mix, field.params.size, field.n1, field.first_step)
+    src_key = sources if callable(sources) else ("const", None if sources is None else np.size(sources))
+    key = (plant.f, plant.g, plant.h, plant.j, plant.n, plant.m, plant.n_p, plant.q, controller.beta,
+           controller.recover, src_key, _regression_key(regression), regression.filter.order,
+           regression.n_low, regression.n_high, regression.p, regression.m, G, gd, est0.size, estimator.p, kernels, fs,
+           n_proj)
+    hit = _DRIVER_CACHE.get(key)
+    if hit is None:
+        Om_map, Y_map = _assembly_maps(regression)
+        G_disp = None
+        if G is not None:
+            G_disp = _as_dispatcher("G", G)
+            _probe("G", G_disp, (est0.copy(),))
+        hit = _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map, field,
+                        estimator._params.size if fs == 3 else None, n_proj)
+        _DRIVER_CACHE[key] = hit
+    funcs, L, info = hit
+    info = dict(info)
+    if plant.n_sources and not callable(sources):
+        info["E0"] = np.asarray(sources, dtype=float).reshape(plant.n_sources)
+    return funcs, L, info

@@ -1,0 +1,296 @@
+"""The first stage of the partitioned scheme: G+D's Radau IIA step and mixing, driven by the signals' history."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, types
+
+from ..linalg import det_adj_into, det_adj_small_into
+from .jit import _FASTMATH, _hot, _kernel
+from .kernels import _all_finite, _hermite_newton, _lu_factor_at, _lu_inverse_at, _newton_eval
+from .rosenbrock import _err_norm
+
+
+@njit(types.float64(types.float64[:, ::1], types.float64[:, ::1]), cache=True, error_model="numpy",
+      fastmath=_FASTMATH)
+def _det_adj_large(A, adj):
+    """:func:`powerbalance.linalg.det_adj_into` for ``p > 3`` (SVD: allocates).
+
+    Compiled eagerly, with reference counting: a kernel compiled without it
+    that calls a function not compiled yet passes that setting on, and the
+    callee's allocations would then fail to compile.
+    """
+    return det_adj_into(A, adj)
+
+
+@_hot
+def _delta_calY(b, p, theta_g0, bd, work):
+    """``bd = (Delta, calY)`` of a first-stage state ``b = (theta_g, Phi)`` (eq. (aydelt)); ``work`` (2p, p).
+
+    The arithmetic of :func:`powerbalance.estimators._kernels.mixing`, on the flat layout.
+    """
+    I_Phi = work[:p]
+    adj = work[p:]
+    for i in range(p):
+        for j in range(p):
+            I_Phi[i, j] = -b[p + i * p + j]
+        I_Phi[i, i] += 1.0
+    bd[0] = det_adj_small_into(I_Phi, adj) if p <= 3 else _det_adj_large(I_Phi, adj)
+    for i in range(p):
+        s = 0.0
+        for j in range(p):
+            w = b[j]
+            for k in range(p):
+                w -= b[p + j * p + k] * theta_g0[k]
+            s += adj[i, j] * w
+        bd[1 + i] = s
+
+
+@_kernel
+def _radau_work(p, m):
+    """Work arrays of :func:`_radau_first_stage` for ``p`` parameters and ``m`` outputs (allocated once per run)."""
+    nK, nc = 3 * m, p + 1
+    return (np.empty((p, nc)), np.empty((nK, nK)), np.empty((nK, nK)), np.empty((nK, nK)), np.empty((nK, nc)),
+            np.empty((nK, nc)), np.empty((3, p, nc)), np.empty((m, m)), np.empty((m, m)),
+            np.empty(nK, dtype=np.int64), np.empty(m, dtype=np.int64), np.empty((p, nc)), np.empty((p, nc)),
+            np.empty((p, nc)), np.empty((m, nc)), np.empty(nK))
+
+
+@_hot
+def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, mu, RA, DD, U1, B, err, work):
+    """One Radau IIA step of ``b' = -g Omega Omega^T b + g Omega Y`` for ``b = (theta_g, Phi)``.
+
+    ``g = gamma_g`` (G+D) or the normalised gain ``gamma_g / (1 + mu |Omega|_F^2)``
+    of normalised G+D, taken at each node (the collocation of the time-varying
+    linear field; ``mu = 0`` is G+D's arithmetic exactly).
+
+    ``Om_nodes[i]`` (p, m) and ``Y_nodes[i]`` (m,) are the data at the three
+    collocation nodes; ``Om0``, ``Y0`` at the start (for the error estimate).
+    ``theta_g`` and every column of ``Phi`` share the collocation matrix, so
+    the step is one linear map of ``b`` plus a term from ``Y``: with data
+    ``Y = Omega^T G`` it keeps ``theta_g - Phi theta_g0 = (I - Phi) G``.
+
+    The field has rank ``m``: with ``s_j = Omega_j^T B_j`` the collocation
+    equations ``B_i = w + h sum_j a_ij gamma_g Omega_j (c Y_j - s_j)`` reduce
+    to a ``3m x 3m`` system for the ``s_j`` (``K``), solved for all columns
+    ``w`` at once (``c = 1`` for ``theta_g``, 0 for ``Phi``'s columns).
+    Fills ``B`` (3, nb) with the stage values and ``err`` (nb,) with the
+    RADAU5 error estimate; returns False if a matrix is singular. ``work``:
+    from :func:`_radau_work`.
+    """
+    Wc, Gr, K, Ki, Rv, Sv, Bc, Wm, Wmi, pv, pw, E, base, T, Cw, x = work
+    p, m = Om0.shape
+    ncol = p + 1
+    nK = 3 * m
+    hg = h * gamma_g
+    hw0, hw1, hw2, g0 = hg, hg, hg, gamma_g
+    if mu > 0.0:
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        s3 = 0.0
+        for i in range(p):
+            for al in range(m):
+                s0 += Om_nodes[0, i, al] ** 2
+                s1 += Om_nodes[1, i, al] ** 2
+                s2 += Om_nodes[2, i, al] ** 2
+                s3 += Om0[i, al] ** 2
+        hw0 = hg / (1.0 + mu * s0)
+        hw1 = hg / (1.0 + mu * s1)
+        hw2 = hg / (1.0 + mu * s2)
+        g0 = gamma_g / (1.0 + mu * s3)
+    # columns of b: 0 = theta_g, c = Phi[:, c - 1]
+    for i in range(p):
+        Wc[i, 0] = b0[i]
+        for c in range(1, ncol):
+            Wc[i, c] = b0[p + i * p + (c - 1)]
+    # K = I + h gamma_g [a_kj Omega_k^T Omega_j]; Gram blocks kept for the forcing
+    for k in range(3):
+        for al in range(m):
+            for j in range(3):
+                w = (hw0 if j == 0 else (hw1 if j == 1 else hw2)) * RA[k, j]
+                for be in range(m):
+                    g = 0.0
+                    for i in range(p):
+                        g += Om_nodes[k, i, al] * Om_nodes[j, i, be]
+                    Gr[k * m + al, j * m + be] = g
+                    K[k * m + al, j * m + be] = w * g
+    for i in range(nK):
+        K[i, i] += 1.0
+    if not _lu_factor_at(K, 0, nK, pv):
+        return False
+    _lu_inverse_at(K, 0, nK, pv, Ki, 0, x)
+    # right-hand sides Omega_k^T w, plus the forcing for theta_g
+    for k in range(3):
+        for al in range(m):
+            row = k * m + al
+            for c in range(ncol):
+                Rv[row, c] = 0.0
+            for i in range(p):
+                o = Om_nodes[k, i, al]
+                for c in range(ncol):
+                    Rv[row, c] += o * Wc[i, c]
+            f = 0.0
+            for j in range(3):
+                w = (hw0 if j == 0 else (hw1 if j == 1 else hw2)) * RA[k, j]
+                for be in range(m):
+                    f += w * Gr[row, j * m + be] * Y_nodes[j, be]
+            Rv[row, 0] += f
+    # Sv = c Y - s, s = K^-1 Rv
+    for row in range(nK):
+        for c in range(ncol):
+            Sv[row, c] = 0.0
+        for q in range(nK):
+            kq = Ki[row, q]
+            for c in range(ncol):
+                Sv[row, c] -= kq * Rv[q, c]
+    for j in range(3):
+        for be in range(m):
+            Sv[j * m + be, 0] += Y_nodes[j, be]
+    # stage values B_i = w + sum_j h gamma_g a_ij Omega_j (c Y_j - s_j)
+    for i3 in range(3):
+        for i in range(p):
+            for c in range(ncol):
+                Bc[i3, i, c] = Wc[i, c]
+            for j in range(3):
+                w = (hw0 if j == 0 else (hw1 if j == 1 else hw2)) * RA[i3, j]
+                for be in range(m):
+                    o = w * Om_nodes[j, i, be]
+                    for c in range(ncol):
+                        Bc[i3, i, c] += o * Sv[j * m + be, c]
+    for i3 in range(3):
+        for i in range(p):
+            B[i3, i] = Bc[i3, i, 0]
+            for c in range(1, ncol):
+                B[i3, p + i * p + (c - 1)] = Bc[i3, i, c]
+    # error estimate (Hairer & Wanner, RADAU5, with the refinement at y0 + err):
+    # e = (U1/h I - J)^-1 (f(t0, w [+ e]) + sum_i DD_i (B_i - w) / h), J = -gamma_g Om0 Om0^T,
+    # the inverse by Sherman-Morrison-Woodbury through the m x m matrix I + (gamma_g h / U1) Om0^T Om0
+    al_ = U1 / h
+    for k in range(m):
+        for l in range(m):
+            g = 0.0
+            for i in range(p):
+                g += Om0[i, k] * Om0[i, l]
+            Wm[k, l] = g0 / al_ * g
+        Wm[k, k] += 1.0
+    if not _lu_factor_at(Wm, 0, m, pw):
+        return False
+    _lu_inverse_at(Wm, 0, m, pw, Wmi, 0, x)
+    for i in range(p):
+        for c in range(ncol):
+            acc = 0.0
+            for i3 in range(3):
+                acc += DD[i3] * (Bc[i3, i, c] - Wc[i, c])
+            base[i, c] = acc / h
+            E[i, c] = 0.0
+    for sweep in range(2):
+        # Cw = g0 (c Y0 - Om0^T (w + e)), the field at the start
+        for k in range(m):
+            for c in range(ncol):
+                Cw[k, c] = 0.0
+            for i in range(p):
+                o = Om0[i, k]
+                for c in range(ncol):
+                    Cw[k, c] -= o * (Wc[i, c] + E[i, c])
+            Cw[k, 0] += Y0[k]
+            for c in range(ncol):
+                Cw[k, c] *= g0
+        for i in range(p):
+            for c in range(ncol):
+                acc = base[i, c]
+                for k in range(m):
+                    acc += Om0[i, k] * Cw[k, c]
+                T[i, c] = acc
+        # e = (T - gamma_g Om0 Wm^-1 Om0^T T / al) / al
+        for k in range(m):
+            for c in range(ncol):
+                acc = 0.0
+                for i in range(p):
+                    acc += Om0[i, k] * T[i, c]
+                Rv[k, c] = acc / al_
+        for k in range(m):
+            for c in range(ncol):
+                acc = 0.0
+                for l in range(m):
+                    acc += Wmi[k, l] * Rv[l, c]
+                Cw[k, c] = acc
+        for i in range(p):
+            for c in range(ncol):
+                acc = T[i, c]
+                for k in range(m):
+                    acc -= g0 * Om0[i, k] * Cw[k, c]
+                E[i, c] = acc / al_
+    for i in range(p):
+        err[i] = E[i, 0]
+        for c in range(1, ncol):
+            err[p + i * p + (c - 1)] = E[i, c]
+    return True
+
+
+@_hot
+def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g, mu, Om0, Y0, Om_nodes,
+                      Y_nodes, p, my, hz, hcoef, hQ, sgbuf, Bst, rwork, err_b, cts, cvals, cdc, theta_g0, mwork, atol,
+                      rtol, model, fs, P, W, nodebuf, fsout):
+    """Radau IIA step of the first stage with ``(Y, Omega)`` interpolated (Hermite) from the signal history.
+
+    ``hist_*[2]`` holds the end of the step. Fills the collocation polynomial
+    ``(cts, cvals)`` and ``(Delta, calY)`` at its nodes (``cdc``, the start ``bd``
+    given); returns the scaled error estimate (1e300 on failure). ``fs = 1, 3``:
+    G+D's first stage, normalised for ``fs = 3`` (:func:`_radau_first_stage`,
+    eq. (aydelt)); ``fs = 2``: the
+    estimator's own step and mixing, ops 8 and 7 of the generated model
+    (``nodebuf``, ``fsout`` their flat buffers).
+    """
+    nb = b.shape[0]
+    k0 = 2 - n_hist
+    _hermite_newton(hist_t, t, hist_v, hist_d, k0, n_hist + 1, hz, hcoef, hQ)
+    mm = 2 * (n_hist + 1)
+    for node in range(2):
+        _newton_eval(hz, hcoef, mm, RC[node] * h, sgbuf)
+        for i in range(my):
+            Y_nodes[node, i] = sgbuf[i]
+        for i in range(p):
+            for k in range(my):
+                Om_nodes[node, i, k] = sgbuf[my + i * my + k]
+    for i in range(my):
+        Y_nodes[2, i] = hist_v[2, i]
+    for i in range(p):
+        for k in range(my):
+            Om_nodes[2, i, k] = hist_v[2, my + i * my + k]
+    if fs != 2:
+        if not _radau_first_stage(b, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, mu, RA, RDD, U1, Bst, err_b, rwork):
+            return 1e300
+    else:
+        npm = p * my
+        for node in range(3):
+            for i in range(npm):
+                nodebuf[node * npm + i] = Om_nodes[node, i // my, i % my]
+            for i in range(my):
+                nodebuf[3 * npm + node * my + i] = Y_nodes[node, i]
+        for i in range(npm):
+            nodebuf[3 * npm + 3 * my + i] = Om0[i // my, i % my]
+        for i in range(my):
+            nodebuf[4 * npm + 3 * my + i] = Y0[i]
+        model(8, h, b, P, nodebuf, W, fsout)
+        for node in range(3):
+            for i in range(nb):
+                Bst[node, i] = fsout[node * nb + i]
+        for i in range(nb):
+            err_b[i] = fsout[3 * nb + i]
+    if not _all_finite(Bst[2]):
+        return 1e300
+    cts[0] = t
+    for i in range(nb):
+        cvals[0, i] = b[i]
+    for i in range(bd.shape[0]):
+        cdc[0, i] = bd[i]
+    for node in range(3):
+        cts[1 + node] = t + RC[node] * h
+        for i in range(nb):
+            cvals[1 + node, i] = Bst[node, i]
+        if fs != 2:
+            _delta_calY(Bst[node], p, theta_g0, cdc[1 + node], mwork)
+        else:
+            model(7, 0.0, Bst[node], P, W, W, cdc[1 + node])
+    return _err_norm(err_b, b, Bst[2], atol, rtol, 0, nb)

@@ -1,0 +1,20 @@
+"""The numba decorators of the compiled engine (the settings every kernel shares)."""
+
+from __future__ import annotations
+
+from numba import njit
+
+
+#: Decorator of the generic compiled kernels (no user code inside): cached on disk; numpy's error
+#: model (a division by zero gives inf/NaN, caught by the finiteness checks, instead of a branch
+#: raising ZeroDivisionError at every division).
+_FASTMATH = {"contract", "reassoc", "arcp", "nsz"}   # no 'nnan'/'ninf': the finiteness checks must stay
+_kernel = njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+#: Decorator of the kernels called per step or per stage, which allocate nothing: compiled without numba's
+#: reference counting (``_nrt=False``). With it, every array argument is incref'd on entry and decref'd on
+#: exit wherever numba's pruning pass gives up -- two atomic calls per array per call, measured at ~70 ns for
+#: a call passing five arrays, more than the work of most of these kernels.
+_hot = njit(cache=True, error_model="numpy", fastmath=_FASTMATH, _nrt=False)
+#: Decorator of the small helpers called per stage or per output: inlined into their callers at numba IR
+#: level (measured: a call passing array views costs ~0.1 us, more than a 1x1 or 4x4 solve itself).
+_inline = njit(error_model="numpy", fastmath=_FASTMATH, inline="always")

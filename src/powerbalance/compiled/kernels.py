@@ -1,0 +1,195 @@
+"""Small allocation-free kernels of the driver: in-place LU, dense output, Hermite and Lagrange interpolation."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .jit import _hot, _inline
+
+
+# ----------------------------------------------------------------------------
+# Generic compiled pieces (no user code)
+# ----------------------------------------------------------------------------
+@_inline
+def _lu_factor_at(A, o, nn, piv):
+    """:func:`powerbalance.linalg.lu_factor_inplace` of the block ``A[o:o + nn, :nn]``, pivots in ``piv[o:o + nn]``.
+
+    Addressed by offset rather than through a view, so that it inlines into
+    the per-stage code; returns False when a pivot is exactly zero.
+    """
+    for k in range(nn):
+        pk = k
+        amax = abs(A[o + k, k])
+        for i in range(k + 1, nn):
+            if abs(A[o + i, k]) > amax:
+                amax = abs(A[o + i, k])
+                pk = i
+        piv[o + k] = pk
+        if amax == 0.0:
+            return False
+        if pk != k:
+            for j in range(nn):
+                tmp = A[o + k, j]
+                A[o + k, j] = A[o + pk, j]
+                A[o + pk, j] = tmp
+        inv = 1.0 / A[o + k, k]
+        for i in range(k + 1, nn):
+            A[o + i, k] *= inv
+            lik = A[o + i, k]
+            if lik != 0.0:
+                for j in range(k + 1, nn):
+                    A[o + i, j] -= lik * A[o + k, j]
+    return True
+
+
+@_inline
+def _lu_solve_at(A, o, nn, piv, b, bo):
+    """Solve with the factors of :func:`_lu_factor_at` (block at row ``o``), in place on ``b[bo:bo + nn]``."""
+    for k in range(nn):
+        pk = piv[o + k]
+        if pk != k:
+            tmp = b[bo + k]
+            b[bo + k] = b[bo + pk]
+            b[bo + pk] = tmp
+    for i in range(nn):
+        acc = b[bo + i]
+        for j in range(i):
+            acc -= A[o + i, j] * b[bo + j]
+        b[bo + i] = acc
+    for i in range(nn - 1, -1, -1):
+        acc = b[bo + i]
+        for j in range(i + 1, nn):
+            acc -= A[o + i, j] * b[bo + j]
+        b[bo + i] = acc / A[o + i, i]
+
+
+@_inline
+def _lu_inverse_at(A, o, nn, piv, Ai, oi, x):
+    """``Ai[oi:oi + nn, :nn]`` = inverse of the matrix factored by :func:`_lu_factor_at` at row ``o``; ``x`` scratch."""
+    for j in range(nn):
+        for i in range(nn):
+            x[i] = 0.0
+        x[j] = 1.0
+        _lu_solve_at(A, o, nn, piv, x, 0)
+        for i in range(nn):
+            Ai[oi + i, j] = x[i]
+
+
+@_inline
+def _all_finite(a):
+    for i in range(a.shape[0]):
+        if not np.isfinite(a[i]):
+            return False
+    return True
+
+
+@_hot
+def _dense_prepare(H, U, na, Kd):
+    """Vectors ``k_j = sum_i H[j, i] u_i`` of a Rosenbrock step's continuous extension."""
+    for j in range(H.shape[0]):
+        for i in range(na):
+            Kd[j, i] = 0.0
+        for st in range(U.shape[0]):
+            w = H[j, st]
+            if w != 0.0:
+                for i in range(na):
+                    Kd[j, i] += w * U[st, i]
+
+
+@_inline
+def _dense(nk, Kd, y0, y1, F0, F1, h, sN, nout, out):
+    """Continuous extension of a Rosenbrock step at ``t0 + sN h`` (first ``nout`` components).
+
+    ``y(s) = (1-s) y0 + s (y1 + (1-s)(k_1 + s (k_2 + s k_3 ...)))`` with the
+    vectors of :func:`_dense_prepare`; a cubic Hermite from the end values and
+    fields when the method has no dense output (``nk = 0``).
+    """
+    if nk == 0:
+        h00 = (1.0 + 2.0 * sN) * (1.0 - sN) ** 2
+        h10 = sN * (1.0 - sN) ** 2
+        h01 = sN * sN * (3.0 - 2.0 * sN)
+        h11 = sN * sN * (sN - 1.0)
+        for i in range(nout):
+            out[i] = h00 * y0[i] + h10 * h * F0[i] + h01 * y1[i] + h11 * h * F1[i]
+        return
+    s1 = 1.0 - sN
+    for i in range(nout):
+        acc = Kd[nk - 1, i]
+        for j in range(nk - 2, -1, -1):
+            acc = Kd[j, i] + sN * acc
+        out[i] = s1 * y0[i] + sN * (y1[i] + s1 * acc)
+
+
+@_inline
+def _hermite_newton(ts, t0, vals, ders, k0, npts, z, coef, Q):
+    """Newton form of the Hermite interpolant of vector data (values and derivatives at ``npts`` times).
+
+    The data are rows ``k0 ... k0 + npts - 1`` of ``ts`` (shifted by ``t0``),
+    ``vals`` and ``ders``. Fills the nodes ``z`` (2 npts,) and coefficients
+    ``coef`` (2 npts, nv), ``Q`` (2 npts,) is scratch; evaluate with
+    :func:`_newton_eval`. Linear in the data, so signals interpolated this
+    way keep any linear relation they satisfy at the data points (here
+    ``Y = Omega^T G``).
+    """
+    mm = 2 * npts
+    nv = vals.shape[1]
+    for i in range(npts):
+        z[2 * i] = ts[k0 + i] - t0
+        z[2 * i + 1] = ts[k0 + i] - t0
+    for c in range(nv):
+        for i in range(mm):
+            Q[i] = vals[k0 + i // 2, c]
+        coef[0, c] = Q[0]
+        # column j of the divided-difference table overwrites Q from the bottom up
+        for j in range(1, mm):
+            for i in range(mm - 1, j - 1, -1):
+                if j == 1 and i % 2 == 1:
+                    Q[i] = ders[k0 + i // 2, c]
+                else:
+                    Q[i] = (Q[i] - Q[i - 1]) / (z[i] - z[i - j])
+            coef[j, c] = Q[j]
+
+
+@_inline
+def _newton_eval(z, coef, mm, tau, out):
+    nv = coef.shape[1]
+    for c in range(nv):
+        acc = coef[mm - 1, c]
+        for j in range(mm - 2, -1, -1):
+            acc = acc * (tau - z[j]) + coef[j, c]
+        out[c] = acc
+
+
+@_inline
+def _lagrange(ts, vals, tau, out):
+    """Value at ``tau`` of the polynomial through ``(ts[i], vals[i])`` (rows of ``vals``)."""
+    k = ts.shape[0]
+    nv = vals.shape[1]
+    for j in range(nv):
+        out[j] = 0.0
+    for i in range(k):
+        num = 1.0
+        den = 1.0
+        for j in range(k):
+            if j != i:
+                num *= tau - ts[j]
+                den *= ts[i] - ts[j]
+        w = num / den
+        for j in range(nv):
+            out[j] += w * vals[i, j]
+
+
+@_inline
+def _lagrange_first(ts, vals, tau):
+    """First component of :func:`_lagrange`."""
+    k = ts.shape[0]
+    acc = 0.0
+    for i in range(k):
+        num = 1.0
+        den = 1.0
+        for j in range(k):
+            if j != i:
+                num *= tau - ts[j]
+                den *= ts[i] - ts[j]
+        acc += num / den * vals[i, 0]
+    return acc

@@ -1,0 +1,545 @@
+"""The generated model function of a loop: layout of the state, constants and work array, and its source."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._numba_compat import cache_wrapper_address
+from ..estimators import _fields, _kernels as K
+from ..model import Plant
+from ..regression import FilteredRegression, PBEP, StandardLRE
+from .codegen import _Codegen, _as_dispatcher, _probe, _probes
+from .driver import _driver_signature
+from .status import FastCompileError
+from .tableaus import _RADAU_A, _RADAU_DD, _RADAU_U1
+
+
+def _b_name(pb, func) -> str:
+    for sign, b, args in pb._b_low:
+        if b is func:
+            return "b_sd" if pb.combined_form else ("b_s" if args == "all" else "b_d")
+    return "b"
+
+
+def _emit_inputs(cg: _Codegen, plant: Plant, regression, x0, up0, yp0, high_only: bool, indent=1):
+    """Code filling the filter inputs ``v`` (all channels, or the high-pass ones only).
+
+    The compiled counterpart of ``regression.inputs``; returns the list of
+    channels that are structurally zero (absent ``b`` terms).
+    """
+    n, n_p = plant.n, plant.n_p
+    zero: list[int] = []
+    x_probes = _probes((x0.copy(),))                 # where the variants of functions of x alone are checked
+    if isinstance(regression, PBEP):
+        pb = regression.power_balance
+        k = 0
+        for term in (tm for tm in pb.terms if not tm.highpass):
+            if not high_only:
+                d = _as_dispatcher(f"phi_{term.name}", term.phi)
+                args = (x0.copy(),) if term.args == "x" else (x0.copy(), up0.copy(), yp0.copy())
+                val = _probe(f"phi_{term.name}", d, args)
+                call = "x" if term.args == "x" else "x, up, yp"
+                cg.value("_p", "phi_" + term.name, d, call, _probes(args), val, indent)
+                cg.copy("v", k, "_p", val.reshape(term.size), sign=term.sign, indent=indent)
+            k += term.size
+        if pb._b_low:
+            if not high_only:
+                cg.emit("_acc = 0.0", indent)
+                for sign, func, args in pb._b_low:
+                    name = _b_name(pb, func)
+                    d = _as_dispatcher(name, func)
+                    pargs = (x0.copy(),) if args == "x" else (x0.copy(), up0.copy(), yp0.copy())
+                    val = _probe(name, d, pargs)
+                    call = "x" if args == "x" else "x, up, yp"
+                    cg.value("_bv", name, d, call, _probes(pargs), val, indent)
+                    cg.emit(f"_acc += {sign!r} * {cg.scalar('_bv', val)}", indent)
+                cg.emit(f"v[{k}] = _acc", indent)
+        else:
+            zero.append(k)
+            if not high_only:
+                cg.emit(f"v[{k}] = 0.0", indent)
+        k += 1
+        for term in (tm for tm in pb.terms if tm.highpass):
+            d = _as_dispatcher(f"phi_{term.name}", term.phi)
+            val = _probe(f"phi_{term.name}", d, (x0.copy(),))
+            cg.value("_p", "phi_" + term.name, d, "x", x_probes, val, indent)
+            cg.copy("v", k, "_p", val.reshape(term.size), sign=term.sign, indent=indent)
+            k += term.size
+        if pb.b_S is not None:
+            d = _as_dispatcher("b_S", pb.b_S)
+            val = _probe("b_S", d, (x0.copy(),))
+            cg.value("_bv", "b_S", d, "x", x_probes, val, indent)
+            cg.emit(f"v[{k}] = {cg.scalar('_bv', val)}", indent)
+        else:
+            zero.append(k)
+            cg.emit(f"v[{k}] = 0.0", indent)
+    elif isinstance(regression, StandardLRE):
+        nw = regression.n_w
+        nW = n * nw
+        if not high_only:
+            d = _as_dispatcher("w_f", regression.w_f)
+            val = _probe("w_f", d, (x0.copy(),))
+            cg.value("_w", "w_f", d, "x", x_probes, val, indent)
+            cg.copy("v", 0, "_w", val.reshape(n, nw), indent=indent)
+            if regression.phi_g is not None:
+                d = _as_dispatcher("phi_g", regression.phi_g)
+                val = _probe("phi_g", d, (x0.copy(),))
+                cg.value("_pg", "phi_g", d, "x", x_probes, val, indent)
+                cg.emit(f"for _i in range({n}):", indent)
+                cg.emit(f"for _k in range({nw}):", indent + 1)
+                cg.emit("_s = 0.0", indent + 2)
+                cg.emit(f"for _j in range({n_p}):", indent + 2)
+                cg.emit(f"_s += {cg.ix('_pg', '_i', '_j', '_k')} * up[_j]", indent + 3)
+                cg.emit(f"v[_i * {nw} + _k] += _s", indent + 2)
+            if regression.b_f is not None:
+                d = _as_dispatcher("b_f", regression.b_f)
+                val = _probe("b_f", d, (x0.copy(),))
+                cg.value("_bf", "b_f", d, "x", x_probes, val, indent)
+                cg.copy("v", nW, "_bf", val.reshape(n), indent=indent)
+            else:
+                cg.emit(f"for _i in range({n}):", indent)
+                cg.emit(f"v[{nW} + _i] = 0.0", indent + 1)
+            if regression.B_g is not None:
+                d = _as_dispatcher("B_g", regression.B_g)
+                val = _probe("B_g", d, (x0.copy(),))
+                cg.value("_Bg", "B_g", d, "x", x_probes, val, indent)
+                cg.emit(f"for _i in range({n}):", indent)
+                cg.emit(f"for _j in range({n_p}):", indent + 1)
+                cg.emit(f"v[{nW} + _i] += {cg.ix('_Bg', '_i', '_j')} * up[_j]", indent + 2)
+        if regression.b_f is None and regression.B_g is None:
+            zero.extend(range(nW, nW + n))
+        cg.emit(f"for _i in range({n}):", indent)
+        cg.emit(f"v[{nW + n} + _i] = x[_i]", indent + 1)
+    else:
+        raise FastCompileError(
+            f"engine='fast': regression of type {type(regression).__name__} is not supported (PBEP and StandardLRE "
+            "are); use engine='scipy'"
+        )
+    return zero
+
+
+def _assembly_maps(regression: FilteredRegression):
+    """Linear maps ``Omega = A_low F_low + A_high pF_high``, ``Y = B_low F_low + B_high pF_high``.
+
+    Obtained by probing ``regression.assemble`` with unit vectors (it is linear
+    by construction), so any assembly the regression defines is reproduced.
+    Returns dense matrices over the full channel list ``(low..., high...)``.
+    """
+    nl, nh = regression.n_low, regression.n_high
+    p, my = regression.p, regression.m
+    nch = nl + nh
+    Om_map = np.zeros((p * my, nch))
+    Y_map = np.zeros((my, nch))
+    for c in range(nch):
+        Fl, Fh = np.zeros(nl), np.zeros(nh)
+        if c < nl:
+            Fl[c] = 1.0
+        else:
+            Fh[c - nl] = 1.0
+        Y, Om = regression.assemble(Fl, Fh)
+        Om_map[:, c] = np.asarray(Om, dtype=float).reshape(p * my)
+        Y_map[:, c] = np.asarray(Y, dtype=float).reshape(my)
+    rng = np.random.default_rng(0)
+    Fl, Fh = rng.standard_normal(nl), rng.standard_normal(nh)
+    Y, Om = regression.assemble(Fl, Fh)
+    vv = np.concatenate([Fl, Fh])
+    if not (np.allclose(np.asarray(Om).reshape(-1), Om_map @ vv, atol=1e-12)
+            and np.allclose(np.asarray(Y).reshape(-1), Y_map @ vv, atol=1e-12)):
+        raise FastCompileError("engine='fast': regression.assemble is not linear in the filtered signals; "
+                               "use engine='scipy'")
+    return Om_map, Y_map
+
+
+class _Layout:
+    """Sizes and offsets of the state ``a``, the constants ``P`` and the work array ``W``."""
+
+    def __init__(self, plant, regression, gd, n_est, q_used, ch_src, ch_high, n_params=2, o_out=0, nb=None):
+        """``n_est``: size of the estimator state carried in ``a`` (``q`` for G+D, ``p`` for the gradient,
+        the whole state for an estimator inside the block); ``n_params``: its constants in ``P`` (G+D: set
+        here); ``o_out``: offset of the estimate (what the controller sees) within it; ``nb``: size of
+        a partitioned first stage (G+D: ``p + p^2``)."""
+        self.n, self.m, self.n_p, self.nE = plant.n, plant.m, plant.n_p, plant.n_sources
+        self.q_pl = plant.q
+        self.r = regression.filter.order
+        self.p, self.my = regression.p, regression.m
+        self.nch_full = regression.n_low + regression.n_high
+        self.ch_src, self.ch_high = ch_src, ch_high
+        self.nch = ch_src.size
+        self.nz = self.nch * self.r
+        self.gd = gd
+        self.q = n_est if gd else 0
+        self.ne = n_est                                    # estimate held in a
+        self.o_out = o_out
+        self.nb = (self.p + self.p ** 2 if nb is None else nb) if gd else 0    # first stage, e.g. (theta_g, Phi)
+        self.na = self.n + self.nz + self.ne
+        self.q_used = q_used
+        o = 0
+        self.o_theta = o; o += self.q_pl
+        self.o_E = o; o += self.nE
+        self.o_A = o; o += self.r * self.r
+        self.o_B = o; o += self.r
+        self.o_C = o; o += self.r
+        self.o_est = o
+        o += (2 + self.q * self.p + self.p) if gd and nb is None else n_params
+        self.nP = o
+        w = 0
+        self.o_u = w; w += self.m
+        self.o_up = w; w += self.n_p
+        self.o_yp = w; w += self.n_p
+        self.o_dx = w; w += self.n
+        self.o_v = w; w += self.nch_full
+        self.o_thu = w; w += q_used
+        self.o_Y = w; w += self.my
+        self.o_Om = w; w += self.p * self.my
+        self.o_F = w; w += self.nch
+        self.nW = w
+
+
+def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map, field=None,
+              n_params=None, n_proj=0):
+    """Generate and compile the model, filter and assembly code for these objects.
+
+    Functions (structure as literals, numbers in the constant array ``P``):
+
+    * ``model_eval(t, x, est, theta, E, u, up, yp, dx, v, th_used)`` -- control,
+      ports, outputs, plant field and filter inputs (``ClosedLoop.rhs`` up to the filters);
+    * ``high_inputs(x, v)`` -- the high-pass filter inputs only;
+    * ``plant_rows(t, y, P, W, out)`` -- rows of ``x`` and ``z`` of the smooth block;
+    * ``signals(y, out, P, W)`` -- ``F[.]``, ``pF[.]`` and the assembly of ``(Y, Omega)``;
+    * ``signals_rate(y, F, P, sd)`` -- ``d/dt (Y, Omega)`` along the field ``F``;
+    * ``est_rows(y, P, bd, W, out)`` -- the estimate rows (eq. (thet) with
+      ``bd = (Delta, calY)``, eq. (graest), or the whole field of an estimator
+      inside the block, ``field = (kernel, mix, params, n1)`` of
+      :meth:`~powerbalance.estimators.mixing.MixingEstimator.compiled_field`);
+    * ``delta_at(y, P, W, out)`` -- ``Delta`` of the estimator state into ``out[0]``;
+    * ``model(op, t, y, P, bd, W, out)`` -- the single entry the driver calls,
+      dispatching on ``op`` to the functions above (compiled with an explicit
+      signature; the others are inlined into it).
+    """
+    cg = _Codegen()
+    n, m, n_p, nE = plant.n, plant.m, plant.n_p, plant.n_sources
+    x0 = np.ascontiguousarray(x0, dtype=float)
+    est0 = np.ascontiguousarray(est0, dtype=float)
+    theta = np.ascontiguousarray(theta, dtype=float)
+
+    cg.emit("def model_eval(t, x, est, theta, E, u, up, yp, dx, v, th_used, _S):", 0)
+    # controller: th_used = recover(est); u = beta(x, th_used, t)
+    if controller.recover is not None:
+        rec = _as_dispatcher("recover", controller.recover)
+        r0 = _probe("recover", rec, (est0.copy(),))
+        th_used0 = np.asarray(r0, dtype=float).ravel()
+        rec_probes = _probes((est0.copy(),))
+        cg.value("_r", "recover", rec, "est", rec_probes, r0)
+        cg.copy("th_used", 0, "_r", r0 if r0.ndim <= 1 else r0.ravel())
+    else:
+        th_used0 = est0.copy()
+        cg.emit(f"for _i in range({est0.size}):")
+        cg.emit("th_used[_i] = est[_i]", 2)
+    beta = _as_dispatcher("beta", controller.beta)
+    u0 = _probe("beta", beta, (x0.copy(), th_used0.copy(), 0.0))
+    if u0.size != m:
+        raise FastCompileError(f"engine='fast': beta returned shape {u0.shape}; expected ({m},)")
+    u0_shape = u0 if u0.ndim <= 1 else u0.reshape(m)
+    beta_probes = _probes((x0.copy(), th_used0.copy(), 0.0))
+    cg.value("_b", "beta", beta, "x, th_used, t", beta_probes, u0_shape)
+    cg.copy("u", 0, "_b", u0_shape)
+    u0 = np.asarray(u0, dtype=float).reshape(m)
+    cg.emit(f"for _i in range({m}):")
+    cg.emit("up[_i] = u[_i]", 2)
+    # sources E(t): constant (in P) or compiled callable
+    if nE:
+        if callable(sources):
+            src_fn = _as_dispatcher("sources", sources)
+            E0 = _probe("sources", src_fn, (0.0,))
+            if E0.size != nE:
+                raise FastCompileError(f"engine='fast': sources returned shape {E0.shape}; expected ({nE},)")
+            cg.value("_E", "sources", src_fn, "t", _probes((0.0,)), E0)
+            cg.copy("up", m, "_E", E0 if E0.ndim <= 1 else E0.reshape(nE))
+            E0 = np.asarray(E0, dtype=float).reshape(nE)
+        else:
+            E0 = np.asarray(sources, dtype=float).reshape(nE)
+            cg.emit(f"for _i in range({nE}):")
+            cg.emit(f"up[{m} + _i] = E[_i]", 2)
+    else:
+        E0 = np.zeros(0)
+    up0 = np.concatenate([u0, E0])
+    # outputs y_p = h(x, theta) + j(x, theta) u_p
+    xt_probes = _probes((x0.copy(), theta.copy()))    # where the variants of h, j, f, g are checked
+    if plant.h is not None:
+        h = _as_dispatcher("h", plant.h)
+        yp0 = _probe("h", h, (x0.copy(), theta.copy()))
+        cg.value("_h", "h", h, "x, theta", xt_probes, yp0)
+        cg.copy("yp", 0, "_h", yp0.reshape(n_p))
+        yp0 = np.asarray(yp0, dtype=float).reshape(n_p)
+    else:
+        yp0 = np.zeros(n_p)
+        cg.emit(f"for _i in range({n_p}):")
+        cg.emit("yp[_i] = 0.0", 2)
+    if plant.j is not None:
+        j = _as_dispatcher("j", plant.j)
+        j0 = _probe("j", j, (x0.copy(), theta.copy()))
+        cg.value("_jm", "j", j, "x, theta", xt_probes, j0)
+        cg.emit(f"for _i in range({n_p}):")
+        cg.emit("_s = 0.0", 2)
+        cg.emit(f"for _k in range({n_p}):", 2)
+        cg.emit(f"_s += {cg.ix('_jm', '_i', '_k')} * up[_k]", 3)
+        cg.emit("yp[_i] += _s", 2)
+        yp0 = yp0 + np.asarray(j0, dtype=float).reshape(n_p, n_p) @ up0
+    # plant dx = f(x, theta) + g(x, theta) u_p
+    f = _as_dispatcher("f", plant.f)
+    g = _as_dispatcher("g", plant.g)
+    f0 = _probe("f", f, (x0.copy(), theta.copy()))
+    g0 = _probe("g", g, (x0.copy(), theta.copy()))
+    cg.value("_fx", "f", f, "x, theta", xt_probes, f0)
+    cg.value("_gx", "g", g, "x, theta", xt_probes, g0)
+    cg.emit(f"for _i in range({n}):")
+    cg.emit("_s = _fx[_i]", 2)
+    cg.emit(f"for _k in range({n_p}):", 2)
+    cg.emit(f"_s += {cg.ix('_gx', '_i', '_k')} * up[_k]", 3)
+    cg.emit("dx[_i] = _s", 2)
+    zero = _emit_inputs(cg, plant, regression, x0, up0, yp0, high_only=False)
+    cg.emit("return")
+    cg.emit("", 0)
+    cg.emit("def control(t, x, est, u, th_used, _S):", 0)
+    if controller.recover is not None:
+        cg.value("_r", "recover", rec, "est", rec_probes, r0)
+        cg.copy("th_used", 0, "_r", r0 if r0.ndim <= 1 else r0.ravel())
+    else:
+        cg.emit(f"for _i in range({est0.size}):")
+        cg.emit("th_used[_i] = est[_i]", 2)
+    cg.value("_b", "beta", beta, "x, th_used, t", beta_probes, u0_shape)
+    cg.copy("u", 0, "_b", u0_shape)
+    cg.emit("return")
+    cg.emit("", 0)
+    cg.emit("def high_inputs(x, v, _S):", 0)
+    _emit_inputs(cg, plant, regression, x0, up0, yp0, high_only=True)
+    cg.emit("return")
+
+    # channels that are integrated: used by the assembly and not structurally zero
+    used = (np.any(Om_map != 0.0, axis=0) | np.any(Y_map != 0.0, axis=0))
+    used[zero] = False
+    ch_src = np.flatnonzero(used).astype(np.int64)
+    ch_high = ch_src >= regression.n_low
+    pq = regression.p
+    if field is None and gd:    # G+D: [gamma_g, gamma, PT, theta_g0]; normalised G+D: then mu
+        base = n_params if n_params is not None else 2 + est0.size * pq + pq
+        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high, n_params=base + n_proj,
+                    nb=pq + pq * pq)
+    elif field is None:         # gradient: [unused, gamma]
+        base = 2
+        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high, n_params=base + n_proj)
+    elif gd:       # partitioned: the estimator's first stage outside the block (ops 7, 8)
+        base = field.params.size
+        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high,
+                    n_params=base + n_proj, nb=field.n1)
+    else:          # the whole estimator state in the block
+        base = field.params.size
+        L = _Layout(plant, regression, gd, field.n1 + est0.size, th_used0.size, ch_src, ch_high,
+                    n_params=base + n_proj, o_out=field.n1)
+    L.o_proj = L.o_est + base               # the projection's constants (compiled_projection) follow
+    r, nz, ne = L.r, L.nz, L.ne
+    o_e = n + nz + L.o_out                 # the estimate (controller's input) in y
+
+    def sl(name, o, k):
+        return f"{name}[{o}:{o + k}]"
+
+    # plant_rows
+    cg.emit("", 0)
+    cg.emit("def plant_rows(t, y, P, W, out):", 0)
+    cg.emit(f"model_eval(t, y[0:{n}], y[{o_e}:{n + nz + ne}], {sl('P', L.o_theta, L.q_pl)}, {sl('P', L.o_E, nE)}, "
+            f"{sl('W', L.o_u, m)}, {sl('W', L.o_up, n_p)}, {sl('W', L.o_yp, n_p)}, {sl('W', L.o_dx, n)}, "
+            f"{sl('W', L.o_v, L.nch_full)}, {sl('W', L.o_thu, L.q_used)}, W)")
+    cg.emit(f"for _i in range({n}):")
+    cg.emit(f"out[_i] = W[{L.o_dx} + _i]", 2)
+    for c, src in enumerate(ch_src):
+        base = n + c * r
+        cg.emit(f"_vc = W[{L.o_v + int(src)}]")
+        cg.emit(f"for _i in range({r}):")
+        cg.emit(f"_s = P[{L.o_B} + _i] * _vc", 2)
+        cg.emit(f"for _k in range({r}):", 2)
+        cg.emit(f"_s += P[{L.o_A} + _i * {r} + _k] * y[{base} + _k]", 3)
+        cg.emit(f"out[{base} + _i] = _s", 2)
+    cg.emit("return")
+
+    cg.emit("", 0)
+    cg.emit("def control_at(t, y, P, W):", 0)
+    cg.emit(f"control(t, y[0:{n}], y[{o_e}:{n + nz + ne}], {sl('W', L.o_u, m)}, {sl('W', L.o_thu, L.q_used)}, W)")
+    cg.emit("return")
+
+    # signals: filtered values and assembly
+    cg.emit("", 0)
+    cg.emit("def signals(y, out, P, W):", 0)
+    for c in range(L.nch):
+        base = n + c * r
+        srcarr = "out" if ch_high[c] else "y"
+        cg.emit("_s = 0.0")
+        cg.emit(f"for _i in range({r}):")
+        cg.emit(f"_s += P[{L.o_C} + _i] * {srcarr}[{base} + _i]", 2)
+        cg.emit(f"W[{L.o_F + c}] = _s")
+    Om_u, Y_u = Om_map[:, ch_src], Y_map[:, ch_src]
+    for dst in range(L.p * L.my):
+        terms = [f"{Om_u[dst, c]!r} * W[{L.o_F + c}]" for c in range(L.nch) if Om_u[dst, c] != 0.0]
+        cg.emit(f"W[{L.o_Om + dst}] = {' + '.join(terms) if terms else '0.0'}")
+    for dst in range(L.my):
+        terms = [f"{Y_u[dst, c]!r} * W[{L.o_F + c}]" for c in range(L.nch) if Y_u[dst, c] != 0.0]
+        cg.emit(f"W[{L.o_Y + dst}] = {' + '.join(terms) if terms else '0.0'}")
+    cg.emit("return")
+
+    # signals_rate: d/dt (Y, Omega) along the flow, from the filter rows (exact) and the
+    # high-pass inputs' rate (central difference of high_inputs along dx/dt)
+    cg.emit("", 0)
+    cg.emit("def signals_rate(y, F, P, _S, sd):", 0)
+    cg.emit(f"_vp = {cg.buffer('rate_vp', L.nch_full)}")
+    cg.emit(f"_vm = {cg.buffer('rate_vm', L.nch_full)}")
+    cg.emit(f"_xp = {cg.buffer('rate_xp', n)}")
+    cg.emit(f"_xm = {cg.buffer('rate_xm', n)}")
+    cg.emit("_fm = 0.0")
+    cg.emit("_xa = 1.0")
+    cg.emit(f"for _i in range({n}):")
+    cg.emit("_fm = max(_fm, abs(F[_i]))", 2)
+    cg.emit("_xa = max(_xa, abs(y[_i]))", 2)
+    cg.emit("_dl = 6.0554544523933395e-06 * _xa / _fm if _fm > 0.0 else 1.0")
+    cg.emit(f"for _i in range({n}):")
+    cg.emit("_xp[_i] = y[_i] + _dl * F[_i]", 2)
+    cg.emit("_xm[_i] = y[_i] - _dl * F[_i]", 2)
+    cg.emit("high_inputs(_xp, _vp, _S)")
+    cg.emit("high_inputs(_xm, _vm, _S)")
+    for c, src in enumerate(ch_src):
+        base = n + c * r
+        cg.emit(f"_r{c} = 0.0")
+        if ch_high[c]:
+            cg.emit(f"_vd = (_vp[{int(src)}] - _vm[{int(src)}]) / (2.0 * _dl)")
+            cg.emit(f"for _i in range({r}):")
+            cg.emit(f"_d = P[{L.o_B} + _i] * _vd", 2)
+            cg.emit(f"for _k in range({r}):", 2)
+            cg.emit(f"_d += P[{L.o_A} + _i * {r} + _k] * F[{base} + _k]", 3)
+            cg.emit(f"_r{c} += P[{L.o_C} + _i] * _d", 2)
+        else:
+            cg.emit(f"for _i in range({r}):")
+            cg.emit(f"_r{c} += P[{L.o_C} + _i] * F[{base} + _i]", 2)
+    for dst in range(L.my):
+        terms = [f"{Y_u[dst, c]!r} * _r{c}" for c in range(L.nch) if Y_u[dst, c] != 0.0]
+        cg.emit(f"sd[{dst}] = {' + '.join(terms) if terms else '0.0'}")
+    for dst in range(L.p * L.my):
+        terms = [f"{Om_u[dst, c]!r} * _r{c}" for c in range(L.nch) if Om_u[dst, c] != 0.0]
+        cg.emit(f"sd[{L.my + dst}] = {' + '.join(terms) if terms else '0.0'}")
+    cg.emit("return")
+
+    # est_rows
+    cg.emit("", 0)
+    cg.emit("def est_rows(y, P, bd, W, out):", 0)
+    p, my, q = L.p, L.my, L.q
+    if gd:
+        cg.const("_second_stage_field_into", K.second_stage_field_into)
+        G0 = _probe("G", G_disp, (est0.copy(),))
+        cg.emit("_S = W")
+        if not cg.value("_Gh", "G", G_disp, f"y[{n + nz}:{n + nz + ne}]", _probes((est0.copy(),)), G0):
+            cg.emit("_Gh = np.asarray(_Gh, dtype=np.float64)")
+        cg.emit(f"_second_stage_field_into(bd[0], bd[1:{1 + p}], _Gh, P[{L.o_est + 2}:{L.o_est + 2 + q * p}], "
+                f"{q}, P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
+        th_rows = (n + nz, n + nz + ne)
+    elif field is None:
+        cg.const("_gradient_field_into", K.gradient_field_into)
+        cg.emit(f"_gradient_field_into(y[{n + nz}:{n + nz + ne}], W[{L.o_Y}:{L.o_Y + my}], "
+                f"W[{L.o_Om}:{L.o_Om + p * my}], {my}, P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
+    else:
+        q_e = est0.size
+        cg.const("_est_field", field[0])
+        G0 = _probe("G", G_disp, (est0.copy(),))
+        cg.emit("_S = W")
+        if not cg.value("_Gh", "G", G_disp, f"y[{o_e}:{n + nz + ne}]", _probes((est0.copy(),)), G0):
+            cg.emit("_Gh = np.asarray(_Gh, dtype=np.float64)")
+        cg.emit(f"_est_field(y[{n + nz}:{n + nz + ne}], W[{L.o_Y}:{L.o_Y + my}], W[{L.o_Om}:{L.o_Om + p * my}], "
+                f"{sl('P', L.o_est, field[2].size)}, {p}, {my}, {q_e}, _Gh, {cg.buffer('mix', _fields.SCRATCH(p))}, "
+                f"out[{n + nz}:{n + nz + ne}])")
+        th_rows = (o_e, n + nz + ne)
+    if n_proj:     # the smooth projection of the estimate's field (Box.tangent), as in MixingEstimator.rhs
+        q_e = est0.size
+        cg.const("_box_tangent", _fields.box_tangent_flat)
+        cg.emit(f"_box_tangent(y[{th_rows[0]}:{th_rows[1]}], out[{th_rows[0]}:{th_rows[1]}], "
+                f"{sl('P', L.o_proj, n_proj)}, {q_e}, {cg.buffer('proj', _fields.PROJ_SCRATCH(q_e))})")
+    cg.emit("return")
+
+    cg.emit("", 0)
+    cg.emit("def first_stage(op, t, y, P, bd, W, out):", 0)
+    if field is not None and gd:
+        npar = field.params.size
+        cg.const("_fs_mix", field.mix)
+        cg.const("_fs_step", field.first_step)
+        cg.const("_RA", _RADAU_A)
+        cg.const("_RDD", _RADAU_DD)
+        cg.emit("_S = W")
+        cg.emit("if op == 7:")
+        buf = cg.buffer("fs_mix", _fields.SCRATCH(p))
+        cg.emit(f"out[0] = _fs_mix(y, {sl('P', L.o_est, npar)}, {p}, {est0.size}, {buf})", 2)
+        cg.emit(f"for _i in range({p}):", 2)
+        cg.emit(f"out[1 + _i] = {buf}[{2 * p * p + p} + _i]", 3)
+        cg.emit("else:")
+        cg.emit(f"_fs_step(y, t, bd, {sl('P', L.o_est, npar)}, {p}, {my}, {est0.size}, _RA, _RDD, "
+                f"{_RADAU_U1!r}, out)", 2)
+    cg.emit("return")
+
+    cg.emit("", 0)
+    cg.emit("def delta_at(y, P, W, out):", 0)
+    if field is None or gd:
+        cg.emit("out[0] = 0.0")
+    else:
+        cg.const("_est_mix", field[1])
+        cg.emit("_S = W")
+        cg.emit(f"out[0] = _est_mix(y[{n + nz}:{n + nz + ne}], {sl('P', L.o_est, field[2].size)}, {p}, "
+                f"{est0.size}, {cg.buffer('mix_d', _fields.SCRATCH(p))})")
+    cg.emit("return")
+
+    # the one function the driver calls: model(op, t, y, P, bd, W, out)
+    cg.emit("", 0)
+    cg.emit("def model(op, t, y, P, bd, W, out):", 0)
+    cg.emit("if op == 0:        # field of the smooth block; u, th_used, v, Y, Omega left in W")
+    cg.emit("plant_rows(t, y, P, W, out)", 2)
+    cg.emit("signals(y, out, P, W)", 2)
+    cg.emit("est_rows(y, P, bd, W, out)", 2)
+    cg.emit("elif op == 1:      # plant and filter rows only")
+    cg.emit("plant_rows(t, y, P, W, out)", 2)
+    cg.emit("elif op == 2:      # (Y, Omega) from the filter states in y and their rates in out")
+    cg.emit("signals(y, out, P, W)", 2)
+    cg.emit("elif op == 3:      # estimate rows, with (Delta, calY) = bd")
+    cg.emit("est_rows(y, P, bd, W, out)", 2)
+    cg.emit("elif op == 4:      # d/dt (Y, Omega) into out, along the field passed as bd")
+    cg.emit("signals_rate(y, bd, P, W, out)", 2)
+    cg.emit("elif op == 6:      # Delta of the estimator state into out[0]")
+    cg.emit("delta_at(y, P, W, out)", 2)
+    cg.emit("elif op == 7 or op == 8:   # partitioned first stage: mixing of b = y / Radau step of length t")
+    cg.emit("first_stage(op, t, y, P, bd, W, out)", 2)
+    cg.emit("else:              # control and th_used into W")
+    cg.emit("control_at(t, y, P, W)", 2)
+    cg.emit("return")
+    _, model_t = _driver_signature()
+    names = ["model_eval", "control", "high_inputs", "plant_rows", "control_at", "signals", "signals_rate", "est_rows",
+             "first_stage", "delta_at", "model"]
+    cg.const("_SCR0", L.nW)            # scratch buffers of the allocation-free calls follow the fixed layout
+    L.nW += cg.scratch_size
+    funcs, src = cg.compile(names, inline=("model_eval", "control", "high_inputs", "plant_rows", "control_at",
+                                           "signals", "signals_rate", "est_rows", "first_stage", "delta_at"),
+                            signatures={"model": model_t.signature})
+    cache_wrapper_address(funcs["model"], model_t.signature)
+    info = dict(zero_channels=zero, E0=E0, source=src, th_used0=th_used0,
+                autonomous=_time_invariant(beta, x0, th_used0, sources if callable(sources) and nE else None))
+    return funcs, L, info
+
+
+def _time_invariant(beta, x0, th0, sources) -> bool:
+    """Whether ``beta`` (and compiled ``sources``) take the same value at a few unrelated times.
+
+    Used only to skip the time column of the Jacobian (``d/dt`` of the model's
+    rows is then taken as zero); a model whose explicit time dependence escapes
+    this probe keeps full accuracy, the step control just works a little harder.
+    """
+    times = (0.0, 0.3183098861837907, 1.7071067811865475, 7.38905609893065, 23.140692632779267)
+    try:
+        ref = np.asarray(beta(x0.copy(), th0.copy(), times[0]), dtype=float)
+        same = all(np.array_equal(np.asarray(beta(x0.copy(), th0.copy(), t), dtype=float), ref) for t in times[1:])
+        if same and sources is not None:
+            e0 = np.asarray(sources(times[0]), dtype=float)
+            same = all(np.array_equal(np.asarray(sources(t), dtype=float), e0) for t in times[1:])
+    except Exception:
+        return False
+    return bool(same)

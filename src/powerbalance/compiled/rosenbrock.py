@@ -1,0 +1,236 @@
+"""One Rosenbrock step of the smooth block: Jacobian columns, iteration matrix, stages and error estimate."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .jit import _hot, _inline
+from .kernels import _all_finite, _lagrange, _lu_factor_at, _lu_inverse_at, _lu_solve_at
+
+
+@_inline
+def _stage_bd(tau, src, pts, pdc, cts, cdc, bd_held, bd_out):
+    """``(Delta, calY)`` at ``tau``: interpolated from the current (src 2) or previous (src 1) first-stage
+    collocation polynomial's nodes, or held (src 0)."""
+    if src == 0:
+        for i in range(bd_out.shape[0]):
+            bd_out[i] = bd_held[i]
+    elif src == 2:
+        _lagrange(cts, cdc, tau, bd_out)
+    else:
+        _lagrange(pts, pdc, tau, bd_out)
+
+
+@_hot
+def _iteration_matrix(S, J, core, nc, n, nz, ne, nch, r, P, o_A, Jz, gd, ig, piv, wk):
+    """Factors of ``I/(h gamma) - J`` for the smooth block; False if singular.
+
+    G+D: neither the plant rows nor the estimate's rows depend on the filter
+    states, so the matrix is block lower triangular ``[[W_cc, 0], [W_zc, I (x) W_F]]``:
+    ``S[:nc, :nc]`` gets the LU of the core block ``(x, theta_hat)``,
+    ``S[nc:nc + r, :r]`` that of the filter's ``W_F = I/(h gamma) - A_F`` and
+    the next ``nc + r`` rows their inverses (a stage then costs two small
+    matrix-vector products instead of two dependent triangular solves).
+    Gradient: the estimate's rows depend on ``z`` (through ``(Y, Omega)``);
+    ``S`` is the dense matrix (core and filter columns from ``J``, ``Jz``).
+    ``wk`` (nc + r,) is scratch.
+    """
+    na = J.shape[0]
+    if gd:
+        for i in range(nc):
+            for k in range(nc):
+                S[i, k] = -J[core[i], k]
+            S[i, i] += ig
+        for i in range(r):
+            for k in range(r):
+                S[nc + i, k] = -P[o_A + i * r + k]
+            S[nc + i, i] += ig
+        if not (_lu_factor_at(S, 0, nc, piv) and _lu_factor_at(S, nc, r, piv)):
+            return False
+        _lu_inverse_at(S, 0, nc, piv, S, nc + r, wk)
+        _lu_inverse_at(S, nc, r, piv, S, 2 * nc + r, wk)
+        return True
+    for i in range(na):
+        for k in range(na):
+            S[i, k] = 0.0
+    for i in range(na):
+        for k in range(nc):
+            S[i, core[k]] = -J[i, k]
+    for c in range(nch):
+        base = n + c * r
+        for i in range(r):
+            for k in range(r):
+                S[base + i, base + k] = -P[o_A + i * r + k]
+    for i in range(ne):
+        for j in range(nz):
+            S[n + nz + i, n + j] = -Jz[i, j]
+    for i in range(na):
+        S[i, i] += ig
+    return _lu_factor_at(S, 0, na, piv)
+
+
+@_inline
+def _stage_argument(a, ta, s, U, Ys):
+    for i in range(a.shape[0]):
+        acc = a[i]
+        for j in range(s):
+            acc += ta[s, j] * U[j, i]
+        Ys[i] = acc
+
+
+@_inline
+def _stage_solve(Fs, d_s, h, J, nc, tc, s, U, S, piv, R, gd, core, n, nch, r, wk):
+    """``U[s] = (I/(h gamma) - J)^-1 (F_s + d_s h f_t + sum_j C_sj/h U_j)``, ``f_t = J[:, nc]``.
+
+    With the factors of :func:`_iteration_matrix` (for G+D block forward
+    substitution with the blocks' inverses); ``R`` (na,) and ``wk`` (nc + r,)
+    are scratch.
+    """
+    na = Fs.shape[0]
+    hd = d_s * h
+    for i in range(na):
+        acc = Fs[i] + hd * J[i, nc]
+        for j in range(s):
+            acc += tc[s, j] / h * U[j, i]
+        R[i] = acc
+    if not gd:
+        _lu_solve_at(S, 0, na, piv, R, 0)
+        for i in range(na):
+            U[s, i] = R[i]
+        return
+    # core block, then each filter channel: W_F u_z = R_z + J_zc u_c (inverses from _iteration_matrix)
+    oc, of = nc + r, 2 * nc + r
+    for k in range(nc):
+        acc = 0.0
+        for j in range(nc):
+            acc += S[oc + k, j] * R[core[j]]
+        wk[k] = acc
+        U[s, core[k]] = acc
+    for c in range(nch):
+        base = n + c * r
+        for i in range(r):
+            acc = R[base + i]
+            for k in range(nc):
+                acc += J[base + i, k] * wk[k]
+            wk[nc + i] = acc
+        for i in range(r):
+            acc = 0.0
+            for k in range(r):
+                acc += S[of + i, k] * wk[nc + k]
+            U[s, base + i] = acc
+
+
+@_inline
+def _combine(a, U, tm, tme, a1, err):
+    for i in range(a.shape[0]):
+        acc = a[i]
+        e = 0.0
+        for s in range(U.shape[0]):
+            acc += tm[s] * U[s, i]
+            e += tme[s] * U[s, i]
+        a1[i] = acc
+        err[i] = e
+
+
+@_inline
+def _err_norm(err, y0, y1, atol, rtol, lo, hi):
+    """RMS of ``err / (atol + rtol max(|y0|, |y1|))`` over components ``lo:hi``."""
+    acc = 0.0
+    for i in range(lo, hi):
+        sc = atol + rtol * max(abs(y0[i]), abs(y1[i]))
+        acc += (err[i] / sc) ** 2
+    return np.sqrt(acc / max(hi - lo, 1))
+
+
+@_hot
+def _jacobian(model, gd, t, a, F0, P, bd, W, J, Jz, core, v_cur, dims, autonomous, src, pts, pdc,
+              cts, cdc, bd_t, Ys, Ft):
+    """Finite-difference columns of the core ``(x, estimate)`` and of time; ``d(estimate)/dz`` (gradient)."""
+    n, nz, ne, nch, r, o_A = dims[0], dims[1], dims[2], dims[9], dims[10], dims[19]
+    na = a.shape[0]
+    nc = core.shape[0]
+    nfev = 0
+    for i in range(na):
+        Ys[i] = a[i]
+    for k in range(nc):
+        jj = core[k]
+        dl = 1.4901161193847656e-08 * max(abs(a[jj]), 1e-3)
+        Ys[jj] = a[jj] + dl
+        dl = Ys[jj] - a[jj]
+        model(0, t, Ys, P, bd, W, Ft)
+        nfev += 1
+        Ys[jj] = a[jj]
+        for i in range(na):
+            J[i, k] = (Ft[i] - F0[i]) / dl
+    dl = 1.4901161193847656e-08 * max(abs(t), 1e-3)
+    if gd:
+        _stage_bd(t + dl, src, pts, pdc, cts, cdc, bd, bd_t)
+    else:
+        for i in range(bd.shape[0]):
+            bd_t[i] = bd[i]
+    if autonomous:
+        # the model does not depend on t: only the estimate's rows move, through (Delta, calY)(t)
+        for i in range(na):
+            Ft[i] = F0[i]
+        if gd:
+            model(3, 0.0, a, P, bd_t, W, Ft)
+    else:
+        model(0, t + dl, a, P, bd_t, W, Ft)
+        nfev += 1
+    for i in range(na):
+        J[i, nc] = (Ft[i] - F0[i]) / dl
+    if not gd:
+        # the gradient estimate's rows depend on z through (Y, Omega): differences of the assembly
+        for j in range(nz):
+            jj = n + j
+            dl = 1.4901161193847656e-08 * max(abs(a[jj]), 1e-3)
+            Ys[jj] = a[jj] + dl
+            dl = Ys[jj] - a[jj]
+            for i in range(na):
+                Ft[i] = F0[i]
+            for c in range(nch):
+                base = n + c * r
+                vc = v_cur[dims[21 + c]]
+                for i in range(r):
+                    s_ = P[o_A + r * r + i] * vc
+                    for k in range(r):
+                        s_ += P[o_A + i * r + k] * Ys[base + k]
+                    Ft[base + i] = s_
+            model(2, 0.0, Ys, P, W, W, Ft)
+            model(3, 0.0, Ys, P, bd, W, Ft)
+            Ys[jj] = a[jj]
+            for i in range(ne):
+                Jz[i, j] = (Ft[n + nz + i] - F0[n + nz + i]) / dl
+    return nfev
+
+@_hot
+def _ros_pass(model, gd, t, h, a, F0, P, W, ta, tc, tm, tme, tct, tgs, S, piv, J, U, Ys, Fs, a1, err, F1, src, pts,
+              pdc, cts, cdc, bd, bd_s, core, n, nch, r, wk):
+    """One Rosenbrock step of the smooth block, first stage from ``src``; ``F1`` = field at the end."""
+    ns = tm.shape[0]
+    nc = J.shape[1] - 1
+    nfev = 0
+    for s in range(ns):
+        ts_ = t + tct[s] * h
+        if s == 0:   # (Delta, calY)(t) is the polynomials' common node value bd, so F0 is the stage field
+            for i in range(a.shape[0]):
+                Fs[i] = F0[i]
+        else:
+            _stage_argument(a, ta, s, U, Ys)
+            if gd:
+                _stage_bd(ts_, src, pts, pdc, cts, cdc, bd, bd_s)
+                model(0, ts_, Ys, P, bd_s, W, Fs)
+            else:
+                model(0, ts_, Ys, P, bd, W, Fs)
+            nfev += 1
+        _stage_solve(Fs, tgs[s], h, J, nc, tc, s, U, S, piv, err, gd, core, n, nch, r, wk)
+    _combine(a, U, tm, tme, a1, err)
+    if not _all_finite(a1):
+        return nfev, False
+    if gd:
+        _stage_bd(t + h, src, pts, pdc, cts, cdc, bd, bd_s)
+        model(0, t + h, a1, P, bd_s, W, F1)
+    else:
+        model(0, t + h, a1, P, bd, W, F1)
+    nfev += 1
+    return nfev, _all_finite(F1)

@@ -1,0 +1,19 @@
+"""Status codes of the compiled loop, their messages, and the error raised for what cannot be compiled."""
+
+from __future__ import annotations
+
+
+# status codes written by the compiled loop
+_OK, _NONFINITE, _STEP_TOO_SMALL, _KERNEL_INPUT, _SINGULAR, _MAX_STEPS = 0, -1, -2, -3, -4, -5
+_MESSAGES = {
+    _OK: "The solver successfully reached the end of the integration interval.",
+    _NONFINITE: "stopped: non-finite state or estimate (NaN or inf) at t = {t:.6g}; outputs end at the last finite point",
+    _STEP_TOO_SMALL: "stopped: the step size fell below min_step = {hmin:.3g} at t = {t:.6g} (error control cannot be met)",
+    _KERNEL_INPUT: "stopped: the regression signals (Y, Omega) became non-finite near t = {t:.6g}",
+    _SINGULAR: "stopped: singular iteration matrix at t = {t:.6g}",
+    _MAX_STEPS: "stopped: max_steps = {max_steps} steps taken before t_final (last t = {t:.6g})",
+}
+
+
+class FastCompileError(TypeError):
+    """A user function (or object) cannot be compiled for ``engine="fast"``."""
