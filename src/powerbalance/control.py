@@ -34,6 +34,11 @@ class AbstractInput(ABC):
     def __call__(self, x, estimate, t) -> np.ndarray:
         """The control ``u`` (m,) at state ``x``, estimator output ``estimate`` and time ``t``."""
 
+    @property
+    def x_star_is_constant(self) -> bool:
+        """True when the desired state is a constant (or absent), False when it is a function of time."""
+        return not callable(self._x_star)
+
     def parameters(self, estimate) -> np.ndarray:
         """The parameter the input uses for a given estimator output (recorded as ``theta_used``)."""
         return np.asarray(estimate, dtype=float)
@@ -82,6 +87,11 @@ class CertaintyEquivalentController(AbstractInput):
             x_star = as_vector("x_star", x_star)
         self.beta, self.m, self.recover = beta, m, recover
         self._x_star = x_star
+
+    @property
+    def x_star_is_constant(self) -> bool:
+        """True when the desired state is a constant (or absent), False when it is a function of time."""
+        return not callable(self._x_star)
 
     def parameters(self, estimate) -> np.ndarray:
         """The ``theta`` passed to ``beta`` for a given estimator output."""
@@ -160,6 +170,11 @@ class DynamicController(AbstractInput):
         self._static = CertaintyEquivalentController(lambda x, th, t: np.zeros(0), m=0, x_star=x_star,
                                                      recover=recover)
         self.f_c, self.h_c, self.recover = f_c, h_c, recover
+
+    @property
+    def x_star_is_constant(self) -> bool:
+        """True when the desired state is a constant (or absent), False when it is a function of time."""
+        return not callable(self._x_star)
 
     def parameters(self, estimate) -> np.ndarray:
         """The ``theta`` passed to ``f_c`` and ``h_c`` for a given estimator output."""

@@ -286,6 +286,12 @@ class PowerBalance:
         if self.p < self.q:
             raise ValueError(f"PowerBalance: A3 needs p >= q, got p = {self.p} < q = {self.q}")
 
+    @property
+    def known_terms(self) -> tuple:
+        """The known parts ``b`` of the low-pass terms: ``(sign, b, args)`` with ``args`` the
+        arguments ``b`` takes (``"all"``: ``(x, u_p, y_p)``), in the order of the regression."""
+        return self._b_low
+
     def G(self, theta) -> np.ndarray:
         """Stacked map ``G(theta) = col(G_s, G_S, G_d)`` of eq. (calg)."""
         return np.concatenate([np.atleast_1d(np.asarray(t.G(theta), dtype=float)) for t in self.terms])

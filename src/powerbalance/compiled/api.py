@@ -197,7 +197,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     P[L.o_B:L.o_B + r] = F.B
     P[L.o_C:L.o_C + r] = F.C
     if fs == 1 or fs == 3:
-        P[L.o_est:L.o_est + estimator._params.size] = estimator._params
+        P[L.o_est:L.o_est + estimator.constants.size] = estimator.constants
     elif field is not None:
         P[L.o_est:L.o_est + field[2].size] = field[2]
     else:
@@ -323,7 +323,7 @@ def _x_star_on(controller: CertaintyEquivalentController, t: np.ndarray, n: int)
     x0 = controller.x_star(0.0 if t.size == 0 else float(t[0]))
     if x0 is None:
         return None
-    if not callable(controller._x_star):
+    if controller.x_star_is_constant:
         return np.broadcast_to(np.asarray(x0, dtype=float).reshape(n), (t.size, n)).copy()
     return np.array([controller.x_star(tk) for tk in t]).reshape(t.size, n)
 
@@ -332,7 +332,7 @@ def _regression_key(regression):
     if isinstance(regression, PBEP):
         pb = regression.power_balance
         return ("pbep", tuple((t.name, t.phi, t.G, t.size, t.sign, t.highpass, t.args) for t in pb.terms),
-                tuple(pb._b_low), pb.b_S, pb.combined_form)
+                tuple(pb.known_terms), pb.b_S, pb.combined_form)
     if isinstance(regression, StandardLRE):
         return ("lre", regression.w_f, regression.b_f, regression.phi_g, regression.B_g, regression.n,
                 regression.n_p, regression.n_w)
@@ -356,7 +356,7 @@ def _build(plant, regression, estimator, controller, sources, est0, x0, theta, g
             G_disp = _as_dispatcher("G", G)
             _probe("G", G_disp, (est0.copy(),))
         hit = _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_disp, Om_map, Y_map, field,
-                        estimator._params.size if fs == 3 else None, n_proj)
+                        estimator.constants.size if fs == 3 else None, n_proj)
         _DRIVER_CACHE[key] = hit
     funcs, L, info = hit
     info = dict(info)

@@ -15,7 +15,7 @@ from .tableaus import _RADAU_A, _RADAU_DD, _RADAU_U1
 
 
 def _b_name(pb, func) -> str:
-    for sign, b, args in pb._b_low:
+    for sign, b, args in pb.known_terms:
         if b is func:
             return "b_sd" if pb.combined_form else ("b_s" if args == "all" else "b_d")
     return "b"
@@ -42,10 +42,10 @@ def _emit_inputs(cg: _Codegen, plant: Plant, regression, x0, up0, yp0, high_only
                 cg.value("_p", "phi_" + term.name, d, call, _probes(args), val, indent)
                 cg.copy("v", k, "_p", val.reshape(term.size), sign=term.sign, indent=indent)
             k += term.size
-        if pb._b_low:
+        if pb.known_terms:
             if not high_only:
                 cg.emit("_acc = 0.0", indent)
-                for sign, func, args in pb._b_low:
+                for sign, func, args in pb.known_terms:
                     name = _b_name(pb, func)
                     d = _as_dispatcher(name, func)
                     pargs = (x0.copy(),) if args == "x" else (x0.copy(), up0.copy(), yp0.copy())

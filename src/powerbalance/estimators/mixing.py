@@ -219,6 +219,12 @@ class MixingEstimator(AbstractEstimator):
             d_th = tangent_checked(self.projection, th, d_th, self._W)
         return np.concatenate([d_first, d_th])
 
+    @property
+    def constants(self) -> np.ndarray:
+        """Copy of the constants the compiled kernels take (``[rate, gamma, P T, ...]``, layouts in
+        :mod:`._kernels_ext`)."""
+        return self._params.copy()
+
     #: compiled continuous field and mixing of the state (:mod:`._fields`), None where the engine has none
     _field_kernel = None
     _field_mix = None
