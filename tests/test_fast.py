@@ -516,3 +516,20 @@ def test_function_fingerprint_is_the_same_in_two_processes(tmp_path):
     keys = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
             for _ in range(3)}
     assert len(keys) == 1
+
+
+def test_simulate_runs_either_engine_with_one_interface():
+    """pb.simulate(engine="fast") is the compiled engine with the scipy engine's result and stall report."""
+    import powerbalance as pb
+
+    reg, est, ctrl, truth, _ = circuit.EXAMPLE.build("lsd")
+    kw = dict(theta=circuit.THETA, x0=np.zeros(2), t_final=5.0, sources=circuit.EXAMPLE.sources, n_points=101)
+    a = pb.simulate(circuit.plant, reg, est, ctrl, **kw)
+    b = pb.simulate(circuit.plant, reg, est, ctrl, engine="fast", **kw)
+    assert a.engine.startswith("scipy") and b.engine == "fast"
+    assert b.stall is not None and a.stall is not None
+    np.testing.assert_allclose(b.theta_hat, a.theta_hat, atol=1e-5)
+    with pytest.raises(ValueError, match="engine: expected 'scipy' or 'fast'"):
+        pb.simulate(circuit.plant, reg, est, ctrl, engine="casadi", **kw)
+    with pytest.raises(ValueError, match="measurement_noise.*engine='scipy' only"):
+        pb.simulate(circuit.plant, reg, est, ctrl, engine="fast", measurement_noise=lambda t: np.zeros(2), **kw)

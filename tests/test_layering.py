@@ -74,8 +74,8 @@ for rank, units in enumerate([
         ["_validation", "io", "linalg", "_numba_compat", "_gencache"],
         ["filters", "filterbank", "model", "estimators", "control", "inputs", "noise", "diagnostics", "_into"],
         ["regression"],
-        ["loop", "simulate", "results"],
-        ["fast", "compiled", "identification", "symbolic", "modelfile", "examples", "robustness", "sweeps", "robots",
+        ["loop", "simulate", "results", "fast", "compiled"],
+        ["identification", "symbolic", "modelfile", "examples", "robustness", "sweeps", "robots",
          "pycontrol"],
         ["plotting"],
         ["cli", "__main__"]]):

@@ -57,11 +57,12 @@ _METHOD_NAMES = _STIFF + ("RK45", "RK23", "DOP853")
 
 def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEstimator,
              controller: CertaintyEquivalentController | OpenLoop, *, theta, x0, t_final: float, sources=None,
-             t_eval=None, n_points: int = 2001, method: str = "LSODA", rtol: float = 1e-9, atol: float = 1e-11,
-             max_step: float = np.inf, allow_explicit: bool = False, theta_true_estimate=None,
-             settings: dict | None = None, measurement_noise=None, noisy_control: bool = False,
-             stall: StallCriterion | None = StallCriterion(), x_bound: float | None = None,
-             max_nfev: int = 1_000_000, **kwargs) -> SimulationResult:
+             t_eval=None, n_points: int = 2001, method: str | None = None, rtol: float | None = None,
+             atol: float | None = None, max_step: float = np.inf, allow_explicit: bool = False,
+             theta_true_estimate=None, settings: dict | None = None, measurement_noise=None,
+             noisy_control: bool = False, stall: StallCriterion | None = StallCriterion(),
+             x_bound: float | None = None, max_nfev: int = 1_000_000, engine: str = "scipy",
+             **kwargs) -> SimulationResult:
     """Simulate the adaptive closed loop of Proposition 3 in continuous time.
 
     Parameters
@@ -88,11 +89,21 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
         Output times: finite, strictly increasing, inside ``[0, t_final]``
         (default ``n_points`` equally spaced points on ``[0, t_final]``).
     n_points : int >= 2
-    method : {"LSODA", "Radau", "BDF"}
-        scipy integrator; stiff-capable methods only unless ``allow_explicit``
-        (then also "RK45", "RK23", "DOP853").
-    rtol, atol : float
-        Tolerances of the integrator: finite scalars, ``atol > 0`` and
+    engine : {"scipy", "fast"}
+        ``"scipy"`` (default): ``solve_ivp`` on :meth:`ClosedLoop.rhs`, any
+        estimator, input and option; ``"fast"``: the compiled engine
+        (:func:`powerbalance.compiled.api.simulate_fast`; numba-compilable
+        functions, closed loop, no measurement noise or ``x_bound``), whose
+        own options (``dt``, ``first_step``, ``min_step``, ``corr_tol``,
+        ``max_steps``, ``scheme``) pass through ``kwargs``. Both return the same
+        result, with the stall report attached here.
+    method : str, optional
+        scipy integrator, default "LSODA"; stiff-capable methods only unless ``allow_explicit``
+        (then also "RK45", "RK23", "DOP853"). With ``engine="fast"``: "rodas5p" (default),
+        "rodas4", "ros34pw2".
+    rtol, atol : float, optional
+        Tolerances of the integrator (scipy defaults 1e-9, 1e-11; the compiled
+        engine's per scheme): finite scalars, ``atol > 0`` and
         ``rtol >= 100 eps`` (scipy would silently raise a smaller one).
     max_step : float > 0 or inf
     theta_true_estimate : array_like, optional
@@ -145,7 +156,28 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
     off the trajectory: the run continues, ``settings["nonfinite_restarts"]``
     counts the restarts).
     """
+    if engine == "fast":
+        from .compiled.api import simulate_fast
+
+        if measurement_noise is not None or x_bound is not None or noisy_control:
+            raise ValueError("measurement_noise, noisy_control, x_bound: options of engine='scipy' only")
+        if allow_explicit or max_nfev != 1_000_000:
+            raise ValueError("allow_explicit, max_nfev: options of engine='scipy' only (the compiled engine counts "
+                             "steps: max_steps)")
+        options = {k: v for k, v in (("method", method), ("rtol", rtol), ("atol", atol)) if v is not None}
+        if np.isfinite(max_step):
+            options["max_step"] = max_step
+        result = simulate_fast(plant, regression, estimator, controller, theta=theta, x0=x0, t_final=t_final,
+                               sources=sources, t_eval=t_eval, n_points=n_points,
+                               theta_true_estimate=theta_true_estimate, settings=settings, **options, **kwargs)
+        attach_stall_report(result, estimator, stall, stacklevel=3)
+        return result
+    if engine != "scipy":
+        raise ValueError(f"engine: expected 'scipy' or 'fast', got {engine!r}")
     reject_unknown("simulate", kwargs)
+    method = "LSODA" if method is None else method
+    rtol = 1e-9 if rtol is None else rtol
+    atol = 1e-11 if atol is None else atol
     t_final = positive_scalar("t_final", t_final)
     max_nfev = integer_arg("max_nfev", max_nfev, 1)
     if isinstance(method, str):

@@ -11,8 +11,7 @@ from .._validation import as_vector
 from ..control import CertaintyEquivalentController
 from ..diagnostics import StallCriterion
 from ..estimators import (DREMEstimator, GDEstimator, GradientEstimator, IVLSDEstimator, LSDEstimator,
-                          MixingEstimator, NormalizedGDEstimator)
-from ..simulate import attach_stall_report
+                          NormalizedGDEstimator)
 from ..simulate import simulate as _simulate
 
 #: Estimator names accepted by :meth:`Example.simulate`; ``"default"`` selects ``Example.default_estimator``
@@ -242,16 +241,12 @@ class Example:
                              measurement_noise=measurement_noise, noisy_control=noisy_control, stall=stall,
                              x_bound=x_bound)
         if engine == "fast":
-            from ..fast import simulate_fast
-
             if measurement_noise is not None or x_bound is not None:
                 raise ValueError("measurement_noise, x_bound: not available with engine='fast'; use engine='scipy'")
-            options = {k: v for k, v in (("method", method), ("rtol", rtol), ("atol", atol), ("dt", dt))
-                       if v is not None}
-            result = simulate_fast(self.plant, reg, est, ctrl, theta=self.theta, x0=x0, t_final=t_final,
-                                   sources=self.sources, n_points=n_points, theta_true_estimate=truth,
-                                   settings=settings, **options)
-            return attach_stall_report(result, est, stall, stacklevel=3)
+            return _simulate(self.plant, reg, est, ctrl, theta=self.theta, x0=x0, t_final=t_final,
+                             sources=self.sources, n_points=n_points, theta_true_estimate=truth, settings=settings,
+                             method=method, rtol=rtol, atol=atol, stall=stall, engine="fast",
+                             **({} if dt is None else {"dt": dt}))
         raise ValueError(f"engine: expected 'scipy' or 'fast', got {engine!r}")
 
 
