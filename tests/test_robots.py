@@ -169,6 +169,8 @@ def test_payload_offline_identification(ur5_run):
     assert list(res.theta.index) == list(ur5.params)
     err = np.abs(res.theta.values - TRUTH) / np.abs(TRUTH)
     assert np.all(err <= 0.01), dict(zip(ur5.params, err))
+    direct = pb.identify(ur5, ur5.log(t, X, U), method="ls")       # the robot model itself is accepted
+    np.testing.assert_array_equal(direct.theta.values, res.theta.values)
 
 
 @needs_erd

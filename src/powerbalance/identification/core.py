@@ -111,7 +111,8 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
 
     Parameters
     ----------
-    model : DissipativeModel, PowerBalance, or str / path
+    model : DissipativeModel, PowerBalance, a model with ``power_balance`` and ``names`` (e.g.
+        :func:`powerbalance.robot_model`), or str / path
         The model (eq. (powbal), A3); a string or path is read by
         :func:`powerbalance.load_model` (a model file, or a shipped name such as ``"pendulum"``). A core ``PowerBalance`` needs ``names``
         and allows only ``method="ls"`` (no dynamics to simulate).
@@ -170,6 +171,12 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
         from ..modelfile import load_model
 
         model = load_model(model)
+    robot = getattr(model, "power_balance", None)
+    if robot is not None and getattr(model, "names", None) is not None and not hasattr(model, "separation"):
+        # a model object carrying its power balance and names (e.g. pb.robot_model): its balance, its names
+        if names is None:
+            names = model.names
+        model = robot
     if method not in METHODS:
         raise ValueError(f"method: expected one of {list(METHODS)}, got {method!r}")
     if not (isinstance(iv_iterations, int) and iv_iterations >= 1):
