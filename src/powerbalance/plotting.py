@@ -32,29 +32,6 @@ __all__ = ["plot_result", "plot_estimates", "plot_states", "plot_control", "plot
 PANELS = ("estimates", "states", "control", "delta", "error")
 ERROR_FLOOR = 1e-16  # errors below this are drawn at it: a log axis cannot show 0
 
-# Symbols of each example, keyed by ``settings["example"]``; runs of other systems get generic ones.
-# estimate entries are (estimate, true value) mathtext pairs.
-_SYMBOLS = {
-    "circuit": dict(
-        gd=[(r"$\hat\theta_1$", r"$\theta_1$"), (r"$\hat\theta_2$", r"$\theta_2$")],
-        gd_axis=r"$\hat\theta_1$ [H],  $\hat\theta_2$ [$\Omega$]",
-        gradient=[(r"$\hat\Theta_1$", r"$\Theta_1 = 1/\theta_1$"),
-                  (r"$\hat\Theta_2$", r"$\Theta_2 = 1/\theta_1^{\alpha}$"),
-                  (r"$\hat\Theta_3$", r"$\Theta_3 = \theta_2/\theta_1^{\alpha}$")],
-        gradient_axis=r"$\hat\Theta$",
-        x=[(r"$x_1$", r"$x_1^* = \theta_2\kappa^2/E$", "inductor current $x_1$ [A]"),
-           (r"$x_2$", r"$\kappa$", "capacitor voltage $x_2$ [V]")],
-        u=r"transformer ratio $u$",
-    ),
-    "ph": dict(
-        gd=[(r"$\hat\theta$", r"$\theta$")],
-        gd_axis=r"$\hat\theta$",
-        gradient=[(r"$\hat\Theta_1$", r"$\Theta_1 = \theta$"), (r"$\hat\Theta_2$", r"$\Theta_2 = \theta^2$")],
-        gradient_axis=r"$\hat\Theta$",
-        x=[(r"$x_1$", r"$x_1^*$", "$x_1$"), (r"$x_2$", r"$x_2^*$", "$x_2$")],
-        u=r"$u$",
-    ),
-}
 _SCHEME = {"gd": "G+D on the PBEP", "gradient": "gradient on the standard LRE", "lsd": "LS+D on the PBEP",
            "drem": "DREM on the PBEP", "ngd": "normalised G+D on the PBEP"}
 _ESTIMATES_THETA = ("lsd", "drem", "ngd")  # estimate theta like G+D: same symbols
@@ -70,7 +47,8 @@ def _symbol_scheme(result: SimulationResult) -> str:
 
 
 def _symbols(result: SimulationResult) -> dict:
-    return _SYMBOLS.get(result.settings.get("example"), {})
+    # the example's symbols (Example.symbols) travel with its results; other systems get generic ones
+    return result.settings.get("symbols") or {}
 
 
 def _estimate_labels(result: SimulationResult):

@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .diagnostics import StalledEstimatorWarning
+from .examples import EXAMPLES
 from .noise import BandLimitedNoise
 
 __all__ = ["GRIDS", "FILTERS", "ESTIMATOR_NAMES", "DEFAULT_ESTIMATORS", "StudyConfig", "grid_starts",
@@ -67,29 +68,12 @@ FILTERS = {"F1 = 10/(p+10)": 10.0, "F2 = 100/(p+10)^2": ([100.0], [1.0, 20.0, 10
 #: Labels of other filters an estimator may bring (IV-LS+D on the circuit).
 OTHER_FILTERS = {"F2' = 25/(p+5)^2": ([25.0], [1.0, 10.0, 25.0])}
 
-#: Grids of starts: ``theta`` varies theta_hat(0) (x(0) default), ``x0`` varies x(0) (theta_hat(0) default).
-GRIDS = {
-    "circuit": {
-        "theta": dict(what="theta_hat(0) on an n x n grid over [0, 3]^2, x(0) = 0, theta_g0 = 0",
-                      axes=[("theta_hat1(0)", 0.0, 3.0), ("theta_hat2(0)", 0.0, 3.0)]),
-        "x0": dict(what="x(0) on an n x n grid over [0, 45] x [0, 30] (set point (22.5, 15)), theta_hat(0) = (0.5, 0.5)",
-                   axes=[("x1(0)", 0.0, 45.0), ("x2(0)", 0.0, 30.0)]),
-    },
-    "ph": {
-        "theta": dict(what="theta_hat(0) in n values over [0.25, 5.25] x n directions x(0) = (cos phi, sin phi), "
-                           "phi in [0, pi)",
-                      axes=[("theta_hat(0)", 0.25, 5.25), ("phi", 0.0, np.pi)]),
-        "x0": dict(what="x(0) on an n x n grid over [-1, 1]^2 without the origin, theta_hat(0) = 4",
-                   axes=[("x1(0)", -1.0, 1.0), ("x2(0)", -1.0, 1.0)]),
-    },
-}
-#: Runs stop (and count as not converged) when max |x_i| exceeds this (scipy engine): a wrong estimate can make
-#: the certainty-equivalent loop unstable (ph: theta_hat(0) = 0.25 gives |x| ~ e^{3 t}).
-X_BOUND = {"circuit": 1e4, "ph": 1e3}
-#: Engines tried per example: the fast engine has no bound on |x| and spends its 1e7 steps on a run that
-#: explodes (ph, theta_hat(0) = 0.25: 540 s), so the ph study uses LSODA only.
-ENGINES = {"circuit": ("fast", "scipy"), "ph": ("scipy",)}
-GRADIENT_THETA1_FLOOR = 0.3  # circuit: Theta_hat(0) = C(theta_hat(0)) needs theta_hat1(0) > 0
+#: Per example (owned by the example modules: ``Example.study_grids``, ``x_bound``, ``study_engines``):
+#: grids of starts (``theta`` varies theta_hat(0), ``x0`` varies x(0)), the bound on |x| of the scipy runs,
+#: the engines tried in order.
+GRIDS = {name: module.EXAMPLE.study_grids for name, module in EXAMPLES.items()}
+X_BOUND = {name: module.EXAMPLE.x_bound for name, module in EXAMPLES.items()}
+ENGINES = {name: module.EXAMPLE.study_engines for name, module in EXAMPLES.items()}
 
 
 @dataclass
@@ -120,8 +104,6 @@ class StudyConfig:
 
 
 def _module(example: str):
-    from .examples import EXAMPLES
-
     if example not in EXAMPLES:
         raise ValueError(f"example: expected one of {sorted(EXAMPLES)}, got {example!r}")
     return EXAMPLES[example]
@@ -150,22 +132,16 @@ def filters_of(module, name: str, cfg: StudyConfig) -> dict:
 
 def grid_starts(example: str, grid: str, n: int) -> list[dict]:
     """The starts of one grid: dicts with ``x0`` and/or ``theta0`` (and the grid coordinates ``at``)."""
-    spec = GRIDS[example][grid]
-    (_, a0, a1), (_, b0, b1) = spec["axes"]
-    A = np.round(np.linspace(a0, a1, n), 12)
-    B = np.round(np.linspace(b0, b1, n, endpoint=not (example == "ph" and grid == "theta")), 12)
+    ex = EXAMPLES[example].EXAMPLE
+    axes = ex.study_grids[grid]["axes"]
+    A, B = (np.round(np.linspace(ax[1], ax[2], n, endpoint=ax[3] if len(ax) > 3 else True), 12) for ax in axes)
     starts = []
     for b in B:
         for a in A:
-            if example == "circuit":
-                starts.append(dict(theta0=np.array([a, b])) if grid == "theta" else dict(x0=np.array([a, b])))
-            elif grid == "theta":
-                starts.append(dict(theta0=np.array([a]), x0=np.array([np.cos(b), np.sin(b)])))
-            elif abs(a) > 1e-12 or abs(b) > 1e-12:
-                starts.append(dict(x0=np.array([a, b])))
-            else:
+            start = ex.study_start(grid, float(a), float(b))
+            if start is None:
                 continue
-            starts[-1]["at"] = (float(a), float(b))
+            starts.append(dict(start, at=(float(a), float(b))))
     return starts
 
 
@@ -184,8 +160,8 @@ def _theta0_for(module, name, start):
     if th0 is None or name != "gradient":
         return th0
     th = np.array(th0, dtype=float)
-    if module.EXAMPLE.name == "circuit":
-        th[0] = max(th[0], GRADIENT_THETA1_FLOOR)
+    if module.EXAMPLE.gradient_theta1_floor is not None:
+        th[0] = max(th[0], module.EXAMPLE.gradient_theta1_floor)
     return np.asarray(module.EXAMPLE.C(th), dtype=float)
 
 

@@ -88,6 +88,19 @@ class Example:
     ivlsd: dict | None = None
     ivlsd_lam: object = None
     default_estimator: str = RECOMMENDED
+    #: the robustness study's grids of starts, ``{"theta" | "x0": dict(what=..., axes=[(label, lo, hi), ...])}``
+    #: (an axis ``(label, lo, hi, False)`` leaves out its upper end)
+    study_grids: dict = field(default_factory=dict)
+    #: ``(grid, a, b) -> dict`` of ``theta0`` / ``x0`` for the grid point ``(a, b)``, or None to leave it out
+    study_start: Callable | None = None
+    #: runs of the study stop when ``max |x_i|`` exceeds this (scipy engine)
+    x_bound: float | None = None
+    #: engines the study (and a sweep's ``"auto"``) may use, in order of preference
+    study_engines: tuple = ("fast", "scipy")
+    #: the gradient scheme's ``Theta_hat(0) = C(theta_hat(0))`` needs ``theta_hat1(0)`` at least this
+    gradient_theta1_floor: float | None = None
+    #: mathtext symbols of the figures (:mod:`powerbalance.plotting`)
+    symbols: dict = field(default_factory=dict)
     _parts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def _part(self, kind: str, lam, make: Callable):
@@ -231,6 +244,8 @@ class Example:
         t_final = self.t_final if t_final is None else t_final
         settings.update(example=self.name, t_final=float(t_final), x0=np.asarray(x0, float).tolist(),
                         theta_true=self.theta.tolist(), engine=engine, **self.notes)
+        if self.symbols:
+            settings["symbols"] = self.symbols         # labels of the figures (powerbalance.plotting)
         if engine == "scipy":
             if dt is not None:
                 raise ValueError("dt: a fixed step is an option of engine='fast'; scipy's integrators choose their own")

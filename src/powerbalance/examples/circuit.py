@@ -241,6 +241,25 @@ EXAMPLE = Example(
     sources=np.array([E_SOURCE]), x_star=X_STAR,
     notes=dict(E=E_SOURCE, alpha=ALPHA, kp=KP, kappa=KAPPA,
                recovery="theta2_hat = Theta3_hat / max(Theta1_hat, 1e-3)**alpha"),
+    study_grids={
+        "theta": dict(what="theta_hat(0) on an n x n grid over [0, 3]^2, x(0) = 0, theta_g0 = 0",
+                      axes=[("theta_hat1(0)", 0.0, 3.0), ("theta_hat2(0)", 0.0, 3.0)]),
+        "x0": dict(what="x(0) on an n x n grid over [0, 45] x [0, 30] (set point (22.5, 15)), theta_hat(0) = (0.5, 0.5)",
+                   axes=[("x1(0)", 0.0, 45.0), ("x2(0)", 0.0, 30.0)]),
+    },
+    study_start=lambda grid, a, b: dict(theta0=np.array([a, b])) if grid == "theta" else dict(x0=np.array([a, b])),
+    x_bound=1e4, study_engines=("fast", "scipy"), gradient_theta1_floor=0.3,
+    symbols=dict(
+        gd=[(r"$\hat\theta_1$", r"$\theta_1$"), (r"$\hat\theta_2$", r"$\theta_2$")],
+        gd_axis=r"$\hat\theta_1$ [H],  $\hat\theta_2$ [$\Omega$]",
+        gradient=[(r"$\hat\Theta_1$", r"$\Theta_1 = 1/\theta_1$"),
+                  (r"$\hat\Theta_2$", r"$\Theta_2 = 1/\theta_1^{\alpha}$"),
+                  (r"$\hat\Theta_3$", r"$\Theta_3 = \theta_2/\theta_1^{\alpha}$")],
+        gradient_axis=r"$\hat\Theta$",
+        x=[(r"$x_1$", r"$x_1^* = \theta_2\kappa^2/E$", "inductor current $x_1$ [A]"),
+           (r"$x_2$", r"$\kappa$", "capacitor voltage $x_2$ [V]")],
+        u=r"transformer ratio $u$",
+    ),
 )
 
 

@@ -173,6 +173,15 @@ IVLSD_EXTRA = dict(T_span=[[0.0, 1.0]], c_max=[10.0], tau_m=1.0, model_lower=[0.
 #: IV-LS+D's filter: the example's ``F1 = 10/(p+10)``.
 IVLSD_FILTER = 10.0
 
+def _study_start(grid, a, b):
+    """Start of the study's point ``(a, b)``: theta_hat(0) = a from x(0) = (cos b, sin b), or x(0) = (a, b) (not 0)."""
+    if grid == "theta":
+        return dict(theta0=np.array([a]), x0=np.array([np.cos(b), np.sin(b)]))
+    if abs(a) > 1e-12 or abs(b) > 1e-12:
+        return dict(x0=np.array([a, b]))
+    return None
+
+
 EXAMPLE = Example(
     name="ph", plant=plant, theta=THETA, beta=beta, G=G, G_jacobian=G_jacobian, C=G,
     pbep=pbep, standard_lre=standard_lre, recover=recover,
@@ -187,6 +196,25 @@ EXAMPLE = Example(
              theta_g0=np.zeros(2), projection=Box([THETA_MIN], [np.inf])),
     x_star=np.zeros(2),
     notes=dict(a=A_ROT, recovery="theta_hat = Theta1_hat"),
+    study_grids={
+        "theta": dict(what="theta_hat(0) in n values over [0.25, 5.25] x n directions x(0) = (cos phi, sin phi), "
+                           "phi in [0, pi)",
+                      axes=[("theta_hat(0)", 0.25, 5.25), ("phi", 0.0, np.pi, False)]),
+        "x0": dict(what="x(0) on an n x n grid over [-1, 1]^2 without the origin, theta_hat(0) = 4",
+                   axes=[("x1(0)", -1.0, 1.0), ("x2(0)", -1.0, 1.0)]),
+    },
+    study_start=_study_start,
+    # the compiled engine has no bound on |x| and spends its steps on a run that explodes
+    # (theta_hat(0) = 0.25: 540 s), so the study uses LSODA only
+    x_bound=1e3, study_engines=("scipy",),
+    symbols=dict(
+        gd=[(r"$\hat\theta$", r"$\theta$")],
+        gd_axis=r"$\hat\theta$",
+        gradient=[(r"$\hat\Theta_1$", r"$\Theta_1 = \theta$"), (r"$\hat\Theta_2$", r"$\Theta_2 = \theta^2$")],
+        gradient_axis=r"$\hat\Theta$",
+        x=[(r"$x_1$", r"$x_1^*$", "$x_1$"), (r"$x_2$", r"$x_2^*$", "$x_2$")],
+        u=r"$u$",
+    ),
 )
 
 

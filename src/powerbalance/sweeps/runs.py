@@ -148,8 +148,9 @@ class ExampleRun:
     """``powerbalance.examples.<example>.simulate(estimator, **point)`` with the spec's settings.
 
     Engine ``"auto"``: the compiled engine for the estimators it runs (G+D, gradient,
-    LS+D, DREM, normalised G+D, with their box projections), without measurement
-    noise; LSODA (``rtol``, ``atol``, ``x_bound`` of the example)
+    LS+D, DREM, normalised G+D, with their box projections) on the examples whose
+    ``study_engines`` allow it, without measurement noise; LSODA (``rtol``, ``atol``,
+    ``x_bound`` of the example)
     otherwise, and when the compiled run fails or raises (``engine`` records which ran). ``"fast"`` / ``"scipy"``: that engine only.
     """
 
@@ -164,7 +165,6 @@ class ExampleRun:
 
     def __call__(self, index: int, point: dict) -> dict:
         from ..examples import EXAMPLES
-        from ..robustness import GRADIENT_THETA1_FLOOR, X_BOUND
 
         module = EXAMPLES[self.example]
         ex = module.EXAMPLE
@@ -182,11 +182,12 @@ class ExampleRun:
         th0 = kw.get("theta0")
         if name == "gradient" and th0 is not None and np.size(th0) == ex.theta.size and ex.C is not None:
             th = np.array(th0, dtype=float)           # a start of theta: the gradient's Theta_hat(0) = C(theta_hat(0))
-            if ex.name == "circuit":
-                th[0] = max(th[0], GRADIENT_THETA1_FLOOR)
+            if ex.gradient_theta1_floor is not None:
+                th[0] = max(th[0], ex.gradient_theta1_floor)
             kw["theta0"] = np.asarray(ex.C(th), dtype=float)
         if s["engine"] == "auto":
-            fast_ok = name in FAST_ESTIMATORS and noise is None and "x_bound" not in kw
+            fast_ok = (name in FAST_ESTIMATORS and noise is None and "x_bound" not in kw
+                       and "fast" in ex.study_engines)
             engines = ("fast", "scipy") if fast_ok else ("scipy",)
         else:
             engines = (s["engine"],)
@@ -194,7 +195,7 @@ class ExampleRun:
         for k, engine in enumerate(engines):
             opts = dict(kw)
             if engine == "scipy":
-                opts.setdefault("x_bound", X_BOUND.get(self.example))
+                opts.setdefault("x_bound", ex.x_bound)
                 opts.setdefault("rtol", s["rtol"])
                 opts.setdefault("atol", s["atol"])
                 if noise is not None:
