@@ -119,7 +119,12 @@ def test_information_first_step_is_exact_quadrature():
 
 def test_block_field_kernel_equals_the_estimator_rhs():
     """The compiled field the engine integrates is MixingEstimator.rhs (first stage and eq. (thet))."""
-    from powerbalance.estimators._fields import check_field
+    from powerbalance.estimators._fields import SCRATCH
+
+    def check_field(kernel, state, y, omega, params, p, m, q, G_hat):
+        out = np.zeros(state.size)
+        delta = kernel(state, y.ravel(), omega.ravel(), params, p, m, q, G_hat, np.zeros(SCRATCH(p)), out)
+        return float(delta), out
 
     rng = np.random.default_rng(3)
     for kind in ("lsd", "drem"):

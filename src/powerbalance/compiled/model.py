@@ -157,7 +157,7 @@ class _Layout:
         """``n_est``: size of the estimator state carried in ``a`` (``q`` for G+D, ``p`` for the gradient,
         the whole state for an estimator inside the block); ``n_params``: its constants in ``P`` (G+D: set
         here); ``o_out``: offset of the estimate (what the controller sees) within it; ``nb``: size of
-        a partitioned first stage (G+D: ``p + p^2``)."""
+        a partitioned first stage (G+D: ``p + p^2``; required when ``gd``)."""
         self.n, self.m, self.n_p, self.nE = plant.n, plant.m, plant.n_p, plant.n_sources
         self.q_pl = plant.q
         self.r = regression.filter.order
@@ -170,7 +170,7 @@ class _Layout:
         self.q = n_est if gd else 0
         self.ne = n_est                                    # estimate held in a
         self.o_out = o_out
-        self.nb = (self.p + self.p ** 2 if nb is None else nb) if gd else 0    # first stage, e.g. (theta_g, Phi)
+        self.nb = nb if gd else 0                          # partitioned first stage, e.g. (theta_g, Phi)
         self.na = self.n + self.nz + self.ne
         self.q_used = q_used
         o = 0
@@ -180,7 +180,7 @@ class _Layout:
         self.o_B = o; o += self.r
         self.o_C = o; o += self.r
         self.o_est = o
-        o += (2 + self.q * self.p + self.p) if gd and nb is None else n_params
+        o += n_params
         self.nP = o
         w = 0
         self.o_u = w; w += self.m

@@ -172,15 +172,6 @@ def drem_mix(state, params, p, q, scratch):
     return spectral_mixing_flat(state[:pp], state[pp:pp + p], params[3 + q * p], 0.0, False, p, calY, scratch)
 
 
-def check_field(kernel, state, y, omega, params, p, m, q, G_hat) -> tuple[float, np.ndarray]:
-    """Evaluate a field kernel from Python (tests, and the engine's start-up probe)."""
-    out = np.zeros(state.size)
-    delta = kernel(np.ascontiguousarray(state, dtype=float), np.ascontiguousarray(y, dtype=float).ravel(),
-                   np.ascontiguousarray(omega, dtype=float).ravel(), np.ascontiguousarray(params, dtype=float),
-                   p, m, q, np.ascontiguousarray(G_hat, dtype=float), np.zeros(SCRATCH(p)), out)
-    return float(delta), out
-
-
 # ----------------------------------------------------------------------------- first stages, partitioned scheme
 
 
@@ -230,17 +221,21 @@ def information_first_step(b0, h, nodes, p, m, n1, beta, mu, RA, DD, U1, out):
     w0 = 1.0
     w1 = 1.0
     w2 = 1.0
+    ws = 1.0
     if mu > 0.0:
         s0 = 0.0
         s1 = 0.0
         s2 = 0.0
+        ss = 0.0
         for i in range(p * m):
             s0 += nodes[i] * nodes[i]
             s1 += nodes[p * m + i] * nodes[p * m + i]
             s2 += nodes[2 * p * m + i] * nodes[2 * p * m + i]
+            ss += nodes[oO0 + i] * nodes[oO0 + i]
         w0 = 1.0 / (1.0 + mu * s0)
         w1 = 1.0 / (1.0 + mu * s1)
         w2 = 1.0 / (1.0 + mu * s2)
+        ws = 1.0 / (1.0 + mu * ss)
     err = out[3 * n1:4 * n1]
     for c in range(n1):
         # forcing of component c at the nodes and at the start
@@ -275,11 +270,7 @@ def information_first_step(b0, h, nodes, p, m, n1, beta, mu, RA, DD, U1, out):
         f0 *= w0
         f1 *= w1
         f2 *= w2
-        if mu > 0.0:
-            s = 0.0
-            for i in range(p * m):
-                s += nodes[oO0 + i] * nodes[oO0 + i]
-            fs /= 1.0 + mu * s
+        fs *= ws
         b = b0[c]
         r0 = b + h * (RA[0, 0] * f0 + RA[0, 1] * f1 + RA[0, 2] * f2)
         r1 = b + h * (RA[1, 0] * f0 + RA[1, 1] * f1 + RA[1, 2] * f2)

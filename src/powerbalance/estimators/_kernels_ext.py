@@ -132,22 +132,6 @@ def information_step(M, N, y, omega, beta, h, w):
 
 
 @njit(cache=True)
-def information_field(M, N, y, omega, beta, w, dM, dN):
-    """``dM = -beta M + w Omega Omega^T``, ``dN = -beta N + w Omega y`` (continuous face of :func:`information_step`)."""
-    p, m = omega.shape
-    for i in range(p):
-        s = 0.0
-        for k in range(m):
-            s += omega[i, k] * y[k]
-        dN[i] = -beta * N[i] + w * s
-        for j in range(p):
-            s = 0.0
-            for k in range(m):
-                s += omega[i, k] * omega[j, k]
-            dM[i, j] = -beta * M[i, j] + w * s
-
-
-@njit(cache=True)
 def frob2(omega):
     s = 0.0
     for v in omega.ravel():

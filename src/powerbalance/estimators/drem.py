@@ -104,8 +104,9 @@ class DREMEstimator(MixingEstimator):
         p = self.p
         d = np.empty(p * p + p)
         w = 1.0 / (1.0 + self.mu * float(np.sum(np.square(omega))))
-        KX.information_field(first[:p * p].reshape(p, p), first[p * p:], y, omega, self.a, w,
-                             d[:p * p].reshape(p, p), d[p * p:])
+        om = np.ascontiguousarray(omega, dtype=float)
+        FK.information_field_flat(first[:p * p], first[p * p:], np.ascontiguousarray(y, dtype=float).ravel(),
+                                  om.ravel(), p, om.shape[1], self.a, w, d[:p * p], d[p * p:])
         return d
 
     @property

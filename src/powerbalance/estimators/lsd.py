@@ -135,8 +135,9 @@ class LSDEstimator(MixingEstimator):
     def _first_field(self, first, y, omega) -> np.ndarray:
         p = self.p
         d = np.empty(p * p + p + 1)
-        KX.information_field(first[:p * p].reshape(p, p), first[p * p:p * p + p], y, omega, self.beta, 1.0,
-                             d[:p * p].reshape(p, p), d[p * p:p * p + p])
+        om = np.ascontiguousarray(omega, dtype=float)
+        FK.information_field_flat(first[:p * p], first[p * p:p * p + p], np.ascontiguousarray(y, dtype=float).ravel(),
+                                  om.ravel(), p, om.shape[1], self.beta, 1.0, d[:p * p], d[p * p:p * p + p])
         d[-1] = -self.beta * first[-1]
         return d
 

@@ -246,23 +246,12 @@ class Example:
                         theta_true=self.theta.tolist(), engine=engine, **self.notes)
         if self.symbols:
             settings["symbols"] = self.symbols         # labels of the figures (powerbalance.plotting)
-        if engine == "scipy":
-            if dt is not None:
-                raise ValueError("dt: a fixed step is an option of engine='fast'; scipy's integrators choose their own")
-            return _simulate(self.plant, reg, est, ctrl, theta=self.theta, x0=x0, t_final=t_final,
-                             sources=self.sources, method="LSODA" if method is None else method,
-                             rtol=1e-9 if rtol is None else rtol, atol=1e-11 if atol is None else atol,
-                             n_points=n_points, theta_true_estimate=truth, settings=settings,
-                             measurement_noise=measurement_noise, noisy_control=noisy_control, stall=stall,
-                             x_bound=x_bound)
-        if engine == "fast":
-            if measurement_noise is not None or x_bound is not None:
-                raise ValueError("measurement_noise, x_bound: not available with engine='fast'; use engine='scipy'")
-            return _simulate(self.plant, reg, est, ctrl, theta=self.theta, x0=x0, t_final=t_final,
-                             sources=self.sources, n_points=n_points, theta_true_estimate=truth, settings=settings,
-                             method=method, rtol=rtol, atol=atol, stall=stall, engine="fast",
-                             **({} if dt is None else {"dt": dt}))
-        raise ValueError(f"engine: expected 'scipy' or 'fast', got {engine!r}")
+        if engine == "scipy" and dt is not None:
+            raise ValueError("dt: a fixed step is an option of engine='fast'; scipy's integrators choose their own")
+        return _simulate(self.plant, reg, est, ctrl, theta=self.theta, x0=x0, t_final=t_final, sources=self.sources,
+                         n_points=n_points, theta_true_estimate=truth, settings=settings, method=method, rtol=rtol,
+                         atol=atol, measurement_noise=measurement_noise, noisy_control=noisy_control, stall=stall,
+                         x_bound=x_bound, engine=engine, **({} if dt is None else {"dt": dt}))
 
 
 def _setting(value):
