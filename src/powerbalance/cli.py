@@ -28,8 +28,10 @@ over grids of starts, measurement noise with two filters, every estimator) and w
 per example on one core (see BENCHMARKS.md); each finished part (a grid, the noise study) is
 kept in ``DIR/parts`` and reused when the same command is run again after an interruption.
 
-``sweep`` runs the study a TOML file describes (:mod:`powerbalance.sweeps`: an example, axes as
-grids, values or random draws, zipped or crossed) on one of the executors, keeps every finished run
+``sweep`` runs the study a TOML file describes (:mod:`powerbalance.sweeps`: an example or a model
+file, ``model = "rig.toml"`` relative to the configuration, with its controller or open-loop input and
+the true parameters, :mod:`powerbalance.sweeps.modelspec`; axes as grids, values or random draws,
+zipped or crossed) on one of the executors, keeps every finished run
 in ``DIR`` (default ``./out/sweep-<config name>``) and resumes from there when run again; it writes
 ``results.parquet``, ``summary.json`` and the figures ``DIR/figures/*.png|svg``, and prints the
 counts (``--json``: ``n_runs``, ``n_done``, ``n_failed``, ``n_converged``, ...). Failed runs are
@@ -149,12 +151,14 @@ def _parser() -> argparse.ArgumentParser:
     mk.add_argument("--seed", type=int, default=0)
     mk.add_argument("--t-final", type=_positive_float, default=60.0, metavar="T", help="length in seconds (60)")
     mk.add_argument("--rate", type=_positive_float, default=1000.0, metavar="HZ", help="sampling rate (1000)")
-    swp = sub.add_parser("sweep", help="run a study (grids, random draws, noise) of an example; resumable",
+    swp = sub.add_parser("sweep", help="run a study (grids, random draws, noise) of an example or a model file; "
+                                       "resumable",
                          description="Run every point of the study described by CONFIG.toml, keep each finished "
                                      "run in DIR (rerun to resume), write results.parquet, summary.json and "
                                      "figures.")
     swp.add_argument("config", type=Path, metavar="CONFIG.toml",
-                     help="the study: example, estimator, t_final, [axes], zip, [params], ... (see powerbalance.sweeps)")
+                     help="the study: example or model (+ controller or input), estimator, t_final, [axes], "
+                          "zip, [params], ... (see powerbalance.sweeps)")
     swp.add_argument("--executor", choices=("local", "processes", "dask"), default=None,
                      help="where runs are computed: this process (default), a process pool, dask.distributed")
     swp.add_argument("--scheduler", default=None, metavar="ADDR",

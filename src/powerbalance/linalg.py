@@ -65,7 +65,12 @@ def det_adj_into(A, adj):
     det = sign
     for j in range(p):
         det *= s[j]
-    adj[:, :] = sign * (Vt.T * cof) @ U.T
+    for i in range(p):               # adj = sign V diag(cof) U^T, in loops: no broadcasting checks to compile
+        for j in range(p):
+            acc = 0.0
+            for k in range(p):
+                acc += Vt[k, i] * cof[k] * U[j, k]
+            adj[i, j] = sign * acc
     return det
 
 

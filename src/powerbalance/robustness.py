@@ -34,6 +34,11 @@ where it supports the estimator and succeeds, else scipy's LSODA at
 direction (see :class:`~powerbalance.estimators.LSDEstimator`). Noise runs
 always use LSODA at ``noise_rtol``. IV-LS+D has no compiled step: it always runs in
 LSODA (:data:`SCIPY_ONLY`).
+The grids and the noise rows run through :func:`powerbalance.sweep` (in-process executor;
+the runs are :class:`powerbalance.sweeps.runs.ExampleRun`'s): one sweep per estimator over
+the starts of a grid, one per (filter, estimator) over the SNRs and seeds; with ``out`` (or
+``robustness_study``'s ``checkpoint``) each sweep keeps its finished runs in its own
+directory, so an interrupted study resumes without recomputing them.
 The driver of the full study is ``benchmarks/bench_robustness.py``; the CLI
 runs it with ``powerbalance robustness circuit|ph [--quick]``.
 """
@@ -43,12 +48,12 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from .diagnostics import StalledEstimatorWarning
 from .examples import EXAMPLES
-from .noise import BandLimitedNoise
 
 __all__ = ["GRIDS", "FILTERS", "ESTIMATOR_NAMES", "DEFAULT_ESTIMATORS", "StudyConfig", "grid_starts",
            "time_to_tolerance", "run_start", "convergence_study", "noise_study", "robustness_study", "markdown",
@@ -155,65 +160,97 @@ def time_to_tolerance(t, err, tol) -> float:
     return float(t[bad[-1] + 1])
 
 
-def _theta0_for(module, name, start):
-    th0 = start.get("theta0")
-    if th0 is None or name != "gradient":
-        return th0
-    th = np.array(th0, dtype=float)
-    if module.EXAMPLE.gradient_theta1_floor is not None:
-        th[0] = max(th[0], module.EXAMPLE.gradient_theta1_floor)
-    return np.asarray(module.EXAMPLE.C(th), dtype=float)
+def _engine(example: str, name: str, cfg: StudyConfig, engines=None) -> str:
+    """The sweep's ``engine`` for the engines tried in order (default ``cfg.engines`` the example allows)."""
+    if engines is None:
+        engines = tuple(e for e in cfg.engines if e in ENGINES[example])
+        if name in SCIPY_ONLY:
+            engines = ("scipy",)
+    engines = tuple(engines)
+    if engines == ("fast", "scipy"):
+        return "auto"                     # the compiled engine where it runs the estimator, LSODA otherwise
+    if len(engines) == 1 and engines[0] in ("fast", "scipy"):
+        return engines[0]
+    raise ValueError(f"engines: expected ('fast', 'scipy'), ('fast',) or ('scipy',), got {engines!r}")
 
 
-def _error(result, theta):
-    est = result.theta_used if result.theta_used.shape[1] == theta.size else result.theta_hat
-    return np.abs(est - theta).sum(axis=1)
+def _start_axes(starts: list) -> tuple[dict, dict]:
+    """Axes (values, one per key of the starts) and the zip that pairs them: one sweep dimension over the starts."""
+    keys = [k for k in starts[0] if k != "at"]
+    axes = {k: {"values": [np.atleast_1d(np.asarray(s[k], dtype=float)).tolist() for s in starts]} for k in keys}
+    return axes, ({"start": keys} if len(keys) > 1 else {})
+
+
+def _grid_spec(example, name, starts, cfg, engine, label, **options) -> dict:
+    axes, zips = _start_axes(starts)
+    return dict(example=example, estimator=name, t_final=cfg.t_final, tol=cfg.tol, engine=engine,
+                n_points=cfg.n_points, rtol=options.pop("rtol", cfg.rtol), atol=options.pop("atol", cfg.atol),
+                axes=axes, zip=zips, params=options, name=label)
+
+
+def _store(out, legacy_file):
+    """Where a study keeps its sweeps: ``out``, or the path of the former JSON file without its suffix."""
+    if out is not None:
+        return Path(out)
+    if legacy_file is not None:
+        p = Path(legacy_file)
+        return p.with_suffix("") if p.suffix else p.with_name(p.name + ".sweeps")
+    return None
+
+
+def _sweep(spec: dict, store, label: str):
+    """Run one study sweep in this process (kept in ``store/<label>-<key>`` when ``store`` is given)."""
+    from .sweeps import SweepSpec, sweep
+
+    spec = SweepSpec.from_dict(spec)
+    out = None if store is None else Path(store) / f"{label.replace(' ', '_')}-{spec.key[:12]}"
+    return sweep(spec, out=out, executor="local", progress=False)
+
+
+def _outcomes(ds) -> list[dict]:
+    """The outcomes of every point of a sweep, in point order."""
+    names = [v for v in ds.data_vars if v != "done"]
+    dims = list(ds.sizes)
+    cols = {v: ds[v].transpose(*dims).values.ravel() for v in names}
+    n = len(next(iter(cols.values())))
+    return [{v: cols[v][k].item() if hasattr(cols[v][k], "item") else cols[v][k] for v in names} for k in range(n)]
+
+
+def _finite_or_inf(v) -> float:
+    return float(v) if v is not None and np.isfinite(v) else float("inf")
+
+
+def _record(start: dict, o: dict, engine: str) -> dict:
+    """One run of the study from the sweep's outcomes (the format of ``runs``: ``t1``, ``err_final`` 1-norm, ...)."""
+    from .sweeps import STATUS_RAISED
+
+    out = dict(start={k: (np.asarray(v).tolist() if k != "at" else v) for k, v in start.items()})
+    out.update(engine=o["engine"] or ("fast" if engine == "fast" else "scipy"), status=int(o["status"]),
+               message=o["message"])
+    if o["status"] == STATUS_RAISED:
+        out.update(t1=float("inf"), err_final=float("inf"), stalled=None, wall=float(o["wall_s"]))
+        return out
+    delta = o["delta_final"]
+    out.update(x_max=float(o["max_abs_x"]), t1=_finite_or_inf(o["t_tol"]), err_final=_finite_or_inf(o["l1_error"]),
+               stalled=bool(o["stalled"]), delta_final=None if not np.isfinite(delta) else float(delta),
+               wall=float(o["wall_s"]), nfev=int(o["nfev"]))
+    return out
 
 
 def run_start(module, name: str, start: dict, cfg: StudyConfig, engines=None, **options) -> dict:
     """One closed-loop run from one start; the outcome as a dict (never raises on an integration failure).
 
-    ``options`` (e.g. ``rtol``, ``atol``) go to the scipy engine.
+    The run is the sweep's (:class:`powerbalance.sweeps.runs.ExampleRun`) of one point;
+    ``engines`` the engines tried in order (default ``cfg.engines`` the example allows);
+    ``options``: ``rtol``, ``atol`` of the scipy engine (default ``cfg``'s), other arguments of the run.
     """
-    theta = module.EXAMPLE.theta
-    out = dict(start={k: (np.asarray(v).tolist() if k != "at" else v) for k, v in start.items()})
-    kw = dict(t_final=cfg.t_final, n_points=cfg.n_points, x0=start.get("x0"), theta0=_theta0_for(module, name, start))
-    bound = X_BOUND[module.EXAMPLE.name]
-    if engines is None:
-        engines = tuple(e for e in cfg.engines if e in ENGINES[module.EXAMPLE.name])
-        if name in SCIPY_ONLY:
-            engines = ("scipy",)
-    for engine in engines:
-        t0 = time.perf_counter()
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", StalledEstimatorWarning)
-                r = module.simulate(name, engine=engine, **kw,
-                                    **(dict(x_bound=bound, **options) if engine == "scipy" else {}))
-        except (TypeError, ValueError) as exc:   # FastCompileError or a refused option: try the next engine
-            if engine != "scipy":
-                continue
-            if isinstance(exc, TypeError):
-                raise
-            out.update(engine=engine, status=-99, message=f"{type(exc).__name__}: {exc}", t1=float("inf"),
-                       err_final=float("inf"), stalled=None, wall=time.perf_counter() - t0)
-            return out
-        except (FloatingPointError, ArithmeticError) as exc:
-            out.update(engine=engine, status=-99, message=f"{type(exc).__name__}: {exc}", t1=float("inf"),
-                       err_final=float("inf"), stalled=None, wall=time.perf_counter() - t0)
-            return out
-        if r.status < 0 and engine != "scipy":
-            continue
-        err = _error(r, theta)
-        complete = r.t[-1] >= cfg.t_final * (1 - 1e-9)
-        out.update(engine=r.engine, status=int(r.status), message=r.message, x_max=float(np.abs(r.x).max()),
-                   t1=time_to_tolerance(r.t, err, cfg.tol) if complete else float("inf"),
-                   err_final=float(err[-1]) if complete else float("inf"),
-                   stalled=None if r.stall is None else bool(r.stall.stalled),
-                   delta_final=None if r.delta is None else float(r.delta[-1]),
-                   wall=time.perf_counter() - t0, nfev=int(r.nfev))
-        return out
-    raise RuntimeError(f"no engine among {engines} could run {name!r}")
+    from .sweeps import SweepSpec
+    from .sweeps.runs import make_runner, run_point
+
+    example = module.EXAMPLE.name
+    engine = _engine(example, name, cfg, engines)
+    spec = SweepSpec.from_dict(_grid_spec(example, name, [start], cfg, engine, "", **options))
+    return _record(start, run_point(make_runner(spec), 0, spec.point(0)), engine)
 
 
 def _summary(runs, gd_ok=None) -> dict:
@@ -233,37 +270,35 @@ def _summary(runs, gd_ok=None) -> dict:
 
 
 def convergence_study(example: str, grid: str, cfg: StudyConfig | None = None, progress=None,
-                      runs_file=None) -> dict:
+                      runs_file=None, *, out=None) -> dict:
     """Run every estimator from every start of one grid; return runs and summaries.
 
-    ``runs_file``: a JSON file where each finished run is kept (atomically, keyed by
-    estimator and start) and from which it is read back on a re-run with the same
-    configuration, so an interrupted grid resumes where it stopped.
+    Each estimator's starts are one :func:`powerbalance.sweep` (in this process; one
+    dimension over the starts). ``out``: a directory where the sweeps are kept (one
+    sweep directory per estimator and configuration): every finished run is committed
+    atomically and read back on a re-run, so an interrupted grid resumes where it
+    stopped. ``runs_file`` (the former JSON file of the runs) stands for the directory of
+    that name without its suffix.
     """
     cfg = StudyConfig() if cfg is None else cfg
     module = _module(example)
     starts = grid_starts(example, grid, cfg.n)
-    done = {k: _inf_back(v) for k, v in _load_rows(runs_file, cfg).items()}
+    store = _store(out, runs_file)
     runs = {}
     names = [n for n in cfg.estimators if n != "gradient" or module.EXAMPLE.standard_lre is not None]
-    for name in names:
-        runs[name] = []
-        for k, start in enumerate(starts):
-            key = f"{example}|{grid}|{name}|{k}"
-            if key not in done:
-                done[key] = run_start(module, name, start, cfg, rtol=cfg.rtol, atol=cfg.atol)
-                _save_rows(runs_file, cfg, done)
-            runs[name].append(done[key])
-            if progress:
-                progress(f"{example}/{grid}/{name}: {k + 1}/{len(starts)}")
+    plan = [(name, name, _engine(example, name, cfg)) for name in names]
+    for name, label, engine in plan:
+        ds = _sweep(_grid_spec(example, name, starts, cfg, engine, f"{example}/{grid}/{label}"), store, label)
+        runs[label] = [_record(st, o, engine) for st, o in zip(starts, _outcomes(ds))]
+        if progress:
+            progress(f"{example}/{grid}/{label}: {len(starts)}/{len(starts)}")
     if cfg.crosscheck_gd_scipy and "gd" in names and "scipy" in cfg.engines and runs["gd"] and \
             not runs["gd"][0]["engine"].startswith("scipy"):
         label = "gd (scipy LSODA)"
-        runs[label] = []
-        for k, start in enumerate(starts):
-            runs[label].append(run_start(module, "gd", start, cfg, engines=("scipy",), rtol=cfg.rtol, atol=cfg.atol))
-            if progress:
-                progress(f"{example}/{grid}/gd-scipy: {k + 1}/{len(starts)}")
+        ds = _sweep(_grid_spec(example, "gd", starts, cfg, "scipy", f"{example}/{grid}/{label}"), store, "gd-scipy")
+        runs[label] = [_record(st, o, "scipy") for st, o in zip(starts, _outcomes(ds))]
+        if progress:
+            progress(f"{example}/{grid}/gd-scipy: {len(starts)}/{len(starts)}")
     gd_ok = np.isfinite([r["t1"] for r in runs["gd"]]) if "gd" in runs else None
     summary = {name: _summary(rs, gd_ok) for name, rs in runs.items()}
     if gd_ok is not None and summary["gd"]["median_t1"]:
@@ -277,16 +312,21 @@ def convergence_study(example: str, grid: str, cfg: StudyConfig | None = None, p
                 starts=[s["at"] for s in starts], runs=runs, summary=summary)
 
 
-def noise_study(example: str, cfg: StudyConfig | None = None, progress=None, rows_file=None) -> dict:
+def noise_study(example: str, cfg: StudyConfig | None = None, progress=None, rows_file=None, *, out=None) -> dict:
     """Bias and spread of the final estimate under measurement noise, per estimator, filter and SNR.
 
     Runs stop (and count as failed) when ``|x|`` exceeds the example's bound: noise
-    can make a certainty-equivalent loop unstable. ``rows_file``: a JSON file where
-    each finished row is kept (atomically) and from which it is read back on a re-run.
+    can make a certainty-equivalent loop unstable. Each (filter, estimator) is one
+    :func:`powerbalance.sweep` over the SNRs and the seeds, with the noise scale of the
+    noise-free G+D run below (``noise_rms``). ``out``: a directory where the sweeps are
+    kept (every finished run committed, read back on a re-run); ``rows_file`` (the
+    former JSON file of the rows) stands for the directory of that name without its suffix.
     """
+    from .sweeps import STATUS_RAISED
+
     cfg = StudyConfig() if cfg is None else cfg
     module = _module(example)
-    done = _load_rows(rows_file, cfg)
+    store = _store(out, rows_file)
     theta = module.EXAMPLE.theta
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", StalledEstimatorWarning)
@@ -298,39 +338,37 @@ def noise_study(example: str, cfg: StudyConfig | None = None, progress=None, row
     for fs in per_name.values():
         filters.update(fs)
     filters = {k: filters[k] for k in [*FILTERS, *sorted(set(filters) - set(FILTERS))] if k in filters}
+    done = {}
+    for k, (fname, filt) in enumerate(filters.items()):
+        for name in names:
+            if fname not in per_name[name]:
+                continue
+            spec = dict(example=example, estimator=name, t_final=cfg.noise_t_final, engine="scipy",
+                        n_points=cfg.n_points, rtol=cfg.noise_rtol, atol=cfg.noise_rtol * 1e-2,
+                        noise_rate=cfg.noise_rate, noise_rms=rms.tolist(), params={"lam": filt},
+                        axes={"snr_db": [float(v) for v in cfg.snr_db], "noise_seed": [int(v) for v in cfg.seeds]},
+                        name=f"{example}/noise/{fname}/{name}")
+            ds = _sweep(spec, store, f"F{k + 1}-{name}")
+            outs = _outcomes(ds)
+            for i, snr in enumerate(cfg.snr_db):
+                done[(fname, float(snr), name)] = outs[i * len(cfg.seeds):(i + 1) * len(cfg.seeds)]
+            if progress:
+                progress(f"{example}/noise/{fname}/{name}: {len(outs)} runs")
     rows = []
-    for fname, filt in filters.items():
+    for fname in filters:
         for snr in cfg.snr_db:
             sigma = rms / 10 ** (snr / 20)
             for name in names:
                 if fname not in per_name[name]:
                     continue
-                key = f"{fname}|{snr:g}|{name}"
-                if key in done:
-                    rows.append(done[key])
-                    continue
-                finals, walls, fails, seeds_ok = [], [], 0, []
-                for seed in cfg.seeds:
-                    noise = BandLimitedNoise(sigma, t_final=cfg.noise_t_final, rate=cfg.noise_rate, seed=seed)
-                    t0 = time.perf_counter()
-                    try:
-                        with warnings.catch_warnings():
-                            warnings.simplefilter("ignore", StalledEstimatorWarning)
-                            r = module.simulate(name, t_final=cfg.noise_t_final, n_points=cfg.n_points, lam=filt,
-                                                measurement_noise=noise, rtol=cfg.noise_rtol,
-                                                atol=cfg.noise_rtol * 1e-2, x_bound=X_BOUND[example])
-                        ok = r.status >= 0 and r.t[-1] >= cfg.noise_t_final * (1 - 1e-9)
-                    except (ValueError, FloatingPointError, ArithmeticError):
-                        ok = False
-                    walls.append(time.perf_counter() - t0)
-                    if not ok:
+                finals, fails, seeds_ok, walls = [], 0, [], []
+                for seed, o in zip(cfg.seeds, done[(fname, float(snr), name)]):
+                    walls.append(o["wall_s"])
+                    if o["status"] < 0 or o["status"] == STATUS_RAISED or not np.isfinite(o["l1_error"]):
                         fails += 1
                         continue
-                    est = r.theta_used if r.theta_used.shape[1] == theta.size else r.theta_hat
-                    finals.append(est[-1] - theta)
+                    finals.append([o[f"error_{i}"] for i in range(theta.size)])
                     seeds_ok.append(seed)
-                    if progress:
-                        progress(f"{example}/noise/{fname}/{snr:g} dB/{name}: seed {seed}")
                 F = np.array(finals)
                 rows.append(dict(filter=fname, snr_db=float(snr), sigma=sigma.tolist(), estimator=name,
                                  n=len(finals), failed=fails,
@@ -340,8 +378,6 @@ def noise_study(example: str, cfg: StudyConfig | None = None, progress=None, row
                                  worst_abs_error=np.abs(F).max(axis=0).tolist() if len(F) else None,
                                  errors=F.tolist(), seeds=seeds_ok,
                                  wall_s=float(sum(walls))))
-                done[key] = rows[-1]
-                _save_rows(rows_file, cfg, done)
     return dict(example=example, rms=rms.tolist(), t_final=cfg.noise_t_final, rate=cfg.noise_rate,
                 seeds=list(cfg.seeds), filters=list(filters), rows=rows)
 
@@ -349,60 +385,22 @@ def noise_study(example: str, cfg: StudyConfig | None = None, progress=None, row
 def robustness_study(example: str, cfg: StudyConfig | None = None, progress=None, checkpoint=None) -> dict:
     """Both studies of one example.
 
-    ``checkpoint``: a directory; each part (one grid, the noise study) is written
-    there as JSON when done and read back instead of recomputed on the next call
-    with the same configuration.
+    ``checkpoint``: a directory where the studies' sweeps are kept
+    (``<example>_<grid>/`` and ``<example>_noise/``, one sweep directory per estimator):
+    every finished run is committed atomically, and the same call after an interruption
+    (even ``kill -9``) computes only the runs not yet there.
     """
     cfg = StudyConfig() if cfg is None else cfg
     t0 = time.perf_counter()
-    grids = {g: _checkpointed(checkpoint, f"{example}_{g}", cfg, lambda g=g: convergence_study(
-        example, g, cfg, progress, None if checkpoint is None else f"{checkpoint}/{example}_{g}_runs.json"))
-        for g in cfg.grids}
-    rows_file = None if checkpoint is None else f"{checkpoint}/{example}_noise_rows.json"
-    noise = _checkpointed(checkpoint, f"{example}_noise", cfg,
-                          lambda: noise_study(example, cfg, progress, rows_file)) if cfg.snr_db else None
+    where = (lambda part: None) if checkpoint is None else (lambda part: Path(checkpoint) / f"{example}_{part}")
+    grids = {g: convergence_study(example, g, cfg, progress, out=where(g)) for g in cfg.grids}
+    noise = noise_study(example, cfg, progress, out=where("noise")) if cfg.snr_db else None
     module = _module(example)
     return dict(example=example, default_estimator=module.EXAMPLE.default_estimator,
                 settings={n: _settings(module, n) for n in cfg.estimators},
                 grids=grids, noise=noise, wall_s=time.perf_counter() - t0,
                 config=dict(n=cfg.n, t_final=cfg.t_final, tol=cfg.tol, rtol=cfg.rtol, atol=cfg.atol, snr_db=list(cfg.snr_db), seeds=list(cfg.seeds),
                             noise_t_final=cfg.noise_t_final, noise_rate=cfg.noise_rate, engines=list(cfg.engines)))
-
-
-def _inf_back(run: dict) -> dict:
-    """A run read back from JSON: the infinite ``t1`` / ``err_final`` that JSON stores as null are inf again."""
-    return {k: (float("inf") if v is None and k in ("t1", "err_final") else v) for k, v in run.items()}
-
-
-def _load_rows(rows_file, cfg) -> dict:
-    """Finished rows of an interrupted part; a corrupt or partial file is reported and recomputed (:mod:`.io`)."""
-    from .io import read_checkpoint
-
-    if rows_file is None:
-        return {}
-    return read_checkpoint(rows_file, repr(cfg)) or {}
-
-
-def _save_rows(rows_file, cfg, done) -> None:
-    if rows_file is not None:
-        from .io import write_checkpoint
-
-        write_checkpoint(rows_file, repr(cfg), done)
-
-
-def _checkpointed(directory, stem, cfg, compute):
-    if directory is None:
-        return compute()
-    from pathlib import Path
-
-    from .io import read_checkpoint, write_checkpoint
-
-    path = Path(directory) / f"{stem}.json"
-    part = read_checkpoint(path, repr(cfg))
-    if part is None:
-        part = compute()
-        write_checkpoint(path, repr(cfg), part)
-    return part
 
 
 def _settings(module, name):

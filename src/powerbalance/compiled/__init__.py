@@ -87,8 +87,8 @@ accepted only where it returns the same values at probe points; other
 functions are called as they are), and the integration loop, its kernels and
 the generated model are compiled without numba's reference counting
 (``_nrt=False``), which otherwise increfs and decrefs every array argument
-of every call wherever numba's pruning gives up. Only :func:`_run`, which
-allocates the work arrays, counts references. Every user function is
+of every call wherever numba's pruning gives up. The work arrays are
+allocated in Python (:func:`.driver._work_arrays`), so nothing compiled allocates. Every user function is
 compiled (counted) by the probes before the model is, so none is ever
 compiled for the first time from uncounted code (it would inherit the
 setting, and fail, if it allocates).

@@ -5,7 +5,7 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-from numba import njit, types
+from numba import njit, typeof, types
 from numba.core.errors import NumbaExperimentalFeatureWarning
 
 from .first_stage import _delta_calY, _first_stage_step, _radau_work
@@ -75,86 +75,40 @@ def _write_outputs(model, gd, t, h, t_new, k_out, t_eval, a, a1, F0, F1, U, Hd, 
         k_out += 1
     return k_out
 
-def _run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, out_x, out_u, out_est, out_thu,
-         out_delta, out_y, out_om, counters, fstate, model):
-    """Allocate the work arrays of one run and call :func:`_loop` (which allocates nothing)."""
-    n, nz, ne, nb, p, q = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]
-    m, my, q_used, nv, r = dims[6], dims[7], dims[8], dims[17], dims[10]
-    o_est = dims[18]
-    fs = dims[20]
+def _work_arrays(y0, b0, P, dims, opts, tv, Hd):
+    """The work arrays of one run of :func:`_loop`, allocated here so that the compiled loop allocates nothing
+    and is the only compiled entry (a counted wrapper around it would re-optimise the whole loop once more:
+    measured 6-9 s of the first compile)."""
+    n, nz, ne, nb, p, q = (int(v) for v in dims[:6])
+    m, my, q_used, nv, r = int(dims[6]), int(dims[7]), int(dims[8]), int(dims[17]), int(dims[10])
+    o_est = int(dims[18])
+    fs = int(dims[20])
     ns = tv.shape[1]
     na = n + nz + ne
-    o_out = dims[21 + dims[9]]            # the first o_out estimator states feed only the estimate's rows
+    o_out = int(dims[21 + dims[9]])       # the first o_out estimator states feed only the estimate's rows
     nc = n + ne - o_out
     theta_g0 = P[o_est + 2 + q * p:o_est + 2 + q * p + p].copy() if fs == 1 or fs == 3 else np.zeros(p)
     nsg = my + p * my
-    nodebuf = np.empty(4 * p * my + 4 * my)
-    fsout = np.empty(4 * max(nb, 1))
-
-    core = np.empty(nc, dtype=np.int64)
-    for i in range(n):
-        core[i] = i
-    for i in range(ne - o_out):
-        core[n + i] = n + nz + o_out + i
-    a = y0.copy()
-    b = b0.copy()
-    F0 = np.empty(na)
-    F1 = np.empty(na)
-    Fs = np.empty(na)
-    Ft = np.empty(na)
-    Ys = np.empty(na)
-    U = np.empty((ns, na))
-    a1 = np.empty(na)
-    err = np.empty(na)
-    J = np.zeros((na, nc + 1))
-    Jz = np.zeros((max(ne, 1), max(nz, 1)))
-    S = np.empty((max(na, 2 * (nc + r)), max(na, nc)))
-    piv = np.empty(max(na, nc + r), dtype=np.int64)
-    wk = np.empty(nc + r)
-    v_cur = np.empty(nv)
-    bd = np.zeros(1 + p)
-    bd_s = np.zeros(1 + p)
-    bd_t = np.zeros(1 + p)
-    mwork = np.empty((2 * p, p))
-    Kd = np.empty((max(Hd.shape[0], 1), na))
+    core = np.concatenate([np.arange(n), n + nz + o_out + np.arange(ne - o_out)]).astype(np.int64)
+    e, z = np.empty, np.zeros
     n_pred_max = int(opts[12])
-    pts_all = np.zeros(n_pred_max + 3)    # times and (Delta, calY) of the last first-stage nodes: the predictor
-    pdc_all = np.zeros((n_pred_max + 3, 1 + p))
-    cts = np.zeros(4)
-    cvals = np.zeros((4, max(nb, 1)))
-    cdc = np.zeros((4, 1 + p))
-    Om0 = np.zeros((p, my))
-    Y0 = np.zeros(my)
-    Om_nodes = np.zeros((3, p, my))
-    Y_nodes = np.zeros((3, my))
-    Bst = np.zeros((3, max(nb, 1)))
-    rwork = _radau_work(p, my)
-    err_b = np.zeros(max(nb, 1))
-    hist_t = np.zeros(3)
-    hist_v = np.zeros((3, nsg))
-    hist_d = np.zeros((3, nsg))
-    hz = np.empty(6)
-    hcoef = np.empty((6, nsg))
-    hQ = np.empty(6)
-    sgbuf = np.empty(nsg)
-    sig_end = np.empty(nsg)
-    u_end = np.empty(m)
-    thu_end = np.empty(q_used)
-    v_end = np.empty(nv)
-    return _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, out_x, out_u, out_est, out_thu,
-                 out_delta, out_y, out_om, counters, fstate, model,
-                 theta_g0, core, a, b, F0, F1, Fs, Ft, Ys, U, a1, err, J, Jz, S, piv, wk, v_cur, bd, bd_s, bd_t,
-                 mwork, Kd, pts_all, pdc_all, cts, cvals, cdc, Om0, Y0, Om_nodes, Y_nodes, Bst, rwork, err_b, hist_t,
-                 hist_v, hist_d, hz, hcoef, hQ, sgbuf, sig_end, u_end, thu_end, v_end, nodebuf, fsout)
+    nb1 = max(nb, 1)
+    return (theta_g0, core, y0.copy(), b0.copy(), e(na), e(na), e(na), e(na), e(na), e((ns, na)), e(na), e(na),
+            z((na, nc + 1)), z((max(ne, 1), max(nz, 1))), e((max(na, 2 * (nc + r)), max(na, nc))),
+            e(max(na, nc + r), dtype=np.int64), e(nc + r), e(nv), z(1 + p), z(1 + p), z(1 + p), e((2 * p, p)),
+            e((max(Hd.shape[0], 1), na)), z(n_pred_max + 3), z((n_pred_max + 3, 1 + p)), z(4), z((4, nb1)),
+            z((4, 1 + p)), z((p, my)), z(my), z((3, p, my)), z((3, my)), z((3, nb1)), _radau_work(p, my), z(nb1),
+            z(3), z((3, nsg)), z((3, nsg)), e(6), e((6, nsg)), e(6), e(nsg), e(nsg), e(m), e(q_used), e(nv),
+            e(4 * p * my + 4 * my), e(4 * nb1))
 
 
-@_hot
 def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, out_x, out_u, out_est, out_thu,
           out_delta, out_y, out_om, counters, fstate, model,
           theta_g0, core, a, b, F0, F1, Fs, Ft, Ys, U, a1, err, J, Jz, S, piv, wk, v_cur, bd, bd_s, bd_t, mwork, Kd,
           pts_all, pdc_all, cts, cvals, cdc, Om0, Y0, Om_nodes, Y_nodes, Bst, rwork, err_b, hist_t, hist_v, hist_d,
           hz, hcoef, hQ, sgbuf, sig_end, u_end, thu_end, v_end, nodebuf, fsout):
-    """The integration loop of :func:`_run` (see :func:`simulate_fast`); returns the status."""
+    """The integration loop (see :func:`simulate_fast`); the work arrays come from :func:`_work_arrays`.
+    Allocates nothing; returns the status."""
     n, nz, ne, nb, p, q = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]
     m, my, q_used, nch = dims[6], dims[7], dims[8], dims[9]
     max_steps = dims[11]
@@ -181,7 +135,7 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
     n_pred = 0
     pts = pts_all[:4]
     pdc = pdc_all[:4]
-    n_hist = 1
+    n_hist = np.int64(1)          # not the literal 1: a literal argument compiles its callees twice
     have_poly = False
     nfev = 0
     njev = 0
@@ -226,7 +180,7 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
             out_y[0, i] = W[o_Y + i]
         else:
             out_om[0, i - my] = W[o_Y + i]
-    k_out = 1
+    k_out = np.int64(1)           # not the literal 1 (see n_hist)
     counters[5] = 1
 
     h = dt_fixed if dt_fixed > 0.0 else h_first
@@ -405,26 +359,32 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
 
 
 def _driver_signature():
-    """Explicit signature of :func:`_run`. The model is one first-class function argument
-    ``model(op, t, y, P, bd, W, out)`` (see :func:`_generate`), so the driver is compiled
-    once and kept in numba's on-disk cache for every model."""
+    """Explicit signature of the inputs of :func:`_loop` (the work arrays follow). The model is one
+    first-class function argument ``model(op, t, y, P, bd, W, out)`` (see :func:`_generate`), so the driver
+    is compiled once and kept in numba's on-disk cache for every model."""
     f8, i8, vd = types.float64, types.int64, types.void
     v1, v2 = types.float64[::1], types.float64[:, ::1]
     model_t = types.FunctionType(vd(i8, f8, v1, v1, v1, v1, v1))
     args = (v1, v1, v1, v1, v1, types.int64[::1], v1, v2, v2, v2, v2, v1, v2, v1,
             v1, v2, v2, v2, v2, v1, v2, v2, types.int64[::1], v1, model_t)
-    return i8(*args), model_t
+    return args, model_t
 
 
-_RUN_DISPATCHER = []
+_LOOP_DISPATCHER = []
 
 
 def _driver():
-    """The compiled driver (compiled, or loaded from numba's cache, on first use)."""
-    if not _RUN_DISPATCHER:
-        sig, _ = _driver_signature()
-        with warnings.catch_warnings():
-            # numba flags first-class function types as experimental; they are what lets the driver be cached
-            warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
-            _RUN_DISPATCHER.append(njit(sig, cache=True, error_model="numpy", fastmath=_FASTMATH)(_run))
-    return _RUN_DISPATCHER[0]
+    """The compiled driver ``run(*inputs)``: allocates the work arrays (:func:`_work_arrays`) and calls
+    :func:`_loop`, compiled (or loaded from numba's cache) on first use."""
+    def run(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, *rest):
+        work = _work_arrays(y0, b0, P, dims, opts, tv, Hd)
+        if not _LOOP_DISPATCHER:
+            args, _ = _driver_signature()
+            sig = types.int64(*args, *(typeof(w) for w in work))
+            with warnings.catch_warnings():
+                # numba flags first-class function types as experimental; they are what lets the driver be cached
+                warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
+                _LOOP_DISPATCHER.append(njit(sig, cache=True, error_model="numpy", fastmath=_FASTMATH,
+                                             _nrt=False)(_loop))
+        return _LOOP_DISPATCHER[0](t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, *rest, *work)
+    return run

@@ -436,7 +436,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
         if not cg.value("_Gh", "G", G_disp, f"y[{n + nz}:{n + nz + ne}]", _probes((est0.copy(),)), G0):
             cg.emit("_Gh = np.asarray(_Gh, dtype=np.float64)")
         cg.emit(f"_second_stage_field_into(bd[0], bd[1:{1 + p}], _Gh, P[{L.o_est + 2}:{L.o_est + 2 + q * p}], "
-                f"{q}, P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
+                f"np.int64({q}), P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
         th_rows = (n + nz, n + nz + ne)
     elif field is None:
         cg.const("_gradient_field_into", K.gradient_field_into)

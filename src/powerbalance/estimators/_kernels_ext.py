@@ -193,7 +193,8 @@ def gd_mix(work, params, p, q, calY):
     theta_g = work[:p]
     Phi = work[p:p + p * p].reshape(p, p)
     delta, c = mixing(theta_g, Phi, params[2 + q * p:2 + q * p + p])
-    calY[:] = c
+    for i in range(p):          # a loop, not calY[:] = c: no broadcasting checks to compile
+        calY[i] = c[i]
     return delta
 
 

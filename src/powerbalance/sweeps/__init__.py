@@ -12,10 +12,17 @@ The package is ``powerbalance.sweeps``; its entry point is the function ``powerb
     ds = pb.load_sweep("out/region")         # the same, read back
     pb.sweep_figures(ds, "out/region")       # figures/*.png, *.svg
 
-Modules, one concept each: :mod:`.spec` (what varies), :mod:`.runs` (one point ->
-outcomes), :mod:`.executors` (local, processes, dask), :mod:`.storage` (the output
-directory, fragments, Parquet, the Dataset), :mod:`.core` (:func:`sweep`),
-:mod:`.figures` (the report). Needs the ``sweep`` extra (xarray, dask.distributed, tqdm, pyarrow).
+    # a model file (TOML) with the controller and the true parameters it does not hold
+    ds = pb.sweep({"model": "rig.toml", "estimator": "lsd", "t_final": 10.0,
+                   "controller": "b*v + m*(cos(t) - 4*(v - sin(t)))", "params": {"theta": {"m": 2.0, "b": 0.5}},
+                   "axes": {"theta0.m": [0.5, 1.0, 3.0]}})       # dimension theta0_m: the model's names
+
+Modules, one concept each: :mod:`.spec` (the specification and its checks), :mod:`.axes`
+(parsing an axis, the layout of the points), :mod:`.runs` (one point -> outcomes; the
+examples and run functions), :mod:`.modelspec` (what a model file gives and the sweep
+adds) and :mod:`.modelrun` (a model file's run), :mod:`.executors` (local, processes,
+dask), :mod:`.storage` (the output directory, fragments, Parquet, the Dataset),
+:mod:`.core` (:func:`sweep`), :mod:`.figures` (the report). Needs the ``sweep`` extra (xarray, dask.distributed, tqdm, pyarrow).
 """
 
 from .core import sweep

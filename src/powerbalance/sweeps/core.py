@@ -19,7 +19,7 @@ COMMIT_MAX = 512
 
 
 def _needs_noise(spec: SweepSpec) -> bool:
-    if spec.example is None:
+    if spec.example is None and spec.model is None:
         return False
     if "snr_db" in spec.axes:
         return True
@@ -102,7 +102,7 @@ def sweep(spec, *, out=None, executor: str = "local", scheduler: str | None = No
     store = SweepStore(out, spec) if out is not None else None
     resolved = store.open(resume) if store is not None else {}
     if _needs_noise(spec) and "rms" not in resolved:
-        resolved["rms"] = noise_rms(spec.example, spec.t_final, spec.n_points)
+        resolved["rms"] = _noise_scale(spec)
     if store is not None:
         store.write_spec(resolved)
     runner = make_runner(spec, resolved.get("rms"))
@@ -135,6 +135,17 @@ def sweep(spec, *, out=None, executor: str = "local", scheduler: str | None = No
     if store is not None:
         store.write_results(ds)
     return ds
+
+
+def _noise_scale(spec: SweepSpec) -> list:
+    """``noise_rms`` of the spec, or the RMS of each state along the noise-free reference run."""
+    if spec.noise_rms is not None:
+        return list(spec.noise_rms)
+    if spec.model is not None:
+        from .modelrun import model_noise_rms
+
+        return model_noise_rms(spec)
+    return noise_rms(spec.example, spec.t_final, spec.n_points)
 
 
 def _bar(total, initial, progress):

@@ -12,6 +12,14 @@ has not been done):
 ``min_delta``  ``min_t Delta(t)`` (NaN for estimators without ``Delta``)
 ``stalled``    the stall detector's flag (:class:`~powerbalance.StallReport`)
 ``max_abs_u``  ``max_t |u(t)|``
+``max_abs_x``  ``max_t max_i |x_i(t)|``
+``l1_error``   final 1-norm error ``|theta_hat(t_final) - theta|_1``, the norm ``converged`` is judged in
+               (inf when the run stopped before ``t_final``)
+``error_<c>``  final signed error of component ``c`` (``theta_hat_c(t_final) - theta_c``; NaN when the
+               run stopped before ``t_final``): ``c`` is the parameter's name for a model file's run,
+               its index ``0, 1, ...`` otherwise (not in a run that raised)
+``delta_final`` ``Delta(t_final)`` (NaN for estimators without ``Delta``)
+``nfev``       evaluations of the loop's field
 ``status``     the run's status (:data:`~powerbalance.results.STATUS_OK` ...), :data:`STATUS_RAISED` when the
                run function raised, :data:`STATUS_NOT_RUN` for a point not yet computed
 ``message``    the run's message, or ``"ExceptionType: text"`` of what it raised
@@ -38,7 +46,7 @@ from ..results import SimulationResult
 from .spec import EXAMPLE_SETTINGS, NOISE_AXES, SweepSpec, point_seed
 
 __all__ = ["OUTCOMES", "STATUS_RAISED", "STATUS_NOT_RUN", "ExampleRun", "CallableRun", "make_runner", "run_point",
-           "run_chunk", "outcomes_of", "example_arguments", "callable_arguments", "noise_rms"]
+           "run_chunk", "run_engines", "outcomes_of", "example_arguments", "callable_arguments", "noise_rms"]
 
 #: A run function raised (its exception is the message); the sweep goes on.
 STATUS_RAISED = -99
@@ -47,7 +55,9 @@ STATUS_NOT_RUN = -100
 #: Standard outcomes and their types; the second element is the value of a point not (yet) known.
 OUTCOMES = {"converged": (bool, False), "error": (float, math.nan), "t_tol": (float, math.nan),
             "min_delta": (float, math.nan), "stalled": (bool, False), "max_abs_u": (float, math.nan),
-            "status": (int, STATUS_NOT_RUN), "message": (str, ""), "engine": (str, ""), "wall_s": (float, math.nan)}
+            "max_abs_x": (float, math.nan), "l1_error": (float, math.nan), "delta_final": (float, math.nan),
+            "nfev": (int, 0), "status": (int, STATUS_NOT_RUN), "message": (str, ""), "engine": (str, ""),
+            "wall_s": (float, math.nan)}
 #: Arguments of the examples' ``simulate`` a sweep may vary (``measurement_noise`` comes from the noise axes).
 _SIMULATE = ("estimator", "t_final", "x0", "theta0", "theta_g0", "lam", "engine", "method", "rtol", "atol", "dt",
              "n_points", "noisy_control", "x_bound")
@@ -91,24 +101,26 @@ def _final_error(t, est, truth, tol, t_final):
     err1 = np.abs(est - truth).sum(axis=1)
     complete = t_final is None or t[-1] >= t_final * (1 - 1e-9)
     if not complete or not np.all(np.isfinite(est[-1])):
-        return float("inf"), float("inf")
-    return float(np.max(np.abs(est[-1] - truth))), time_to_tolerance(t, err1, tol)
+        return float("inf"), float("inf"), float("inf"), None
+    return (float(np.max(np.abs(est[-1] - truth))), time_to_tolerance(t, err1, tol), float(err1[-1]),
+            est[-1] - truth)
 
 
-def outcomes_of(result: SimulationResult, *, tol: float, truth=None, t_final=None) -> dict:
+def outcomes_of(result: SimulationResult, *, tol: float, truth=None, t_final=None, names=None) -> dict:
     """The standard outcomes of one closed-loop run.
 
     ``truth``: the true value of the estimate compared (default ``result.theta_true``, the
     true value of ``theta_hat``); when it has the size of ``theta_used`` (and not of
     ``theta_hat``) the estimate compared is ``theta_used``. ``t_final``: the run is complete
     (its error and time to tolerance finite) when it reached it (default ``settings["t_final"]``).
+    ``names``: labels of the components (``error_<name>``; default ``0, 1, ...``).
     """
     truth = result.theta_true if truth is None else truth
     t_final = result.settings.get("t_final") if t_final is None else t_final
     out = {"status": int(result.status), "message": str(result.message or ""), "engine": str(result.engine or ""),
-           "stalled": bool(result.stalled)}
+           "stalled": bool(result.stalled), "nfev": int(result.nfev)}
     if truth is None:
-        out.update(error=math.nan, t_tol=math.nan, converged=False)
+        out.update(error=math.nan, t_tol=math.nan, converged=False, l1_error=math.nan)
     else:
         truth = np.asarray(truth, dtype=float).ravel()
         est = result.theta_hat
@@ -116,14 +128,40 @@ def outcomes_of(result: SimulationResult, *, tol: float, truth=None, t_final=Non
             est = result.theta_used
         if est.shape[1] != truth.size:
             raise ValueError(f"the true value has {truth.size} components, theta_hat {est.shape[1]}")
-        error, t_tol = _final_error(result.t, est, truth, tol, t_final)
-        out.update(error=error, t_tol=t_tol, converged=bool(math.isfinite(t_tol)))
+        error, t_tol, l1, final = _final_error(result.t, est, truth, tol, t_final)
+        out.update(error=error, t_tol=t_tol, converged=bool(math.isfinite(t_tol)), l1_error=l1)
+        labels = list(range(truth.size)) if names is None or len(names) != truth.size else list(names)
+        for i, c in enumerate(labels):
+            out[f"error_{c}"] = math.nan if final is None else float(final[i])
     delta = result.delta
-    out["min_delta"] = float(np.nanmin(delta)) if delta is not None and np.size(delta) and \
-        not np.all(np.isnan(delta)) else math.nan
+    has_delta = delta is not None and np.size(delta) and not np.all(np.isnan(delta))
+    out["min_delta"] = float(np.nanmin(delta)) if has_delta else math.nan
+    out["delta_final"] = float(np.asarray(delta)[-1]) if has_delta else math.nan
     u = np.abs(np.asarray(result.u, dtype=float))
     out["max_abs_u"] = float(np.nanmax(u)) if u.size and not np.all(np.isnan(u)) else math.nan
+    x = np.abs(np.asarray(result.x, dtype=float))
+    out["max_abs_x"] = float(np.nanmax(x)) if x.size and not np.all(np.isnan(x)) else math.nan
     return out
+
+
+def run_engines(engines: tuple, attempt):
+    """``attempt(engine)`` for each engine in turn until one runs the point; its result.
+
+    Whatever stops an engine that is not the last (an exception, a failed run) passes
+    the point to the next one; the last engine's failure is the outcome (or raises).
+    """
+    for k, engine in enumerate(engines):
+        last = k == len(engines) - 1
+        try:
+            r = attempt(engine)
+        except Exception:  # noqa: BLE001 -- "auto": whatever stops the compiled run, LSODA runs the point
+            if last:
+                raise
+            continue
+        if r.status < 0 and not last:
+            continue
+        return r
+    raise RuntimeError(f"no engine among {engines} ran the point")
 
 
 def noise_rms(example: str, t_final: float | None, n_points: int) -> list:
@@ -191,8 +229,8 @@ class ExampleRun:
             engines = ("fast", "scipy") if fast_ok else ("scipy",)
         else:
             engines = (s["engine"],)
-        truth = ex.theta
-        for k, engine in enumerate(engines):
+
+        def attempt(engine):
             opts = dict(kw)
             if engine == "scipy":
                 opts.setdefault("x_bound", ex.x_bound)
@@ -200,18 +238,10 @@ class ExampleRun:
                 opts.setdefault("atol", s["atol"])
                 if noise is not None:
                     opts["measurement_noise"] = noise
-            last = k == len(engines) - 1
-            try:
-                r = module.simulate(s["estimator"], engine=engine, t_final=t_final, n_points=int(s["n_points"]),
-                                    **opts)
-            except Exception:  # noqa: BLE001 -- "auto": whatever stops the compiled run, LSODA runs the point
-                if last:
-                    raise
-                continue
-            if r.status < 0 and not last:
-                continue
-            return outcomes_of(r, tol=self.tol, truth=truth, t_final=t_final)
-        raise RuntimeError(f"no engine among {engines} ran the point")
+            return module.simulate(s["estimator"], engine=engine, t_final=t_final, n_points=int(s["n_points"]),
+                                   **opts)
+
+        return outcomes_of(run_engines(engines, attempt), tol=self.tol, truth=ex.theta, t_final=t_final)
 
 
 class CallableRun:
@@ -256,6 +286,10 @@ class CallableRun:
 
 def make_runner(spec: SweepSpec, rms=None):
     """The run function of a spec (picklable: it is sent to the worker processes)."""
+    if spec.model is not None:
+        from .modelrun import ModelRun
+
+        return ModelRun(spec, rms)
     return ExampleRun(spec, rms) if spec.example is not None else CallableRun(spec)
 
 
