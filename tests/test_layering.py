@@ -76,7 +76,7 @@ for rank, units in enumerate([
         ["regression"],
         ["loop", "simulate", "results", "fast", "compiled"],
         ["identification", "symbolic", "modelfile", "examples", "robustness", "sweeps", "robots",
-         "pycontrol"],
+         "pycontrol", "warmup"],
         ["plotting"],
         ["cli", "__main__"]]):
     for u in units:

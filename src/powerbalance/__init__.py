@@ -20,13 +20,14 @@ from .model import Plant, PowerBalance
 from .regression import PBEP, SampledRegression, StandardLRE
 from .results import SimulationResult
 from .simulate import ClosedLoop, simulate
+from .warmup import warmup
 
 __version__ = "0.1.0"
 
 __all__ = [
     "AbstractEstimator", "CertaintyEquivalentController", "ClosedLoop", "GDEstimator", "GradientEstimator",
     "LTIFilter", "PBEP", "Plant", "PowerBalance", "SampledRegression", "SimulationResult", "StandardLRE", "adjugate",
-    "first_order", "simulate",
+    "first_order", "simulate", "warmup",
 ]
 
 # Symbolic front-end (issue 3, powerbalance.symbolic). sympy is imported on first use of these names.

@@ -14,7 +14,7 @@ import os
 
 import numpy as np
 
-__all__ = ["CACHE_FORMAT", "fingerprint", "generated_file"]
+__all__ = ["CACHE_FORMAT", "cache_root", "fingerprint", "generated_file"]
 
 
 def _code_key(code) -> str:
@@ -55,6 +55,15 @@ def fingerprint(obj) -> str:
 CACHE_FORMAT = "pbfast-4"
 
 
+def cache_root() -> str:
+    """The directory of the generated files: ``NUMBA_CACHE_DIR``'s ``powerbalance-fast/`` when that is set,
+    else ``~/.cache/powerbalance/fast`` (``XDG_CACHE_HOME`` honoured)."""
+    base = os.environ.get("NUMBA_CACHE_DIR")
+    if base:
+        return os.path.join(base, "powerbalance-fast")
+    return os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "powerbalance", "fast")
+
+
 def generated_file(src: str, globals_: dict) -> str | None:
     """Write the generated source to a file keyed by its content and its globals, for numba's disk cache.
 
@@ -79,9 +88,7 @@ def generated_file(src: str, globals_: dict) -> str | None:
                  *(f"{k}:{fingerprint(v)}" for k, v in sorted(globals_.items()))):
         h.update(part.encode())
         h.update(b"\0")
-    base = os.environ.get("NUMBA_CACHE_DIR")
-    root = (os.path.join(base, "powerbalance-fast") if base else
-            os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "powerbalance", "fast"))
+    root = cache_root()
     path = os.path.join(root, f"pbfast_{h.hexdigest()[:32]}.py")
     try:
         if not os.path.exists(path):

@@ -2,7 +2,8 @@
 
 ::
 
-    powerbalance reproduce circuit [--out DIR] [--json] [--engine scipy|fast] [--t-final T]
+    powerbalance reproduce circuit [--out DIR] [--json] [--engine auto|scipy|fast] [--t-final T]
+    powerbalance warmup [--quiet]
     powerbalance robustness circuit|ph [--out DIR] [--quick] [--json]
     powerbalance sweep CONFIG.toml [--executor local|processes|dask] [--scheduler ADDR] [--workers N]
                        [--out DIR] [--resume | --no-resume] [--json] [--no-figures]
@@ -114,8 +115,9 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("example", choices=sorted(EXAMPLES), help="circuit (§5.2, Figs. 2-5) or ph (§5.1)")
     rep.add_argument("--out", type=Path, default=None, metavar="DIR", help="output directory (default ./out/<example>)")
     rep.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
-    rep.add_argument("--engine", choices=("scipy", "fast"), default="scipy",
-                     help="integrator: scipy LSODA (default) or the compiled loop")
+    rep.add_argument("--engine", choices=("auto", "scipy", "fast"), default=None,
+                     help="integrator: auto (default: the compiled loop when it is compiled on this machine, "
+                          "else scipy LSODA), scipy or fast (the compiled loop)")
     rep.add_argument("--t-final", type=_positive_float, default=None, metavar="T",
                      help="simulated time in seconds (default: the example's, 20 s)")
     rob = sub.add_parser("robustness", help="convergence region and noise study of every estimator",
@@ -171,7 +173,17 @@ def _parser() -> argparse.ArgumentParser:
                      help="keep the runs already in DIR (default) or start over")
     swp.add_argument("--json", action="store_true", help="print the summary as JSON; no progress bar")
     swp.add_argument("--no-figures", action="store_true", help="do not write the figures")
+    wrm = sub.add_parser("warmup", help="compile the compiled engine's driver now (once per installation)",
+                         description="Compile (or load from the cache) the compiled engine's driver, so that "
+                                     "simulate's default engine uses it from the first call.")
+    wrm.add_argument("--quiet", action="store_true", help="no messages")
     return parser
+
+
+def _warmup(args) -> int:
+    from .warmup import main as warmup_main
+
+    return warmup_main(["--quiet"] if args.quiet else [])
 
 
 def _positive_int(text: str) -> int:
@@ -195,7 +207,7 @@ def main(argv=None) -> int:
         parser.print_help(sys.stderr)
         return 2
     handlers = {"robustness": _robustness, "reproduce": _reproduce, "identify": _identify, "make-log": _make_log,
-                "sweep": _sweep}
+                "sweep": _sweep, "warmup": _warmup}
     try:
         return handlers[args.command](args)
     except BrokenPipeError:   # e.g. `powerbalance identify ... | head`: the reader has gone, nothing to report
@@ -246,10 +258,12 @@ def _run(module, scheme: str, engine: str, t_final):
 
 def _reproduce(args) -> int:
     from .examples import EXAMPLES
+    from .simulate import default_engine
 
     start = time.perf_counter()
     out = _output_dir(args.out, args.example)
     module = EXAMPLES[args.example]
+    args.engine = args.engine or default_engine()
     results, walls = {}, {}
     for scheme in ("gd", "gradient"):
         results[scheme], walls[scheme] = _run(module, scheme, args.engine, args.t_final)

@@ -54,6 +54,7 @@ import numpy as np
 
 from .diagnostics import StalledEstimatorWarning
 from .examples import EXAMPLES
+from .sweeps.runs import time_to_tolerance
 
 __all__ = ["GRIDS", "FILTERS", "ESTIMATOR_NAMES", "DEFAULT_ESTIMATORS", "StudyConfig", "grid_starts",
            "time_to_tolerance", "run_start", "convergence_study", "noise_study", "robustness_study", "markdown",
@@ -150,16 +151,6 @@ def grid_starts(example: str, grid: str, n: int) -> list[dict]:
     return starts
 
 
-def time_to_tolerance(t, err, tol) -> float:
-    """First time after which ``err <= tol`` holds until the end (inf if ``err[-1] > tol``)."""
-    bad = np.nonzero(~(np.asarray(err) < tol))[0]
-    if bad.size == 0:
-        return float(t[0])
-    if bad[-1] == len(err) - 1:
-        return float("inf")
-    return float(t[bad[-1] + 1])
-
-
 def _engine(example: str, name: str, cfg: StudyConfig, engines=None) -> str:
     """The sweep's ``engine`` for the engines tried in order (default ``cfg.engines`` the example allows)."""
     if engines is None:
@@ -189,12 +180,15 @@ def _grid_spec(example, name, starts, cfg, engine, label, **options) -> dict:
 
 
 def _store(out, legacy_file):
-    """Where a study keeps its sweeps: ``out``, or the path of the former JSON file without its suffix."""
+    """Where a study keeps its sweeps: ``out``, or the directory at the path of the former JSON file.
+
+    (A JSON file of the former format found there is left alone: the sweeps go to ``<path>.sweeps``.)
+    """
     if out is not None:
         return Path(out)
     if legacy_file is not None:
         p = Path(legacy_file)
-        return p.with_suffix("") if p.suffix else p.with_name(p.name + ".sweeps")
+        return p.with_name(p.name + ".sweeps") if p.is_file() else p
     return None
 
 
@@ -277,8 +271,8 @@ def convergence_study(example: str, grid: str, cfg: StudyConfig | None = None, p
     dimension over the starts). ``out``: a directory where the sweeps are kept (one
     sweep directory per estimator and configuration): every finished run is committed
     atomically and read back on a re-run, so an interrupted grid resumes where it
-    stopped. ``runs_file`` (the former JSON file of the runs) stands for the directory of
-    that name without its suffix.
+    stopped. ``runs_file``: the former name of ``out`` (the runs were a JSON file; now the
+    sweeps' directory is at that path).
     """
     cfg = StudyConfig() if cfg is None else cfg
     module = _module(example)
@@ -319,8 +313,8 @@ def noise_study(example: str, cfg: StudyConfig | None = None, progress=None, row
     can make a certainty-equivalent loop unstable. Each (filter, estimator) is one
     :func:`powerbalance.sweep` over the SNRs and the seeds, with the noise scale of the
     noise-free G+D run below (``noise_rms``). ``out``: a directory where the sweeps are
-    kept (every finished run committed, read back on a re-run); ``rows_file`` (the
-    former JSON file of the rows) stands for the directory of that name without its suffix.
+    kept (every finished run committed, read back on a re-run); ``rows_file``: the former
+    name of ``out`` (the rows were a JSON file; now the sweeps' directory is at that path).
     """
     from .sweeps import STATUS_RAISED
 

@@ -33,10 +33,10 @@ in place of the controller; the estimator still runs, the input ignores it.
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import numpy as np
-from scipy.integrate import BDF, DOP853, LSODA, RK23, RK45, OdeSolver, Radau, solve_ivp
 
 from ._validation import bound_arg, integer_arg, max_step_arg, output_times, positive_scalar, reject_unknown, tolerance_arg
 from .control import CertaintyEquivalentController
@@ -51,7 +51,6 @@ from .results import STATUS_INTEGRATOR, STATUS_NONFINITE, SimulationResult
 __all__ = ["ClosedLoop", "simulate"]
 
 _EXPLICIT = {"RK45", "RK23", "DOP853"}
-_SCIPY_METHODS = {"RK23": RK23, "RK45": RK45, "DOP853": DOP853, "Radau": Radau, "BDF": BDF, "LSODA": LSODA}
 _STIFF = ("LSODA", "Radau", "BDF")
 _METHOD_NAMES = _STIFF + ("RK45", "RK23", "DOP853")
 
@@ -61,7 +60,7 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
              atol: float | None = None, max_step: float = np.inf, allow_explicit: bool = False,
              theta_true_estimate=None, settings: dict | None = None, measurement_noise=None,
              noisy_control: bool = False, stall: StallCriterion | None = StallCriterion(),
-             x_bound: float | None = None, max_nfev: int = 1_000_000, engine: str = "scipy",
+             x_bound: float | None = None, max_nfev: int = 1_000_000, engine: str | None = None,
              **kwargs) -> SimulationResult:
     """Simulate the adaptive closed loop of Proposition 3 in continuous time.
 
@@ -89,8 +88,15 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
         Output times: finite, strictly increasing, inside ``[0, t_final]``
         (default ``n_points`` equally spaced points on ``[0, t_final]``).
     n_points : int >= 2
-    engine : {"scipy", "fast"}
-        ``"scipy"`` (default): ``solve_ivp`` on :meth:`ClosedLoop.rhs`, any
+    engine : {"auto", "scipy", "fast"}, optional
+        ``"auto"`` (the default, unless the environment variable
+        ``POWERBALANCE_ENGINE`` names another): the compiled engine when it
+        supports the loop and its driver is compiled on this machine
+        (:mod:`powerbalance.compiled.warm`), scipy otherwise -- then the
+        driver is compiled in a background process for later runs;
+        ``settings["engine"]`` says which ran and ``settings["engine_reason"]``
+        why. Options of one engine only select it. ``"scipy"``:
+        ``solve_ivp`` on :meth:`ClosedLoop.rhs`, any
         estimator, input and option; ``"fast"``: the compiled engine
         (:func:`powerbalance.compiled.api.simulate_fast`; numba-compilable
         functions, closed loop, no measurement noise or ``x_bound``), whose
@@ -156,6 +162,15 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
     off the trajectory: the run continues, ``settings["nonfinite_restarts"]``
     counts the restarts).
     """
+    if engine is None:
+        engine = default_engine()
+    if engine == "auto":
+        return _simulate_auto(plant, regression, estimator, controller, theta=theta, x0=x0, t_final=t_final,
+                              sources=sources, t_eval=t_eval, n_points=n_points, method=method, rtol=rtol, atol=atol,
+                              max_step=max_step, allow_explicit=allow_explicit,
+                              theta_true_estimate=theta_true_estimate, settings=settings,
+                              measurement_noise=measurement_noise, noisy_control=noisy_control, stall=stall,
+                              x_bound=x_bound, max_nfev=max_nfev, **kwargs)
     if engine == "fast":
         from .compiled.api import simulate_fast
 
@@ -173,7 +188,9 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
         attach_stall_report(result, estimator, stall, stacklevel=3)
         return result
     if engine != "scipy":
-        raise ValueError(f"engine: expected 'scipy' or 'fast', got {engine!r}")
+        raise ValueError(f"engine: expected 'auto', 'scipy' or 'fast', got {engine!r}"
+                         + (f" (from the environment variable {ENV_ENGINE})" if engine == os.environ.get(ENV_ENGINE)
+                            else ""))
     reject_unknown("simulate", kwargs)
     method = "LSODA" if method is None else method
     rtol = 1e-9 if rtol is None else rtol
@@ -187,7 +204,7 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
         if method in _EXPLICIT and not allow_explicit:
             raise ValueError(f"method: {method!r} is explicit and the adaptive loop is stiff (estimator modes up to "
                              "gamma_g*|Omega|^2); expected 'LSODA', 'Radau' or 'BDF', or pass allow_explicit=True")
-    elif not (isinstance(method, type) and issubclass(method, OdeSolver)):
+    elif not (isinstance(method, type) and issubclass(method, _scipy_integrate().OdeSolver)):
         raise TypeError(f"method: expected one of {', '.join(map(repr, _STIFF))} or a scipy OdeSolver subclass, "
                         f"got {type(method).__name__}")
     rtol = tolerance_arg("rtol", rtol, 100 * np.finfo(float).eps)
@@ -255,9 +272,74 @@ _MAX_RESTARTS = 200
 _NONFINITE_RTOL = 1e-9
 
 
+#: environment variable naming the default engine ("auto", "scipy" or "fast")
+ENV_ENGINE = "POWERBALANCE_ENGINE"
+#: options only the compiled engine has: giving one selects it under engine="auto"
+_FAST_OPTIONS = ("dt", "first_step", "min_step", "corr_tol", "max_steps", "scheme")
+
+
+def default_engine() -> str:
+    """The engine of a call that names none: ``POWERBALANCE_ENGINE`` if set, else ``"auto"``."""
+    return os.environ.get(ENV_ENGINE) or "auto"
+
+
+def _auto_choice(controller, method, measurement_noise, noisy_control, x_bound, allow_explicit, max_nfev, kwargs):
+    """``(engine, reason)`` of ``engine="auto"`` before trying the compiled build (see :func:`simulate`)."""
+    from .compiled import warm
+    from .control import DynamicController
+
+    scipy_only = [name for name, given in (("measurement_noise", measurement_noise is not None),
+                                           ("noisy_control", noisy_control), ("x_bound", x_bound is not None),
+                                           ("allow_explicit", allow_explicit), ("max_nfev", max_nfev != 1_000_000),
+                                           ("method", method is not None and (not isinstance(method, str)
+                                                                              or method in _METHOD_NAMES)))
+                  if given]
+    fast_only = [k for k in _FAST_OPTIONS if k in kwargs]
+    if fast_only and not scipy_only:
+        return "fast", f"option {fast_only[0]!r} is the compiled engine's"
+    if scipy_only:
+        return "scipy", f"option {scipy_only[0]!r} is the scipy engine's"
+    if isinstance(controller, DynamicController):
+        return "scipy", "the compiled engine has no dynamic controllers"
+    if not warm.driver_ready():
+        return "scipy", ("the compiled driver is not compiled on this machine yet; compiling it in the "
+                         f"background: {warm.start_background_warmup()}")
+    return "fast", "the compiled driver is ready"
+
+
+def _simulate_auto(plant, regression, estimator, controller, *, settings, method, measurement_noise, noisy_control,
+                   x_bound, allow_explicit, max_nfev, **options):
+    """:func:`simulate` with ``engine="auto"``: the choice of :func:`_auto_choice`, then scipy if the compiled
+    engine refuses the loop (:class:`~powerbalance.compiled.status.FastCompileError`)."""
+    from .compiled.status import FastCompileError
+
+    kwargs = {k: v for k, v in options.items() if k in _FAST_OPTIONS}
+    engine, reason = _auto_choice(controller, method, measurement_noise, noisy_control, x_bound, allow_explicit,
+                                  max_nfev, kwargs)
+    common = dict(options, method=method, measurement_noise=measurement_noise, noisy_control=noisy_control,
+                  x_bound=x_bound, allow_explicit=allow_explicit, max_nfev=max_nfev)
+    if engine == "fast" and not kwargs:
+        try:
+            return simulate(plant, regression, estimator, controller, engine="fast",
+                            settings=dict(settings or {}, engine_requested="auto", engine_reason=reason), **common)
+        except FastCompileError as exc:
+            engine, reason = "scipy", f"the compiled engine cannot run this loop: {exc}"
+    return simulate(plant, regression, estimator, controller, engine=engine,
+                    settings=dict(settings or {}, engine=engine, engine_requested="auto", engine_reason=reason),
+                    **common)
+
+
+def _scipy_integrate():
+    """``scipy.integrate``, imported on the first scipy-engine run (0.3 s of imports the compiled engine does
+    not need)."""
+    import scipy.integrate
+
+    return scipy.integrate
+
+
 def _guarded(method, holder: dict):
     """``method``'s solver class whose step fails cleanly (instead of raising) on a non-finite field."""
-    base = _SCIPY_METHODS[method] if isinstance(method, str) else method  # subclassing: OdeSolver's documented API
+    base = getattr(_scipy_integrate(), method) if isinstance(method, str) else method  # OdeSolver's documented API
 
     class Guarded(base):
         def __init__(self, *args, **kwargs):
@@ -301,8 +383,9 @@ def _integrate(loop: ClosedLoop, s0, t_final, t_eval, method, options, events, m
             opts["first_step"] = min(0.25 * gap, t_bound - t0)
         bad = None
         try:
-            sol = solve_ivp(loop.rhs, (t0, t_bound), y0, method=_guarded(method, holder), t_eval=te, events=events,
-                            **opts)
+            sol = _scipy_integrate().solve_ivp(loop.rhs, (t0, t_bound), y0, method=_guarded(method, holder),
+                                               t_eval=te, events=events,
+                                               **opts)
         except _NonFiniteSignal as exc:   # in the solver's set-up (first evaluations)
             sol, bad = None, exc
         except _LoopShapeError as exc:

@@ -8,6 +8,7 @@ import numpy as np
 from numba import njit, typeof, types
 from numba.core.errors import NumbaExperimentalFeatureWarning
 
+from . import warm as _warm
 from .first_stage import _delta_calY, _first_stage_step, _radau_work
 from .jit import _FASTMATH, _hot
 from .kernels import _dense, _dense_prepare, _lagrange_first, _newton_eval
@@ -386,5 +387,8 @@ def _driver():
                 warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
                 _LOOP_DISPATCHER.append(njit(sig, cache=True, error_model="numpy", fastmath=_FASTMATH,
                                              _nrt=False)(_loop))
-        return _LOOP_DISPATCHER[0](t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, *rest, *work)
+        status = _LOOP_DISPATCHER[0](t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, *rest, *work)
+        if not _warm._LOADED:
+            _warm.mark_driver_ready(_LOOP_DISPATCHER[0])
+        return status
     return run

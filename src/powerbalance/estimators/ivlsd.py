@@ -157,7 +157,6 @@ from typing import Callable
 
 import numpy as np
 from numba import njit
-from scipy.integrate import solve_ivp
 
 from .._validation import as_sources, as_vector, nonnegative_scalar, positive_scalar, reject_unknown
 from . import _kernels as K
@@ -447,6 +446,8 @@ class IVLSDEstimator(MixingEstimator):
         def field(tt, s):
             dxa, dza, _ = self._aux_field(tt, s[:nx], s[nx:], th_m)
             return np.concatenate([dxa, dza])
+
+        from scipy.integrate import solve_ivp   # here: 0.3 s of imports no other estimator needs
 
         sol = solve_ivp(field, (t, t + dt), s0, method="Radau", rtol=1e-8, atol=1e-10)
         if not sol.success:

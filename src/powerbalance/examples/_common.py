@@ -12,6 +12,7 @@ from ..control import CertaintyEquivalentController
 from ..diagnostics import StallCriterion
 from ..estimators import (DREMEstimator, GDEstimator, GradientEstimator, IVLSDEstimator, LSDEstimator,
                           NormalizedGDEstimator)
+from ..simulate import default_engine
 from ..simulate import simulate as _simulate
 
 #: Estimator names accepted by :meth:`Example.simulate`; ``"default"`` selects ``Example.default_estimator``
@@ -206,7 +207,7 @@ class Example:
         return reg, est, ctrl, truth, settings
 
     def simulate(self, estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta_g0=None, lam=None,
-                 engine: str = "scipy", method: str | None = None, rtol: float | None = None,
+                 engine: str | None = None, method: str | None = None, rtol: float | None = None,
                  atol: float | None = None, dt: float | None = None, n_points: int = 2001,
                  measurement_noise=None, noisy_control: bool = False,
                  stall: StallCriterion | None = StallCriterion(), x_bound: float | None = None, **gains):
@@ -226,6 +227,7 @@ class Example:
         ``noisy_control``, ``x_bound`` (scipy only) and ``stall`` are those of :func:`powerbalance.simulate`.
         """
         noisy = measurement_noise is not None
+        engine = default_engine() if engine is None else engine
         if engine == "fast" and self.resolve(estimator, noisy=noisy) == "ivlsd":
             raise ValueError("engine: 'fast' has no compiled IV-LS+D (its auxiliary model runs in Python); "
                              "use engine='scipy' for estimator 'ivlsd'"

@@ -264,7 +264,7 @@ EXAMPLE = Example(
 
 
 def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta_g0=None, lam=None,
-             engine: str = "scipy", **kwargs):
+             engine: str | None = None, **kwargs):
     """Closed-loop run of the circuit with the G+D (``"gd"``) or the gradient (``"gradient"``) scheme.
 
     Defaults reproduce the paper's Figs. 2-5 (see the module docstring).
@@ -284,8 +284,10 @@ def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta
         for the gradient, default 0.
     theta_g0 : array_like (3,), default 0 (G+D, normalised G+D, LS+D)
     lam : float or filter, default 10 (``"ivlsd"``: ``F2' = 25/(p+5)^2``, :data:`IVLSD_FILTER`)
-    engine : {"scipy", "fast"}
-        ``"fast"`` does not run ``"ivlsd"`` (ValueError).
+    engine : {"auto", "scipy", "fast"}, optional
+        Default ``"auto"`` (see :func:`powerbalance.simulate`): the compiled engine
+        when its driver is compiled on this machine, else scipy; ``"fast"`` does
+        not run ``"ivlsd"`` (ValueError), ``"auto"`` runs it with scipy.
     **kwargs
         Gains (``gamma``, ``gamma_g``, ``T``, ``P``, ``f0``, ``beta``, ``a``, ``mu``,
         ``scale``, ``projection``, and IV-LS+D's ``T_span``, ``c_max``, ``tau_m``, ... as the

@@ -132,7 +132,7 @@ def example() -> Example:
 
 
 def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta_g0=None, lam=None,
-             engine: str = "scipy", **kwargs):
+             engine: str | None = None, **kwargs):
     """Closed-loop run of the motor-pendulum with the G+D (``"gd"``) or the gradient (``"gradient"``) scheme.
 
     Parameters
@@ -143,7 +143,7 @@ def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta
     theta0 : array_like (3,), default (0.7, 0.45, 1)
     theta_g0 : array_like (3,), default 0
     lam : float or filter, default 10
-    engine : {"scipy", "fast"}
+    engine : {"auto", "scipy", "fast"}, optional (default "auto", see :func:`powerbalance.simulate`)
     **kwargs : gains and integrator options
 
     Returns

@@ -135,7 +135,7 @@ def example() -> Example:
 
 
 def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta_g0=None, lam=None,
-             engine: str = "scipy", **kwargs):
+             engine: str | None = None, **kwargs):
     """Closed-loop run of the two-link arm with the G+D scheme (``"gd"``; the standard scheme does not exist).
 
     Parameters
@@ -146,7 +146,7 @@ def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta
     theta0 : array_like (2,), default (0.3, 0.1)
     theta_g0 : array_like (3,), default 0
     lam : float or filter, default 10
-    engine : {"scipy", "fast"}
+    engine : {"auto", "scipy", "fast"}, optional (default "auto", see :func:`powerbalance.simulate`)
     **kwargs : gains and integrator options (see :func:`powerbalance.examples.circuit.simulate`)
 
     Returns

@@ -219,7 +219,7 @@ EXAMPLE = Example(
 
 
 def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta_g0=None, lam=None,
-             engine: str = "scipy", **kwargs):
+             engine: str | None = None, **kwargs):
     """Closed-loop run of §5.1 with the G+D (``"gd"``) or gradient (``"gradient"``) scheme.
 
     Parameters
@@ -235,8 +235,10 @@ def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta
         gradient, default (4, 16).
     theta_g0 : array_like (2,), default 0 (G+D only)
     lam : float or filter, default 10
-    engine : {"scipy", "fast"}
-        ``"fast"`` does not run ``"ivlsd"`` (ValueError).
+    engine : {"auto", "scipy", "fast"}, optional
+        Default ``"auto"`` (see :func:`powerbalance.simulate`): the compiled engine
+        when its driver is compiled on this machine, else scipy; ``"fast"`` does
+        not run ``"ivlsd"`` (ValueError), ``"auto"`` runs it with scipy.
     **kwargs
         Gains and integrator options, as for :func:`powerbalance.examples.circuit.simulate`.
 

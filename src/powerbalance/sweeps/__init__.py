@@ -22,7 +22,8 @@ Modules, one concept each: :mod:`.spec` (the specification and its checks), :mod
 examples and run functions), :mod:`.modelspec` (what a model file gives and the sweep
 adds) and :mod:`.modelrun` (a model file's run), :mod:`.executors` (local, processes,
 dask), :mod:`.storage` (the output directory, fragments, Parquet, the Dataset),
-:mod:`.core` (:func:`sweep`), :mod:`.figures` (the report). Needs the ``sweep`` extra (xarray, dask.distributed, tqdm, pyarrow).
+:mod:`.core` (:func:`sweep`), :mod:`.figures` (the report). Needs the ``sweep`` extra
+(xarray, dask.distributed, tqdm, pyarrow).
 """
 
 from .core import sweep

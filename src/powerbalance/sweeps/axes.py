@@ -301,7 +301,8 @@ class _Coords(dict):
     def __setitem__(self, name, value):
         if name in self:
             raise SpecError(f"axes: two coordinates are named {name!r} (a vector axis names its components "
-                            f"<axis>_0, <axis>_1, ... or <axis>_<name>; a zip group names its dimension); rename an axis or the group")
+                            f"<axis>_0, <axis>_1, ... or <axis>_<name>; a zip group names its dimension); "
+                            f"rename an axis or the group")
         super().__setitem__(name, value)
 
 

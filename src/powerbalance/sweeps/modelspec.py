@@ -102,13 +102,13 @@ def load_cached(path, sha256: str | None = None):
 
 def model_arguments(params: list, states: list) -> set:
     """Names a model run takes: its arguments, every PBEP estimator's gains, components ``theta.<name>``, noise."""
+    import inspect
+
     from .. import estimators as E
     from .spec import EXAMPLE_SETTINGS, NOISE_AXES
 
     names = set(_RUN_ARGS) | set(NOISE_AXES) | set(EXAMPLE_SETTINGS)
     for cls in (E.GDEstimator, E.LSDEstimator, E.DREMEstimator, E.NormalizedGDEstimator):
-        import inspect
-
         names |= set(inspect.signature(cls).parameters) - set(_NOT_GAINS)
     for vec, role in VECTOR_ARGS.items():
         names |= {f"{vec}.{n}" for n in (params if role == "params" else states)}
@@ -194,7 +194,7 @@ class ModelSetup:
     # ------------------------------------------------------------------ building
 
     @classmethod
-    def from_spec(cls, spec) -> "ModelSetup":
+    def from_spec(cls, spec) -> ModelSetup:
         if not isinstance(spec.model, (str, Path)):
             raise SpecError(f"model: expected the path of a model file (TOML), got {spec.model!r}")
         path = Path(spec.model).expanduser()
@@ -293,7 +293,7 @@ class ModelSetup:
             raise SpecError(f"params: {clash[0]!r} is a setting of the spec; give it at the top level or as an axis")
         given = set(spec.axes) | set(spec.params)
         for vec in VECTOR_ARGS:
-            comps = [n for n in self.names_of(vec) if f"{vec}.{n}" in given]
+            comps = [n for n in self.names_of(vec) if f"{vec}.{n}" in spec.axes]
             if vec in spec.axes and comps:
                 raise SpecError(f"axes: {vec!r} and {vec}.{comps[0]} both set {vec}'s component {comps[0]!r}")
             if vec in spec.axes and any(f"{vec}.{c}" in spec.params for c in self.names_of(vec)):
@@ -304,9 +304,9 @@ class ModelSetup:
                                                  "parameter" if VECTOR_ARGS[vec] == "params" else "state")
         missing = [n for n in self.params if "theta" not in given and f"theta.{n}" not in given]
         if missing:
+            table = ", ".join(f"{p} = ..." for p in self.params)
             raise SpecError(f"theta: missing true value(s) of {', '.join(map(repr, missing))} (a model file holds no "
-                            f"parameter values): give [params] theta = {{ {', '.join(f'{p} = ...' for p in self.params)}"
-                            f" }}, or an axis theta / theta.<name>")
+                            f"parameter values): give [params] theta = {{ {table} }}, or an axis theta / theta.<name>")
         if self.T is None and "T" not in given:
             raise SpecError(f"T: the model's G(theta) has no entry equal to each parameter ({', '.join(self.params)}), "
                             f"so there is no default T; give T (q x p) and P with T G(theta) monotone (A4, see "

@@ -4,7 +4,7 @@ Outcomes of every run (:data:`OUTCOMES`, their types and the value of a run that
 has not been done):
 
 ``converged``  ``|theta_hat - theta|_1 < tol`` holds from some time on until ``t_final``
-               (:func:`powerbalance.robustness.time_to_tolerance`); for the gradient scheme the
+               (:func:`time_to_tolerance`); for the gradient scheme the
                error is that of the recovered ``theta`` the controller uses
 ``error``      final max-norm error ``max_i |theta_hat_i(t_final) - theta_i|`` (inf when the run
                stopped before ``t_final``)
@@ -46,7 +46,7 @@ from ..results import SimulationResult
 from .spec import EXAMPLE_SETTINGS, NOISE_AXES, SweepSpec, point_seed
 
 __all__ = ["OUTCOMES", "STATUS_RAISED", "STATUS_NOT_RUN", "ExampleRun", "CallableRun", "make_runner", "run_point",
-           "run_chunk", "run_engines", "outcomes_of", "example_arguments", "callable_arguments", "noise_rms"]
+           "run_chunk", "run_engines", "outcomes_of", "time_to_tolerance", "example_arguments", "callable_arguments", "noise_rms"]
 
 #: A run function raised (its exception is the message); the sweep goes on.
 STATUS_RAISED = -99
@@ -95,9 +95,17 @@ def callable_arguments(fn) -> tuple[set, list, bool]:
     return accepted, required, var_kw
 
 
-def _final_error(t, est, truth, tol, t_final):
-    from ..robustness import time_to_tolerance
+def time_to_tolerance(t, err, tol) -> float:
+    """First time after which ``err <= tol`` holds until the end (inf if ``err[-1] > tol``)."""
+    bad = np.nonzero(~(np.asarray(err) < tol))[0]
+    if bad.size == 0:
+        return float(t[0])
+    if bad[-1] == len(err) - 1:
+        return float("inf")
+    return float(t[bad[-1] + 1])
 
+
+def _final_error(t, est, truth, tol, t_final):
     err1 = np.abs(est - truth).sum(axis=1)
     complete = t_final is None or t[-1] >= t_final * (1 - 1e-9)
     if not complete or not np.all(np.isfinite(est[-1])):

@@ -1,0 +1,121 @@
+"""Whether the compiled driver is compiled on this machine, and its compilation in the background.
+
+The compiled engine's driver (:func:`.driver._loop`) is compiled once per
+machine and installation (40-50 s, then kept in numba's disk cache); loading
+it from the cache takes ~0.1 s. ``simulate(engine="auto")`` (the default)
+uses the compiled engine only when the driver is ready -- loaded in this
+process, or compiled before with the same sources, numba and Python
+(:func:`driver_ready`, a marker file next to the generated model files) --
+and otherwise runs scipy's integrator and starts the compilation in a
+detached, low-priority process (:func:`start_background_warmup`), so that a
+later process finds it ready. ``POWERBALANCE_WARMUP=0`` turns the background
+compilation off; ``powerbalance warmup`` (or :func:`powerbalance.warmup`)
+compiles in the foreground.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import time
+
+from .._gencache import CACHE_FORMAT, cache_root
+
+__all__ = ["driver_ready", "mark_driver_ready", "marker_path", "start_background_warmup", "warmup_enabled"]
+
+#: environment variable: "0", "false", "no" or "off" disables the background compilation
+ENV_WARMUP = "POWERBALANCE_WARMUP"
+#: a lock younger than this (seconds) means a warm-up is running: none is started beside it
+_LOCK_TTL = 900.0
+#: set by the driver once its compiled entry is loaded in this process
+_LOADED: list = []
+
+
+def _sources_key() -> str:
+    """Versions, the package's location and the stamp of every source file of the package (an edit anywhere
+    may change what numba compiles into the driver; numba's own cache is keyed on the same stamps)."""
+    import numba
+    import numpy
+
+    pkg = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    h = hashlib.sha256()
+    for part in (CACHE_FORMAT, sys.version, numba.__version__, numpy.__version__, pkg,
+                 os.environ.get("NUMBA_OPT", ""), os.environ.get("NUMBA_CACHE_DIR", "")):
+        h.update(part.encode() + b"\0")
+    for base, dirs, files in sorted(os.walk(pkg)):
+        dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+        for f in sorted(files):
+            if f.endswith(".py"):
+                st = os.stat(os.path.join(base, f))
+                h.update(f"{os.path.relpath(os.path.join(base, f), pkg)}:{st.st_mtime_ns}:{st.st_size}\0".encode())
+    return h.hexdigest()[:32]
+
+
+def marker_path() -> str:
+    """The file whose existence says the driver was compiled (and cached) with these sources."""
+    return os.path.join(cache_root(), f"driver-{_sources_key()}.ok")
+
+
+def driver_ready() -> bool:
+    """Whether running the compiled engine now costs no driver compilation (loaded, or in the disk cache)."""
+    return bool(_LOADED) or os.path.exists(marker_path())
+
+
+def mark_driver_ready(dispatcher) -> None:
+    """Record that the driver is loaded in this process and, when numba cached it on disk, on this machine."""
+    _LOADED.append(True)
+    stats = getattr(dispatcher, "stats", None)
+    cache_dir = getattr(stats, "cache_path", None)
+    if not (cache_dir and os.path.isdir(cache_dir)):
+        return              # numba could not cache it: every process compiles, so claim nothing on disk
+    from ..io import write_atomic
+
+    try:
+        path = marker_path()
+        if not os.path.exists(path):
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            write_atomic(path, b"")
+    except OSError:
+        pass
+
+
+def warmup_enabled() -> bool:
+    """Whether background compilation is allowed (``POWERBALANCE_WARMUP`` not set to 0/false/no/off)."""
+    return os.environ.get(ENV_WARMUP, "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+def start_background_warmup() -> str:
+    """Start compiling the driver in a detached, low-priority process, unless one is running.
+
+    Returns a short description for the run's ``settings`` ("started (pid N)", "running", "disabled", or
+    why it could not start). The child runs ``python -m powerbalance.warmup --quiet`` with this environment.
+    """
+    if not warmup_enabled():
+        return f"disabled ({ENV_WARMUP}=0)"
+    lock = marker_path()[:-3] + ".lock"
+    try:
+        os.makedirs(os.path.dirname(lock), exist_ok=True)
+        try:
+            if time.time() - os.stat(lock).st_mtime < _LOCK_TTL:
+                return "running (another process)"
+            os.unlink(lock)                     # stale: its process died
+        except FileNotFoundError:
+            pass
+        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return "running (another process)"
+    except OSError as exc:
+        return f"not started ({exc.strerror or exc})"
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "powerbalance.warmup", "--quiet", "--lock", lock],
+                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                start_new_session=True, close_fds=True)
+    except OSError as exc:
+        os.close(fd)
+        os.unlink(lock)
+        return f"not started ({exc.strerror or exc})"
+    os.write(fd, str(proc.pid).encode())
+    os.close(fd)
+    return f"started (pid {proc.pid})"
