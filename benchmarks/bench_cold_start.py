@@ -1,11 +1,24 @@
-"""Cold start of the paper's circuit (G+D, 20 s), each in a fresh process: scipy engine, fast engine with an empty
-numba cache, and fast engine for a model seen before (same cache directory).
+"""Cold start of the paper's circuit (G+D, 20 s), each configuration in a fresh process, against the plain script.
 
 Usage::
 
-    python benchmarks/bench_cold_start.py [--repeat 3]
+    python benchmarks/bench_cold_start.py [--repeat 5] [--empty-cache] [--out FILE]
 
-Prints JSON: per configuration the import time, the first call and a second (warm) call, medians over repeats.
+Configurations (interleaved, medians over ``--repeat`` rounds):
+
+* ``plain script``: ``bench_closed_loop.user_script`` (numpy + ``solve_ivp`` LSODA, rtol 1e-9, atol 1e-9),
+  what a user writes instead of the library;
+* ``default call``: ``circuit.simulate("gd")`` -- the README's call, ``engine="auto"`` -- on a machine whose
+  compiled driver is ready (the cache directory filled once, as after the first run or ``powerbalance warmup``);
+* ``scipy engine``: ``circuit.simulate("gd", engine="scipy")``, same cache directory;
+* ``fast engine``: ``circuit.simulate("gd", engine="fast")``, same cache directory.
+
+With ``--empty-cache``, once each in an empty numba cache directory: the default call (auto -> scipy, background
+compilation off so that it does not share the cores with the measurement) and ``engine="fast"`` (the driver and
+model compiled in the process: the cost of the first compiled run on a fresh install), with its CPU time.
+
+Each process makes one call. Each row: ``total_s`` (the whole process, interpreter start to exit, measured by the
+parent), ``import_s`` and ``first_s`` (inside the process); warm calls are measured by ``bench_engines.py``.
 """
 
 from __future__ import annotations
@@ -13,38 +26,74 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
+import time
 
-CODE = ("import json, time; t0 = time.perf_counter(); from powerbalance.examples import circuit; "
-        "t1 = time.perf_counter(); r = circuit.simulate('gd', engine='{engine}'); t2 = time.perf_counter(); "
-        "circuit.simulate('gd', engine='{engine}'); t3 = time.perf_counter(); "
-        "print(json.dumps(dict(import_s=t1 - t0, first_s=t2 - t1, warm_s=t3 - t2, "
-        "theta=r.theta_hat[-1].tolist())))")
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+LIB = ("import json, time; t0 = time.perf_counter(); from powerbalance.examples import circuit; "
+       "t1 = time.perf_counter(); r = circuit.simulate('gd'{opt}); t2 = time.perf_counter(); "
+       "print(json.dumps(dict(import_s=t1 - t0, first_s=t2 - t1, engine=r.settings['engine'], "
+       "theta=r.theta_hat[-1].tolist())))")
+PLAIN = ("import json, time; t0 = time.perf_counter(); import numpy as np; from scipy.integrate import solve_ivp; "
+         "import bench_closed_loop as B; t1 = time.perf_counter(); sol = B.user_script(1e-9); "
+         "t2 = time.perf_counter(); "
+         "print(json.dumps(dict(import_s=t1 - t0, first_s=t2 - t1, engine='plain', "
+         "theta=sol.y[18:20, -1].tolist())))")
+CONFIGS = {"plain script": (PLAIN, ""), "default call": (LIB, ""), "scipy engine": (LIB, ", engine='scipy'"),
+           "fast engine": (LIB, ", engine='fast'")}
 
 
-def run(engine: str, cache: str) -> dict:
-    env = dict(os.environ, NUMBA_CACHE_DIR=cache)
-    out = subprocess.run([sys.executable, "-c", CODE.format(engine=engine)], env=env, capture_output=True,
-                         text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+def run(code: str, cache: str, **env_extra) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("POWERBALANCE_ENGINE", "POWERBALANCE_WARMUP")}
+    env.update(NUMBA_CACHE_DIR=cache, PYTHONPATH=HERE, **env_extra)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True, cwd=HERE)
+    total = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    row.update(total_s=total, cpu_s=(after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime))
+    return row
+
+
+def _median(rows, key):
+    vals = sorted(r[key] for r in rows)
+    return vals[len(vals) // 2]
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--empty-cache", action="store_true", help="also the two empty-cache rows (~1 min)")
+    ap.add_argument("--out", default=None, help="write the JSON here too")
     args = ap.parse_args(argv)
-    res = {"scipy (warm numba cache)": [], "fast, empty numba cache": [], "fast, model seen before": []}
-    warm_dir = tempfile.mkdtemp()
-    run("fast", warm_dir)                       # fill the cache once
+    cache = tempfile.mkdtemp(prefix="pb-cold-")
+    run(LIB.format(opt=", engine='fast'"), cache)           # the driver and the model compiled once: "ready"
+    rows = {k: [] for k in CONFIGS}
     for _ in range(args.repeat):
-        res["scipy (warm numba cache)"].append(run("scipy", warm_dir))
-        res["fast, model seen before"].append(run("fast", warm_dir))
-    res["fast, empty numba cache"].append(run("fast", tempfile.mkdtemp()))
-    med = {k: {f: sorted(r[f] for r in v)[len(v) // 2] for f in ("import_s", "first_s", "warm_s")}
-           for k, v in res.items()}
-    print(json.dumps(dict(medians=med, repeat=args.repeat, loadavg=os.getloadavg()), indent=1))
+        for name, (code, opt) in CONFIGS.items():
+            rows[name].append(run(code.format(opt=opt), cache))
+    med = {k: {f: _median(v, f) for f in ("total_s", "import_s", "first_s")} | {"engine": v[0]["engine"]}
+           for k, v in rows.items()}
+    res = dict(medians=med, repeat=args.repeat)
+    if args.empty_cache:
+        res["empty cache"] = {
+            "default call (auto -> scipy, background compile off)":
+                run(LIB.format(opt=""), tempfile.mkdtemp(prefix="pb-cold-"), POWERBALANCE_WARMUP="0"),
+            "fast engine": run(LIB.format(opt=", engine='fast'"), tempfile.mkdtemp(prefix="pb-cold-")),
+        }
+    plain = med["plain script"]
+    res["total / plain script's total"] = {k: round(v["total_s"] / plain["total_s"], 3) for k, v in med.items()}
+    res["loadavg"] = os.getloadavg()
+    text = json.dumps(res, indent=1)
+    print(text)
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(text + "\n")
 
 
 if __name__ == "__main__":

@@ -268,7 +268,9 @@ def _reproduce(args) -> int:
     for scheme in ("gd", "gradient"):
         results[scheme], walls[scheme] = _run(module, scheme, args.engine, args.t_final)
 
-    from .plotting import example_figures  # matplotlib only now, and only through plotting
+    from .plotting import (
+        example_figures,  # matplotlib only now, and only through plotting
+    )
 
     figures = example_figures(args.example, results)
     try:

@@ -312,7 +312,7 @@ def noise_study(example: str, cfg: StudyConfig | None = None, progress=None, row
     Runs stop (and count as failed) when ``|x|`` exceeds the example's bound: noise
     can make a certainty-equivalent loop unstable. Each (filter, estimator) is one
     :func:`powerbalance.sweep` over the SNRs and the seeds, with the noise scale of the
-    noise-free G+D run below (``noise_rms``). ``out``: a directory where the sweeps are
+    noise-free G+D run (LSODA at the library defaults: ``noise_rms``). ``out``: a directory where the sweeps are
     kept (every finished run committed, read back on a re-run); ``rows_file``: the former
     name of ``out`` (the rows were a JSON file; now the sweeps' directory is at that path).
     """
@@ -324,7 +324,7 @@ def noise_study(example: str, cfg: StudyConfig | None = None, progress=None, row
     theta = module.EXAMPLE.theta
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", StalledEstimatorWarning)
-        ref = module.simulate("gd", t_final=cfg.noise_t_final, n_points=cfg.n_points)
+        ref = module.simulate("gd", engine="scipy", t_final=cfg.noise_t_final, n_points=cfg.n_points)
     rms = np.sqrt(np.mean(ref.x ** 2, axis=0))
     names = [n for n in cfg.estimators if n != "gradient" or module.EXAMPLE.standard_lre is not None]
     per_name = {name: filters_of(module, name, cfg) for name in names}

@@ -38,14 +38,22 @@ import warnings
 
 import numpy as np
 
-from ._validation import bound_arg, integer_arg, max_step_arg, output_times, positive_scalar, reject_unknown, tolerance_arg
+from ._validation import (
+    bound_arg,
+    integer_arg,
+    max_step_arg,
+    output_times,
+    positive_scalar,
+    reject_unknown,
+    tolerance_arg,
+)
 from .control import CertaintyEquivalentController
 from .diagnostics import StallCriterion, StalledEstimatorWarning, check_stall
 from .estimators.base import AbstractEstimator
 from .inputs import OpenLoop
+from .loop import ClosedLoop, _LoopShapeError, _NonFiniteSignal
 from .model import Plant
 from .regression import FilteredRegression
-from .loop import ClosedLoop, _LoopShapeError, _NonFiniteSignal
 from .results import STATUS_INTEGRATOR, STATUS_NONFINITE, SimulationResult
 
 __all__ = ["ClosedLoop", "simulate"]

@@ -184,7 +184,7 @@ def noise_rms(example: str, t_final: float | None, n_points: int) -> list:
     module = EXAMPLES[example]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", StalledEstimatorWarning)
-        ref = module.simulate("gd", t_final=t_final, n_points=n_points, rtol=1e-7, atol=1e-10)
+        ref = module.simulate("gd", engine="scipy", t_final=t_final, n_points=n_points, rtol=1e-7, atol=1e-10)
     if ref.status < 0:
         raise ValueError(f"snr_db: the noise-free reference run of {example!r} failed: {ref.message}")
     return np.sqrt(np.mean(ref.x ** 2, axis=0)).tolist()
