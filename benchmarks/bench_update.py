@@ -115,7 +115,7 @@ def signals(n_calls, dt):
     from powerbalance.examples import circuit
 
     t_final = n_calls * dt
-    r = circuit.simulate("gd", t_final=t_final, n_points=n_calls + 1, stall=None)
+    r = circuit.simulate("gd", t_final=t_final, n_points=n_calls + 1, stall=None, engine="scipy")
     return r.y[:-1, 0].copy(), r.omega[:-1, :, 0].copy()
 
 

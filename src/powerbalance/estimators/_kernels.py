@@ -193,13 +193,16 @@ def fd_jacobian(G, theta, G0):
     q = theta.shape[0]
     p = G0.shape[0]
     J = np.empty((p, q))
+    th = theta.copy()
     for k in range(q):
         hk = 6.0554544523933395e-06 * max(1.0, abs(theta[k]))  # eps ** (1/3)
-        tp = theta.copy()
-        tm = theta.copy()
-        tp[k] += hk
-        tm[k] -= hk
-        J[:, k] = (G(tp) - G(tm)) / (2.0 * hk)
+        th[k] = theta[k] + hk
+        gp = G(th)
+        th[k] = theta[k] - hk
+        gm = G(th)
+        th[k] = theta[k]
+        for i in range(p):          # in loops: no temporaries (each an allocation, the cost of a small step)
+            J[i, k] = (gp[i] - gm[i]) / (2.0 * hk)
     return J
 
 

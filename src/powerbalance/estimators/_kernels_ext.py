@@ -290,6 +290,33 @@ def make_mixing_step(first_stage, n1: int, p: int, q: int, G, G_jacobian=None, b
     return kernel
 
 
+def make_sampled_entry(kernel, p: int, safe: float):
+    """Compile ``entry(work, params, y, omega, dt, aux, ybuf) -> status``: ``kernel`` of :func:`make_mixing_step`
+    for one float ``y`` and a contiguous ``omega`` of shape ``(p,)``, the fast path of ``update``.
+
+    Checks in compiled code what the Python path checks with numpy calls (measured ~1.8 us of a ~5.6 us update):
+    ``|y| <= safe``, every ``|omega_i| <= safe`` and ``|omega|^2 <= safe^2`` (BAD_INPUT otherwise, NaN
+    included: the caller then takes the general path, which names the problem); ``ybuf`` (1,) holds ``y``.
+    """
+    safe2 = safe * safe
+
+    @njit
+    def entry(work, params, y, omega, dt, aux, ybuf):
+        if not abs(y) <= safe:
+            return BAD_INPUT
+        s = 0.0
+        for i in range(p):
+            if not abs(omega[i]) <= safe:
+                return BAD_INPUT
+            s += omega[i] * omega[i]
+        if not s <= safe2:
+            return BAD_INPUT
+        ybuf[0] = y
+        return kernel(work, params, ybuf, omega.reshape((p, 1)), dt, aux)
+
+    return entry
+
+
 @njit(cache=True)
 def gradient_step(work, params, y, omega, dt, aux):
     """The gradient estimator's step (eq. (graest)) in the compiled-step protocol; ``params = [gamma]``."""

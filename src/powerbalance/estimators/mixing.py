@@ -55,6 +55,16 @@ class CompileFallbackWarning(UserWarning):
     """A plain-Python ``G`` could not be compiled for ``update``: the sampled face runs from Python."""
 
 _STEP_CACHE: dict = {}
+_ENTRY_CACHE: dict = {}
+
+
+def _sampled_entry(kernel, p: int):
+    """The fast-path entry of ``update`` around a compiled step (:func:`._kernels_ext.make_sampled_entry`), one
+    per kernel."""
+    entry = _ENTRY_CACHE.get(kernel)
+    if entry is None:
+        entry = _ENTRY_CACHE[kernel] = KX.make_sampled_entry(kernel, p, _SAFE)
+    return entry
 _AUTO_COMPILED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()   # plain G -> its numba compile
 _SAFE = _SAFE_MAGNITUDE      # |y|, |omega_i| above this: the general path, which names the overflow
 _SAFE2 = _SAFE * _SAFE
@@ -143,6 +153,8 @@ class MixingEstimator(AbstractEstimator):
         if self.projection is not None:
             _check_inside(self.projection, self.theta0)
         self._aux = np.zeros(1 + self.p)
+        self._ybuf = np.zeros(1)
+        self._p_shape = (self.p,)
         self._state = self.initial_state()
         compiled_G = isinstance(self.G, CPUDispatcher) and (
             self.G_jacobian is None or isinstance(self.G_jacobian, CPUDispatcher))
@@ -153,7 +165,7 @@ class MixingEstimator(AbstractEstimator):
         self.compile_G = True
         self._auto_pending = not compiled_G and compiled_set
         self._compiled = None
-        self._fast = None            # (kernel, params) of the fast path of update, set by the first compiled step
+        self._fast = None            # (entry, params) of the fast path of update, set by the first compiled step
 
     # -- layout --------------------------------------------------------
     def initial_state(self) -> np.ndarray:
@@ -312,14 +324,12 @@ class MixingEstimator(AbstractEstimator):
         takes the general path, which names what is wrong.
         """
         fast = self._fast
-        if (fast is not None and type(omega) is np.ndarray and omega.dtype == np.float64 and omega.ndim == 1
-                and omega.shape[0] == self.p and type(dt) is float and 0.0 < dt < np.inf
-                and (type(y) is float or type(y) is np.float64) and abs(y) <= _SAFE
-                and omega.flags.c_contiguous and float(omega @ omega) <= _SAFE2):
-            kernel, params = fast
+        if (fast is not None and type(omega) is np.ndarray and omega.shape == self._p_shape
+                and omega.dtype == np.float64 and type(dt) is float and 0.0 < dt < np.inf
+                and (type(y) is float or type(y) is np.float64) and omega.flags.c_contiguous):
+            entry, params = fast
             work = self._state.copy()
-            # np.float64(dt): numba's dispatcher types a Python float ~10x slower than a numpy scalar (~3 us)
-            if kernel(work, params, np.array([y]), omega.reshape(self.p, 1), np.float64(dt), self._aux) == K.OK:
+            if entry(work, params, y, omega, dt, self._aux, self._ybuf) == K.OK:
                 self._state = work
                 return work[self._n1:].copy()
         return super().update(y, omega, dt)
@@ -379,7 +389,7 @@ class MixingEstimator(AbstractEstimator):
         if self.backend == "numba":
             self.compiled_step()
             kernel, params = self._compiled
-            self._fast = self._compiled
+            self._fast = (_sampled_entry(kernel, self.p), params)
             status = kernel(work, params, y, omega, np.float64(dt), self._aux)
         else:
             status = self._first_stage_kernel(work, self._params, y, omega, dt, p, q, self._aux)
