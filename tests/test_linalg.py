@@ -128,3 +128,20 @@ def test_spectral_mixing_large_p_path_agrees():
     d2 = F.spectral_mixing_flat(A.ravel(), N, 1.0, 0.5, True, p, c2, np.zeros(F.SCRATCH(p)))
     assert d1 == pytest.approx(d2, rel=1e-10)
     np.testing.assert_allclose(c1, c2, rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [1e-6, 0.1, 0.45, 0.5, 0.55, 3.0, 40.0])
+@pytest.mark.parametrize("q", [1, 2, 4])
+def test_phi1_vector_series_and_scaled_expm_agree_with_scipy(q, scale, rng):
+    """Both branches of phi1_times (the vector series for ||h J||_1 <= 1/2, the augmented expm above)."""
+    from scipy.linalg import expm
+
+    for _ in range(10):
+        J = rng.normal(size=(q, q))
+        v = rng.normal(size=q)
+        h = scale / np.abs(J).sum(axis=0).max()
+        A = np.zeros((q + 1, q + 1))
+        A[:q, :q], A[:q, q] = h * J, h * v
+        ref = expm(A)[:q, q]
+        tol = 2e-15 if scale <= 0.5 else 1e-11
+        np.testing.assert_allclose(phi1_times(J, v, h), ref, rtol=0, atol=tol * np.abs(ref).max())

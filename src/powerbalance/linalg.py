@@ -253,6 +253,38 @@ def phi1_times(J, v, h):
     second stage of the estimators: exact when the vector field is affine.
     """
     q = J.shape[0]
+    norm = 0.0
+    for j in range(q):
+        col = 0.0
+        for i in range(q):
+            col += abs(J[i, j])
+        norm = max(norm, col)
+    norm *= abs(h)
+    if norm <= 0.5:
+        # no scaling needed: the last column of the series of expm, sum_k (hJ)^k (h v) / (k + 1)!, summed as
+        # vectors (q^2 operations a term instead of (q + 1)^3; measured ~0.1 us against ~0.9 us for q = 2)
+        out = np.empty(q)
+        term = np.empty(q)
+        tmp = np.empty(q)
+        for i in range(q):
+            term[i] = h * v[i]
+            out[i] = term[i]
+        for k in range(1, 19):
+            tmax = 0.0
+            omax = 0.0
+            for i in range(q):
+                acc = 0.0
+                for m in range(q):
+                    acc += J[i, m] * term[m]
+                tmp[i] = h * acc / (k + 1)
+            for i in range(q):
+                term[i] = tmp[i]
+                out[i] += tmp[i]
+                tmax = max(tmax, abs(tmp[i]))
+                omax = max(omax, abs(out[i]))
+            if tmax <= 8.673617379884035e-19 * omax:      # 2^-60 of the sum, as in expm_small
+                break
+        return out
     A = np.zeros((q + 1, q + 1))
     for i in range(q):
         for j in range(q):
