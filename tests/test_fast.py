@@ -534,7 +534,39 @@ def test_simulate_runs_either_engine_with_one_interface():
     assert a.engine.startswith("scipy") and b.engine == "fast"
     assert b.stall is not None and a.stall is not None
     np.testing.assert_allclose(b.theta_hat, a.theta_hat, atol=1e-5)
-    with pytest.raises(ValueError, match="engine: expected 'scipy' or 'fast'"):
+    with pytest.raises(ValueError, match="engine: expected 'auto', 'scipy' or 'fast'"):
         pb.simulate(circuit.plant, reg, est, ctrl, engine="casadi", **kw)
     with pytest.raises(ValueError, match="measurement_noise.*engine='scipy' only"):
         pb.simulate(circuit.plant, reg, est, ctrl, engine="fast", measurement_noise=lambda t: np.zeros(2), **kw)
+
+
+def _twice(x):
+    return np.array([2.0 * x[0]])
+
+
+def _thrice(x):
+    return np.array([3.0 * x[0]])
+
+
+def test_codegen_keeps_the_functions_it_rewrote_alive():
+    """The allocation-free rewrite of a user function is keyed by its dispatcher's ``id``: the generated code
+    must keep the dispatcher alive, else a later function whose dispatcher gets the freed id would be handed
+    the earlier one's rewrite and buffer (measured: the integral example's model called ``phi_d`` for
+    ``phi_S`` when the dispatchers of a first pass over the terms were freed)."""
+    import gc
+    import weakref
+
+    from powerbalance.compiled.codegen import _as_dispatcher, _Codegen, _probe, _probes
+
+    cg = _Codegen()
+    x = np.array([1.5])
+    d = _as_dispatcher("twice", _twice)
+    alive = weakref.ref(d)
+    assert cg.value("_a", "twice", d, "x", _probes((x,)), _probe("twice", d, (x,)))
+    del d
+    gc.collect()
+    assert alive() is not None
+    d3 = _as_dispatcher("thrice", _thrice)
+    assert cg.value("_b", "thrice", d3, "x", _probes((x,)), _probe("thrice", d3, (x,)))
+    src = "\n".join(cg.lines)
+    assert "twice__into" in src and "thrice__into" in src

@@ -173,7 +173,7 @@ def beta_alloc(x, theta, t):
 
 def _generated_source(plant, ctrl):
     for key, (funcs, L, info) in _DRIVER_CACHE.items():
-        if key[0] is plant.f and key[8] is ctrl.beta:
+        if key[0] is plant.f and key[8][:2] == ("static", ctrl.beta):
             return info["source"], funcs["model"]
     raise AssertionError("model not in the cache")
 

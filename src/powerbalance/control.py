@@ -124,8 +124,8 @@ class DynamicController(AbstractInput):
     error) applied with the estimate in place of ``theta``, as eq. (errsysada)
     does for the static law ("follows verbatim", remark P1). The closed loop of
     :func:`powerbalance.simulate` appends ``xc`` to its state; the result holds
-    it as ``result.xc`` (N, n_c). Only the scipy engine runs it (the compiled
-    ``engine="fast"`` loop has no controller state).
+    it as ``result.xc`` (N, n_c). Both engines run it (in the compiled one the
+    controller states are integrated with the plant's, in the Rosenbrock block).
 
     Parameters
     ----------
@@ -174,7 +174,7 @@ class DynamicController(AbstractInput):
     @property
     def x_star_is_constant(self) -> bool:
         """True when the desired state is a constant (or absent), False when it is a function of time."""
-        return not callable(self._x_star)
+        return self._static.x_star_is_constant
 
     def parameters(self, estimate) -> np.ndarray:
         """The ``theta`` passed to ``f_c`` and ``h_c`` for a given estimator output."""

@@ -342,16 +342,36 @@ class ClosedLoop:
                 return "plant g(x, theta) (dx/dt)"
         return SIGNAL_LABELS["dx"]
 
-    def first_nonfinite(self, t, x, estimate) -> str | None:
-        """The first non-finite signal among those computable from ``x`` and the estimator output alone
-        (``u``, sources, ``y_p``, plant field) at ``t``; None when all are finite. Used by ``engine="fast"``."""
+    def first_nonfinite(self, t, x, estimate, xc=None) -> str | None:
+        """The first non-finite signal among those computable from ``x``, the estimator output and, for a
+        dynamic controller, its state ``xc`` alone (``u``, sources, ``y_p``, plant field, controller field)
+        at ``t``; None when all are finite. Used by ``engine="fast"``."""
         xm = self.measured(t, x)
-        u, u_p = self._controls(t, xm if self._noisy_control else x, estimate)
-        for key, val in (("x", x), ("estimate", estimate), ("u", u), ("E", u_p),
-                         ("y_p", self.output(t, xm, u_p)), ("dx", self.dynamics(t, x, u_p))):
+        xu = xm if self._noisy_control else x
+        u, u_p = self._controls(t, xu, estimate, xc)
+        pairs = [("x", x), ("estimate", estimate), ("u", u), ("E", u_p), ("y_p", self.output(t, xm, u_p)),
+                 ("dx", self.dynamics(t, x, u_p))]
+        if self._dynamic:
+            pairs[2:2] = [("xc", xc)]          # after the estimate, in data-flow order (SIGNAL_LABELS)
+            pairs.append(("dxc", self._controller_field(t, xu, xc, estimate)))
+        for key, val in pairs:
             if not np.all(np.isfinite(val)):
                 return self._plant_label(x) if key == "dx" else SIGNAL_LABELS[key]
         return None
+
+    def names(self) -> dict:
+        """Names of the run's signals from the plant (``state_names``, ``param_names``, ``port_names``) and a
+        dynamic controller (``names``), for ``settings["names"]``; empty when the plant has none."""
+        plant, out = self.plant, {}
+        for key, attr in (("x", "state_names"), ("theta", "param_names"), ("u_p", "port_names")):
+            val = getattr(plant, attr, None)
+            if val is not None:
+                out[key] = list(val)
+        if "u_p" in out:
+            out["u"] = out["u_p"][:plant.m]
+        if self.nc:
+            out["xc"] = list(self.controller.names)
+        return out
 
     def signals(self, t, s):
         """``u, theta_used, Y, Omega, Delta`` at one instant."""

@@ -291,10 +291,9 @@ def default_engine() -> str:
     return os.environ.get(ENV_ENGINE) or "auto"
 
 
-def _auto_choice(controller, method, measurement_noise, noisy_control, x_bound, allow_explicit, max_nfev, kwargs):
+def _auto_choice(method, measurement_noise, noisy_control, x_bound, allow_explicit, max_nfev, kwargs):
     """``(engine, reason)`` of ``engine="auto"`` before trying the compiled build (see :func:`simulate`)."""
     from .compiled import warm
-    from .control import DynamicController
 
     scipy_only = [name for name, given in (("measurement_noise", measurement_noise is not None),
                                            ("noisy_control", noisy_control), ("x_bound", x_bound is not None),
@@ -307,8 +306,6 @@ def _auto_choice(controller, method, measurement_noise, noisy_control, x_bound, 
         return "fast", f"option {fast_only[0]!r} is the compiled engine's"
     if scipy_only:
         return "scipy", f"option {scipy_only[0]!r} is the scipy engine's"
-    if isinstance(controller, DynamicController):
-        return "scipy", "the compiled engine has no dynamic controllers"
     if not warm.driver_ready():
         return "scipy", ("the compiled driver is not compiled on this machine yet; compiling it in the "
                          f"background: {warm.start_background_warmup()}")
@@ -322,7 +319,7 @@ def _simulate_auto(plant, regression, estimator, controller, *, settings, method
     from .compiled.status import FastCompileError
 
     kwargs = {k: v for k, v in options.items() if k in _FAST_OPTIONS}
-    engine, reason = _auto_choice(controller, method, measurement_noise, noisy_control, x_bound, allow_explicit,
+    engine, reason = _auto_choice(method, measurement_noise, noisy_control, x_bound, allow_explicit,
                                   max_nfev, kwargs)
     common = dict(options, method=method, measurement_noise=measurement_noise, noisy_control=noisy_control,
                   x_bound=x_bound, allow_explicit=allow_explicit, max_nfev=max_nfev)
@@ -514,7 +511,7 @@ def _collect(loop: ClosedLoop, t, S, *, status, message, counters, engine, theta
         arrays = {key: arr[:keep] for key, arr in arrays.items()}
         N = keep
     delta_out = arrays.get("delta")
-    names = _names(loop)
+    names = loop.names()
     if names:
         settings = dict(settings, names=names)
     xs = None
@@ -527,18 +524,3 @@ def _collect(loop: ClosedLoop, t, S, *, status, message, counters, engine, theta
         status=status, message=message, engine=engine, settings=settings, nonfinite=nonfinite, **counters,
         xc=np.asarray(S[:, n + loop.nz + loop.ne:], dtype=float).reshape(N, loop.nc).copy() if loop.nc else None)
     return result
-
-
-def _names(loop: ClosedLoop) -> dict:
-    """Names of the run's signals from the plant (``state_names``, ``param_names``, ``port_names``) and a
-    dynamic controller (``names``), for ``settings["names"]``; empty when the plant has none."""
-    plant, out = loop.plant, {}
-    for key, attr in (("x", "state_names"), ("theta", "param_names"), ("u_p", "port_names")):
-        val = getattr(plant, attr, None)
-        if val is not None:
-            out[key] = list(val)
-    if "u_p" in out:
-        out["u"] = out["u_p"][:plant.m]
-    if loop.nc:
-        out["xc"] = list(loop.controller.names)
-    return out

@@ -2,7 +2,8 @@
 
 The adaptive loop of Proposition 3 splits into two blocks:
 
-* the *smooth block* ``a = (x, z, theta_hat)``: plant, regression filters and
+* the *smooth block* ``a = (x, xc, z, theta_hat)``: plant, the state ``xc`` of a
+  dynamic controller (remark P1; none for a static one), regression filters and
   the second stage of G+D (eq. (thet)). It is stiff with the paper's gains
   (closed-loop plant modes near -7.3e3 1/s next to -0.46 1/s), but small;
 * the *first stage* ``b = (theta_g, Phi)`` of G+D (eqs. (thegt), (phit)): a
@@ -63,7 +64,7 @@ continuous-time fields of :mod:`powerbalance.estimators._kernels`
 Structure exploited: the filters are linear and nothing upstream depends on
 their state, so only the ``n + q`` columns of ``(x, theta_hat)`` (and, for a
 time-varying model, of time) of the smooth block's Jacobian are taken by
-finite differences, the filter block is exact and, for G+D, the linear
+finite differences (a dynamic controller's ``xc`` counts with ``x``), the filter block is exact and, for G+D, the linear
 systems are solved block-wise (``(n + q) x (n + q)`` core, ``r x r`` per
 filter channel); the first stage's Jacobian is known exactly; structurally
 zero or unused filter channels are not integrated.
@@ -96,7 +97,8 @@ setting, and fail, if it allocates).
 Layout (one concept a module): :mod:`.status` (statuses, messages, the compile error),
 :mod:`.jit` (the numba settings every kernel shares; numba-private internals live in
 :mod:`powerbalance._numba_compat` alone), :mod:`.tableaus` (Rosenbrock and Radau constants),
-:mod:`.codegen` (generated source and the user functions it calls), :mod:`.model` (the
+:mod:`.codegen` (generated source and the user functions it calls), :mod:`.controller` (the
+controller's part of the generated model: ``u`` and a dynamic controller's rows), :mod:`.model` (the
 generated model of a loop and its layout), :mod:`.kernels` (LU, dense output,
 interpolation), :mod:`.first_stage` (the partitioned first stage), :mod:`.rosenbrock` (one
 step of the smooth block), :mod:`.driver` (the integration loop), :mod:`.api`

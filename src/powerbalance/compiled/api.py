@@ -10,7 +10,7 @@ from numba.core.errors import NumbaExperimentalFeatureWarning
 
 from .._validation import (integer_arg, max_step_arg, nonnegative_scalar, output_times, positive_scalar,
                            reject_unknown, tolerance_arg)
-from ..control import CertaintyEquivalentController
+from ..control import CertaintyEquivalentController, DynamicController
 from ..estimators.base import AbstractEstimator
 from ..estimators.gd import GDEstimator, NormalizedGDEstimator
 from ..estimators.gradient import GradientEstimator
@@ -19,6 +19,7 @@ from ..model import Plant
 from ..regression import FilteredRegression, PBEP, StandardLRE
 from ..results import SimulationResult
 from .codegen import _as_dispatcher, _probe
+from .controller import controller_key
 from .driver import _driver
 from .model import _assembly_maps, _generate
 from .status import FastCompileError, _MESSAGES, _NONFINITE
@@ -30,8 +31,8 @@ _PREDICTOR_POINTS = 4  # points of the first-stage predictor (the last collocati
 
 
 def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: AbstractEstimator,
-                  controller: CertaintyEquivalentController, *, theta, x0, t_final: float, sources=None,
-                  t_eval=None, n_points: int = 2001, rtol: float | None = None, atol: float | None = None,
+                  controller: CertaintyEquivalentController | DynamicController, *, theta, x0, t_final: float,
+                  sources=None, t_eval=None, n_points: int = 2001, rtol: float | None = None, atol: float | None = None,
                   dt: float | None = None,
                   first_step: float = 1e-5, max_step: float = np.inf, min_step: float = 1e-12,
                   corr_tol: float = 0.3, method: str = "rodas5p", max_steps: int = 10_000_000,
@@ -46,8 +47,12 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     ----------
     plant, regression, estimator, controller
         The layers (``PBEP`` or ``StandardLRE``; ``GDEstimator`` or
-        ``GradientEstimator``); their functions must be numba-compilable.
-        The estimator starts from its current state and is not modified.
+        ``GradientEstimator``; a static or a dynamic certainty-equivalent
+        controller); their functions must be numba-compilable.
+        The estimator starts from its current state and is not modified. The
+        states ``xc`` of a :class:`~powerbalance.control.DynamicController`
+        (remark P1) are integrated in the smooth block with the plant's and
+        returned as ``result.xc``, named in ``settings["names"]["xc"]``.
     theta : array_like (q,)
         True plant parameters.
     x0 : array_like (n,)
@@ -156,10 +161,9 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         raise ValueError(f"method: expected one of {sorted(_METHODS)}, got {method!r}")
     tab = _METHODS[method]
     t_eval = np.ascontiguousarray(output_times(t_eval, n_points, t_final, from_zero=True))
-    if not isinstance(controller, CertaintyEquivalentController):
-        what = ("a DynamicController (a controller with its own state, remark P1)"
-                if hasattr(controller, "n_c") else f"an input of type {type(controller).__name__} (open loop)")
-        raise FastCompileError(f"engine='fast': {what} is not implemented in the compiled loop; use engine='scipy'")
+    if not isinstance(controller, (CertaintyEquivalentController, DynamicController)):
+        raise FastCompileError(f"engine='fast': controller: an input of type {type(controller).__name__} (open "
+                               "loop) is not implemented in the compiled loop; use engine='scipy'")
     proj = None
     if getattr(estimator, "projection", None) is not None:
         try:
@@ -169,8 +173,9 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
                                    f"compiled loop ({exc}); use engine='scipy', a Box or projection=None") from None
     loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources)
     s0 = loop.start(x0)
-    n = plant.n
+    n, n_c = plant.n, loop.nc
     x0 = s0[:n]
+    xc0 = loop.controller_state(s0)             # empty for a static controller
     e0 = estimator.state
     est0 = estimator.output(e0).copy()
 
@@ -184,10 +189,10 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     z0 = np.ascontiguousarray(Z0[:, L.ch_src].T).ravel()          # channel-major
     if gd:
         b0 = e0[:L.nb].copy()
-        y0 = np.concatenate([x0, z0, est0])
+        y0 = np.concatenate([x0, xc0, z0, est0])
     else:
         b0 = np.zeros(1)
-        y0 = np.concatenate([x0, z0, e0])
+        y0 = np.concatenate([x0, xc0, z0, e0])
     F = regression.filter
     P = np.zeros(L.nP)
     P[L.o_theta:L.o_theta + L.q_pl] = loop.theta
@@ -205,14 +210,14 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     if proj is not None:
         P[L.o_proj:L.o_proj + proj.size] = proj
     W = np.zeros(L.nW)
-    dims = np.array([n, L.nz, L.ne, L.nb, p, L.q, L.m, my, L.q_used, L.nch, r, max_steps,
+    dims = np.array([L.n, L.nz, L.ne, L.nb, p, L.q, L.m, my, L.q_used, L.nch, r, max_steps,
                      L.o_u, L.o_thu, L.o_Y, L.o_Om, L.o_v, L.nch_full, L.o_est, L.o_A, fs]
                     + L.ch_src.tolist() + [L.o_out], dtype=np.int64)
     opts = np.array([tab.gamma, rtol, atol, first_step, min(max_step, t_final), min_step,
                      0.0 if dt is None else dt, 0.0, corr_tol, _RADAU_U1, 1.0 / (tab.order_err + 1),
                      1.0 if info["autonomous"] else 0.0, float(_PREDICTOR_POINTS)])
     N = t_eval.size
-    out = dict(t=np.zeros(N), x=np.zeros((N, n)), u=np.zeros((N, L.m)), est=np.zeros((N, est0.size if gd else L.ne)),
+    out = dict(t=np.zeros(N), x=np.zeros((N, L.n)), u=np.zeros((N, L.m)), est=np.zeros((N, est0.size if gd else L.ne)),
                thu=np.zeros((N, L.q_used)), delta=np.zeros(N), y=np.zeros((N, my)), om=np.zeros((N, p * my)))
     counters = np.zeros(8, dtype=np.int64)
     fstate = np.zeros(3 + y0.size)      # t, h_min and h_max used, the last accepted smooth state
@@ -235,7 +240,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         message = (f"stopped: {type(error).__name__} raised inside the compiled loop ({error}); "
                    f"outputs end at t = {out['t'][max(k - 1, 0)]:.6g}")
     elif status == _NONFINITE:
-        nonfinite = _diagnose_nonfinite(loop, estimator, gd, fstate, n, z0.size, min_step)
+        nonfinite = _diagnose_nonfinite(loop, estimator, gd, fstate, n, n_c, z0.size, min_step)
         what = (f"{nonfinite['signal']} became non-finite (NaN or inf)" if nonfinite["signal"] != _UNKNOWN
                 else f"non-finite {_UNKNOWN} (NaN or inf)")
         message = (f"stopped: {what} at t = {nonfinite['t']:.6g} (the step size collapsed there); "
@@ -258,8 +263,11 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     xs = _x_star_on(controller, sl["t"], n)
     if field is not None and not gd:     # the estimator's whole state was integrated: report its estimate
         sl["est"] = sl["est"][:, L.o_out:]
-    settings = dict(settings or {}, engine="fast",
-                    method=f"{tab.name} (x, z, estimate) + Radau IIA (first stage)" if gd else tab.name,
+    xc = sl["x"][:, n:].copy() if n_c else None
+    names = loop.names()
+    settings = dict(settings or {}, **({"names": names} if names else {}), engine="fast",
+                    method=(f"{tab.name} (x, {'xc, ' if n_c else ''}z, estimate) + Radau IIA (first stage)" if gd
+                            else tab.name),
                     scheme=("partitioned" if gd else "block") + f" ({type(estimator).__name__})",
                     rtol=rtol, atol=atol, dt=dt, first_step=first_step, max_step=max_step, min_step=min_step,
                     corr_tol=corr_tol,
@@ -267,35 +275,37 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
                     n_rejected=int(counters[1]), n_corrected=int(counters[7]),
                     build_seconds=t_build, run_seconds=t_run)
     return SimulationResult(
-        t=sl["t"], x=sl["x"], u=sl["u"], theta_hat=sl["est"], theta_used=sl["thu"],
+        t=sl["t"], x=sl["x"][:, :n].copy() if n_c else sl["x"], u=sl["u"], theta_hat=sl["est"], theta_used=sl["thu"],
         delta=sl["delta"] if gd or field is not None else None, y=sl["y"], omega=sl["om"].reshape(-1, p, my), x_star=xs,
         theta_true=None if theta_true_estimate is None else np.asarray(theta_true_estimate, dtype=float),
         status=status, message=message, nfev=int(counters[2]), njev=int(counters[3]), nlu=int(counters[4]),
-        nsteps=int(counters[0]), engine="fast", settings=settings, nonfinite=nonfinite)
+        nsteps=int(counters[0]), engine="fast", settings=settings, nonfinite=nonfinite, xc=xc)
 
 
 _UNKNOWN = "state or estimate (or the regression signals Y, Omega)"
 
 
-def _diagnose_nonfinite(loop: ClosedLoop, estimator, gd: bool, fstate, n: int, nz: int, min_step: float) -> dict:
+def _diagnose_nonfinite(loop: ClosedLoop, estimator, gd: bool, fstate, n: int, n_c: int, nz: int,
+                        min_step: float) -> dict:
     """Which signal made the compiled loop's step collapse just after its last accepted time ``fstate[0]``.
 
     The kernel only knows that the field of the trial steps was non-finite for every step size down to
-    ``min_step``; the signals that can be computed from ``(x, estimate)`` alone (``u``, sources, ``y_p``,
-    the plant field) are evaluated at the last accepted state and just after it (the last step sizes
-    tried, ``x`` frozen and Euler-extrapolated); when none is non-finite there the state, the estimate
-    or the regression signals are blamed together.
+    ``min_step``; the signals that can be computed from ``(x, xc, estimate)`` alone (``u``, sources, ``y_p``,
+    the plant field, a dynamic controller's field) are evaluated at the last accepted state and just after
+    it (the last step sizes tried, ``x`` frozen and Euler-extrapolated, ``xc`` frozen); when none is
+    non-finite there the state, the estimate or the regression signals are blamed together.
     """
     t = float(fstate[0])
     a = np.asarray(fstate[3:], dtype=float)
     x = a[:n]
-    tail = a[n + nz:]
+    xc = a[n:n + n_c] if n_c else None
+    tail = a[n + n_c + nz:]
     found = None
     try:
         estimate = tail if gd else np.asarray(estimator.output(tail), dtype=float)
-        found = loop.first_nonfinite(t, x, estimate)
+        found = loop.first_nonfinite(t, x, estimate, xc)
         if found is None:
-            _, u_p = loop._controls(t, x, estimate)
+            _, u_p = loop._controls(t, x, estimate, xc)
             dx = loop.dynamics(t, x, u_p)
             # the step sizes the kernel tried last (it gave up below min_step, reducing by at most 5x) up to
             # the time increment of its finite-difference Jacobian, at the last state and its Euler extrapolation
@@ -306,7 +316,7 @@ def _diagnose_nonfinite(loop: ClosedLoop, estimator, gd: bool, fstate, n: int, n
                 h *= 5.0
             for h in sorted(hs + [dl]):
                 for xk in (x, x + h * dx):
-                    found = loop.first_nonfinite(t + h, xk, estimate)
+                    found = loop.first_nonfinite(t + h, xk, estimate, xc)
                     if found is not None:
                         break
                 if found is not None:
@@ -318,7 +328,7 @@ def _diagnose_nonfinite(loop: ClosedLoop, estimator, gd: bool, fstate, n: int, n
     return dict(signal=found, t=t, t_last_step=t)
 
 
-def _x_star_on(controller: CertaintyEquivalentController, t: np.ndarray, n: int):
+def _x_star_on(controller, t: np.ndarray, n: int):
     """Desired state at the output times (None without one); a constant set point is broadcast."""
     x0 = controller.x_star(0.0 if t.size == 0 else float(t[0]))
     if x0 is None:
@@ -344,8 +354,8 @@ def _build(plant, regression, estimator, controller, sources, est0, x0, theta, g
     G = estimator.G if gd or field is not None else None
     kernels = None if field is None else (field.field, field.mix, field.params.size, field.n1, field.first_step)
     src_key = sources if callable(sources) else ("const", None if sources is None else np.size(sources))
-    key = (plant.f, plant.g, plant.h, plant.j, plant.n, plant.m, plant.n_p, plant.q, controller.beta,
-           controller.recover, src_key, _regression_key(regression), regression.filter.order,
+    key = (plant.f, plant.g, plant.h, plant.j, plant.n, plant.m, plant.n_p, plant.q, controller_key(controller),
+           src_key, _regression_key(regression), regression.filter.order,
            regression.n_low, regression.n_high, regression.p, regression.m, G, gd, est0.size, estimator.p, kernels, fs,
            n_proj)
     hit = _DRIVER_CACHE.get(key)

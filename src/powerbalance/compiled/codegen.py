@@ -14,6 +14,11 @@ from .._gencache import generated_file as _generated_file
 from .._into import into_variant
 from .status import FastCompileError
 
+try:   # numba's refusal of a construct it cannot compile (an import inside the function, ...): not a NumbaError
+    from numba.core.errors import UnsupportedBytecodeError as _Unsupported
+except ImportError:  # pragma: no cover - older numba
+    _Unsupported = NumbaError
+
 
 # ----------------------------------------------------------------------------
 # Build time: compile and probe the user's functions, generate the model code
@@ -50,7 +55,7 @@ def _probe(name: str, disp, args) -> np.ndarray:
     """Compile ``disp`` for ``args`` by calling it; return its value as an array."""
     try:
         out = disp(*args)
-    except NumbaError as exc:
+    except (NumbaError, _Unsupported) as exc:
         raise _compile_error(name, disp, exc) from exc
     except Exception as exc:
         raise FastCompileError(
@@ -126,8 +131,10 @@ class _Codegen:
         """
         key = id(disp)
         if val.ndim >= 1 and val.size and key not in self._into:
-            self._into[key] = into_variant(disp, probes, val.shape)
-        into = self._into.get(key)
+            # the entry keeps ``disp`` alive: keyed by ``id``, a freed dispatcher's id could be reused by the
+            # next function's, which would then be handed this one's variant and buffer
+            self._into[key] = (disp, into_variant(disp, probes, val.shape))
+        into = self._into.get(key, (None, None))[1]
         self._flat.pop(var, None)
         if into is None:
             self.allocating |= val.ndim >= 1

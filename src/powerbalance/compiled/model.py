@@ -9,6 +9,7 @@ from ..estimators import _fields, _kernels as K
 from ..model import Plant
 from ..regression import FilteredRegression, PBEP, StandardLRE
 from .codegen import _Codegen, _as_dispatcher, _probe, _probes
+from .controller import _ControllerCode
 from .driver import _driver_signature
 from .status import FastCompileError
 from .tableaus import _RADAU_A, _RADAU_DD, _RADAU_U1
@@ -153,12 +154,16 @@ def _assembly_maps(regression: FilteredRegression):
 class _Layout:
     """Sizes and offsets of the state ``a``, the constants ``P`` and the work array ``W``."""
 
-    def __init__(self, plant, regression, gd, n_est, q_used, ch_src, ch_high, n_params=2, o_out=0, nb=None):
+    def __init__(self, plant, regression, gd, n_est, q_used, ch_src, ch_high, n_params=2, o_out=0, nb=None,
+                 n_c=0):
         """``n_est``: size of the estimator state carried in ``a`` (``q`` for G+D, ``p`` for the gradient,
         the whole state for an estimator inside the block); ``n_params``: its constants in ``P`` (G+D: set
         here); ``o_out``: offset of the estimate (what the controller sees) within it; ``nb``: size of
-        a partitioned first stage (G+D: ``p + p^2``; required when ``gd``)."""
-        self.n, self.m, self.n_p, self.nE = plant.n, plant.m, plant.n_p, plant.n_sources
+        a partitioned first stage (G+D: ``p + p^2``; required when ``gd``); ``n_c``: states of a dynamic
+        controller, rows ``n_x:n`` of ``a`` right after the plant's (``n = n_x + n_c`` is what the driver
+        calls the plant rows)."""
+        self.n_x, self.n_c = plant.n, n_c
+        self.n, self.m, self.n_p, self.nE = plant.n + n_c, plant.m, plant.n_p, plant.n_sources
         self.q_pl = plant.q
         self.r = regression.filter.order
         self.p, self.my = regression.p, regression.m
@@ -186,7 +191,7 @@ class _Layout:
         self.o_u = w; w += self.m
         self.o_up = w; w += self.n_p
         self.o_yp = w; w += self.n_p
-        self.o_dx = w; w += self.n
+        self.o_dx = w; w += self.n                         # dx/dt, then dxc/dt
         self.o_v = w; w += self.nch_full
         self.o_thu = w; w += q_used
         self.o_Y = w; w += self.my
@@ -201,10 +206,10 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
 
     Functions (structure as literals, numbers in the constant array ``P``):
 
-    * ``model_eval(t, x, est, theta, E, u, up, yp, dx, v, th_used)`` -- control,
-      ports, outputs, plant field and filter inputs (``ClosedLoop.rhs`` up to the filters);
+    * ``model_eval(t, x, [xc,] est, theta, E, u, up, yp, dx, v, th_used)`` -- control,
+      ports, outputs, plant (and controller) field and filter inputs (``ClosedLoop.rhs`` up to the filters);
     * ``high_inputs(x, v)`` -- the high-pass filter inputs only;
-    * ``plant_rows(t, y, P, W, out)`` -- rows of ``x`` and ``z`` of the smooth block;
+    * ``plant_rows(t, y, P, W, out)`` -- rows of ``x``, ``xc`` and ``z`` of the smooth block;
     * ``signals(y, out, P, W)`` -- ``F[.]``, ``pF[.]`` and the assembly of ``(Y, Omega)``;
     * ``signals_rate(y, F, P, sd)`` -- ``d/dt (Y, Omega)`` along the field ``F``;
     * ``est_rows(y, P, bd, W, out)`` -- the estimate rows (eq. (thet) with
@@ -215,6 +220,10 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     * ``model(op, t, y, P, bd, W, out)`` -- the single entry the driver calls,
       dispatching on ``op`` to the functions above (compiled with an explicit
       signature; the others are inlined into it).
+
+    The smooth state is ``y = [x, xc, z, estimator]``: the states ``xc`` of a
+    dynamic controller (none for a static one) follow the plant's, and the
+    layout's ``n`` counts both (:mod:`.controller`).
     """
     cg = _Codegen()
     n, m, n_p, nE = plant.n, plant.m, plant.n_p, plant.n_sources
@@ -222,28 +231,13 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     est0 = np.ascontiguousarray(est0, dtype=float)
     theta = np.ascontiguousarray(theta, dtype=float)
 
-    cg.emit("def model_eval(t, x, est, theta, E, u, up, yp, dx, v, th_used, _S):", 0)
-    # controller: th_used = recover(est); u = beta(x, th_used, t)
-    if controller.recover is not None:
-        rec = _as_dispatcher("recover", controller.recover)
-        r0 = _probe("recover", rec, (est0.copy(),))
-        th_used0 = np.asarray(r0, dtype=float).ravel()
-        rec_probes = _probes((est0.copy(),))
-        cg.value("_r", "recover", rec, "est", rec_probes, r0)
-        cg.copy("th_used", 0, "_r", r0 if r0.ndim <= 1 else r0.ravel())
-    else:
-        th_used0 = est0.copy()
-        cg.emit(f"for _i in range({est0.size}):")
-        cg.emit("th_used[_i] = est[_i]", 2)
-    beta = _as_dispatcher("beta", controller.beta)
-    u0 = _probe("beta", beta, (x0.copy(), th_used0.copy(), 0.0))
-    if u0.size != m:
-        raise FastCompileError(f"engine='fast': beta returned shape {u0.shape}; expected ({m},)")
-    u0_shape = u0 if u0.ndim <= 1 else u0.reshape(m)
-    beta_probes = _probes((x0.copy(), th_used0.copy(), 0.0))
-    cg.value("_b", "beta", beta, "x, th_used, t", beta_probes, u0_shape)
-    cg.copy("u", 0, "_b", u0_shape)
-    u0 = np.asarray(u0, dtype=float).reshape(m)
+    ctl = _ControllerCode(controller, m, x0, est0)
+    nc_ctl = ctl.n_c
+    nx = n + nc_ctl                       # rows of y before the filters: x, then the controller state xc
+    cg.emit(f"def model_eval(t, {ctl.args}, theta, E, u, up, yp, dx, v, th_used, _S):", 0)
+    # controller: th_used = recover(est); u = beta(x, th_used, t) or h_c(t, x, xc, th_used)
+    ctl.emit_control(cg)
+    th_used0, u0 = ctl.th_used0, ctl.u0
     cg.emit(f"for _i in range({m}):")
     cg.emit("up[_i] = u[_i]", 2)
     # sources E(t): constant (in P) or compiled callable
@@ -297,18 +291,12 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     cg.emit(f"for _k in range({n_p}):", 2)
     cg.emit(f"_s += {cg.ix('_gx', '_i', '_k')} * up[_k]", 3)
     cg.emit("dx[_i] = _s", 2)
+    ctl.emit_field(cg, n)                 # dx[n:nx] = f_c(t, x, xc, th_used)
     zero = _emit_inputs(cg, plant, regression, x0, up0, yp0, high_only=False)
     cg.emit("return")
     cg.emit("", 0)
-    cg.emit("def control(t, x, est, u, th_used, _S):", 0)
-    if controller.recover is not None:
-        cg.value("_r", "recover", rec, "est", rec_probes, r0)
-        cg.copy("th_used", 0, "_r", r0 if r0.ndim <= 1 else r0.ravel())
-    else:
-        cg.emit(f"for _i in range({est0.size}):")
-        cg.emit("th_used[_i] = est[_i]", 2)
-    cg.value("_b", "beta", beta, "x, th_used, t", beta_probes, u0_shape)
-    cg.copy("u", 0, "_b", u0_shape)
+    cg.emit(f"def control(t, {ctl.args}, u, th_used, _S):", 0)
+    ctl.emit_control(cg)
     cg.emit("return")
     cg.emit("", 0)
     cg.emit("def high_inputs(x, v, _S):", 0)
@@ -324,21 +312,24 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     if field is None and gd:    # G+D: [gamma_g, gamma, PT, theta_g0]; normalised G+D: then mu
         base = n_params if n_params is not None else 2 + est0.size * pq + pq
         L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high, n_params=base + n_proj,
-                    nb=pq + pq * pq)
+                    nb=pq + pq * pq, n_c=nc_ctl)
     elif field is None:         # gradient: [unused, gamma]
         base = 2
-        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high, n_params=base + n_proj)
+        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high, n_params=base + n_proj,
+                    n_c=nc_ctl)
     elif gd:       # partitioned: the estimator's first stage outside the block (ops 7, 8)
         base = field.params.size
         L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high,
-                    n_params=base + n_proj, nb=field.n1)
+                    n_params=base + n_proj, nb=field.n1, n_c=nc_ctl)
     else:          # the whole estimator state in the block
         base = field.params.size
         L = _Layout(plant, regression, gd, field.n1 + est0.size, th_used0.size, ch_src, ch_high,
-                    n_params=base + n_proj, o_out=field.n1)
+                    n_params=base + n_proj, o_out=field.n1, n_c=nc_ctl)
     L.o_proj = L.o_est + base               # the projection's constants (compiled_projection) follow
     r, nz, ne = L.r, L.nz, L.ne
-    o_e = n + nz + L.o_out                 # the estimate (controller's input) in y
+    o_e = nx + nz + L.o_out                # the estimate (controller's input) in y
+    # the controller's arguments x, (xc,) est as slices of y = [x, xc, z, estimate]
+    ctl_args = ", ".join([f"y[0:{n}]"] + ([f"y[{n}:{nx}]"] if nc_ctl else []) + [f"y[{o_e}:{nx + nz + ne}]"])
 
     def sl(name, o, k):
         return f"{name}[{o}:{o + k}]"
@@ -346,13 +337,13 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     # plant_rows
     cg.emit("", 0)
     cg.emit("def plant_rows(t, y, P, W, out):", 0)
-    cg.emit(f"model_eval(t, y[0:{n}], y[{o_e}:{n + nz + ne}], {sl('P', L.o_theta, L.q_pl)}, {sl('P', L.o_E, nE)}, "
-            f"{sl('W', L.o_u, m)}, {sl('W', L.o_up, n_p)}, {sl('W', L.o_yp, n_p)}, {sl('W', L.o_dx, n)}, "
+    cg.emit(f"model_eval(t, {ctl_args}, {sl('P', L.o_theta, L.q_pl)}, {sl('P', L.o_E, nE)}, "
+            f"{sl('W', L.o_u, m)}, {sl('W', L.o_up, n_p)}, {sl('W', L.o_yp, n_p)}, {sl('W', L.o_dx, nx)}, "
             f"{sl('W', L.o_v, L.nch_full)}, {sl('W', L.o_thu, L.q_used)}, W)")
-    cg.emit(f"for _i in range({n}):")
+    cg.emit(f"for _i in range({nx}):")
     cg.emit(f"out[_i] = W[{L.o_dx} + _i]", 2)
     for c, src in enumerate(ch_src):
-        base = n + c * r
+        base = nx + c * r
         cg.emit(f"_vc = W[{L.o_v + int(src)}]")
         cg.emit(f"for _i in range({r}):")
         cg.emit(f"_s = P[{L.o_B} + _i] * _vc", 2)
@@ -363,14 +354,14 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
 
     cg.emit("", 0)
     cg.emit("def control_at(t, y, P, W):", 0)
-    cg.emit(f"control(t, y[0:{n}], y[{o_e}:{n + nz + ne}], {sl('W', L.o_u, m)}, {sl('W', L.o_thu, L.q_used)}, W)")
+    cg.emit(f"control(t, {ctl_args}, {sl('W', L.o_u, m)}, {sl('W', L.o_thu, L.q_used)}, W)")
     cg.emit("return")
 
     # signals: filtered values and assembly
     cg.emit("", 0)
     cg.emit("def signals(y, out, P, W):", 0)
     for c in range(L.nch):
-        base = n + c * r
+        base = nx + c * r
         srcarr = "out" if ch_high[c] else "y"
         cg.emit("_s = 0.0")
         cg.emit(f"for _i in range({r}):")
@@ -405,7 +396,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     cg.emit("high_inputs(_xp, _vp, _S)")
     cg.emit("high_inputs(_xm, _vm, _S)")
     for c, src in enumerate(ch_src):
-        base = n + c * r
+        base = nx + c * r
         cg.emit(f"_r{c} = 0.0")
         if ch_high[c]:
             cg.emit(f"_vd = (_vp[{int(src)}] - _vm[{int(src)}]) / (2.0 * _dl)")
@@ -433,26 +424,26 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
         cg.const("_second_stage_field_into", K.second_stage_field_into)
         G0 = _probe("G", G_disp, (est0.copy(),))
         cg.emit("_S = W")
-        if not cg.value("_Gh", "G", G_disp, f"y[{n + nz}:{n + nz + ne}]", _probes((est0.copy(),)), G0):
+        if not cg.value("_Gh", "G", G_disp, f"y[{nx + nz}:{nx + nz + ne}]", _probes((est0.copy(),)), G0):
             cg.emit("_Gh = np.asarray(_Gh, dtype=np.float64)")
         cg.emit(f"_second_stage_field_into(bd[0], bd[1:{1 + p}], _Gh, P[{L.o_est + 2}:{L.o_est + 2 + q * p}], "
-                f"np.int64({q}), P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
-        th_rows = (n + nz, n + nz + ne)
+                f"np.int64({q}), P[{L.o_est + 1}], out[{nx + nz}:{nx + nz + ne}])")
+        th_rows = (nx + nz, nx + nz + ne)
     elif field is None:
         cg.const("_gradient_field_into", K.gradient_field_into)
-        cg.emit(f"_gradient_field_into(y[{n + nz}:{n + nz + ne}], W[{L.o_Y}:{L.o_Y + my}], "
-                f"W[{L.o_Om}:{L.o_Om + p * my}], {my}, P[{L.o_est + 1}], out[{n + nz}:{n + nz + ne}])")
+        cg.emit(f"_gradient_field_into(y[{nx + nz}:{nx + nz + ne}], W[{L.o_Y}:{L.o_Y + my}], "
+                f"W[{L.o_Om}:{L.o_Om + p * my}], {my}, P[{L.o_est + 1}], out[{nx + nz}:{nx + nz + ne}])")
     else:
         q_e = est0.size
         cg.const("_est_field", field[0])
         G0 = _probe("G", G_disp, (est0.copy(),))
         cg.emit("_S = W")
-        if not cg.value("_Gh", "G", G_disp, f"y[{o_e}:{n + nz + ne}]", _probes((est0.copy(),)), G0):
+        if not cg.value("_Gh", "G", G_disp, f"y[{o_e}:{nx + nz + ne}]", _probes((est0.copy(),)), G0):
             cg.emit("_Gh = np.asarray(_Gh, dtype=np.float64)")
-        cg.emit(f"_est_field(y[{n + nz}:{n + nz + ne}], W[{L.o_Y}:{L.o_Y + my}], W[{L.o_Om}:{L.o_Om + p * my}], "
+        cg.emit(f"_est_field(y[{nx + nz}:{nx + nz + ne}], W[{L.o_Y}:{L.o_Y + my}], W[{L.o_Om}:{L.o_Om + p * my}], "
                 f"{sl('P', L.o_est, field[2].size)}, {p}, {my}, {q_e}, _Gh, {cg.buffer('mix', _fields.SCRATCH(p))}, "
-                f"out[{n + nz}:{n + nz + ne}])")
-        th_rows = (o_e, n + nz + ne)
+                f"out[{nx + nz}:{nx + nz + ne}])")
+        th_rows = (o_e, nx + nz + ne)
     if n_proj:     # the smooth projection of the estimate's field (Box.tangent), as in MixingEstimator.rhs
         q_e = est0.size
         cg.const("_box_tangent", _fields.box_tangent_flat)
@@ -486,7 +477,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     else:
         cg.const("_est_mix", field[1])
         cg.emit("_S = W")
-        cg.emit(f"out[0] = _est_mix(y[{n + nz}:{n + nz + ne}], {sl('P', L.o_est, field[2].size)}, {p}, "
+        cg.emit(f"out[0] = _est_mix(y[{nx + nz}:{nx + nz + ne}], {sl('P', L.o_est, field[2].size)}, {p}, "
                 f"{est0.size}, {cg.buffer('mix_d', _fields.SCRATCH(p))})")
     cg.emit("return")
 
@@ -521,25 +512,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
                                            "signals", "signals_rate", "est_rows", "first_stage", "delta_at"),
                             signatures={"model": model_t.signature})
     cache_wrapper_address(funcs["model"], model_t.signature)
-    info = dict(zero_channels=zero, E0=E0, source=src, th_used0=th_used0,
-                autonomous=_time_invariant(beta, x0, th_used0, sources if callable(sources) and nE else None))
+    info = dict(zero_channels=zero, E0=E0, source=src, th_used0=th_used0, n_c=nc_ctl,
+                autonomous=ctl.time_invariant(sources if callable(sources) and nE else None))
     return funcs, L, info
 
-
-def _time_invariant(beta, x0, th0, sources) -> bool:
-    """Whether ``beta`` (and compiled ``sources``) take the same value at a few unrelated times.
-
-    Used only to skip the time column of the Jacobian (``d/dt`` of the model's
-    rows is then taken as zero); a model whose explicit time dependence escapes
-    this probe keeps full accuracy, the step control just works a little harder.
-    """
-    times = (0.0, 0.3183098861837907, 1.7071067811865475, 7.38905609893065, 23.140692632779267)
-    try:
-        ref = np.asarray(beta(x0.copy(), th0.copy(), times[0]), dtype=float)
-        same = all(np.array_equal(np.asarray(beta(x0.copy(), th0.copy(), t), dtype=float), ref) for t in times[1:])
-        if same and sources is not None:
-            e0 = np.asarray(sources(times[0]), dtype=float)
-            same = all(np.array_equal(np.asarray(sources(t), dtype=float), e0) for t in times[1:])
-    except Exception:
-        return False
-    return bool(same)

@@ -125,7 +125,7 @@ def controller(kind: str = "pi"):
 
 def simulate(kind: str = "pi", *, t_final: float = 20.0, x0=(0.0,), load: float = E_LOAD, theta0=None, lam=10.0,
              **kwargs):
-    """Closed loop with the G+D estimator and the static or the PI controller (scipy engine).
+    """Closed loop with the G+D estimator and the static or the PI controller (either engine, default auto).
 
     Parameters
     ----------
