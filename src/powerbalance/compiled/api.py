@@ -8,23 +8,29 @@ import warnings
 import numpy as np
 from numba.core.errors import NumbaExperimentalFeatureWarning
 
-from .._validation import (integer_arg, max_step_arg, nonnegative_scalar, output_times, positive_scalar,
-                           reject_unknown, tolerance_arg)
+from .._validation import (
+    integer_arg,
+    max_step_arg,
+    nonnegative_scalar,
+    output_times,
+    positive_scalar,
+    reject_unknown,
+    tolerance_arg,
+)
 from ..control import CertaintyEquivalentController, DynamicController
 from ..estimators.base import AbstractEstimator
 from ..estimators.gd import GDEstimator, NormalizedGDEstimator
 from ..estimators.gradient import GradientEstimator
 from ..loop import ClosedLoop
 from ..model import Plant
-from ..regression import FilteredRegression, PBEP, StandardLRE
+from ..regression import PBEP, FilteredRegression, StandardLRE
 from ..results import SimulationResult
 from .codegen import _as_dispatcher, _probe
 from .controller import controller_key
 from .driver import _driver
 from .model import _assembly_maps, _generate
-from .status import FastCompileError, _MESSAGES, _NONFINITE
+from .status import _MESSAGES, _NONFINITE, FastCompileError
 from .tableaus import _METHODS, _RADAU_A, _RADAU_C, _RADAU_DD, _RADAU_U1
-
 
 _DRIVER_CACHE: dict = {}
 _PREDICTOR_POINTS = 4  # points of the first-stage predictor (the last collocation polynomial; more extrapolate worse)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..control import DynamicController
-from .codegen import _Codegen, _as_dispatcher, _probe, _probes
+from .codegen import _as_dispatcher, _Codegen, _probe, _probes
 from .status import FastCompileError
 
 

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 
 from .._numba_compat import cache_wrapper_address
-from ..estimators import _fields, _kernels as K
+from ..estimators import _fields
+from ..estimators import _kernels as K
 from ..model import Plant
-from ..regression import FilteredRegression, PBEP, StandardLRE
-from .codegen import _Codegen, _as_dispatcher, _probe, _probes
+from ..regression import PBEP, FilteredRegression, StandardLRE
+from .codegen import _as_dispatcher, _Codegen, _probe, _probes
 from .controller import _ControllerCode
 from .driver import _driver_signature
 from .status import FastCompileError
