@@ -112,3 +112,28 @@ def test_warmup_command_makes_the_driver_ready():
     assert main(["warmup", "--quiet"]) == 0
     assert warm.driver_ready()
     assert pb.warmup() > 0
+
+
+def test_a_failed_background_compilation_is_not_restarted_at_every_call(monkeypatch, tmp_path):
+    import importlib
+
+    wu = importlib.import_module("powerbalance.warmup")          # the module (pb.warmup is its function)
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("POWERBALANCE_WARMUP", "1")
+
+    def broken(verbose=False):
+        raise RuntimeError("numba said no")
+
+    monkeypatch.setattr(wu, "warmup", broken)
+    lock = warm.marker_path()[:-3] + ".lock"
+    os.makedirs(os.path.dirname(lock))
+    open(lock, "w").close()
+    assert wu.main(["--quiet", "--lock", lock]) == 1             # what the background child runs
+    assert not os.path.exists(lock)
+    with open(warm.failure_path()) as fh:
+        assert "numba said no" in fh.read()
+    assert warm.start_background_warmup().startswith("not started: an earlier background compilation failed")
+    monkeypatch.setattr(wu, "warmup", lambda verbose=False: 0.0)
+    wu.main(["--quiet"])                                          # the foreground command clears and retries
+    assert not os.path.exists(warm.failure_path())

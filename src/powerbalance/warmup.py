@@ -41,16 +41,39 @@ def main(argv=None) -> int:
     parser.add_argument("--quiet", action="store_true", help="no messages (the background warm-up)")
     parser.add_argument("--lock", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    from .compiled import warm
+
     if args.quiet and hasattr(os, "nice"):
         os.nice(10)
+    failed = warm.failure_path()
+    if not args.lock and os.path.exists(failed):     # the foreground command retries
+        os.unlink(failed)
+    reason = None
     try:
         seconds = warmup(verbose=not args.quiet)
+        if not warm.driver_ready() or not os.path.exists(warm.marker_path()):
+            reason = ("the driver compiled but numba could not cache it on disk (no writable cache directory: "
+                      "set NUMBA_CACHE_DIR); every process compiles it again")
+    except Exception as exc:  # noqa: BLE001 -- the background child must leave the reason somewhere
+        import traceback
+
+        reason = "".join(traceback.format_exception(exc))
     finally:
         if args.lock:
             try:
                 os.unlink(args.lock)
             except OSError:
                 pass
+    if reason is not None:
+        if args.lock:        # the background child: leave the reason, so later calls do not start it again
+            from .io import write_atomic
+
+            try:
+                write_atomic(failed, reason.encode())
+            except OSError:
+                pass
+        print(f"powerbalance warmup: failed: {reason}", file=sys.stderr)
+        return 1
     if not args.quiet:
         print(f"compiled driver ready ({seconds:.1f} s)", file=sys.stderr)
     return 0

@@ -23,7 +23,8 @@ import time
 
 from .._gencache import CACHE_FORMAT, cache_root
 
-__all__ = ["driver_ready", "mark_driver_ready", "marker_path", "start_background_warmup", "warmup_enabled"]
+__all__ = ["driver_ready", "failure_path", "mark_driver_ready", "marker_path", "start_background_warmup",
+           "warmup_enabled"]
 
 #: environment variable: "0", "false", "no" or "off" disables the background compilation
 ENV_WARMUP = "POWERBALANCE_WARMUP"
@@ -56,6 +57,11 @@ def _sources_key() -> str:
 def marker_path() -> str:
     """The file whose existence says the driver was compiled (and cached) with these sources."""
     return os.path.join(cache_root(), f"driver-{_sources_key()}.ok")
+
+
+def failure_path() -> str:
+    """The file where a background compilation that failed (or could not be cached) left its reason."""
+    return marker_path()[:-3] + ".failed"
 
 
 def driver_ready() -> bool:
@@ -94,6 +100,9 @@ def start_background_warmup() -> str:
     """
     if not warmup_enabled():
         return f"disabled ({ENV_WARMUP}=0)"
+    failed = failure_path()
+    if os.path.exists(failed):     # not again at every call: `powerbalance warmup` retries in the foreground
+        return f"not started: an earlier background compilation failed (reason in {failed}; `powerbalance warmup` retries)"
     lock = marker_path()[:-3] + ".lock"
     try:
         os.makedirs(os.path.dirname(lock), exist_ok=True)
