@@ -293,8 +293,14 @@ def check_stall(result, criterion: StallCriterion | None = None, *, gamma=None, 
         raise ValueError("gamma: expected the second-stage gain (not in result.settings); pass gamma=")
     if result.t.size < 2:
         raise ValueError("result: expected a run with at least 2 samples")
-    diag = excitation(result, gamma=gamma, window=crit.window)
-    report = detect_stall(result.t, diag.rate, crit)
+    delta = None if result.delta is None else np.asarray(result.delta, dtype=float)
+    if delta is not None and delta.shape == result.t.shape:
+        # the rate gamma Delta^2 needs no excitation integrals: the eigenvalues of the N grams that
+        # excitation() also computes cost 2-5 ms a run, more than a compiled run itself
+        rate = effective_rate(delta, gamma)
+    else:
+        rate = excitation(result, gamma=gamma, window=crit.window).rate
+    report = detect_stall(result.t, rate, crit)
     if warn and report.stalled:
         warnings.warn(report.message, StalledEstimatorWarning, stacklevel=2)
     return report
