@@ -17,7 +17,10 @@ With ``--empty-cache``, once each in an empty numba cache directory: the default
 compilation off so that it does not share the cores with the measurement) and ``engine="fast"`` (the driver and
 model compiled in the process: the cost of the first compiled run on a fresh install), with its CPU time.
 
-Each process makes one call. Each row: ``total_s`` (the whole process, interpreter start to exit, measured by the
+``warm`` (always): one more fresh process that makes the README's call and the plain script's run 7 times each,
+interleaved, after one of each, and reports the medians: the default call warm against the plain script.
+
+Each process of the rows above makes one call. Each row: ``total_s`` (the whole process, interpreter start to exit, measured by the
 parent), ``import_s`` and ``first_s`` (inside the process); warm calls are measured by ``bench_engines.py``.
 """
 
@@ -45,6 +48,15 @@ PLAIN = ("import json, time; t0 = time.perf_counter(); import numpy as np; from 
          "theta=sol.y[18:20, -1].tolist())))")
 CONFIGS = {"plain script": (PLAIN, ""), "default call": (LIB, ""), "scipy engine": (LIB, ", engine='scipy'"),
            "fast engine": (LIB, ", engine='fast'")}
+
+
+WARM = ("import json, time, statistics; from powerbalance.examples import circuit; import bench_closed_loop as B; "
+        "circuit.simulate('gd'); B.user_script(1e-9); a = []; b = []\n"
+        "for _ in range(7):\n"
+        "    t0 = time.perf_counter(); r = circuit.simulate('gd'); a.append(time.perf_counter() - t0)\n"
+        "    t0 = time.perf_counter(); B.user_script(1e-9); b.append(time.perf_counter() - t0)\n"
+        "print(json.dumps(dict(default_call_s=statistics.median(a), plain_script_s=statistics.median(b), "
+        "engine=r.settings['engine'], stalled=bool(r.stalled))))")
 
 
 def run(code: str, cache: str, **env_extra) -> dict:
@@ -80,6 +92,9 @@ def main(argv=None):
     med = {k: {f: _median(v, f) for f in ("total_s", "import_s", "first_s")} | {"engine": v[0]["engine"]}
            for k, v in rows.items()}
     res = dict(medians=med, repeat=args.repeat)
+    w = run(WARM, cache)
+    w["plain / default call"] = round(w["plain_script_s"] / w["default_call_s"], 1)
+    res["warm (same process, medians of 7)"] = w
     if args.empty_cache:
         res["empty cache"] = {
             "default call (auto -> scipy, background compile off)":

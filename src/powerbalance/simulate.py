@@ -251,7 +251,7 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
     result = _collect(loop, run.t, run.S_of(s0.size), status=run.status, message=message,
                       counters=dict(nfev=run.nfev, njev=run.njev, nlu=run.nlu, nsteps=0),
                       engine=f"scipy-{name}", theta_true_estimate=theta_true_estimate,
-                      settings=dict(settings or {}, method=name, rtol=rtol, atol=atol, **extra),
+                      settings=dict(settings or {}, engine="scipy", method=name, rtol=rtol, atol=atol, **extra),
                       nonfinite=run.nonfinite, s0=s0)
     attach_stall_report(result, estimator, stall, stacklevel=3)
     return result
