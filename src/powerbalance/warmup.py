@@ -20,9 +20,11 @@ __all__ = ["warmup"]
 def warmup(verbose: bool = False) -> float:
     """Compile (or load) the compiled engine's driver; returns the seconds it took.
 
-    Runs 0.1 s of the §5.2 loop with G+D on ``engine="fast"``, which compiles
+    Runs 0.1 s of the §5.2 loop on ``engine="fast"`` with G+D, which compiles
     the driver into numba's disk cache and marks it ready for
-    ``simulate(engine="auto")``.
+    ``simulate(engine="auto")``, then with the gradient scheme and LS+D (the
+    README's commands: ``powerbalance reproduce`` runs G+D and the gradient
+    scheme, ``"default"`` is LS+D), whose models are then cached too.
     """
     from .compiled import warm
     from .examples import circuit
@@ -32,7 +34,8 @@ def warmup(verbose: bool = False) -> float:
         ready = warm.driver_ready()
         print("compiled driver: " + ("cached, loading" if ready else "compiling (40-60 s, once per installation)"),
               file=sys.stderr, flush=True)
-    circuit.simulate("gd", engine="fast", t_final=0.1)
+    for kind in ("gd", "gradient", "default"):
+        circuit.simulate(kind, engine="fast", t_final=0.1, stall=None)
     return time.perf_counter() - t0
 
 
