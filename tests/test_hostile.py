@@ -273,8 +273,9 @@ def test_singular_plant_stops_on_the_evaluation_budget():
 
     plant = pb.Plant(f, circuit.g, n=2, m=1, q=2, n_p=2)
     ctrl = pb.CertaintyEquivalentController(circuit.beta, m=1)
-    r = pb.simulate(plant, circuit.pbep(10.0), gd(), ctrl, theta=circuit.THETA, x0=[0.0, 0.0], t_final=2.0,
-                    sources=[15.0], stall=None, max_nfev=20000)
+    with pytest.warns(pb.PowerBalanceMismatchWarning):          # the circuit's power balance on another plant
+        r = pb.simulate(plant, circuit.pbep(10.0), gd(), ctrl, theta=circuit.THETA, x0=[0.0, 0.0], t_final=2.0,
+                        sources=[15.0], stall=None, max_nfev=20000)
     assert r.status == -2 and not r.success and "max_nfev" in r.message
 
 

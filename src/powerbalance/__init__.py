@@ -12,6 +12,7 @@ Layers, in the order data flows:
 * :mod:`.plotting`    figures (the only module importing matplotlib)
 """
 
+from .consistency import PowerBalanceMismatchWarning, check_power_balance
 from .control import CertaintyEquivalentController
 from .estimators import AbstractEstimator, GDEstimator, GradientEstimator
 from .filters import LTIFilter, first_order
@@ -27,7 +28,7 @@ __version__ = "0.1.0"
 __all__ = [
     "AbstractEstimator", "CertaintyEquivalentController", "ClosedLoop", "GDEstimator", "GradientEstimator",
     "LTIFilter", "PBEP", "Plant", "PowerBalance", "SampledRegression", "SimulationResult", "StandardLRE", "adjugate",
-    "first_order", "simulate", "warmup",
+    "first_order", "simulate", "warmup", "check_power_balance", "PowerBalanceMismatchWarning",
 ]
 
 # Symbolic front-end (issue 3, powerbalance.symbolic). sympy is imported on first use of these names.

@@ -47,6 +47,7 @@ from ._validation import (
     reject_unknown,
     tolerance_arg,
 )
+from .consistency import warn_if_mismatched
 from .control import CertaintyEquivalentController
 from .diagnostics import StallCriterion, StalledEstimatorWarning, check_stall
 from .estimators.base import AbstractEstimator
@@ -172,6 +173,8 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
     """
     if engine is None:
         engine = default_engine()
+    if engine in ("auto", "scipy", "fast") and isinstance(plant, Plant) and hasattr(regression, "power_balance"):
+        warn_if_mismatched(plant, regression.power_balance, theta, x0)   # once per plant and power balance
     if engine == "auto":
         return _simulate_auto(plant, regression, estimator, controller, theta=theta, x0=x0, t_final=t_final,
                               sources=sources, t_eval=t_eval, n_points=n_points, method=method, rtol=rtol, atol=atol,

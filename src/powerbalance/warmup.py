@@ -43,10 +43,11 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="powerbalance warmup", description=__doc__.splitlines()[0])
     parser.add_argument("--quiet", action="store_true", help="no messages (the background warm-up)")
     parser.add_argument("--lock", help=argparse.SUPPRESS)
+    parser.add_argument("--nice", action="store_true", help=argparse.SUPPRESS)    # the background child
     args = parser.parse_args(argv)
     from .compiled import warm
 
-    if args.quiet and hasattr(os, "nice"):
+    if args.nice and hasattr(os, "nice"):
         os.nice(10)
     failed = warm.failure_path()
     if not args.lock and os.path.exists(failed):     # the foreground command retries

@@ -96,7 +96,7 @@ def start_background_warmup() -> str:
     """Start compiling the driver in a detached, low-priority process, unless one is running.
 
     Returns a short description for the run's ``settings`` ("started (pid N)", "running", "disabled", or
-    why it could not start). The child runs ``python -m powerbalance.warmup --quiet`` with this environment.
+    why it could not start). The child runs ``python -m powerbalance.warmup --quiet --nice`` with this environment.
     """
     if not warmup_enabled():
         return f"disabled ({ENV_WARMUP}=0)"
@@ -118,7 +118,7 @@ def start_background_warmup() -> str:
     except OSError as exc:
         return f"not started ({exc.strerror or exc})"
     try:
-        proc = subprocess.Popen([sys.executable, "-m", "powerbalance.warmup", "--quiet", "--lock", lock],
+        proc = subprocess.Popen([sys.executable, "-m", "powerbalance.warmup", "--quiet", "--nice", "--lock", lock],
                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                 start_new_session=True, close_fds=True)
     except OSError as exc:
