@@ -4,6 +4,14 @@ Everything here is compiled with numba and works on the small dense matrices
 of the estimators (p, q of a few units). The kernels are shared by the
 continuous-time dynamics and the sampled-data ``update`` of every estimator,
 so both faces run the same arithmetic.
+
+The kernels shared with the compiled engine (here, :mod:`.estimators._kernels`,
+``_kernels_ext`` and ``_fields``) pin ``fastmath=False``: numba compiles a callee
+with its caller's unset options (flags inheritance), so a kernel first compiled
+from the engine's ``fastmath`` code would keep that arithmetic for the rest of
+the process and in the disk cache, and the scipy engine's numbers would depend
+on which ran first (measured: 3e-8 in theta_hat on the circuit, 7718 against
+6951 evaluations).
 """
 
 from __future__ import annotations
@@ -24,7 +32,7 @@ __all__ = [
 ]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def det_adj(A):
     """Determinant and adjugate of a square matrix, finite when ``A`` is singular.
 
@@ -47,7 +55,7 @@ def det_adj(A):
     return det_adj_into(A, adj), adj
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def det_adj_into(A, adj):
     """:func:`det_adj` writing the adjugate into ``adj`` (p, p); returns the determinant."""
     p = A.shape[0]
@@ -74,7 +82,7 @@ def det_adj_into(A, adj):
     return det
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, fastmath=False)
 def det_adj_small_into(A, adj):
     """:func:`det_adj_into` for ``p <= 3`` (cofactor formulas; allocates nothing). NaN for larger ``p``.
 
@@ -118,7 +126,7 @@ def adjugate(A) -> np.ndarray:
     return det_adj(A)[1]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def exact_gradient_step(theta, Phi, y, omega, gamma_h):
     """Advance ``theta' = g Omega (y - Omega^T theta)`` and ``Phi' = -g Omega Omega^T Phi`` exactly.
 
@@ -187,7 +195,7 @@ def exact_gradient_step(theta, Phi, y, omega, gamma_h):
                 Phi[i, j] -= ck * U[i, k] * t
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def expm_small(A):
     """Matrix exponential of a small dense matrix (scaling and squaring, Taylor series).
 
@@ -244,7 +252,7 @@ def expm_small(A):
     return E
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def phi1_times(J, v, h):
     """Return ``h * phi_1(h J) v`` with ``phi_1(z) = (e^z - 1) / z``.
 
@@ -294,7 +302,7 @@ def phi1_times(J, v, h):
     return E[:q, q].copy()
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def lu_factor_inplace(A, piv):
     """LU factorisation with partial pivoting of a small dense matrix, in place.
 
@@ -329,7 +337,7 @@ def lu_factor_inplace(A, piv):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def lu_solve_inplace(LU, piv, b):
     """Solve ``A x = b`` in place with the factors of :func:`lu_factor_inplace`."""
     n = LU.shape[0]
@@ -351,7 +359,7 @@ def lu_solve_inplace(LU, piv, b):
         b[i] = s / LU[i, i]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def sym_eig_into(A, p, lam, V):
     """Eigen-decomposition ``A = V diag(lam) V^T`` of a small symmetric matrix by cyclic Jacobi rotations.
 

@@ -55,7 +55,7 @@ def SCRATCH(p: int) -> int:
     return 2 * p * p + 2 * p
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def information_field_flat(M, N, y, omega, p, m, beta, w, dM, dN):
     """``dM = -beta M + w Omega Omega^T``, ``dN = -beta N + w Omega y`` on flat arrays (``M``, ``dM`` (p*p))."""
     for i in range(p):
@@ -70,7 +70,7 @@ def information_field_flat(M, N, y, omega, p, m, beta, w, dM, dN):
             dM[i * p + j] = -beta * M[i * p + j] + w * s
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def spectral_mixing_flat(M, N, s, psi, saturate, p, calY, scratch):
     """``Delta`` and ``calY`` of the information pair ``(M, N)`` (:func:`._kernels_ext.spectral_mixing`).
 
@@ -90,7 +90,7 @@ def spectral_mixing_flat(M, N, s, psi, saturate, p, calY, scratch):
     return mix_from_eig(lam, V, N, s, psi, saturate, p, calY, A)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def mix_from_eig(lam, V, N, s, psi, saturate, p, calY, d):
     """``Delta`` and ``calY`` from the eigenpairs ``(lam, V)`` (V flat, eigenvectors as columns) of ``M``.
 
@@ -126,7 +126,7 @@ def mix_from_eig(lam, V, N, s, psi, saturate, p, calY, d):
     return delta
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def lsd_field(state, y, omega, params, p, m, q, G_hat, scratch, out):
     """LS+D: ``M' = -beta M + Omega Omega^T``, ``N' = -beta N + Omega Y``, ``psi' = -beta psi``, eq. (thet)."""
     beta = params[0]
@@ -140,14 +140,14 @@ def lsd_field(state, y, omega, params, p, m, q, G_hat, scratch, out):
     return delta
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def lsd_mix(state, params, p, q, scratch):
     pp = p * p
     calY = scratch[2 * pp + p:2 * pp + 2 * p]
     return spectral_mixing_flat(state[:pp], state[pp:pp + p], 1.0, state[pp + p], True, p, calY, scratch)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def drem_field(state, y, omega, params, p, m, q, G_hat, scratch, out):
     """DREM: ``Omega_e' = -a Omega_e + w Omega Omega^T``, ``Y_e' = -a Y_e + w Omega Y``, eq. (thet)."""
     a = params[0]
@@ -165,7 +165,7 @@ def drem_field(state, y, omega, params, p, m, q, G_hat, scratch, out):
     return delta
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def drem_mix(state, params, p, q, scratch):
     pp = p * p
     calY = scratch[2 * pp + p:2 * pp + 2 * p]
@@ -175,7 +175,7 @@ def drem_mix(state, params, p, q, scratch):
 # ----------------------------------------------------------------------------- first stages, partitioned scheme
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def information_first_step(b0, h, nodes, p, m, n1, beta, mu, RA, DD, U1, out):
     """One 3-stage Radau IIA step (order 5) of the information first stage ``b' = -beta b + f(t)``.
 
@@ -288,13 +288,13 @@ def information_first_step(b0, h, nodes, p, m, n1, beta, mu, RA, DD, U1, out):
         err[c] = e
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def lsd_first_step(b0, h, nodes, params, p, m, q, RA, DD, U1, out):
     """LS+D's first stage ``(M, N, psi)``: :func:`information_first_step` with ``beta``, ``w = 1``."""
     information_first_step(b0, h, nodes, p, m, p * p + p + 1, params[0], 0.0, RA, DD, U1, out)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def drem_first_step(b0, h, nodes, params, p, m, q, RA, DD, U1, out):
     """DREM's first stage ``(Omega_e, Y_e)``: :func:`information_first_step` with ``a``, ``mu``."""
     information_first_step(b0, h, nodes, p, m, p * p + p, params[0], params[2 + q * p], RA, DD, U1, out)
@@ -308,7 +308,7 @@ def PROJ_SCRATCH(q: int) -> int:
     return 6 * q + q * q
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def box_tangent_flat(theta, v, consts, q, scratch):
     """Smooth projection of the field ``v`` at ``theta`` for a box, in place, allocation-free.
 

@@ -22,7 +22,7 @@ from ..linalg import det_adj, det_adj_into, exact_gradient_step, phi1_times
 OK, BAD_INPUT, BAD_RESULT = 0, 1, 2
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def all_finite(a):
     for v in a.ravel():
         if not np.isfinite(v):
@@ -30,7 +30,7 @@ def all_finite(a):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def mixing(theta_g, Phi, theta_g0):
     """``Delta = det(I - Phi)`` and ``calY = adj(I - Phi)(theta_g - Phi theta_g0)`` (eq. (aydelt))."""
     p = Phi.shape[0]
@@ -39,7 +39,7 @@ def mixing(theta_g, Phi, theta_g0):
     return delta, calY
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def mixing_into(theta_g, Phi, theta_g0, work, calY):
     """:func:`mixing` without allocation: ``work`` is a (2, p, p) scratch array; returns ``Delta``."""
     p = Phi.shape[0]
@@ -61,7 +61,7 @@ def mixing_into(theta_g, Phi, theta_g0, work, calY):
     return delta
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def second_stage_field(delta, calY, G_hat, PT, gamma):
     """Right-hand side of eq. (thet): ``gamma P T Delta (calY - Delta G(theta_hat))``."""
     q, p = PT.shape
@@ -70,7 +70,7 @@ def second_stage_field(delta, calY, G_hat, PT, gamma):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def second_stage_field_into(delta, calY, G_hat, PT, q, gamma, out):
     """:func:`second_stage_field` writing into ``out`` (q,); ``PT`` flat, ``(q, p)`` row-major."""
     p = PT.shape[0] // q
@@ -81,7 +81,7 @@ def second_stage_field_into(delta, calY, G_hat, PT, q, gamma, out):
         out[i] = gamma * delta * s
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def gradient_field_into(theta, y, omega, m, gamma, out):
     """Right-hand side of eq. (graest), ``gamma Omega (y - Omega^T theta)``, into ``out``; ``omega`` flat ``(p, m)``."""
     p = theta.shape[0]
@@ -95,7 +95,7 @@ def gradient_field_into(theta, y, omega, m, gamma, out):
             out[i] += gamma * omega[i * m + k] * r
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def first_stage_field(theta_g, Phi, y, omega, gamma_g, d_theta_g, d_Phi):
     """Right-hand sides of eqs. (thegt), (phit): ``gamma_g Omega (y - Omega^T theta_g)``, ``-gamma_g Omega Omega^T Phi``.
 
@@ -124,7 +124,7 @@ def first_stage_field(theta_g, Phi, y, omega, gamma_g, d_theta_g, d_Phi):
                 d_Phi[i, j] -= gamma_g * omega[i, k] * s
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def gd_unpack(state, p, q):
     theta_g = state[:p]
     Phi = state[p:p + p * p].reshape(p, p)
@@ -132,7 +132,7 @@ def gd_unpack(state, p, q):
     return theta_g, Phi, theta_hat
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def gd_params(params, p, q):
     gamma_g = params[0]
     gamma = params[1]
@@ -141,7 +141,7 @@ def gd_params(params, p, q):
     return gamma_g, gamma, PT, theta_g0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def gd_first_stage(work, params, y, omega, dt, p, q, aux):
     """Exact step of eqs. (thegt), (phit) on ``work``; ``aux = [Delta, calY...]`` after the step."""
     if not (all_finite(y) and all_finite(omega)):
@@ -155,7 +155,7 @@ def gd_first_stage(work, params, y, omega, dt, p, q, aux):
     return OK
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def gd_second_stage(work, params, G_hat, J_G, dt, p, q, aux):
     """Exponential-Euler step of eq. (thet) with ``Delta``, ``calY`` held at their new values.
 
@@ -187,7 +187,7 @@ def gd_second_stage(work, params, G_hat, J_G, dt, p, q, aux):
     return OK
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def fd_jacobian(G, theta, G0):
     """Central-difference Jacobian of a compiled map ``G`` at ``theta``."""
     q = theta.shape[0]
@@ -239,7 +239,7 @@ def make_fused_update(G, G_jacobian=None):
     return update
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def gradient_update(work, gamma, y, omega, dt):
     """Exact step of the gradient estimator eq. (graest) with held signals."""
     if not (all_finite(y) and all_finite(omega)):

@@ -37,13 +37,13 @@ _JACOBI_MAX = 12      # largest p mixed through Jacobi's eigen-decomposition in 
 # ----------------------------------------------------------------------------- second stage + projection
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def second_stage(work, params, n1, G_hat, J_G, dt, p, q, aux):
     """Exponential-Euler step of eq. (thet) on ``work[n1:]`` (see :func:`._kernels.gd_second_stage`)."""
     return gd_second_stage(work[n1 - p - p * p:], params, G_hat, J_G, dt, p, q, aux)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def box_project(z, lower, upper, W):
     """``z <- argmin_{lower <= th <= upper} (th - z)^T W (th - z)`` in place (metric projection onto a box).
 
@@ -79,7 +79,7 @@ def box_project(z, lower, upper, W):
             return
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def box_tangent(theta, v, lower, upper, layer, P):
     """Smooth projection of the field ``v`` at ``theta`` for the box (continuous face), in place.
 
@@ -103,7 +103,7 @@ def box_tangent(theta, v, lower, upper, layer, P):
 # ----------------------------------------------------------------------------- information accumulation
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def information_step(M, N, y, omega, beta, h, w):
     """Exact step of ``M' = -beta M + w Omega Omega^T``, ``N' = -beta N + w Omega y`` for held signals.
 
@@ -131,7 +131,7 @@ def information_step(M, N, y, omega, beta, h, w):
     return decay
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def frob2(omega):
     s = 0.0
     for v in omega.ravel():
@@ -139,7 +139,7 @@ def frob2(omega):
     return s
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def spectral_mixing(M, N, s, psi, saturate, calY):
     """Mixing of a symmetric positive semidefinite information pair ``(M, N)``; returns ``Delta``.
 
@@ -173,7 +173,7 @@ def spectral_mixing(M, N, s, psi, saturate, calY):
 # ----------------------------------------------------------------------------- first stages
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def ngd_first_stage(work, params, y, omega, dt, p, q, aux):
     """Normalised G+D: the G+D first stage with gain ``gamma_g / (1 + mu |Omega|_F^2)``.
 
@@ -187,7 +187,7 @@ def ngd_first_stage(work, params, y, omega, dt, p, q, aux):
     return gd_first_stage(work, params, y, omega, dt / (1.0 + mu * frob2(omega)), p, q, aux)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def gd_mix(work, params, p, q, calY):
     """``Delta``, ``calY`` of the G+D layout ``[theta_g, Phi]`` (eq. (aydelt)) into ``calY``; returns ``Delta``."""
     theta_g = work[:p]
@@ -198,14 +198,14 @@ def gd_mix(work, params, p, q, calY):
     return delta
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def lsd_unpack(work, p):
     M = work[:p * p].reshape(p, p)
     N = work[p * p:p * p + p]
     return M, N
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def lsd_first_stage(work, params, y, omega, dt, p, q, aux):
     """LS+D: exact step of ``M' = -beta M + Omega Omega^T``, ``N' = -beta N + Omega Y``, ``psi' = -beta psi``.
 
@@ -223,13 +223,13 @@ def lsd_first_stage(work, params, y, omega, dt, p, q, aux):
     return OK
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def lsd_mix(work, params, p, q, calY):
     M, N = lsd_unpack(work, p)
     return spectral_mixing(M, N, 1.0, work[p * p + p], True, calY)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def drem_first_stage(work, params, y, omega, dt, p, q, aux):
     """DREM (Kreisselmeier extension): exact step of ``Omega_e' = -a Omega_e + w Omega Omega^T``,
     ``Y_e' = -a Y_e + w Omega Y``, ``w = 1 / (1 + mu |Omega|_F^2)``.
@@ -249,7 +249,7 @@ def drem_first_stage(work, params, y, omega, dt, p, q, aux):
     return OK
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def drem_mix(work, params, p, q, calY):
     M, N = lsd_unpack(work, p)
     return spectral_mixing(M, N, params[3 + q * p], 0.0, False, calY)
@@ -317,7 +317,7 @@ def make_sampled_entry(kernel, p: int, safe: float):
     return entry
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def gradient_step(work, params, y, omega, dt, aux):
     """The gradient estimator's step (eq. (graest)) in the compiled-step protocol; ``params = [gamma]``."""
     return gradient_update(work, params[0], y, omega, dt)
