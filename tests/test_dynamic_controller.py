@@ -73,7 +73,8 @@ def _both_engines(ctrl, kind, scheme="auto", t_final=20.0):
     return fast, ref
 
 
-@pytest.mark.parametrize("kind, scheme", [("gd", "auto"), ("lsd", "auto"), ("lsd", "block"), ("gradient", "auto")])
+@pytest.mark.parametrize("kind, scheme", [("gd", "auto"), ("lsd", "auto"),
+                                          pytest.param("lsd", "block", marks=pytest.mark.slow), ("gradient", "auto")])
 def test_compiled_engine_equals_scipy_on_the_integral_example(kind, scheme):
     fast, ref = _both_engines(integral.controller("pi"), kind, scheme, t_final=20.0 if kind != "gradient" else 5.0)
     assert fast.success and ref.success and fast.engine == "fast"
@@ -118,6 +119,7 @@ def h_c2(t, x, xc, theta):
     return np.array([theta[1] * _xs(t) - integral.K_P * (xc[1] - _xs(t)) - integral.K_I * xc[0]])
 
 
+@pytest.mark.slow       # ~17 s: two new models compiled
 def test_compiled_engine_runs_time_varying_multi_state_controllers_with_recover():
     ctrl = DynamicController(f_c2, h_c2, n_c=2, xc0=[0.1, -0.2], recover=lambda th: np.array([th[0], th[1]]),
                              x_star=lambda t: np.array([_xs(t)]), names=["int e", "x filtered"])
