@@ -45,6 +45,7 @@ from numba import njit
 
 from ._validation import real_array
 from .filters import LTIFilter, as_filter
+from .linalg import norm1
 
 __all__ = ["filter_bank", "foh_matrices"]
 
@@ -191,12 +192,7 @@ def _matmul(X, Y, out):
 def _expm_pade13(X, b, E, X2, X4, X6, T1, T2, U, V):
     """``E = expm(X)`` by scaling and squaring with the [13/13] Pade approximant (Higham 2005)."""
     n = X.shape[0]
-    norm = 0.0
-    for j in range(n):
-        s = 0.0
-        for i in range(n):
-            s += abs(X[i, j])
-        norm = max(norm, s)
+    norm = norm1(X)
     sq = 0
     if norm > _THETA13:
         sq = int(math.ceil(math.log2(norm / _THETA13)))

@@ -27,6 +27,7 @@ __all__ = [
     "expm_small",
     "phi1_times",
     "lu_factor_inplace",
+    "norm1",
     "lu_solve_inplace",
     "sym_eig_into",
 ]
@@ -196,6 +197,18 @@ def exact_gradient_step(theta, Phi, y, omega, gamma_h):
 
 
 @njit(cache=True, fastmath=False)
+def norm1(A) -> float:
+    """The 1-norm ``max_j sum_i |A_ij|`` of a small matrix (the scaling test of :func:`expm_small`)."""
+    norm = 0.0
+    for j in range(A.shape[1]):
+        col = 0.0
+        for i in range(A.shape[0]):
+            col += abs(A[i, j])
+        norm = max(norm, col)
+    return norm
+
+
+@njit(cache=True, fastmath=False)
 def expm_small(A):
     """Matrix exponential of a small dense matrix (scaling and squaring, Taylor series).
 
@@ -207,12 +220,7 @@ def expm_small(A):
     ~1 us each against ~0.3 us in loops for 3 x 3).
     """
     n = A.shape[0]
-    norm = 0.0
-    for j in range(n):
-        col = 0.0
-        for i in range(n):
-            col += abs(A[i, j])
-        norm = max(norm, col)
+    norm = norm1(A)
     s = 0
     if norm > 0.5:
         s = int(np.ceil(np.log2(norm / 0.5)))
@@ -261,14 +269,7 @@ def phi1_times(J, v, h):
     second stage of the estimators: exact when the vector field is affine.
     """
     q = J.shape[0]
-    norm = 0.0
-    for j in range(q):
-        col = 0.0
-        for i in range(q):
-            col += abs(J[i, j])
-        norm = max(norm, col)
-    norm *= abs(h)
-    if norm <= 0.5:
+    if abs(h) * norm1(J) <= 0.5:
         # no scaling needed: the last column of the series of expm, sum_k (hJ)^k (h v) / (k + 1)!, summed as
         # vectors (q^2 operations a term instead of (q + 1)^3; measured ~0.1 us against ~0.9 us for q = 2)
         out = np.empty(q)

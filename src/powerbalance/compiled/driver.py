@@ -125,7 +125,6 @@ def _loop(t_eval, y0, b0, P, W, dims, opts, ta, tc, tv, Hd, RC, RA, RDD, out_t, 
     U1 = opts[9]
     expo = opts[10]
     autonomous = opts[11] != 0.0
-    ns = tm.shape[0]
     na = n + nz + ne
     nc = core.shape[0]
     N = t_eval.shape[0]

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..noise import BandLimitedNoise
 from .modelspec import DEFAULT_FILTER, DEFAULT_GAINS, load_cached, parse_controller, parse_input, vector
-from .runs import FAST_ESTIMATORS, outcomes_of, run_engines
+from .runs import FAST_ESTIMATORS, outcomes_of, run_engines, spec_defaults
 from .spec import NOISE_AXES, SweepSpec, point_seed
 
 __all__ = ["ModelRun", "model_noise_rms"]
@@ -44,12 +44,7 @@ class ModelRun:
 
     def __init__(self, spec: SweepSpec, rms=None):
         self.setup = spec.model_setup
-        self.defaults = dict(estimator=spec.estimator, t_final=spec.t_final, engine=spec.engine,
-                             n_points=spec.n_points, rtol=spec.rtol, atol=spec.atol, snr_db=spec.snr_db,
-                             noise_seed=spec.noise_seed, noise_rate=spec.noise_rate)
-        self.tol = spec.tol
-        self.seed = spec.seed
-        self.rms = None if rms is None else np.asarray(rms, dtype=float)
+        spec_defaults(self, spec, rms)
         self._built = None
 
     def __getstate__(self):

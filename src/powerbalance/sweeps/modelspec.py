@@ -279,18 +279,11 @@ class ModelSetup:
                             f"{what}s: {', '.join(names)})")
 
     def _check_arguments(self, spec):
-        known = model_arguments(self.params, self.states)
-        for where, names in (("axes", spec.axes), ("params", spec.params)):
-            bad = [n for n in names if n not in known]
-            if bad:
-                raise SpecError(f"{where}: unknown axis {bad[0]!r} for model {self.name!r} (expected theta, theta0, "
-                                f"x0 (or their components theta.<name>, ...), lam, T, P, estimator gains, x_bound "
-                                f"or noise: see powerbalance.sweeps.modelspec)")
-        from .spec import EXAMPLE_SETTINGS
+        from .spec import check_arguments
 
-        clash = [n for n in EXAMPLE_SETTINGS if n in spec.params]
-        if clash:
-            raise SpecError(f"params: {clash[0]!r} is a setting of the spec; give it at the top level or as an axis")
+        check_arguments(spec, model_arguments(self.params, self.states), f"model {self.name!r}",
+                        "theta, theta0, x0 (or their components theta.<name>, ...), lam, T, P, estimator gains, "
+                        "x_bound or noise: see powerbalance.sweeps.modelspec")
         given = set(spec.axes) | set(spec.params)
         for vec in VECTOR_ARGS:
             comps = [n for n in self.names_of(vec) if f"{vec}.{n}" in spec.axes]

@@ -190,6 +190,15 @@ def noise_rms(example: str, t_final: float | None, n_points: int) -> list:
     return np.sqrt(np.mean(ref.x ** 2, axis=0)).tolist()
 
 
+def spec_defaults(runner, spec: SweepSpec, rms) -> None:
+    """The settings a run takes from the spec unless its point overrides them (``runner.defaults``), the
+    tolerance of ``converged``, the spec's seed and the noise scale ``rms``."""
+    runner.defaults = {k: getattr(spec, k) for k in EXAMPLE_SETTINGS}
+    runner.tol = spec.tol
+    runner.seed = spec.seed
+    runner.rms = None if rms is None else np.asarray(rms, dtype=float)
+
+
 class ExampleRun:
     """``powerbalance.examples.<example>.simulate(estimator, **point)`` with the spec's settings.
 
@@ -202,12 +211,7 @@ class ExampleRun:
 
     def __init__(self, spec: SweepSpec, rms=None):
         self.example = spec.example
-        self.defaults = dict(estimator=spec.estimator, t_final=spec.t_final, engine=spec.engine,
-                             n_points=spec.n_points, rtol=spec.rtol, atol=spec.atol, snr_db=spec.snr_db,
-                             noise_seed=spec.noise_seed, noise_rate=spec.noise_rate)
-        self.tol = spec.tol
-        self.seed = spec.seed
-        self.rms = None if rms is None else np.asarray(rms, dtype=float)
+        spec_defaults(self, spec, rms)
 
     def __call__(self, index: int, point: dict) -> dict:
         from ..examples import EXAMPLES

@@ -92,6 +92,18 @@ def _normalise(v):
     return _plain(v)
 
 
+def check_arguments(spec, known, context: str, expected: str) -> None:
+    """SpecError naming the first axis or fixed argument of ``spec`` not in ``known`` (for ``context``, which
+    expects ``expected``), or a fixed argument that is one of the spec's own settings."""
+    for where, names in (("axes", spec.axes), ("params", spec.params)):
+        bad = [n for n in names if n not in known]
+        if bad:
+            raise SpecError(f"{where}: unknown axis {bad[0]!r} for {context} (expected {expected})")
+    clash = [n for n in EXAMPLE_SETTINGS if n in spec.params]
+    if clash:
+        raise SpecError(f"params: {clash[0]!r} is a setting of the spec; give it at the top level or as an axis")
+
+
 @dataclass
 class SweepSpec:
     """A study: the run, the axes it varies and its settings (see the module docstring for every key)."""
@@ -216,15 +228,8 @@ class SweepSpec:
             from .runs import example_arguments
 
             known = example_arguments(self.example)
-            for where, names in (("axes", self.axes), ("params", self.params)):
-                bad = [n for n in names if n not in known]
-                if bad:
-                    raise SpecError(f"{where}: unknown axis {bad[0]!r} for example {self.example!r} (expected "
-                                    f"arguments of its simulate, estimator gains or noise: "
-                                    f"{', '.join(sorted(known))})")
-            clash = [n for n in EXAMPLE_SETTINGS if n in self.params]
-            if clash:
-                raise SpecError(f"params: {clash[0]!r} is a setting of the spec; give it at the top level or as an axis")
+            check_arguments(self, known, f"example {self.example!r}",
+                            f"arguments of its simulate, estimator gains or noise: {', '.join(sorted(known))}")
         else:
             from .runs import callable_arguments
 
