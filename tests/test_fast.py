@@ -347,6 +347,7 @@ def test_rosenbrock_tableaus_reach_their_order(tab):
 
 def test_radau_first_stage_keeps_the_gd_identity():
     """With Y = Omega^T G, theta_g - Phi theta_g0 = (I - Phi) G survives stiff steps (gamma_g |Omega|^2 h ~ 1e4)."""
+    from powerbalance.compiled import layout
     from powerbalance.compiled.first_stage import _radau_first_stage, _radau_work
     from powerbalance.compiled.tableaus import _RADAU_A, _RADAU_DD, _RADAU_U1
 
@@ -354,17 +355,24 @@ def test_radau_first_stage_keeps_the_gd_identity():
     p, m = 3, 1
     G = np.array([1.0, 1.0, 1.5])
     tg0 = np.array([0.3, -0.2, 0.1])
-    b = np.concatenate([tg0, np.eye(p).ravel()])
-    B = np.zeros((3, b.size))
-    work = _radau_work(p, m)
-    err = np.zeros(b.size)
+    dims = layout.Dims(n=2, nz=2, ne=2, nb=p + p * p, p=p, q=2, m=1, my=m, q_used=2, nch=1, r=2, max_steps=1,
+                       o_u=0, o_thu=1, o_Y=3, o_Om=4, o_v=7, nv=1, o_est=0, o_A=0, fs=1, o_out=0)
+    opts = layout.Opts(gam=0.2, rtol=1e-7, atol=1e-9, h_first=1e-5, h_max=1.0, h_min=1e-12, dt_fixed=0.0,
+                       corr_tol=0.3, U1=_RADAU_U1, expo=0.2, autonomous=True, n_pred_max=4)
+    tab = layout.Tableau(*(np.zeros((6, 6)) if k in ("a", "C", "H") else np.zeros(6) for k in layout.Tableau._fields))
+    b0 = np.concatenate([tg0, np.eye(p).ravel()])
+    _, fw = layout.work_arrays(np.zeros(6), b0, np.zeros(40), dims, opts, tab, np.zeros(1, dtype=np.int64),
+                               _radau_work)
     for k in range(20):
         Om = rng.standard_normal((3, p, m)) * 10.0
         Y = np.einsum("jpm,p->jm", Om, G)
-        assert _radau_first_stage(b, 1.0, Om, Y, Om[0].copy(), Y[0].copy(), 100.0, 0.0, _RADAU_A, _RADAU_DD, _RADAU_U1,
-                                  B, err, work)
-        b = B[2].copy()
-    tg, Phi = b[:p], b[p:].reshape(p, p)
+        fw.Om_nodes[:] = Om
+        fw.Y_nodes[:] = Y
+        fw.Om0[:] = Om[0]
+        fw.Y0[:] = Y[0]
+        assert _radau_first_stage(1.0, 100.0, 0.0, _RADAU_A, _RADAU_DD, _RADAU_U1, fw)
+        fw.b[:] = fw.Bst[2]
+    tg, Phi = fw.b[:p], fw.b[p:].reshape(p, p)
     np.testing.assert_allclose(tg - Phi @ tg0, (np.eye(p) - Phi) @ G, atol=1e-10)
 
 

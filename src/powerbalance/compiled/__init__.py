@@ -89,7 +89,7 @@ functions are called as they are), and the integration loop, its kernels and
 the generated model are compiled without numba's reference counting
 (``_nrt=False``), which otherwise increfs and decrefs every array argument
 of every call wherever numba's pruning gives up. The work arrays are
-allocated in Python (:func:`.driver._work_arrays`), so nothing compiled allocates. Every user function is
+allocated in Python (:func:`.layout.work_arrays`), so nothing compiled allocates. Every user function is
 compiled (counted) by the probes before the model is, so none is ever
 compiled for the first time from uncounted code (it would inherit the
 setting, and fail, if it allocates).
@@ -97,11 +97,12 @@ setting, and fail, if it allocates).
 Layout (one concept a module): :mod:`.status` (statuses, messages, the compile error),
 :mod:`.jit` (the numba settings every kernel shares; numba-private internals live in
 :mod:`powerbalance._numba_compat` alone), :mod:`.tableaus` (Rosenbrock and Radau constants),
-:mod:`.codegen` (generated source and the user functions it calls), :mod:`.controller` (the
+:mod:`.layout` (the named tuples the driver receives: sizes and offsets, options, tableau, outputs, work
+arrays), :mod:`.codegen` (generated source and the user functions it calls), :mod:`.controller` (the
 controller's part of the generated model: ``u`` and a dynamic controller's rows), :mod:`.model` (the
 generated model of a loop and its layout), :mod:`.kernels` (LU, dense output,
 interpolation), :mod:`.first_stage` (the partitioned first stage), :mod:`.rosenbrock` (one
-step of the smooth block), :mod:`.driver` (the integration loop), :mod:`.api`
+step of the smooth block), :mod:`.driver` (the integration loop: step control, trial step, acceptance, dense output), :mod:`.api`
 (:func:`simulate_fast`). :mod:`powerbalance.fast` is the user-facing name.
 """
 

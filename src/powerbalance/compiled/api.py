@@ -28,6 +28,20 @@ from ..results import SimulationResult
 from .codegen import _as_dispatcher, _probe
 from .controller import controller_key
 from .driver import _driver
+from .layout import (
+    KOUT,
+    NCORR,
+    NFEV,
+    NJEV,
+    NLU,
+    NREJ,
+    NSTEPS,
+    STATUS,
+    Dims,
+    Opts,
+    Outputs,
+    Tableau,
+)
 from .model import _assembly_maps, _generate
 from .status import _MESSAGES, _NONFINITE, FastCompileError
 from .tableaus import _METHODS, _RADAU_A, _RADAU_C, _RADAU_DD, _RADAU_U1
@@ -130,28 +144,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     """
     reject_unknown("simulate_fast", kwargs)
     t_final = positive_scalar("t_final", t_final)
-    if scheme not in ("auto", "partitioned", "block"):
-        raise ValueError(f"scheme: expected 'auto', 'partitioned' or 'block', got {scheme!r}")
-    field = None
-    if isinstance(estimator, (GDEstimator, NormalizedGDEstimator)):
-        fs = 1 if isinstance(estimator, GDEstimator) else 3
-        if scheme == "block":
-            raise ValueError("scheme: G+D runs only in the partitioned scheme (its first stage is too stiff for the "
-                             "block); use scheme='auto'")
-    elif isinstance(estimator, GradientEstimator):
-        fs = 0
-        if scheme == "partitioned":
-            raise ValueError("scheme: the gradient estimator has no first stage to partition; use scheme='auto'")
-    else:
-        try:
-            field = estimator.compiled_field()
-        except (AttributeError, TypeError) as exc:
-            raise FastCompileError(f"engine='fast': estimator of type {type(estimator).__name__} is not supported "
-                                   f"({exc}); use engine='scipy'") from None
-        fs = 2 if field.first_step is not None and scheme != "block" else 0
-        if scheme == "partitioned" and fs == 0:
-            raise ValueError(f"scheme: {type(estimator).__name__} offers no separate first-stage step; "
-                             "use scheme='auto'")
+    fs, field = _scheme(estimator, scheme)
     gd = fs != 0
     rtol_default = {0: 3e-8 if field is not None else 3e-7, 1: 3e-7, 2: 1.5e-7, 3: 3e-7}[fs]
     rtol = tolerance_arg("rtol", rtol_default if rtol is None else rtol)
@@ -170,36 +163,118 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     if not isinstance(controller, (CertaintyEquivalentController, DynamicController)):
         raise FastCompileError(f"engine='fast': controller: an input of type {type(controller).__name__} (open "
                                "loop) is not implemented in the compiled loop; use engine='scipy'")
-    proj = None
-    if getattr(estimator, "projection", None) is not None:
-        try:
-            proj = estimator.compiled_projection()
-        except (AttributeError, TypeError) as exc:
-            raise FastCompileError(f"engine='fast': the estimator's parameter projection is not implemented in the "
-                                   f"compiled loop ({exc}); use engine='scipy', a Box or projection=None") from None
+    proj = _projection(estimator)
     loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources)
     s0 = loop.start(x0)
-    n, n_c = plant.n, loop.nc
-    x0 = s0[:n]
-    xc0 = loop.controller_state(s0)             # empty for a static controller
     e0 = estimator.state
     est0 = estimator.output(e0).copy()
 
     t_build = time.perf_counter()
-    funcs, L, info = _build(plant, regression, estimator, controller, sources, est0, x0, loop.theta, gd, field,
-                            fs, 0 if proj is None else proj.size)
+    funcs, L, info = _build(plant, regression, estimator, controller, sources, est0, s0[:plant.n], loop.theta, gd,
+                            field, fs, 0 if proj is None else proj.size)
     t_build = time.perf_counter() - t_build
+    y0, b0, P, z_size = _initial_state(loop, sources, s0, e0, est0, L, info, field, fs, proj)
+    dims = Dims(n=L.n, nz=L.nz, ne=L.ne, nb=L.nb, p=L.p, q=L.q, m=L.m, my=L.my, q_used=L.q_used, nch=L.nch,
+                r=L.r, max_steps=max_steps, o_u=L.o_u, o_thu=L.o_thu, o_Y=L.o_Y, o_Om=L.o_Om, o_v=L.o_v,
+                nv=L.nch_full, o_est=L.o_est, o_A=L.o_A, fs=fs, o_out=L.o_out)
+    dims = Dims(*(int(v) for v in dims))
+    opts = Opts(gam=float(tab.gamma), rtol=float(rtol), atol=float(atol), h_first=float(first_step),
+                h_max=float(min(max_step, t_final)), h_min=float(min_step), dt_fixed=0.0 if dt is None else float(dt),
+                corr_tol=float(corr_tol), U1=float(_RADAU_U1), expo=1.0 / (tab.order_err + 1),
+                autonomous=bool(info["autonomous"]), n_pred_max=_PREDICTOR_POINTS)
+    N = t_eval.size
+    out = Outputs(t=np.zeros(N), x=np.zeros((N, L.n)), u=np.zeros((N, L.m)),
+                  est=np.zeros((N, est0.size if gd else L.ne)), thu=np.zeros((N, L.q_used)), delta=np.zeros(N),
+                  y=np.zeros((N, L.my)), om=np.zeros((N, L.p * L.my)), counters=np.zeros(8, dtype=np.int64),
+                  fstate=np.zeros(3 + y0.size))     # t, h_min and h_max used, the last accepted smooth state
+    t_run = time.perf_counter()
+    error = None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)  # first-class functions, see _driver
+            _driver()(t_eval, y0, b0, P, np.zeros(L.nW), dims, opts, _tableau(tab), out, funcs["model"], L.ch_src)
+        status = int(out.counters[STATUS])
+    except (ArithmeticError, ValueError) as exc:  # e.g. ZeroDivisionError raised in a user function
+        error = exc
+        status = _NONFINITE
+    t_run = time.perf_counter() - t_run
+    sl, status, message, nonfinite = _outcome(out, status, error, loop, estimator, gd, z_size, min_step, max_steps)
+    n, n_c = plant.n, loop.nc
+    if field is not None and not gd:     # the estimator's whole state was integrated: report its estimate
+        sl["est"] = sl["est"][:, L.o_out:]
+    names = loop.names()
+    c = out.counters
+    settings = dict(settings or {}, **({"names": names} if names else {}), engine="fast",
+                    method=(f"{tab.name} (x, {'xc, ' if n_c else ''}z, estimate) + Radau IIA (first stage)" if gd
+                            else tab.name),
+                    scheme=("partitioned" if gd else "block") + f" ({type(estimator).__name__})",
+                    rtol=rtol, atol=atol, dt=dt, first_step=first_step, max_step=max_step, min_step=min_step,
+                    corr_tol=corr_tol, h_min_used=float(out.fstate[1]) if np.isfinite(out.fstate[1]) else None,
+                    h_max_used=float(out.fstate[2]), n_rejected=int(c[NREJ]), n_corrected=int(c[NCORR]),
+                    build_seconds=t_build, run_seconds=t_run)
+    return SimulationResult(
+        t=sl["t"], x=sl["x"][:, :n].copy() if n_c else sl["x"], u=sl["u"], theta_hat=sl["est"], theta_used=sl["thu"],
+        delta=sl["delta"] if gd or field is not None else None, y=sl["y"], omega=sl["om"].reshape(-1, L.p, L.my),
+        x_star=_x_star_on(controller, sl["t"], n),
+        theta_true=None if theta_true_estimate is None else np.asarray(theta_true_estimate, dtype=float),
+        status=status, message=message, nfev=int(c[NFEV]), njev=int(c[NJEV]), nlu=int(c[NLU]),
+        nsteps=int(c[NSTEPS]), engine="fast", settings=settings, nonfinite=nonfinite,
+        xc=sl["x"][:, n:].copy() if n_c else None)
 
-    p, my, r = L.p, L.my, L.r
-    Z0 = s0[n:n + regression.n_states].reshape(r, L.nch_full)
+
+def _scheme(estimator, scheme):
+    """``(fs, field)``: where the estimator's first stage runs (``Dims.fs``) and its compiled faces, if any."""
+    if scheme not in ("auto", "partitioned", "block"):
+        raise ValueError(f"scheme: expected 'auto', 'partitioned' or 'block', got {scheme!r}")
+    if isinstance(estimator, (GDEstimator, NormalizedGDEstimator)):
+        if scheme == "block":
+            raise ValueError("scheme: G+D runs only in the partitioned scheme (its first stage is too stiff for the "
+                             "block); use scheme='auto'")
+        return (1 if isinstance(estimator, GDEstimator) else 3), None
+    if isinstance(estimator, GradientEstimator):
+        if scheme == "partitioned":
+            raise ValueError("scheme: the gradient estimator has no first stage to partition; use scheme='auto'")
+        return 0, None
+    try:
+        field = estimator.compiled_field()
+    except (AttributeError, TypeError) as exc:
+        raise FastCompileError(f"engine='fast': estimator of type {type(estimator).__name__} is not supported "
+                               f"({exc}); use engine='scipy'") from None
+    fs = 2 if field.first_step is not None and scheme != "block" else 0
+    if scheme == "partitioned" and fs == 0:
+        raise ValueError(f"scheme: {type(estimator).__name__} offers no separate first-stage step; "
+                         "use scheme='auto'")
+    return fs, field
+
+
+def _projection(estimator):
+    """The compiled form of the estimator's parameter projection (None without one)."""
+    if getattr(estimator, "projection", None) is None:
+        return None
+    try:
+        return estimator.compiled_projection()
+    except (AttributeError, TypeError) as exc:
+        raise FastCompileError(f"engine='fast': the estimator's parameter projection is not implemented in the "
+                               f"compiled loop ({exc}); use engine='scipy', a Box or projection=None") from None
+
+
+def _initial_state(loop, sources, s0, e0, est0, L, info, field, fs, proj):
+    """``(y0, b0, P, nz)``: the smooth block's and the first stage's initial states, the constants of the
+    generated model (:func:`.model._generate` lays them out) and the size of the integrated filter state."""
+    regression, estimator = loop.regression, loop.estimator
+    n = loop.plant.n
+    x0 = s0[:n]
+    xc0 = loop.controller_state(s0)             # empty for a static controller
+    Z0 = s0[n:n + regression.n_states].reshape(L.r, L.nch_full)
     z0 = np.ascontiguousarray(Z0[:, L.ch_src].T).ravel()          # channel-major
-    if gd:
+    if fs != 0:
         b0 = e0[:L.nb].copy()
         y0 = np.concatenate([x0, xc0, z0, est0])
     else:
         b0 = np.zeros(1)
         y0 = np.concatenate([x0, xc0, z0, e0])
     F = regression.filter
+    r = L.r
     P = np.zeros(L.nP)
     P[L.o_theta:L.o_theta + L.q_pl] = loop.theta
     if L.nE:
@@ -215,46 +290,36 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         P[L.o_est:L.o_est + 2] = (0.0, estimator.gamma)
     if proj is not None:
         P[L.o_proj:L.o_proj + proj.size] = proj
-    W = np.zeros(L.nW)
-    dims = np.array([L.n, L.nz, L.ne, L.nb, p, L.q, L.m, my, L.q_used, L.nch, r, max_steps,
-                     L.o_u, L.o_thu, L.o_Y, L.o_Om, L.o_v, L.nch_full, L.o_est, L.o_A, fs]
-                    + L.ch_src.tolist() + [L.o_out], dtype=np.int64)
-    opts = np.array([tab.gamma, rtol, atol, first_step, min(max_step, t_final), min_step,
-                     0.0 if dt is None else dt, 0.0, corr_tol, _RADAU_U1, 1.0 / (tab.order_err + 1),
-                     1.0 if info["autonomous"] else 0.0, float(_PREDICTOR_POINTS)])
-    N = t_eval.size
-    out = dict(t=np.zeros(N), x=np.zeros((N, L.n)), u=np.zeros((N, L.m)), est=np.zeros((N, est0.size if gd else L.ne)),
-               thu=np.zeros((N, L.q_used)), delta=np.zeros(N), y=np.zeros((N, my)), om=np.zeros((N, p * my)))
-    counters = np.zeros(8, dtype=np.int64)
-    fstate = np.zeros(3 + y0.size)      # t, h_min and h_max used, the last accepted smooth state
-    t_run = time.perf_counter()
-    error = None
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)  # first-class functions, see _driver
-            _driver()(t_eval, y0, b0, P, W, dims, opts, tab.a, tab.C, np.vstack([tab.m, tab.e, tab.c, tab.d]),
-                      np.ascontiguousarray(tab.H), _RADAU_C, _RADAU_A, _RADAU_DD, out["t"], out["x"], out["u"],
-                      out["est"], out["thu"], out["delta"], out["y"], out["om"], counters, fstate, funcs["model"])
-        status = int(counters[6])
-    except (ArithmeticError, ValueError) as exc:  # e.g. ZeroDivisionError raised in a user function
-        error = exc
-        status = _NONFINITE
-    t_run = time.perf_counter() - t_run
-    k = int(counters[5])
+    return y0, b0, P, z0.size
+
+
+def _tableau(tab) -> Tableau:
+    """The named constants of a Rosenbrock method (:mod:`.tableaus`) and of Radau IIA for the driver."""
+    c = np.ascontiguousarray
+    return Tableau(a=c(tab.a, dtype=float), C=c(tab.C, dtype=float), m=c(tab.m, dtype=float),
+                   e=c(tab.e, dtype=float), c=c(tab.c, dtype=float), d=c(tab.d, dtype=float),
+                   H=c(tab.H, dtype=float), radau_c=_RADAU_C, radau_a=_RADAU_A, radau_dd=_RADAU_DD)
+
+
+def _outcome(out, status, error, loop, estimator, gd, nz, min_step, max_steps):
+    """``(rows, status, message, nonfinite)``: the output rows the run reached, ending at the last finite one,
+    the final status, its message and the diagnosis of a non-finite stop."""
+    k = int(out.counters[KOUT])
+    t_out = out.t
     nonfinite = None
     if error is not None:
         message = (f"stopped: {type(error).__name__} raised inside the compiled loop ({error}); "
-                   f"outputs end at t = {out['t'][max(k - 1, 0)]:.6g}")
+                   f"outputs end at t = {t_out[max(k - 1, 0)]:.6g}")
     elif status == _NONFINITE:
-        nonfinite = _diagnose_nonfinite(loop, estimator, gd, fstate, n, n_c, z0.size, min_step)
+        nonfinite = _diagnose_nonfinite(loop, estimator, gd, out.fstate, loop.plant.n, loop.nc, nz, min_step)
         what = (f"{nonfinite['signal']} became non-finite (NaN or inf)" if nonfinite["signal"] != _UNKNOWN
                 else f"non-finite {_UNKNOWN} (NaN or inf)")
         message = (f"stopped: {what} at t = {nonfinite['t']:.6g} (the step size collapsed there); "
-                   f"outputs end at t = {out['t'][max(k - 1, 0)]:.6g}, the last output time before it")
+                   f"outputs end at t = {t_out[max(k - 1, 0)]:.6g}, the last output time before it")
     else:
-        message = _MESSAGES[status].format(t=fstate[0], hmin=min_step, max_steps=max_steps)
-    sl = {key: val[:k] for key, val in out.items()}
+        message = _MESSAGES[status].format(t=out.fstate[0], hmin=min_step, max_steps=max_steps)
     rows = ("x", "u", "est", "thu", "y", "om")
+    sl = {key: getattr(out, key)[:k] for key in rows + ("t", "delta")}
     if not all(np.isfinite(sl[key]).all() for key in rows + ("delta",)):
         finite = np.isfinite(sl["delta"])
         for key in rows:
@@ -266,26 +331,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
             message = _MESSAGES[_NONFINITE].format(t=sl["t"][-1] if k else 0.0)
             nonfinite = dict(signal="state or estimate", t=float(sl["t"][-1]) if k else 0.0,
                              t_last_step=float(sl["t"][-1]) if k else 0.0)
-    xs = _x_star_on(controller, sl["t"], n)
-    if field is not None and not gd:     # the estimator's whole state was integrated: report its estimate
-        sl["est"] = sl["est"][:, L.o_out:]
-    xc = sl["x"][:, n:].copy() if n_c else None
-    names = loop.names()
-    settings = dict(settings or {}, **({"names": names} if names else {}), engine="fast",
-                    method=(f"{tab.name} (x, {'xc, ' if n_c else ''}z, estimate) + Radau IIA (first stage)" if gd
-                            else tab.name),
-                    scheme=("partitioned" if gd else "block") + f" ({type(estimator).__name__})",
-                    rtol=rtol, atol=atol, dt=dt, first_step=first_step, max_step=max_step, min_step=min_step,
-                    corr_tol=corr_tol,
-                    h_min_used=float(fstate[1]) if np.isfinite(fstate[1]) else None, h_max_used=float(fstate[2]),
-                    n_rejected=int(counters[1]), n_corrected=int(counters[7]),
-                    build_seconds=t_build, run_seconds=t_run)
-    return SimulationResult(
-        t=sl["t"], x=sl["x"][:, :n].copy() if n_c else sl["x"], u=sl["u"], theta_hat=sl["est"], theta_used=sl["thu"],
-        delta=sl["delta"] if gd or field is not None else None, y=sl["y"], omega=sl["om"].reshape(-1, p, my), x_star=xs,
-        theta_true=None if theta_true_estimate is None else np.asarray(theta_true_estimate, dtype=float),
-        status=status, message=message, nfev=int(counters[2]), njev=int(counters[3]), nlu=int(counters[4]),
-        nsteps=int(counters[0]), engine="fast", settings=settings, nonfinite=nonfinite, xc=xc)
+    return sl, status, message, nonfinite
 
 
 _UNKNOWN = "state or estimate (or the regression signals Y, Omega)"

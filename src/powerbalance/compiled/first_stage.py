@@ -6,7 +6,7 @@ import numpy as np
 from numba import njit, types
 
 from ..linalg import det_adj_into, det_adj_small_into
-from .jit import _FASTMATH, _hot, _kernel
+from .jit import _FASTMATH, _hot, _inline, _kernel
 from .kernels import _all_finite, _hermite_newton, _lu_factor_at, _lu_inverse_at, _newton_eval
 from .rosenbrock import _err_norm
 
@@ -56,49 +56,62 @@ def _radau_work(p, m):
             np.empty((p, nc)), np.empty((m, nc)), np.empty(nK))
 
 
+@_inline
+def _node_gain(h, gamma_g, mu, Om):
+    """``h g`` with the gain ``g`` of the first stage at a node with data ``Om`` (p, m): ``gamma_g``, or
+    normalised G+D's ``gamma_g / (1 + mu |Om|_F^2)`` for ``mu > 0``."""
+    if mu <= 0.0:
+        return h * gamma_g
+    s = 0.0
+    for i in range(Om.shape[0]):
+        for al in range(Om.shape[1]):
+            s += Om[i, al] ** 2
+    return h * gamma_g / (1.0 + mu * s)
+
+
 @_hot
-def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, mu, RA, DD, U1, B, err, work):
-    """One Radau IIA step of ``b' = -g Omega Omega^T b + g Omega Y`` for ``b = (theta_g, Phi)``.
+def _radau_first_stage(h, gamma_g, mu, RA, DD, U1, fw):
+    """One Radau IIA step of ``b' = -g Omega Omega^T b + g Omega Y`` for ``b = (theta_g, Phi)`` (``fw.b``).
 
     ``g = gamma_g`` (G+D) or the normalised gain ``gamma_g / (1 + mu |Omega|_F^2)``
     of normalised G+D, taken at each node (the collocation of the time-varying
     linear field; ``mu = 0`` is G+D's arithmetic exactly).
 
-    ``Om_nodes[i]`` (p, m) and ``Y_nodes[i]`` (m,) are the data at the three
-    collocation nodes; ``Om0``, ``Y0`` at the start (for the error estimate).
+    ``fw.Om_nodes[i]`` (p, m) and ``fw.Y_nodes[i]`` (m,) are the data at the three
+    collocation nodes; ``fw.Om0``, ``fw.Y0`` at the start (for the error estimate).
     ``theta_g`` and every column of ``Phi`` share the collocation matrix, so
     the step is one linear map of ``b`` plus a term from ``Y``: with data
     ``Y = Omega^T G`` it keeps ``theta_g - Phi theta_g0 = (I - Phi) G``.
+    Fills ``fw.Bst`` (3, nb) with the stage values (:func:`_radau_collocation`) and
+    ``fw.err_b`` (nb,) with the RADAU5 error estimate (:func:`_radau5_error`);
+    returns False if a matrix is singular.
+    """
+    Om_nodes, Om0 = fw.Om_nodes, fw.Om0
+    hw0 = _node_gain(h, gamma_g, mu, Om_nodes[0])
+    hw1 = _node_gain(h, gamma_g, mu, Om_nodes[1])
+    hw2 = _node_gain(h, gamma_g, mu, Om_nodes[2])
+    g0 = _node_gain(1.0, gamma_g, mu, Om0)
+    if not _radau_collocation(hw0, hw1, hw2, RA, fw):
+        return False
+    return _radau5_error(h, g0, DD, U1, fw)
+
+
+@_hot
+def _radau_collocation(hw0, hw1, hw2, RA, fw):
+    """The stage values of :func:`_radau_first_stage` (``hwj = h g`` at node ``j``) into ``fw.Bst``.
 
     The field has rank ``m``: with ``s_j = Omega_j^T B_j`` the collocation
-    equations ``B_i = w + h sum_j a_ij gamma_g Omega_j (c Y_j - s_j)`` reduce
+    equations ``B_i = w + h sum_j a_ij g_j Omega_j (c Y_j - s_j)`` reduce
     to a ``3m x 3m`` system for the ``s_j`` (``K``), solved for all columns
     ``w`` at once (``c = 1`` for ``theta_g``, 0 for ``Phi``'s columns).
-    Fills ``B`` (3, nb) with the stage values and ``err`` (nb,) with the
-    RADAU5 error estimate; returns False if a matrix is singular. ``work``:
-    from :func:`_radau_work`.
+    False if ``K`` is singular.
     """
-    Wc, Gr, K, Ki, Rv, Sv, Bc, Wm, Wmi, pv, pw, E, base, T, Cw, x = work
-    p, m = Om0.shape
+    rw = fw.rwork       # see _radau_work
+    Wc, Gr, K, Ki, Rv, Sv, Bc, pv, x = rw[0], rw[1], rw[2], rw[3], rw[4], rw[5], rw[6], rw[9], rw[15]
+    b0, Om_nodes, Y_nodes, B = fw.b, fw.Om_nodes, fw.Y_nodes, fw.Bst
+    p, m = fw.Om0.shape
     ncol = p + 1
     nK = 3 * m
-    hg = h * gamma_g
-    hw0, hw1, hw2, g0 = hg, hg, hg, gamma_g
-    if mu > 0.0:
-        s0 = 0.0
-        s1 = 0.0
-        s2 = 0.0
-        s3 = 0.0
-        for i in range(p):
-            for al in range(m):
-                s0 += Om_nodes[0, i, al] ** 2
-                s1 += Om_nodes[1, i, al] ** 2
-                s2 += Om_nodes[2, i, al] ** 2
-                s3 += Om0[i, al] ** 2
-        hw0 = hg / (1.0 + mu * s0)
-        hw1 = hg / (1.0 + mu * s1)
-        hw2 = hg / (1.0 + mu * s2)
-        g0 = gamma_g / (1.0 + mu * s3)
     # columns of b: 0 = theta_g, c = Phi[:, c - 1]
     for i in range(p):
         Wc[i, 0] = b0[i]
@@ -163,9 +176,24 @@ def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, mu, RA, DD, U
             B[i3, i] = Bc[i3, i, 0]
             for c in range(1, ncol):
                 B[i3, p + i * p + (c - 1)] = Bc[i3, i, c]
-    # error estimate (Hairer & Wanner, RADAU5, with the refinement at y0 + err):
-    # e = (U1/h I - J)^-1 (f(t0, w [+ e]) + sum_i DD_i (B_i - w) / h), J = -gamma_g Om0 Om0^T,
-    # the inverse by Sherman-Morrison-Woodbury through the m x m matrix I + (gamma_g h / U1) Om0^T Om0
+    return True
+
+
+@_hot
+def _radau5_error(h, g0, DD, U1, fw):
+    """RADAU5's error estimate of :func:`_radau_first_stage` into ``fw.err_b`` (``g0`` the gain at the start).
+
+    Hairer & Wanner, with the refinement at ``y0 + err``:
+    ``e = (U1/h I - J)^-1 (f(t0, w [+ e]) + sum_i DD_i (B_i - w) / h)``, ``J = -g0 Om0 Om0^T``,
+    the inverse by Sherman-Morrison-Woodbury through the m x m matrix ``I + (g0 h / U1) Om0^T Om0``.
+    False if that matrix is singular.
+    """
+    rw = fw.rwork       # see _radau_work
+    Wc, Rv, Bc, Wm, Wmi, pw, E, base, T, Cw, x = (rw[0], rw[4], rw[6], rw[7], rw[8], rw[10], rw[11], rw[12],
+                                                  rw[13], rw[14], rw[15])
+    Om0, Y0, err = fw.Om0, fw.Y0, fw.err_b
+    p, m = Om0.shape
+    ncol = p + 1
     al_ = U1 / h
     for k in range(m):
         for l in range(m):
@@ -229,25 +257,26 @@ def _radau_first_stage(b0, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, mu, RA, DD, U
 
 
 @_hot
-def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, U1, gamma_g, mu, Om0, Y0, Om_nodes,
-                      Y_nodes, p, my, hz, hcoef, hQ, sgbuf, Bst, rwork, err_b, cts, cvals, cdc, theta_g0, mwork, atol,
-                      rtol, model, fs, P, W, nodebuf, fsout):
+def _first_stage_step(t, h, n_hist, gamma_g, mu, model, P, W, dims, opts, tab, fw):
     """Radau IIA step of the first stage with ``(Y, Omega)`` interpolated (Hermite) from the signal history.
 
-    ``hist_*[2]`` holds the end of the step. Fills the collocation polynomial
+    ``fw.hist_*[2]`` holds the end of the step. Fills the collocation polynomial
     ``(cts, cvals)`` and ``(Delta, calY)`` at its nodes (``cdc``, the start ``bd``
-    given); returns the scaled error estimate (1e300 on failure). ``fs = 1, 3``:
+    given); returns the scaled error estimate (1e300 on failure). ``dims.fs = 1, 3``:
     G+D's first stage, normalised for ``fs = 3`` (:func:`_radau_first_stage`,
-    eq. (aydelt)); ``fs = 2``: the
-    estimator's own step and mixing, ops 8 and 7 of the generated model
-    (``nodebuf``, ``fsout`` their flat buffers).
+    eq. (aydelt)); ``fs = 2``: the estimator's own step and mixing, ops 8 and 7 of
+    the generated model (``fw.nodebuf``, ``fw.fsout`` their flat buffers).
     """
+    p, my, fs = dims.p, dims.my, dims.fs
+    b, bd, Bst, err_b, cts, cvals, cdc = fw.b, fw.bd, fw.Bst, fw.err_b, fw.cts, fw.cvals, fw.cdc
+    Om_nodes, Y_nodes, hist_v, sgbuf = fw.Om_nodes, fw.Y_nodes, fw.hist_v, fw.sgbuf
+    RC = tab.radau_c
     nb = b.shape[0]
     k0 = 2 - n_hist
-    _hermite_newton(hist_t, t, hist_v, hist_d, k0, n_hist + 1, hz, hcoef, hQ)
+    _hermite_newton(fw.hist_t, t, hist_v, fw.hist_d, k0, n_hist + 1, fw.hz, fw.hcoef, fw.hQ)
     mm = 2 * (n_hist + 1)
     for node in range(2):
-        _newton_eval(hz, hcoef, mm, RC[node] * h, sgbuf)
+        _newton_eval(fw.hz, fw.hcoef, mm, RC[node] * h, sgbuf)
         for i in range(my):
             Y_nodes[node, i] = sgbuf[i]
         for i in range(p):
@@ -259,25 +288,10 @@ def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, 
         for k in range(my):
             Om_nodes[2, i, k] = hist_v[2, my + i * my + k]
     if fs != 2:
-        if not _radau_first_stage(b, h, Om_nodes, Y_nodes, Om0, Y0, gamma_g, mu, RA, RDD, U1, Bst, err_b, rwork):
+        if not _radau_first_stage(h, gamma_g, mu, tab.radau_a, tab.radau_dd, opts.U1, fw):
             return 1e300
     else:
-        npm = p * my
-        for node in range(3):
-            for i in range(npm):
-                nodebuf[node * npm + i] = Om_nodes[node, i // my, i % my]
-            for i in range(my):
-                nodebuf[3 * npm + node * my + i] = Y_nodes[node, i]
-        for i in range(npm):
-            nodebuf[3 * npm + 3 * my + i] = Om0[i // my, i % my]
-        for i in range(my):
-            nodebuf[4 * npm + 3 * my + i] = Y0[i]
-        model(8, h, b, P, nodebuf, W, fsout)
-        for node in range(3):
-            for i in range(nb):
-                Bst[node, i] = fsout[node * nb + i]
-        for i in range(nb):
-            err_b[i] = fsout[3 * nb + i]
+        _own_first_stage(h, model, P, W, p, my, fw)
     if not _all_finite(Bst[2]):
         return 1e300
     cts[0] = t
@@ -290,7 +304,31 @@ def _first_stage_step(b, bd, t, h, hist_t, hist_v, hist_d, n_hist, RC, RA, RDD, 
         for i in range(nb):
             cvals[1 + node, i] = Bst[node, i]
         if fs != 2:
-            _delta_calY(Bst[node], p, theta_g0, cdc[1 + node], mwork)
+            _delta_calY(Bst[node], p, fw.theta_g0, cdc[1 + node], fw.mwork)
         else:
             model(7, 0.0, Bst[node], P, W, W, cdc[1 + node])
-    return _err_norm(err_b, b, Bst[2], atol, rtol, 0, nb)
+    return _err_norm(err_b, b, Bst[2], opts.atol, opts.rtol, 0, nb)
+
+
+@_hot
+def _own_first_stage(h, model, P, W, p, my, fw):
+    """The estimator's own first-stage step (op 8 of the generated model) from the node data, into ``fw.Bst``
+    and ``fw.err_b``."""
+    nb = fw.b.shape[0]
+    npm = p * my
+    nodebuf, fsout, Om_nodes, Y_nodes, Om0, Y0 = fw.nodebuf, fw.fsout, fw.Om_nodes, fw.Y_nodes, fw.Om0, fw.Y0
+    for node in range(3):
+        for i in range(npm):
+            nodebuf[node * npm + i] = Om_nodes[node, i // my, i % my]
+        for i in range(my):
+            nodebuf[3 * npm + node * my + i] = Y_nodes[node, i]
+    for i in range(npm):
+        nodebuf[3 * npm + 3 * my + i] = Om0[i // my, i % my]
+    for i in range(my):
+        nodebuf[4 * npm + 3 * my + i] = Y0[i]
+    model(8, h, fw.b, P, nodebuf, W, fsout)
+    for node in range(3):
+        for i in range(nb):
+            fw.Bst[node, i] = fsout[node * nb + i]
+    for i in range(nb):
+        fw.err_b[i] = fsout[3 * nb + i]

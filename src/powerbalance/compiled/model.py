@@ -11,7 +11,7 @@ from ..model import Plant
 from ..regression import PBEP, FilteredRegression, StandardLRE
 from .codegen import _as_dispatcher, _Codegen, _probe, _probes
 from .controller import _ControllerCode
-from .driver import _driver_signature
+from .driver import _model_type
 from .status import FastCompileError
 from .tableaus import _RADAU_A, _RADAU_DD, _RADAU_U1
 
@@ -227,18 +227,60 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     layout's ``n`` counts both (:mod:`.controller`).
     """
     cg = _Codegen()
-    n, m, n_p, nE = plant.n, plant.m, plant.n_p, plant.n_sources
     x0 = np.ascontiguousarray(x0, dtype=float)
     est0 = np.ascontiguousarray(est0, dtype=float)
     theta = np.ascontiguousarray(theta, dtype=float)
+    ctl = _ControllerCode(controller, plant.m, x0, est0)
+    E0, zero = _emit_plant_side(cg, plant, regression, ctl, sources, x0, theta)
+    # channels that are integrated: used by the assembly and not structurally zero
+    used = (np.any(Om_map != 0.0, axis=0) | np.any(Y_map != 0.0, axis=0))
+    used[zero] = False
+    ch_src = np.flatnonzero(used).astype(np.int64)
+    L = _layout_of(plant, regression, gd, est0, ctl, ch_src, field, n_params, n_proj)
+    g = _Gen(cg, L, plant.n, plant.n + ctl.n_c, L.nz, L.ne, ctl)
+    _emit_plant_rows(g, plant)
+    _emit_signals(g, Om_map[:, ch_src], Y_map[:, ch_src])
+    _emit_est_rows(g, gd, field, G_disp, est0, n_proj)
+    _emit_first_stage(g, gd, field, est0)
+    _emit_delta_at(g, gd, field, est0)
+    _emit_dispatch(cg)
+    model_t = _model_type()
+    names = ["model_eval", "control", "high_inputs", "plant_rows", "control_at", "signals", "signals_rate", "est_rows",
+             "first_stage", "delta_at", "model"]
+    cg.const("_SCR0", L.nW)            # scratch buffers of the allocation-free calls follow the fixed layout
+    L.nW += cg.scratch_size
+    funcs, src = cg.compile(names, inline=("model_eval", "control", "high_inputs", "plant_rows", "control_at",
+                                           "signals", "signals_rate", "est_rows", "first_stage", "delta_at"),
+                            signatures={"model": model_t.signature})
+    cache_wrapper_address(funcs["model"], model_t.signature)
+    info = dict(zero_channels=zero, E0=E0, source=src, th_used0=ctl.th_used0, n_c=ctl.n_c,
+                autonomous=ctl.time_invariant(sources if callable(sources) and plant.n_sources else None))
+    return funcs, L, info
 
-    ctl = _ControllerCode(controller, m, x0, est0)
-    nc_ctl = ctl.n_c
-    nx = n + nc_ctl                       # rows of y before the filters: x, then the controller state xc
+
+class _Gen:
+    """What the emitters of :func:`_generate` share: the code generator, the layout, the rows of ``y`` and the
+    controller's arguments as slices of ``y = [x, xc, z, estimate]``."""
+
+    def __init__(self, cg, L, n, nx, nz, ne, ctl):
+        self.cg, self.L, self.n, self.nx, self.nz, self.ne = cg, L, n, nx, nz, ne
+        self.o_e = nx + nz + L.o_out                # the estimate (controller's input) in y
+        self.ctl_args = ", ".join([f"y[0:{n}]"] + ([f"y[{n}:{nx}]"] if ctl.n_c else [])
+                                  + [f"y[{self.o_e}:{nx + nz + ne}]"])
+
+    @staticmethod
+    def sl(name, o, k):
+        return f"{name}[{o}:{o + k}]"
+
+
+def _emit_plant_side(cg, plant, regression, ctl, sources, x0, theta):
+    """``model_eval`` (control, ports, outputs, plant and controller field, filter inputs), ``control`` and
+    ``high_inputs``; returns the sources at t = 0 and the structurally zero channels."""
+    n, m, n_p, nE = plant.n, plant.m, plant.n_p, plant.n_sources
     cg.emit(f"def model_eval(t, {ctl.args}, theta, E, u, up, yp, dx, v, th_used, _S):", 0)
     # controller: th_used = recover(est); u = beta(x, th_used, t) or h_c(t, x, xc, th_used)
     ctl.emit_control(cg)
-    th_used0, u0 = ctl.th_used0, ctl.u0
+    u0 = ctl.u0
     cg.emit(f"for _i in range({m}):")
     cg.emit("up[_i] = u[_i]", 2)
     # sources E(t): constant (in P) or compiled callable
@@ -304,37 +346,38 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     _emit_inputs(cg, plant, regression, x0, up0, yp0, high_only=True)
     cg.emit("return")
 
-    # channels that are integrated: used by the assembly and not structurally zero
-    used = (np.any(Om_map != 0.0, axis=0) | np.any(Y_map != 0.0, axis=0))
-    used[zero] = False
-    ch_src = np.flatnonzero(used).astype(np.int64)
+    return E0, zero
+
+
+def _layout_of(plant, regression, gd, est0, ctl, ch_src, field, n_params, n_proj):
+    """The layout of the loop's arrays for the estimator's scheme (G+D, gradient, partitioned, in the block)."""
     ch_high = ch_src >= regression.n_low
     pq = regression.p
+    nq = ctl.th_used0.size
     if field is None and gd:    # G+D: [gamma_g, gamma, PT, theta_g0]; normalised G+D: then mu
         base = n_params if n_params is not None else 2 + est0.size * pq + pq
-        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high, n_params=base + n_proj,
-                    nb=pq + pq * pq, n_c=nc_ctl)
+        L = _Layout(plant, regression, gd, est0.size, nq, ch_src, ch_high, n_params=base + n_proj,
+                    nb=pq + pq * pq, n_c=ctl.n_c)
     elif field is None:         # gradient: [unused, gamma]
         base = 2
-        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high, n_params=base + n_proj,
-                    n_c=nc_ctl)
+        L = _Layout(plant, regression, gd, est0.size, nq, ch_src, ch_high, n_params=base + n_proj,
+                    n_c=ctl.n_c)
     elif gd:       # partitioned: the estimator's first stage outside the block (ops 7, 8)
         base = field.params.size
-        L = _Layout(plant, regression, gd, est0.size, th_used0.size, ch_src, ch_high,
-                    n_params=base + n_proj, nb=field.n1, n_c=nc_ctl)
+        L = _Layout(plant, regression, gd, est0.size, nq, ch_src, ch_high,
+                    n_params=base + n_proj, nb=field.n1, n_c=ctl.n_c)
     else:          # the whole estimator state in the block
         base = field.params.size
-        L = _Layout(plant, regression, gd, field.n1 + est0.size, th_used0.size, ch_src, ch_high,
-                    n_params=base + n_proj, o_out=field.n1, n_c=nc_ctl)
+        L = _Layout(plant, regression, gd, field.n1 + est0.size, nq, ch_src, ch_high,
+                    n_params=base + n_proj, o_out=field.n1, n_c=ctl.n_c)
     L.o_proj = L.o_est + base               # the projection's constants (compiled_projection) follow
-    r, nz, ne = L.r, L.nz, L.ne
-    o_e = nx + nz + L.o_out                # the estimate (controller's input) in y
-    # the controller's arguments x, (xc,) est as slices of y = [x, xc, z, estimate]
-    ctl_args = ", ".join([f"y[0:{n}]"] + ([f"y[{n}:{nx}]"] if nc_ctl else []) + [f"y[{o_e}:{nx + nz + ne}]"])
+    return L
 
-    def sl(name, o, k):
-        return f"{name}[{o}:{o + k}]"
 
+def _emit_plant_rows(g, plant):
+    """``plant_rows`` (rows of ``x``, ``xc`` and ``z``) and ``control_at``."""
+    cg, L, nx, ctl_args, sl = g.cg, g.L, g.nx, g.ctl_args, g.sl
+    m, n_p, nE, r = plant.m, plant.n_p, plant.n_sources, L.r
     # plant_rows
     cg.emit("", 0)
     cg.emit("def plant_rows(t, y, P, W, out):", 0)
@@ -343,7 +386,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
             f"{sl('W', L.o_v, L.nch_full)}, {sl('W', L.o_thu, L.q_used)}, W)")
     cg.emit(f"for _i in range({nx}):")
     cg.emit(f"out[_i] = W[{L.o_dx} + _i]", 2)
-    for c, src in enumerate(ch_src):
+    for c, src in enumerate(L.ch_src):
         base = nx + c * r
         cg.emit(f"_vc = W[{L.o_v + int(src)}]")
         cg.emit(f"for _i in range({r}):")
@@ -358,17 +401,23 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     cg.emit(f"control(t, {ctl_args}, {sl('W', L.o_u, m)}, {sl('W', L.o_thu, L.q_used)}, W)")
     cg.emit("return")
 
+
+
+def _emit_signals(g, Om_u, Y_u):
+    """``signals`` (filtered values and the assembly of ``(Y, Omega)``, coefficients ``Om_u``, ``Y_u`` of the
+    integrated channels) and ``signals_rate`` (their rates)."""
+    cg, L, n, nx = g.cg, g.L, g.n, g.nx
+    r = L.r
     # signals: filtered values and assembly
     cg.emit("", 0)
     cg.emit("def signals(y, out, P, W):", 0)
     for c in range(L.nch):
         base = nx + c * r
-        srcarr = "out" if ch_high[c] else "y"
+        srcarr = "out" if L.ch_high[c] else "y"
         cg.emit("_s = 0.0")
         cg.emit(f"for _i in range({r}):")
         cg.emit(f"_s += P[{L.o_C} + _i] * {srcarr}[{base} + _i]", 2)
         cg.emit(f"W[{L.o_F + c}] = _s")
-    Om_u, Y_u = Om_map[:, ch_src], Y_map[:, ch_src]
     for dst in range(L.p * L.my):
         terms = [f"{Om_u[dst, c]!r} * W[{L.o_F + c}]" for c in range(L.nch) if Om_u[dst, c] != 0.0]
         cg.emit(f"W[{L.o_Om + dst}] = {' + '.join(terms) if terms else '0.0'}")
@@ -396,10 +445,10 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     cg.emit("_xm[_i] = y[_i] - _dl * F[_i]", 2)
     cg.emit("high_inputs(_xp, _vp, _S)")
     cg.emit("high_inputs(_xm, _vm, _S)")
-    for c, src in enumerate(ch_src):
+    for c, src in enumerate(L.ch_src):
         base = nx + c * r
         cg.emit(f"_r{c} = 0.0")
-        if ch_high[c]:
+        if L.ch_high[c]:
             cg.emit(f"_vd = (_vp[{int(src)}] - _vm[{int(src)}]) / (2.0 * _dl)")
             cg.emit(f"for _i in range({r}):")
             cg.emit(f"_d = P[{L.o_B} + _i] * _vd", 2)
@@ -417,7 +466,11 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
         cg.emit(f"sd[{L.my + dst}] = {' + '.join(terms) if terms else '0.0'}")
     cg.emit("return")
 
-    # est_rows
+
+def _emit_est_rows(g, gd, field, G_disp, est0, n_proj):
+    """``est_rows``: the estimate's rows (eq. (thet) with ``bd = (Delta, calY)``, eq. (graest), or the whole
+    field of an estimator inside the block), projected smoothly onto a box if ``n_proj``."""
+    cg, L, nx, nz, ne, o_e, sl = g.cg, g.L, g.nx, g.nz, g.ne, g.o_e, g.sl
     cg.emit("", 0)
     cg.emit("def est_rows(y, P, bd, W, out):", 0)
     p, my, q = L.p, L.my, L.q
@@ -452,6 +505,11 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
                 f"{sl('P', L.o_proj, n_proj)}, {q_e}, {cg.buffer('proj', _fields.PROJ_SCRATCH(q_e))})")
     cg.emit("return")
 
+
+def _emit_first_stage(g, gd, field, est0):
+    """``first_stage``: an estimator's own partitioned first stage (op 7: its mixing, op 8: its Radau step)."""
+    cg, L, sl = g.cg, g.L, g.sl
+    p, my = L.p, L.my
     cg.emit("", 0)
     cg.emit("def first_stage(op, t, y, P, bd, W, out):", 0)
     if field is not None and gd:
@@ -471,6 +529,11 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
                 f"{_RADAU_U1!r}, out)", 2)
     cg.emit("return")
 
+
+def _emit_delta_at(g, gd, field, est0):
+    """``delta_at``: ``Delta`` of the estimator state (inside the block) into ``out[0]``."""
+    cg, L, nz, nx, ne, sl = g.cg, g.L, g.nz, g.nx, g.ne, g.sl
+    p = L.p
     cg.emit("", 0)
     cg.emit("def delta_at(y, P, W, out):", 0)
     if field is None or gd:
@@ -482,6 +545,9 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
                 f"{est0.size}, {cg.buffer('mix_d', _fields.SCRATCH(p))})")
     cg.emit("return")
 
+
+def _emit_dispatch(cg):
+    """``model(op, t, y, P, bd, W, out)``, the one function the driver calls, dispatching on ``op``."""
     # the one function the driver calls: model(op, t, y, P, bd, W, out)
     cg.emit("", 0)
     cg.emit("def model(op, t, y, P, bd, W, out):", 0)
@@ -504,16 +570,3 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
     cg.emit("else:              # control and th_used into W")
     cg.emit("control_at(t, y, P, W)", 2)
     cg.emit("return")
-    _, model_t = _driver_signature()
-    names = ["model_eval", "control", "high_inputs", "plant_rows", "control_at", "signals", "signals_rate", "est_rows",
-             "first_stage", "delta_at", "model"]
-    cg.const("_SCR0", L.nW)            # scratch buffers of the allocation-free calls follow the fixed layout
-    L.nW += cg.scratch_size
-    funcs, src = cg.compile(names, inline=("model_eval", "control", "high_inputs", "plant_rows", "control_at",
-                                           "signals", "signals_rate", "est_rows", "first_stage", "delta_at"),
-                            signatures={"model": model_t.signature})
-    cache_wrapper_address(funcs["model"], model_t.signature)
-    info = dict(zero_channels=zero, E0=E0, source=src, th_used0=th_used0, n_c=nc_ctl,
-                autonomous=ctl.time_invariant(sources if callable(sources) and nE else None))
-    return funcs, L, info
-

@@ -9,21 +9,21 @@ from .kernels import _all_finite, _lagrange, _lu_factor_at, _lu_inverse_at, _lu_
 
 
 @_inline
-def _stage_bd(tau, src, pts, pdc, cts, cdc, bd_held, bd_out):
-    """``(Delta, calY)`` at ``tau``: interpolated from the current (src 2) or previous (src 1) first-stage
-    collocation polynomial's nodes, or held (src 0)."""
+def _stage_bd(tau, src, npts, fw, bd_out):
+    """``(Delta, calY)`` at ``tau``: interpolated from the current (src 2) or previous (src 1, its last ``npts``
+    nodes) first-stage collocation polynomial, or held (src 0)."""
     if src == 0:
         for i in range(bd_out.shape[0]):
-            bd_out[i] = bd_held[i]
+            bd_out[i] = fw.bd[i]
     elif src == 2:
-        _lagrange(cts, cdc, tau, bd_out)
+        _lagrange(fw.cts, fw.cdc, tau, bd_out)
     else:
-        _lagrange(pts, pdc, tau, bd_out)
+        _lagrange(fw.pts_all[:npts], fw.pdc_all[:npts], tau, bd_out)
 
 
 @_hot
-def _iteration_matrix(S, J, core, nc, n, nz, ne, nch, r, P, o_A, Jz, gd, ig, piv, wk):
-    """Factors of ``I/(h gamma) - J`` for the smooth block; False if singular.
+def _iteration_matrix(ig, gd, P, dims, ws):
+    """Factors of ``I/(h gamma) - J`` (``ig = 1/(h gamma)``) for the smooth block into ``ws.S``; False if singular.
 
     G+D: neither the plant rows nor the estimate's rows depend on the filter
     states, so the matrix is block lower triangular ``[[W_cc, 0], [W_zc, I (x) W_F]]``:
@@ -33,9 +33,11 @@ def _iteration_matrix(S, J, core, nc, n, nz, ne, nch, r, P, o_A, Jz, gd, ig, piv
     matrix-vector products instead of two dependent triangular solves).
     Gradient: the estimate's rows depend on ``z`` (through ``(Y, Omega)``);
     ``S`` is the dense matrix (core and filter columns from ``J``, ``Jz``).
-    ``wk`` (nc + r,) is scratch.
     """
+    S, J, core, piv, wk = ws.S, ws.J, ws.core, ws.piv, ws.wk
+    n, nz, ne, r, o_A = dims.n, dims.nz, dims.ne, dims.r, dims.o_A
     na = J.shape[0]
+    nc = core.shape[0]
     if gd:
         for i in range(nc):
             for k in range(nc):
@@ -56,14 +58,14 @@ def _iteration_matrix(S, J, core, nc, n, nz, ne, nch, r, P, o_A, Jz, gd, ig, piv
     for i in range(na):
         for k in range(nc):
             S[i, core[k]] = -J[i, k]
-    for c in range(nch):
+    for c in range(dims.nch):
         base = n + c * r
         for i in range(r):
             for k in range(r):
                 S[base + i, base + k] = -P[o_A + i * r + k]
     for i in range(ne):
         for j in range(nz):
-            S[n + nz + i, n + j] = -Jz[i, j]
+            S[n + nz + i, n + j] = -ws.Jz[i, j]
     for i in range(na):
         S[i, i] += ig
     return _lu_factor_at(S, 0, na, piv)
@@ -79,14 +81,16 @@ def _stage_argument(a, ta, s, U, Ys):
 
 
 @_inline
-def _stage_solve(Fs, d_s, h, J, nc, tc, s, U, S, piv, R, gd, core, n, nch, r, wk):
-    """``U[s] = (I/(h gamma) - J)^-1 (F_s + d_s h f_t + sum_j C_sj/h U_j)``, ``f_t = J[:, nc]``.
+def _stage_solve(s, h, d_s, tc, gd, dims, ws):
+    """``U[s] = (I/(h gamma) - J)^-1 (F_s + d_s h f_t + sum_j C_sj/h U_j)``, ``f_t = J[:, nc]``, ``F_s = ws.Fs``.
 
     With the factors of :func:`_iteration_matrix` (for G+D block forward
-    substitution with the blocks' inverses); ``R`` (na,) and ``wk`` (nc + r,)
-    are scratch.
+    substitution with the blocks' inverses); ``ws.err`` and ``ws.wk`` are scratch.
     """
+    Fs, J, U, S, R, core, wk = ws.Fs, ws.J, ws.U, ws.S, ws.err, ws.core, ws.wk
+    n, r = dims.n, dims.r
     na = Fs.shape[0]
+    nc = core.shape[0]
     hd = d_s * h
     for i in range(na):
         acc = Fs[i] + hd * J[i, nc]
@@ -94,7 +98,7 @@ def _stage_solve(Fs, d_s, h, J, nc, tc, s, U, S, piv, R, gd, core, n, nch, r, wk
             acc += tc[s, j] / h * U[j, i]
         R[i] = acc
     if not gd:
-        _lu_solve_at(S, 0, na, piv, R, 0)
+        _lu_solve_at(S, 0, na, ws.piv, R, 0)
         for i in range(na):
             U[s, i] = R[i]
         return
@@ -106,7 +110,7 @@ def _stage_solve(Fs, d_s, h, J, nc, tc, s, U, S, piv, R, gd, core, n, nch, r, wk
             acc += S[oc + k, j] * R[core[j]]
         wk[k] = acc
         U[s, core[k]] = acc
-    for c in range(nch):
+    for c in range(dims.nch):
         base = n + c * r
         for i in range(r):
             acc = R[base + i]
@@ -143,10 +147,12 @@ def _err_norm(err, y0, y1, atol, rtol, lo, hi):
 
 
 @_hot
-def _jacobian(model, gd, t, a, F0, P, bd, W, J, Jz, core, v_cur, dims, autonomous, src, pts, pdc,
-              cts, cdc, bd_t, Ys, Ft):
-    """Finite-difference columns of the core ``(x, estimate)`` and of time; ``d(estimate)/dz`` (gradient)."""
-    n, nz, ne, nch, r, o_A = dims[0], dims[1], dims[2], dims[9], dims[10], dims[19]
+def _jacobian(model, gd, t, src, npts, autonomous, P, W, dims, ws, fw):
+    """Finite-difference columns of the core ``(x, estimate)`` and of time into ``ws.J``; ``d(estimate)/dz``
+    (gradient) into ``ws.Jz``. Returns the number of field evaluations."""
+    a, F0, J, Ys, Ft, core = ws.a, ws.F0, ws.J, ws.Ys, ws.Ft, ws.core
+    n, nz, ne, r, o_A = dims.n, dims.nz, dims.ne, dims.r, dims.o_A
+    bd = fw.bd
     na = a.shape[0]
     nc = core.shape[0]
     nfev = 0
@@ -163,8 +169,9 @@ def _jacobian(model, gd, t, a, F0, P, bd, W, J, Jz, core, v_cur, dims, autonomou
         for i in range(na):
             J[i, k] = (Ft[i] - F0[i]) / dl
     dl = 1.4901161193847656e-08 * max(abs(t), 1e-3)
+    bd_t = fw.bd_t
     if gd:
-        _stage_bd(t + dl, src, pts, pdc, cts, cdc, bd, bd_t)
+        _stage_bd(t + dl, src, npts, fw, bd_t)
     else:
         for i in range(bd.shape[0]):
             bd_t[i] = bd[i]
@@ -188,9 +195,9 @@ def _jacobian(model, gd, t, a, F0, P, bd, W, J, Jz, core, v_cur, dims, autonomou
             dl = Ys[jj] - a[jj]
             for i in range(na):
                 Ft[i] = F0[i]
-            for c in range(nch):
+            for c in range(dims.nch):
                 base = n + c * r
-                vc = v_cur[dims[21 + c]]
+                vc = ws.v_cur[ws.ch_src[c]]
                 for i in range(r):
                     s_ = P[o_A + r * r + i] * vc
                     for k in range(r):
@@ -200,37 +207,39 @@ def _jacobian(model, gd, t, a, F0, P, bd, W, J, Jz, core, v_cur, dims, autonomou
             model(3, 0.0, Ys, P, bd, W, Ft)
             Ys[jj] = a[jj]
             for i in range(ne):
-                Jz[i, j] = (Ft[n + nz + i] - F0[n + nz + i]) / dl
+                ws.Jz[i, j] = (Ft[n + nz + i] - F0[n + nz + i]) / dl
     return nfev
 
+
 @_hot
-def _ros_pass(model, gd, t, h, a, F0, P, W, ta, tc, tm, tme, tct, tgs, S, piv, J, U, Ys, Fs, a1, err, F1, src, pts,
-              pdc, cts, cdc, bd, bd_s, core, n, nch, r, wk):
-    """One Rosenbrock step of the smooth block, first stage from ``src``; ``F1`` = field at the end."""
-    ns = tm.shape[0]
-    nc = J.shape[1] - 1
+def _ros_pass(model, gd, t, h, src, npts, P, W, tab, dims, ws, fw):
+    """One Rosenbrock step of the smooth block from ``ws.a`` to ``ws.a1`` (error ``ws.err``), first stage
+    from ``src`` (see :func:`_stage_bd`); ``ws.F1`` = field at the end. Returns (evaluations, finite)."""
+    a, a1, U, Ys, Fs, F1 = ws.a, ws.a1, ws.U, ws.Ys, ws.Fs, ws.F1
+    bd_s = fw.bd_s
+    ns = tab.m.shape[0]
     nfev = 0
     for s in range(ns):
-        ts_ = t + tct[s] * h
+        ts_ = t + tab.c[s] * h
         if s == 0:   # (Delta, calY)(t) is the polynomials' common node value bd, so F0 is the stage field
             for i in range(a.shape[0]):
-                Fs[i] = F0[i]
+                Fs[i] = ws.F0[i]
         else:
-            _stage_argument(a, ta, s, U, Ys)
+            _stage_argument(a, tab.a, s, U, Ys)
             if gd:
-                _stage_bd(ts_, src, pts, pdc, cts, cdc, bd, bd_s)
+                _stage_bd(ts_, src, npts, fw, bd_s)
                 model(0, ts_, Ys, P, bd_s, W, Fs)
             else:
-                model(0, ts_, Ys, P, bd, W, Fs)
+                model(0, ts_, Ys, P, fw.bd, W, Fs)
             nfev += 1
-        _stage_solve(Fs, tgs[s], h, J, nc, tc, s, U, S, piv, err, gd, core, n, nch, r, wk)
-    _combine(a, U, tm, tme, a1, err)
+        _stage_solve(s, h, tab.d[s], tab.C, gd, dims, ws)
+    _combine(a, U, tab.m, tab.e, a1, ws.err)
     if not _all_finite(a1):
         return nfev, False
     if gd:
-        _stage_bd(t + h, src, pts, pdc, cts, cdc, bd, bd_s)
+        _stage_bd(t + h, src, npts, fw, bd_s)
         model(0, t + h, a1, P, bd_s, W, F1)
     else:
-        model(0, t + h, a1, P, bd, W, F1)
+        model(0, t + h, a1, P, fw.bd, W, F1)
     nfev += 1
     return nfev, _all_finite(F1)

@@ -1,0 +1,68 @@
+"""The compiled engine's layout stays one a newcomer can change: small modules and functions, named fields.
+
+Issue 11's limits: no module over ~600 lines, no function over ~100 lines or ~15 parameters in the
+engine (``powerbalance.compiled``). A function's length counts its code, not its docstring; the public
+:func:`~powerbalance.compiled.simulate_fast` mirrors ``simulate``'s keyword options and is held to the
+length limit only.
+"""
+
+from __future__ import annotations
+
+import ast
+import pathlib
+
+import numpy as np
+
+import powerbalance.compiled as engine
+from powerbalance.compiled import layout
+
+ROOT = pathlib.Path(engine.__file__).parent
+PUBLIC = {"simulate_fast"}
+
+
+def _functions():
+    for path in sorted(ROOT.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                body = node.body
+                if body and isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None),
+                                                                        ast.Constant):
+                    body = body[1:]
+                lines = (body[-1].end_lineno - body[0].lineno + 1) if body else 0
+                a = node.args
+                params = (len(a.posonlyargs) + len(a.args) + len(a.kwonlyargs) + (a.vararg is not None)
+                          + (a.kwarg is not None))
+                yield f"{path.name}:{node.lineno} {node.name}", node.name, lines, params
+
+
+def test_engine_modules_are_small():
+    big = {p.name: n for p in ROOT.glob("*.py") if (n := len(p.read_text().splitlines())) > 600}
+    assert not big, big
+
+
+def test_engine_functions_are_short_and_take_few_parameters():
+    long_ = [f"{where}: {lines} lines" for where, _, lines, _ in _functions() if lines > 100]
+    wide = [f"{where}: {params} parameters" for where, name, _, params in _functions()
+            if params > 15 and name not in PUBLIC]
+    assert not long_ and not wide, long_ + wide
+
+
+def test_work_arrays_follow_the_named_layout():
+    """The driver's work arrays are sized from the named fields alone (a field renamed or dropped fails here)."""
+    dims = layout.Dims(n=2, nz=6, ne=2, nb=12, p=3, q=2, m=1, my=1, q_used=2, nch=3, r=2, max_steps=10, o_u=0,
+                       o_thu=1, o_Y=3, o_Om=4, o_v=7, nv=3, o_est=10, o_A=4, fs=1, o_out=0)
+    opts = layout.Opts(gam=0.2, rtol=1e-7, atol=1e-9, h_first=1e-5, h_max=1.0, h_min=1e-12, dt_fixed=0.0,
+                       corr_tol=0.3, U1=3.6, expo=0.2, autonomous=True, n_pred_max=4)
+    s = 6
+    tab = layout.Tableau(a=np.zeros((s, s)), C=np.zeros((s, s)), m=np.zeros(s), e=np.zeros(s), c=np.zeros(s),
+                         d=np.zeros(s), H=np.zeros((3, s)), radau_c=np.zeros(3), radau_a=np.zeros((3, 3)),
+                         radau_dd=np.zeros(3))
+    P = np.arange(40.0)
+    from powerbalance.compiled.first_stage import _radau_work
+    ws, fw = layout.work_arrays(np.ones(10), np.ones(12), P, dims, opts, tab, np.array([0, 1, 2]), _radau_work)
+    na = dims.n + dims.nz + dims.ne
+    assert ws.a.shape == (na,) and ws.U.shape == (s, na) and ws.J.shape == (na, dims.n + dims.ne + 1)
+    assert ws.core.tolist() == [0, 1, 8, 9]
+    assert fw.theta_g0.tolist() == P[dims.o_est + 2 + dims.q * dims.p:][:dims.p].tolist()
+    assert fw.pts_all.shape == (opts.n_pred_max + 3,) and fw.hist_v.shape == (3, dims.my + dims.p * dims.my)
+    assert all(arr.flags.c_contiguous for arr in (*ws, *[f for f in fw if isinstance(f, np.ndarray)]))
