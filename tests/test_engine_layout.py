@@ -58,11 +58,27 @@ def test_work_arrays_follow_the_named_layout():
                          d=np.zeros(s), H=np.zeros((3, s)), radau_c=np.zeros(3), radau_a=np.zeros((3, 3)),
                          radau_dd=np.zeros(3))
     P = np.arange(40.0)
-    from powerbalance.compiled.first_stage import _radau_work
-    ws, fw = layout.work_arrays(np.ones(10), np.ones(12), P, dims, opts, tab, np.array([0, 1, 2]), _radau_work)
+    ws, fw = layout.work_arrays(np.ones(10), np.ones(12), P, dims, opts, tab, np.array([0, 1, 2]))
     na = dims.n + dims.nz + dims.ne
-    assert ws.a.shape == (na,) and ws.U.shape == (s, na) and ws.J.shape == (na, dims.n + dims.ne + 1)
-    assert ws.core.tolist() == [0, 1, 8, 9]
-    assert fw.theta_g0.tolist() == P[dims.o_est + 2 + dims.q * dims.p:][:dims.p].tolist()
-    assert fw.pts_all.shape == (opts.n_pred_max + 3,) and fw.hist_v.shape == (3, dims.my + dims.p * dims.my)
-    assert all(arr.flags.c_contiguous for arr in (*ws, *[f for f in fw if isinstance(f, np.ndarray)]))
+    assert ws.blk.a.shape == (na,) and ws.blk.U.shape == (s, na) and ws.lin.J.shape == (na, dims.n + dims.ne + 1)
+    assert ws.lin.core.tolist() == [0, 1, 8, 9]
+    assert fw.col.theta_g0.tolist() == P[dims.o_est + 2 + dims.q * dims.p:][:dims.p].tolist()
+    assert fw.cpl.pts_all.shape == (opts.n_pred_max + 3,)
+    assert fw.hist.hist_v.shape == (3, dims.my + dims.p * dims.my)
+    assert fw.rw.K.shape == (3 * dims.my, 3 * dims.my) and fw.rw.Bc.shape == (3, dims.p, dims.p + 1)
+    arrays = [arr for group in (*ws, *fw) for arr in group]
+    assert all(arr.flags.c_contiguous for arr in arrays)
+
+
+def test_no_kernel_receives_every_work_array():
+    """numba's compile time grows with the arrays a function receives: only the loop and its trial step take
+    the whole work (``ws`` and ``fw``); every other kernel takes the groups it uses."""
+    whole = sorted(name for _, name, params in _parameters() if {"ws", "fw"} <= params)
+    assert whole == ["_loop", "_trial_step"], whole
+
+
+def _parameters():
+    for path in sorted(ROOT.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef):
+                yield path.name, node.name, {a.arg for a in node.args.args}

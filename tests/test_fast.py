@@ -348,7 +348,7 @@ def test_rosenbrock_tableaus_reach_their_order(tab):
 def test_radau_first_stage_keeps_the_gd_identity():
     """With Y = Omega^T G, theta_g - Phi theta_g0 = (I - Phi) G survives stiff steps (gamma_g |Omega|^2 h ~ 1e4)."""
     from powerbalance.compiled import layout
-    from powerbalance.compiled.first_stage import _radau_first_stage, _radau_work
+    from powerbalance.compiled.first_stage import _radau_first_stage
     from powerbalance.compiled.tableaus import _RADAU_A, _RADAU_DD, _RADAU_U1
 
     rng = np.random.default_rng(7)
@@ -361,18 +361,18 @@ def test_radau_first_stage_keeps_the_gd_identity():
                        corr_tol=0.3, U1=_RADAU_U1, expo=0.2, autonomous=True, n_pred_max=4)
     tab = layout.Tableau(*(np.zeros((6, 6)) if k in ("a", "C", "H") else np.zeros(6) for k in layout.Tableau._fields))
     b0 = np.concatenate([tg0, np.eye(p).ravel()])
-    _, fw = layout.work_arrays(np.zeros(6), b0, np.zeros(40), dims, opts, tab, np.zeros(1, dtype=np.int64),
-                               _radau_work)
+    _, fw = layout.work_arrays(np.zeros(6), b0, np.zeros(40), dims, opts, tab, np.zeros(1, dtype=np.int64))
+    col = fw.col
     for k in range(20):
         Om = rng.standard_normal((3, p, m)) * 10.0
         Y = np.einsum("jpm,p->jm", Om, G)
-        fw.Om_nodes[:] = Om
-        fw.Y_nodes[:] = Y
-        fw.Om0[:] = Om[0]
-        fw.Y0[:] = Y[0]
-        assert _radau_first_stage(1.0, 100.0, 0.0, _RADAU_A, _RADAU_DD, _RADAU_U1, fw)
-        fw.b[:] = fw.Bst[2]
-    tg, Phi = fw.b[:p], fw.b[p:].reshape(p, p)
+        col.Om_nodes[:] = Om
+        col.Y_nodes[:] = Y
+        col.Om0[:] = Om[0]
+        col.Y0[:] = Y[0]
+        assert _radau_first_stage(1.0, 100.0, 0.0, _RADAU_A, _RADAU_DD, _RADAU_U1, col, fw.rw)
+        col.b[:] = col.Bst[2]
+    tg, Phi = col.b[:p], col.b[p:].reshape(p, p)
     np.testing.assert_allclose(tg - Phi @ tg0, (np.eye(p) - Phi) @ G, atol=1e-10)
 
 

@@ -183,7 +183,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
                 corr_tol=float(corr_tol), U1=float(_RADAU_U1), expo=1.0 / (tab.order_err + 1),
                 autonomous=bool(info["autonomous"]), n_pred_max=_PREDICTOR_POINTS)
     N = t_eval.size
-    out = Outputs(t=np.zeros(N), x=np.zeros((N, L.n)), u=np.zeros((N, L.m)),
+    out = Outputs(t_eval=t_eval, t=np.zeros(N), x=np.zeros((N, L.n)), u=np.zeros((N, L.m)),
                   est=np.zeros((N, est0.size if gd else L.ne)), thu=np.zeros((N, L.q_used)), delta=np.zeros(N),
                   y=np.zeros((N, L.my)), om=np.zeros((N, L.p * L.my)), counters=np.zeros(8, dtype=np.int64),
                   fstate=np.zeros(3 + y0.size))     # t, h_min and h_max used, the last accepted smooth state
@@ -192,7 +192,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)  # first-class functions, see _driver
-            _driver()(t_eval, y0, b0, P, np.zeros(L.nW), dims, opts, _tableau(tab), out, funcs["model"], L.ch_src)
+            _driver()(y0, b0, P, np.zeros(L.nW), dims, opts, _tableau(tab), out, funcs["model"], L.ch_src)
         status = int(out.counters[STATUS])
     except (ArithmeticError, ValueError) as exc:  # e.g. ZeroDivisionError raised in a user function
         error = exc

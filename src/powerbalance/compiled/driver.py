@@ -9,15 +9,19 @@ from numba import njit, typeof, types
 from numba.core.errors import NumbaExperimentalFeatureWarning
 
 from . import warm as _warm
-from .first_stage import _delta_calY, _first_stage_step, _radau_work
-from .jit import _FASTMATH, _hot
+from .first_stage import _delta_calY, _first_stage_step
+from .jit import _FASTMATH, _hot, _inline
 from .kernels import _dense, _dense_prepare, _lagrange_first, _newton_eval
 from .layout import KOUT, NCORR, NFEV, NJEV, NLU, NREJ, NSTEPS, STATUS, work_arrays
 from .rosenbrock import _err_norm, _iteration_matrix, _jacobian, _ros_pass
 from .status import _MAX_STEPS, _NONFINITE, _SINGULAR, _STEP_TOO_SMALL
 
 
-@_hot
+# The pieces of the loop below are inlined into it at numba IR level (``_inline``): as separate functions each
+# would be compiled on its own and receive its work arrays as arguments, measured 8 s more of the first compile.
+
+
+@_inline
 def _write_row(k, t, y, u, thu, dims, out):
     """Output row ``k``: ``t``, ``x`` and the estimate from ``y``, ``u``, ``theta_used``; the signals and
     ``Delta`` are written by the caller."""
@@ -34,12 +38,14 @@ def _write_row(k, t, y, u, thu, dims, out):
 
 
 @_hot
-def _write_outputs(model, gd, t, h, t_new, k_out, t_eval, n_hist, P, W, dims, tab, ws, fw, out):
+def _write_outputs(model, gd, t, h, t_new, k_out, n_hist, P, W, dims, tab, ws, cpl, hist, out):
     """Outputs in ``(t, t_new]``: continuous extension of ``a``, Hermite signals, collocation polynomial of ``b``;
     returns the next output index."""
     my, p = dims.my, dims.p
-    Ys, sgbuf, Ft = ws.Ys, fw.sgbuf, ws.Ft
-    na = ws.a.shape[0]
+    blk, ends = ws.blk, ws.ends
+    Ys, sgbuf, Ft = blk.Ys, hist.sgbuf, blk.Ft
+    t_eval = out.t_eval
+    na = blk.a.shape[0]
     nsg = my + p * my
     N = t_eval.shape[0]
     nk = tab.H.shape[0]
@@ -49,25 +55,25 @@ def _write_outputs(model, gd, t, h, t_new, k_out, t_eval, n_hist, P, W, dims, ta
         to = t_eval[k_out]
         if to >= t_new - 0.1 * tol:
             for i in range(na):
-                Ys[i] = ws.a1[i]
+                Ys[i] = blk.a1[i]
             for i in range(nsg):
-                sgbuf[i] = ws.sig_end[i]
-            _write_row(k_out, to, Ys, ws.u_end, ws.thu_end, dims, out)
+                sgbuf[i] = ends.sig_end[i]
+            _write_row(k_out, to, Ys, ends.u_end, ends.thu_end, dims, out)
             if gd:
-                out.delta[k_out] = fw.bd[0]
+                out.delta[k_out] = cpl.bd[0]
             else:
                 model(6, t_new, Ys, P, W, W, Ft)
                 out.delta[k_out] = Ft[0]
         else:
             if not prepared:
-                _dense_prepare(tab.H, ws.U, na, ws.Kd)
+                _dense_prepare(tab.H, blk.U, na, ends.Kd)
                 prepared = True
-            _dense(nk, ws.Kd, ws.a, ws.a1, ws.F0, ws.F1, h, (to - t) / h, na, Ys)
+            _dense(nk, ends.Kd, blk.a, blk.a1, blk.F0, blk.F1, h, (to - t) / h, na, Ys)
             model(5, to, Ys, P, W, W, W)
             _write_row(k_out, to, Ys, W[dims.o_u:], W[dims.o_thu:], dims, out)
             if gd:
-                _newton_eval(fw.hz, fw.hcoef, 2 * (n_hist + 1), to - t, sgbuf)
-                out.delta[k_out] = _lagrange_first(fw.cts, fw.cdc, to)
+                _newton_eval(hist.hz, hist.hcoef, 2 * (n_hist + 1), to - t, sgbuf)
+                out.delta[k_out] = _lagrange_first(cpl.cts, cpl.cdc, to)
             else:
                 model(1, to, Ys, P, W, W, Ft)
                 model(2, 0.0, Ys, P, W, W, Ft)
@@ -83,84 +89,84 @@ def _write_outputs(model, gd, t, h, t_new, k_out, t_eval, n_hist, P, W, dims, ta
     return k_out
 
 
-@_hot
-def _start(t, model, P, W, dims, ws, fw, out):
+@_inline
+def _start(t, model, P, W, dims, blk, ends, cpl, hist, col, out):
     """The first stage's mixing and the field at ``t``, the signal history's first point and output row 0."""
     p, my, fs = dims.p, dims.my, dims.fs
     nsg = my + p * my
     if fs == 1 or fs == 3:
-        _delta_calY(fw.b, p, fw.theta_g0, fw.bd, fw.mwork)
+        _delta_calY(col.b, p, col.theta_g0, cpl.bd, col.mwork)
     elif fs == 2:
-        model(7, 0.0, fw.b, P, W, W, fw.bd)
-    model(0, t, ws.a, P, fw.bd, W, ws.F0)
+        model(7, 0.0, col.b, P, W, W, cpl.bd)
+    model(0, t, blk.a, P, cpl.bd, W, blk.F0)
     for i in range(dims.nv):
-        ws.v_cur[i] = W[dims.o_v + i]
+        ends.v_cur[i] = W[dims.o_v + i]
     for i in range(nsg):
-        fw.hist_v[1, i] = W[dims.o_Y + i]
-    model(4, 0.0, ws.a, P, ws.F0, W, fw.hist_d[1])
-    fw.hist_t[1] = t
+        hist.hist_v[1, i] = W[dims.o_Y + i]
+    model(4, 0.0, blk.a, P, blk.F0, W, hist.hist_d[1])
+    hist.hist_t[1] = t
     for i in range(my):
-        fw.Y0[i] = W[dims.o_Y + i]
+        col.Y0[i] = W[dims.o_Y + i]
         out.y[0, i] = W[dims.o_Y + i]
     for i in range(p):
         for k in range(my):
-            fw.Om0[i, k] = W[dims.o_Om + i * my + k]
+            col.Om0[i, k] = W[dims.o_Om + i * my + k]
     for i in range(p * my):
         out.om[0, i] = W[dims.o_Y + my + i]
-    _write_row(0, t, ws.a, W[dims.o_u:], W[dims.o_thu:], dims, out)
-    out.delta[0] = fw.bd[0]
+    _write_row(0, t, blk.a, W[dims.o_u:], W[dims.o_thu:], dims, out)
+    out.delta[0] = cpl.bd[0]
 
 
-@_hot
-def _end_of_step(W, dims, ws):
+@_inline
+def _end_of_step(W, dims, ends):
     """Keep ``u``, ``theta_used``, the filter inputs and the signals at the end of a trial step."""
     for i in range(dims.m):
-        ws.u_end[i] = W[dims.o_u + i]
+        ends.u_end[i] = W[dims.o_u + i]
     for i in range(dims.q_used):
-        ws.thu_end[i] = W[dims.o_thu + i]
+        ends.thu_end[i] = W[dims.o_thu + i]
     for i in range(dims.nv):
-        ws.v_end[i] = W[dims.o_v + i]
-    for i in range(ws.sig_end.shape[0]):
-        ws.sig_end[i] = W[dims.o_Y + i]
+        ends.v_end[i] = W[dims.o_v + i]
+    for i in range(ends.sig_end.shape[0]):
+        ends.sig_end[i] = W[dims.o_Y + i]
 
 
-@_hot
+@_inline
 def _trial_step(model, gd, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, fw):
     """One trial step: the smooth block, then the first stage; the smooth step is redone once with this step's
     first-stage polynomial when the prediction was poor (error on the estimate's rows above ``corr_tol``).
     Returns (scaled error, 1e300 on failure; field evaluations; redone)."""
     n, nz, ne = dims.n, dims.nz, dims.ne
     na = n + nz + ne
-    a, a1, F1, Ft = ws.a, ws.a1, ws.F1, ws.Ft
-    gamma_g = P[dims.o_est]
-    mu = P[dims.o_est + 2 + dims.q * dims.p + dims.p] if dims.fs == 3 else 0.0
+    blk, cpl, hist = ws.blk, fw.cpl, fw.hist
+    a, a1, F1, Ft = blk.a, blk.a1, blk.F1, blk.Ft
+    sig_end = ws.ends.sig_end
     nfev = 0
     n_pass = 0
     redone = False
     while True:
         n_pass += 1
-        k, ok = _ros_pass(model, gd, t, h, src, npts, P, W, tab, dims, ws, fw)
+        k, ok = _ros_pass(model, gd, t, h, src, npts, P, W, tab, dims, blk, ws.lin, cpl)
         nfev += k
         if not ok:
             return 1e300, nfev, redone
-        errn = _err_norm(ws.err, a, a1, opts.atol, opts.rtol, 0, na)
-        _end_of_step(W, dims, ws)
+        errn = _err_norm(blk.err, a, a1, opts.atol, opts.rtol, 0, na)
+        _end_of_step(W, dims, ws.ends)
         if not gd:
             return errn, nfev, redone
-        for i in range(ws.sig_end.shape[0]):
-            fw.hist_v[2, i] = ws.sig_end[i]
-        model(4, 0.0, a1, P, F1, W, fw.hist_d[2])
-        fw.hist_t[2] = t + h
-        eb = _first_stage_step(t, h, n_hist, gamma_g, mu, model, P, W, dims, opts, tab, fw)
+        for i in range(sig_end.shape[0]):
+            hist.hist_v[2, i] = sig_end[i]
+        model(4, 0.0, a1, P, F1, W, hist.hist_d[2])
+        hist.hist_t[2] = t + h
+        eb = _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, fw.col, fw.rw)
         errn = max(errn, eb)
         if eb >= 1e300:
             return errn, nfev, redone
         # the estimate's rows at the end, with the new first stage
-        for i in range(fw.bd_s.shape[0]):
-            fw.bd_s[i] = fw.cdc[3, i]
+        for i in range(cpl.bd_s.shape[0]):
+            cpl.bd_s[i] = cpl.cdc[3, i]
         for i in range(na):
             Ft[i] = F1[i]
-        model(3, 0.0, a1, P, fw.bd_s, W, Ft)
+        model(3, 0.0, a1, P, cpl.bd_s, W, Ft)
         if n_pass == 1:
             ec = 0.0
             for i in range(ne):
@@ -177,73 +183,76 @@ def _trial_step(model, gd, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, f
         return errn, nfev, redone
 
 
-@_hot
-def _accept_first_stage(n_pred, n_pred_max, dims, fw):
+@_inline
+def _accept_first_stage(n_pred, n_pred_max, dims, cpl, col):
     """Take the first stage's step: ``b``, ``(Delta, calY)`` at the end, and the step's nodes appended to the
     predictor's history (the last ``n_pred_max`` points kept); returns the history's length."""
     p1 = dims.p + 1
     for i in range(dims.nb):
-        fw.b[i] = fw.Bst[2, i]
+        col.b[i] = col.Bst[2, i]
     for i in range(p1):
-        fw.bd[i] = fw.cdc[3, i]
+        cpl.bd[i] = cpl.cdc[3, i]
     k0 = 0 if n_pred == 0 else 1
     for k in range(k0, 4):
-        fw.pts_all[n_pred] = fw.cts[k]
+        cpl.pts_all[n_pred] = cpl.cts[k]
         for i in range(p1):
-            fw.pdc_all[n_pred, i] = fw.cdc[k, i]
+            cpl.pdc_all[n_pred, i] = cpl.cdc[k, i]
         n_pred += 1
     if n_pred > n_pred_max:
         sh = n_pred - n_pred_max
         for k in range(n_pred_max):
-            fw.pts_all[k] = fw.pts_all[k + sh]
+            cpl.pts_all[k] = cpl.pts_all[k + sh]
             for i in range(p1):
-                fw.pdc_all[k, i] = fw.pdc_all[k + sh, i]
+                cpl.pdc_all[k, i] = cpl.pdc_all[k + sh, i]
         n_pred = n_pred_max
     return n_pred
 
 
-@_hot
-def _advance(gd, dims, ws, fw):
+@_inline
+def _advance(gd, dims, blk, ends, hist, col):
     """Make the step's end its start: state, field, filter inputs, signals, and the signal history."""
     my, p = dims.my, dims.p
-    for i in range(ws.a.shape[0]):
-        ws.a[i] = ws.a1[i]
-        ws.F0[i] = ws.F1[i]
+    for i in range(blk.a.shape[0]):
+        blk.a[i] = blk.a1[i]
+        blk.F0[i] = blk.F1[i]
     for i in range(dims.nv):
-        ws.v_cur[i] = ws.v_end[i]
+        ends.v_cur[i] = ends.v_end[i]
     for i in range(my):
-        fw.Y0[i] = ws.sig_end[i]
+        col.Y0[i] = ends.sig_end[i]
     for i in range(p):
         for k in range(my):
-            fw.Om0[i, k] = ws.sig_end[my + i * my + k]
+            col.Om0[i, k] = ends.sig_end[my + i * my + k]
     if gd:
-        nsg = ws.sig_end.shape[0]
+        nsg = ends.sig_end.shape[0]
         for k in range(2):
-            fw.hist_t[k] = fw.hist_t[k + 1]
+            hist.hist_t[k] = hist.hist_t[k + 1]
             for i in range(nsg):
-                fw.hist_v[k, i] = fw.hist_v[k + 1, i]
-                fw.hist_d[k, i] = fw.hist_d[k + 1, i]
+                hist.hist_v[k, i] = hist.hist_v[k + 1, i]
+                hist.hist_d[k, i] = hist.hist_d[k + 1, i]
 
 
-@_hot
-def _finish(t, hmin_used, hmax_used, ws, out):
+@_inline
+def _finish(t, hmin_used, hmax_used, blk, out):
     """The last time reached, the step sizes used and the last accepted smooth state (for the caller's
     diagnosis of a failure)."""
     out.fstate[0] = t
     out.fstate[1] = hmin_used
     out.fstate[2] = hmax_used
-    na = ws.a.shape[0]
+    na = blk.a.shape[0]
     if out.fstate.shape[0] >= 3 + na:
         for i in range(na):
-            out.fstate[3 + i] = ws.a[i]
+            out.fstate[3 + i] = blk.a[i]
 
 
-def _loop(t_eval, P, W, dims, opts, tab, out, model, ws, fw):
-    """The integration loop (see :func:`simulate_fast`): step control over :func:`_trial_step`, outputs by
-    :func:`_write_outputs`; the work arrays ``ws``, ``fw`` come from :func:`.layout.work_arrays`. Allocates
-    nothing; returns the status (also ``out.counters[STATUS]``)."""
+def _loop(P, W, dims, opts, tab, out, model, ws, fw):
+    """The integration loop (see :func:`simulate_fast`) over ``out.t_eval``: step control over
+    :func:`_trial_step`, outputs by :func:`_write_outputs`; the work arrays ``ws``, ``fw`` come from
+    :func:`.layout.work_arrays`. Allocates nothing; returns the status (also ``out.counters[STATUS]``)."""
     gd = dims.fs != 0                # partitioned scheme
     h_max, h_min, dt_fixed = opts.h_max, opts.h_min, opts.dt_fixed
+    blk, lin, ends = ws.blk, ws.lin, ws.ends
+    cpl, hist, col = fw.cpl, fw.hist, fw.col
+    t_eval = out.t_eval
     N = t_eval.shape[0]
     cnt = out.counters
     for i in range(cnt.shape[0]):
@@ -254,7 +263,7 @@ def _loop(t_eval, P, W, dims, opts, tab, out, model, ws, fw):
     hmin_used = np.inf
     hmax_used = 0.0
     t = t_eval[0]
-    _start(t, model, P, W, dims, ws, fw, out)
+    _start(t, model, P, W, dims, blk, ends, cpl, hist, col, out)
     cnt[NFEV] = 1
     k_out = np.int64(1)           # not the literal 1 (see n_hist)
     cnt[KOUT] = 1
@@ -277,12 +286,12 @@ def _loop(t_eval, P, W, dims, opts, tab, out, model, ws, fw):
         src = 1 if (gd and n_pred > 0) else 0
         npts = n_pred if n_pred > 0 else 4
         if not jac_valid:
-            cnt[NFEV] += _jacobian(model, gd, t, src, npts, opts.autonomous, P, W, dims, ws, fw)
+            cnt[NFEV] += _jacobian(model, gd, t, src, npts, opts.autonomous, P, W, dims, blk, lin, cpl, ends.v_cur)
             cnt[NJEV] += 1
             jac_valid = True
             h_lu = -1.0
         if h_try != h_lu:
-            if not _iteration_matrix(1.0 / (h_try * opts.gam), gd, P, dims, ws):
+            if not _iteration_matrix(1.0 / (h_try * opts.gam), gd, P, dims, lin):
                 status = _SINGULAR
                 break
             cnt[NLU] += 1
@@ -308,10 +317,10 @@ def _loop(t_eval, P, W, dims, opts, tab, out, model, ws, fw):
         reject_streak = 0
         t_new = t + h_try if not landing else t_end
         if gd:
-            n_pred = _accept_first_stage(n_pred, opts.n_pred_max, dims, fw)
-        k_out = _write_outputs(model, gd, t, h_try, t_new, k_out, t_eval, n_hist, P, W, dims, tab, ws, fw, out)
+            n_pred = _accept_first_stage(n_pred, opts.n_pred_max, dims, cpl, col)
+        k_out = _write_outputs(model, gd, t, h_try, t_new, k_out, n_hist, P, W, dims, tab, ws, cpl, hist, out)
         cnt[KOUT] = k_out
-        _advance(gd, dims, ws, fw)
+        _advance(gd, dims, blk, ends, hist, col)
         if gd:
             n_hist = 2
         t = t_new
@@ -330,7 +339,7 @@ def _loop(t_eval, P, W, dims, opts, tab, out, model, ws, fw):
                 fac = min(fac, 3.0)   # the first-stage prediction extrapolates over the next step
             h = h_try * fac
     cnt[STATUS] = status
-    _finish(t, hmin_used, hmax_used, ws, out)
+    _finish(t, hmin_used, hmax_used, blk, out)
     return status
 
 
@@ -346,21 +355,21 @@ _LOOP_DISPATCHER = []
 
 
 def _driver():
-    """The compiled driver ``run(t_eval, y0, b0, P, W, dims, opts, tab, out, model, ch_src)``: allocates the work
+    """The compiled driver ``run(y0, b0, P, W, dims, opts, tab, out, model, ch_src)``: allocates the work
     arrays (:func:`.layout.work_arrays`) and calls :func:`_loop`, compiled (or loaded from numba's cache) on
     first use, with the signature of these named tuples."""
-    def run(t_eval, y0, b0, P, W, dims, opts, tab, out, model, ch_src):
-        ws, fw = work_arrays(y0, b0, P, dims, opts, tab, ch_src, _radau_work)
+    def run(y0, b0, P, W, dims, opts, tab, out, model, ch_src):
+        ws, fw = work_arrays(y0, b0, P, dims, opts, tab, ch_src)
         if not _LOOP_DISPATCHER:
             v1 = types.float64[::1]
-            sig = types.int64(v1, v1, v1, typeof(dims), typeof(opts), typeof(tab), typeof(out), _model_type(),
+            sig = types.int64(v1, v1, typeof(dims), typeof(opts), typeof(tab), typeof(out), _model_type(),
                               typeof(ws), typeof(fw))
             with warnings.catch_warnings():
                 # numba flags first-class function types as experimental; they are what lets the driver be cached
                 warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
                 _LOOP_DISPATCHER.append(njit(sig, cache=True, error_model="numpy", fastmath=_FASTMATH,
                                              _nrt=False)(_loop))
-        status = _LOOP_DISPATCHER[0](t_eval, P, W, dims, opts, tab, out, model, ws, fw)
+        status = _LOOP_DISPATCHER[0](P, W, dims, opts, tab, out, model, ws, fw)
         if not _warm._LOADED:
             _warm.mark_driver_ready(_LOOP_DISPATCHER[0])
         return status

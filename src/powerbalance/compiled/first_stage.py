@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import numpy as np
 from numba import njit, types
 
 from ..linalg import det_adj_into, det_adj_small_into
-from .jit import _FASTMATH, _hot, _inline, _kernel
+from .jit import _FASTMATH, _hot, _inline
 from .kernels import _all_finite, _hermite_newton, _lu_factor_at, _lu_inverse_at, _newton_eval
 from .rosenbrock import _err_norm
 
@@ -46,16 +45,6 @@ def _delta_calY(b, p, theta_g0, bd, work):
         bd[1 + i] = s
 
 
-@_kernel
-def _radau_work(p, m):
-    """Work arrays of :func:`_radau_first_stage` for ``p`` parameters and ``m`` outputs (allocated once per run)."""
-    nK, nc = 3 * m, p + 1
-    return (np.empty((p, nc)), np.empty((nK, nK)), np.empty((nK, nK)), np.empty((nK, nK)), np.empty((nK, nc)),
-            np.empty((nK, nc)), np.empty((3, p, nc)), np.empty((m, m)), np.empty((m, m)),
-            np.empty(nK, dtype=np.int64), np.empty(m, dtype=np.int64), np.empty((p, nc)), np.empty((p, nc)),
-            np.empty((p, nc)), np.empty((m, nc)), np.empty(nK))
-
-
 @_inline
 def _node_gain(h, gamma_g, mu, Om):
     """``h g`` with the gain ``g`` of the first stage at a node with data ``Om`` (p, m): ``gamma_g``, or
@@ -70,35 +59,35 @@ def _node_gain(h, gamma_g, mu, Om):
 
 
 @_hot
-def _radau_first_stage(h, gamma_g, mu, RA, DD, U1, fw):
-    """One Radau IIA step of ``b' = -g Omega Omega^T b + g Omega Y`` for ``b = (theta_g, Phi)`` (``fw.b``).
+def _radau_first_stage(h, gamma_g, mu, RA, DD, U1, col, rw):
+    """One Radau IIA step of ``b' = -g Omega Omega^T b + g Omega Y`` for ``b = (theta_g, Phi)`` (``col.b``).
 
     ``g = gamma_g`` (G+D) or the normalised gain ``gamma_g / (1 + mu |Omega|_F^2)``
     of normalised G+D, taken at each node (the collocation of the time-varying
     linear field; ``mu = 0`` is G+D's arithmetic exactly).
 
-    ``fw.Om_nodes[i]`` (p, m) and ``fw.Y_nodes[i]`` (m,) are the data at the three
-    collocation nodes; ``fw.Om0``, ``fw.Y0`` at the start (for the error estimate).
+    ``col.Om_nodes[i]`` (p, m) and ``col.Y_nodes[i]`` (m,) are the data at the three
+    collocation nodes; ``col.Om0``, ``col.Y0`` at the start (for the error estimate).
     ``theta_g`` and every column of ``Phi`` share the collocation matrix, so
     the step is one linear map of ``b`` plus a term from ``Y``: with data
     ``Y = Omega^T G`` it keeps ``theta_g - Phi theta_g0 = (I - Phi) G``.
-    Fills ``fw.Bst`` (3, nb) with the stage values (:func:`_radau_collocation`) and
-    ``fw.err_b`` (nb,) with the RADAU5 error estimate (:func:`_radau5_error`);
-    returns False if a matrix is singular.
+    Fills ``col.Bst`` (3, nb) with the stage values (:func:`_radau_collocation`) and
+    ``col.err_b`` (nb,) with the RADAU5 error estimate (:func:`_radau5_error`);
+    returns False if a matrix is singular; ``rw`` is its scratch.
     """
-    Om_nodes, Om0 = fw.Om_nodes, fw.Om0
+    Om_nodes, Om0 = col.Om_nodes, col.Om0
     hw0 = _node_gain(h, gamma_g, mu, Om_nodes[0])
     hw1 = _node_gain(h, gamma_g, mu, Om_nodes[1])
     hw2 = _node_gain(h, gamma_g, mu, Om_nodes[2])
     g0 = _node_gain(1.0, gamma_g, mu, Om0)
-    if not _radau_collocation(hw0, hw1, hw2, RA, fw):
+    if not _radau_collocation(hw0, hw1, hw2, RA, col, rw):
         return False
-    return _radau5_error(h, g0, DD, U1, fw)
+    return _radau5_error(h, g0, DD, U1, col, rw)
 
 
 @_hot
-def _radau_collocation(hw0, hw1, hw2, RA, fw):
-    """The stage values of :func:`_radau_first_stage` (``hwj = h g`` at node ``j``) into ``fw.Bst``.
+def _radau_collocation(hw0, hw1, hw2, RA, col, rw):
+    """The stage values of :func:`_radau_first_stage` (``hwj = h g`` at node ``j``) into ``col.Bst``.
 
     The field has rank ``m``: with ``s_j = Omega_j^T B_j`` the collocation
     equations ``B_i = w + h sum_j a_ij g_j Omega_j (c Y_j - s_j)`` reduce
@@ -106,10 +95,9 @@ def _radau_collocation(hw0, hw1, hw2, RA, fw):
     ``w`` at once (``c = 1`` for ``theta_g``, 0 for ``Phi``'s columns).
     False if ``K`` is singular.
     """
-    rw = fw.rwork       # see _radau_work
-    Wc, Gr, K, Ki, Rv, Sv, Bc, pv, x = rw[0], rw[1], rw[2], rw[3], rw[4], rw[5], rw[6], rw[9], rw[15]
-    b0, Om_nodes, Y_nodes, B = fw.b, fw.Om_nodes, fw.Y_nodes, fw.Bst
-    p, m = fw.Om0.shape
+    Wc, Gr, K, Ki, Rv, Sv, Bc, pv, x = rw.Wc, rw.Gr, rw.K, rw.Ki, rw.Rv, rw.Sv, rw.Bc, rw.pv, rw.x
+    b0, Om_nodes, Y_nodes, B = col.b, col.Om_nodes, col.Y_nodes, col.Bst
+    p, m = col.Om0.shape
     ncol = p + 1
     nK = 3 * m
     # columns of b: 0 = theta_g, c = Phi[:, c - 1]
@@ -180,18 +168,17 @@ def _radau_collocation(hw0, hw1, hw2, RA, fw):
 
 
 @_hot
-def _radau5_error(h, g0, DD, U1, fw):
-    """RADAU5's error estimate of :func:`_radau_first_stage` into ``fw.err_b`` (``g0`` the gain at the start).
+def _radau5_error(h, g0, DD, U1, col, rw):
+    """RADAU5's error estimate of :func:`_radau_first_stage` into ``col.err_b`` (``g0`` the gain at the start).
 
     Hairer & Wanner, with the refinement at ``y0 + err``:
     ``e = (U1/h I - J)^-1 (f(t0, w [+ e]) + sum_i DD_i (B_i - w) / h)``, ``J = -g0 Om0 Om0^T``,
     the inverse by Sherman-Morrison-Woodbury through the m x m matrix ``I + (g0 h / U1) Om0^T Om0``.
     False if that matrix is singular.
     """
-    rw = fw.rwork       # see _radau_work
-    Wc, Rv, Bc, Wm, Wmi, pw, E, base, T, Cw, x = (rw[0], rw[4], rw[6], rw[7], rw[8], rw[10], rw[11], rw[12],
-                                                  rw[13], rw[14], rw[15])
-    Om0, Y0, err = fw.Om0, fw.Y0, fw.err_b
+    Wc, Rv, Bc, Wm, Wmi, pw, E = rw.Wc, rw.Rv, rw.Bc, rw.Wm, rw.Wmi, rw.pw, rw.E
+    base, T, Cw, x = rw.base, rw.T, rw.Cw, rw.x
+    Om0, Y0, err = col.Om0, col.Y0, col.err_b
     p, m = Om0.shape
     ncol = p + 1
     al_ = U1 / h
@@ -257,26 +244,29 @@ def _radau5_error(h, g0, DD, U1, fw):
 
 
 @_hot
-def _first_stage_step(t, h, n_hist, gamma_g, mu, model, P, W, dims, opts, tab, fw):
+def _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, col, rw):
     """Radau IIA step of the first stage with ``(Y, Omega)`` interpolated (Hermite) from the signal history.
 
-    ``fw.hist_*[2]`` holds the end of the step. Fills the collocation polynomial
+    ``hist.hist_*[2]`` holds the end of the step. Fills the collocation polynomial
     ``(cts, cvals)`` and ``(Delta, calY)`` at its nodes (``cdc``, the start ``bd``
     given); returns the scaled error estimate (1e300 on failure). ``dims.fs = 1, 3``:
     G+D's first stage, normalised for ``fs = 3`` (:func:`_radau_first_stage`,
     eq. (aydelt)); ``fs = 2``: the estimator's own step and mixing, ops 8 and 7 of
-    the generated model (``fw.nodebuf``, ``fw.fsout`` their flat buffers).
+    the generated model (``col.nodebuf``, ``col.fsout`` their flat buffers).
     """
     p, my, fs = dims.p, dims.my, dims.fs
-    b, bd, Bst, err_b, cts, cvals, cdc = fw.b, fw.bd, fw.Bst, fw.err_b, fw.cts, fw.cvals, fw.cdc
-    Om_nodes, Y_nodes, hist_v, sgbuf = fw.Om_nodes, fw.Y_nodes, fw.hist_v, fw.sgbuf
+    gamma_g = P[dims.o_est]
+    mu = P[dims.o_est + 2 + dims.q * p + p] if fs == 3 else 0.0
+    b, Bst, err_b, cvals = col.b, col.Bst, col.err_b, col.cvals
+    bd, cts, cdc = cpl.bd, cpl.cts, cpl.cdc
+    Om_nodes, Y_nodes, hist_v, sgbuf = col.Om_nodes, col.Y_nodes, hist.hist_v, hist.sgbuf
     RC = tab.radau_c
     nb = b.shape[0]
     k0 = 2 - n_hist
-    _hermite_newton(fw.hist_t, t, hist_v, fw.hist_d, k0, n_hist + 1, fw.hz, fw.hcoef, fw.hQ)
+    _hermite_newton(hist.hist_t, t, hist_v, hist.hist_d, k0, n_hist + 1, hist.hz, hist.hcoef, hist.hQ)
     mm = 2 * (n_hist + 1)
     for node in range(2):
-        _newton_eval(fw.hz, fw.hcoef, mm, RC[node] * h, sgbuf)
+        _newton_eval(hist.hz, hist.hcoef, mm, RC[node] * h, sgbuf)
         for i in range(my):
             Y_nodes[node, i] = sgbuf[i]
         for i in range(p):
@@ -288,10 +278,10 @@ def _first_stage_step(t, h, n_hist, gamma_g, mu, model, P, W, dims, opts, tab, f
         for k in range(my):
             Om_nodes[2, i, k] = hist_v[2, my + i * my + k]
     if fs != 2:
-        if not _radau_first_stage(h, gamma_g, mu, tab.radau_a, tab.radau_dd, opts.U1, fw):
+        if not _radau_first_stage(h, gamma_g, mu, tab.radau_a, tab.radau_dd, opts.U1, col, rw):
             return 1e300
     else:
-        _own_first_stage(h, model, P, W, p, my, fw)
+        _own_first_stage(h, model, P, W, p, my, col)
     if not _all_finite(Bst[2]):
         return 1e300
     cts[0] = t
@@ -304,19 +294,19 @@ def _first_stage_step(t, h, n_hist, gamma_g, mu, model, P, W, dims, opts, tab, f
         for i in range(nb):
             cvals[1 + node, i] = Bst[node, i]
         if fs != 2:
-            _delta_calY(Bst[node], p, fw.theta_g0, cdc[1 + node], fw.mwork)
+            _delta_calY(Bst[node], p, col.theta_g0, cdc[1 + node], col.mwork)
         else:
             model(7, 0.0, Bst[node], P, W, W, cdc[1 + node])
     return _err_norm(err_b, b, Bst[2], opts.atol, opts.rtol, 0, nb)
 
 
 @_hot
-def _own_first_stage(h, model, P, W, p, my, fw):
-    """The estimator's own first-stage step (op 8 of the generated model) from the node data, into ``fw.Bst``
-    and ``fw.err_b``."""
-    nb = fw.b.shape[0]
+def _own_first_stage(h, model, P, W, p, my, col):
+    """The estimator's own first-stage step (op 8 of the generated model) from the node data, into ``col.Bst``
+    and ``col.err_b``."""
+    nb = col.b.shape[0]
     npm = p * my
-    nodebuf, fsout, Om_nodes, Y_nodes, Om0, Y0 = fw.nodebuf, fw.fsout, fw.Om_nodes, fw.Y_nodes, fw.Om0, fw.Y0
+    nodebuf, fsout, Om_nodes, Y_nodes, Om0, Y0 = col.nodebuf, col.fsout, col.Om_nodes, col.Y_nodes, col.Om0, col.Y0
     for node in range(3):
         for i in range(npm):
             nodebuf[node * npm + i] = Om_nodes[node, i // my, i % my]
@@ -326,9 +316,9 @@ def _own_first_stage(h, model, P, W, p, my, fw):
         nodebuf[3 * npm + 3 * my + i] = Om0[i // my, i % my]
     for i in range(my):
         nodebuf[4 * npm + 3 * my + i] = Y0[i]
-    model(8, h, fw.b, P, nodebuf, W, fsout)
+    model(8, h, col.b, P, nodebuf, W, fsout)
     for node in range(3):
         for i in range(nb):
-            fw.Bst[node, i] = fsout[node * nb + i]
+            col.Bst[node, i] = fsout[node * nb + i]
     for i in range(nb):
-        fw.err_b[i] = fsout[3 * nb + i]
+        col.err_b[i] = fsout[3 * nb + i]

@@ -3,9 +3,11 @@
 The compiled loop receives these named tuples (numba types each as a tuple whose fields are read by
 name, at no cost at run time) instead of packed index arrays: :class:`Dims` (sizes and offsets of the
 generated model's arrays), :class:`Opts` (tolerances and step control), :class:`Tableau` (the
-Rosenbrock method's and Radau IIA's constants), :class:`Outputs` (the arrays the run writes) and the
-work arrays of the smooth block (:class:`Smooth`) and of the first stage (:class:`FirstStage`), both
-allocated in Python by :func:`work_arrays` so that nothing compiled allocates.
+Rosenbrock method's and Radau IIA's constants), :class:`Outputs` (the output grid and the arrays the run
+writes) and the work arrays of the smooth block (:class:`Smooth`: :class:`Block`, :class:`Linear`,
+:class:`Ends`) and of the first stage (:class:`FirstStage`: :class:`Coupling`, :class:`History`,
+:class:`Collocation`, :class:`RadauWork`), allocated in Python by :func:`work_arrays` so that nothing
+compiled allocates.
 """
 
 from __future__ import annotations
@@ -78,9 +80,10 @@ class Tableau(NamedTuple):
 
 
 class Outputs(NamedTuple):
-    """What a run writes: the output rows, ``counters`` (indices ``NSTEPS`` ...) and ``fstate``
-    (``t``, the smallest and largest step, the last accepted smooth state)."""
+    """The output grid ``t_eval`` and what a run writes: the output rows, ``counters`` (indices ``NSTEPS`` ...)
+    and ``fstate`` (``t``, the smallest and largest step, the last accepted smooth state)."""
 
+    t_eval: np.ndarray
     t: np.ndarray
     x: np.ndarray
     u: np.ndarray
@@ -93,11 +96,14 @@ class Outputs(NamedTuple):
     fstate: np.ndarray
 
 
-class Smooth(NamedTuple):
-    """Work arrays of the smooth block ``a = (x, xc, z, estimate)``: state, fields, stages, Jacobian, factors."""
+# The work arrays come in small groups, each kernel receiving the groups it uses: numba's compile time grows
+# with the number of arrays a function receives (measured ~9 ms per array per function, a tuple's as much as
+# separate arguments'), so one tuple of every work array passed to each kernel cost 20 s more of the first
+# compile than the flat argument lists it replaced.
 
-    core: np.ndarray        # indices of the core (x, estimate) columns
-    ch_src: np.ndarray      # filter input of each integrated channel
+class Block(NamedTuple):
+    """The smooth block ``a = (x, xc, z, estimate)`` over one step: states, fields, stages, error."""
+
     a: np.ndarray           # state at the start of the step
     a1: np.ndarray          # ... at its end
     F0: np.ndarray          # fields at the start and end, of a stage, scratch
@@ -107,55 +113,125 @@ class Smooth(NamedTuple):
     Ys: np.ndarray          # stage argument, output state
     U: np.ndarray           # stages (s, na)
     err: np.ndarray
+
+
+class Linear(NamedTuple):
+    """The smooth block's Jacobian columns and the factors of its iteration matrix."""
+
+    core: np.ndarray        # indices of the core (x, estimate) columns
+    ch_src: np.ndarray      # filter input of each integrated channel
     J: np.ndarray           # core and time columns (na, nc + 1)
     Jz: np.ndarray          # d(estimate)/dz (gradient scheme)
     S: np.ndarray           # factors of the iteration matrix (and inverses of its blocks)
     piv: np.ndarray
     wk: np.ndarray
-    Kd: np.ndarray          # dense-output coefficients
+
+
+class Ends(NamedTuple):
+    """Values kept at the end of a trial step, and the dense output's coefficients."""
+
     v_cur: np.ndarray       # filter inputs at the start and end
     v_end: np.ndarray
     u_end: np.ndarray       # u, theta_used and the signals (Y, Omega) at the end of the step
     thu_end: np.ndarray
     sig_end: np.ndarray
+    Kd: np.ndarray
 
 
-class FirstStage(NamedTuple):
-    """Work arrays of the partitioned first stage ``b``: its state, collocation, predictor and signal history."""
+class Smooth(NamedTuple):
+    """Work arrays of the smooth block."""
 
-    theta_g0: np.ndarray
-    b: np.ndarray
-    bd: np.ndarray          # (Delta, calY) at the start of the step, at a stage, at the Jacobian's time
+    blk: Block
+    lin: Linear
+    ends: Ends
+
+
+class Coupling(NamedTuple):
+    """What the smooth block reads of the first stage: ``(Delta, calY)`` held, at a stage, at the Jacobian's time,
+    and the collocation polynomials it is interpolated from (the predictor's last nodes, this step's)."""
+
+    bd: np.ndarray
     bd_s: np.ndarray
     bd_t: np.ndarray
-    mwork: np.ndarray
     pts_all: np.ndarray     # predictor: times and (Delta, calY) of the last collocation nodes
     pdc_all: np.ndarray
-    cts: np.ndarray         # this step's collocation polynomial: times, b, (Delta, calY)
-    cvals: np.ndarray
+    cts: np.ndarray         # this step's collocation polynomial: times, (Delta, calY)
     cdc: np.ndarray
+
+
+class History(NamedTuple):
+    """The last three accepted signal points (times, values, derivatives) and their Hermite interpolant."""
+
+    hist_t: np.ndarray
+    hist_v: np.ndarray
+    hist_d: np.ndarray
+    hz: np.ndarray          # Newton form
+    hcoef: np.ndarray
+    hQ: np.ndarray
+    sgbuf: np.ndarray       # the interpolated signals (Y, Omega)
+
+
+class Collocation(NamedTuple):
+    """The first stage's state, its data at the collocation nodes and the step's stage values."""
+
+    b: np.ndarray
+    theta_g0: np.ndarray
+    mwork: np.ndarray
+    cvals: np.ndarray       # b at this step's collocation times
     Om0: np.ndarray         # signals at the start and at the nodes
     Y0: np.ndarray
     Om_nodes: np.ndarray
     Y_nodes: np.ndarray
     Bst: np.ndarray         # stage values and error of the Radau step
-    rwork: tuple
     err_b: np.ndarray
-    hist_t: np.ndarray      # the last three accepted signal points: times, values, derivatives
-    hist_v: np.ndarray
-    hist_d: np.ndarray
-    hz: np.ndarray          # their Hermite interpolant (Newton form)
-    hcoef: np.ndarray
-    hQ: np.ndarray
-    sgbuf: np.ndarray
     nodebuf: np.ndarray     # flat buffers of the estimator's own step (ops 8, 7)
     fsout: np.ndarray
 
 
-def work_arrays(y0, b0, P, dims: Dims, opts: Opts, tab: Tableau, ch_src, radau_work) -> tuple[Smooth, FirstStage]:
+class RadauWork(NamedTuple):
+    """Scratch of G+D's Radau IIA step (:func:`.first_stage._radau_first_stage`) for ``p`` parameters and ``m``
+    outputs; ``nK = 3 m``, ``nc = p + 1`` columns (``theta_g`` and ``Phi``'s)."""
+
+    Wc: np.ndarray          # (p, nc) the step's start, by columns
+    Gr: np.ndarray          # (nK, nK) Gram blocks of the node data
+    K: np.ndarray           # (nK, nK) collocation matrix, its inverse
+    Ki: np.ndarray
+    Rv: np.ndarray          # (nK, nc) right-hand sides
+    Sv: np.ndarray          # (nK, nc) c Y - s
+    Bc: np.ndarray          # (3, p, nc) stage values by columns
+    Wm: np.ndarray          # (m, m) the error estimate's matrix, its inverse
+    Wmi: np.ndarray
+    pv: np.ndarray          # pivots
+    pw: np.ndarray
+    E: np.ndarray           # (p, nc) error, its base term, field, scratch
+    base: np.ndarray
+    T: np.ndarray
+    Cw: np.ndarray          # (m, nc)
+    x: np.ndarray           # (nK,)
+
+
+def radau_work(p: int, m: int) -> RadauWork:
+    """:class:`RadauWork` for ``p`` parameters and ``m`` outputs."""
+    nK, nc = 3 * m, p + 1
+    e = np.empty
+    return RadauWork(Wc=e((p, nc)), Gr=e((nK, nK)), K=e((nK, nK)), Ki=e((nK, nK)), Rv=e((nK, nc)), Sv=e((nK, nc)),
+                     Bc=e((3, p, nc)), Wm=e((m, m)), Wmi=e((m, m)), pv=e(nK, dtype=np.int64),
+                     pw=e(m, dtype=np.int64), E=e((p, nc)), base=e((p, nc)), T=e((p, nc)), Cw=e((m, nc)), x=e(nK))
+
+
+class FirstStage(NamedTuple):
+    """Work arrays of the partitioned first stage ``b``."""
+
+    cpl: Coupling
+    hist: History
+    col: Collocation
+    rw: RadauWork
+
+
+def work_arrays(y0, b0, P, dims: Dims, opts: Opts, tab: Tableau, ch_src) -> tuple[Smooth, FirstStage]:
     """The work arrays of one run of :func:`.driver._loop`, allocated here so that the compiled loop allocates
     nothing and is the only compiled entry (a counted wrapper around it would re-optimise the whole loop once
-    more: measured 6-9 s of the first compile). ``radau_work(p, m)`` gives the Radau step's own arrays."""
+    more: measured 6-9 s of the first compile)."""
     n, nz, ne, nb, p, q = dims.n, dims.nz, dims.ne, dims.nb, dims.p, dims.q
     m, my, nv, r = dims.m, dims.my, dims.nv, dims.r
     ns = tab.m.shape[0]
@@ -168,16 +244,20 @@ def work_arrays(y0, b0, P, dims: Dims, opts: Opts, tab: Tableau, ch_src, radau_w
     e, z = np.empty, np.zeros
     npm = opts.n_pred_max
     nb1 = max(nb, 1)
-    smooth = Smooth(core=core, ch_src=np.ascontiguousarray(ch_src, dtype=np.int64), a=y0.copy(), a1=e(na),
-                    F0=e(na), F1=e(na), Fs=e(na), Ft=e(na), Ys=e(na), U=e((ns, na)), err=e(na),
-                    J=z((na, nc + 1)), Jz=z((max(ne, 1), max(nz, 1))),
-                    S=e((max(na, 2 * (nc + r)), max(na, nc))), piv=e(max(na, nc + r), dtype=np.int64),
-                    wk=e(nc + r), Kd=e((max(tab.H.shape[0], 1), na)), v_cur=e(nv), v_end=e(nv), u_end=e(m),
-                    thu_end=e(dims.q_used), sig_end=e(nsg))
-    first = FirstStage(theta_g0=theta_g0, b=b0.copy(), bd=z(1 + p), bd_s=z(1 + p), bd_t=z(1 + p),
-                       mwork=e((2 * p, p)), pts_all=z(npm + 3), pdc_all=z((npm + 3, 1 + p)), cts=z(4),
-                       cvals=z((4, nb1)), cdc=z((4, 1 + p)), Om0=z((p, my)), Y0=z(my), Om_nodes=z((3, p, my)),
-                       Y_nodes=z((3, my)), Bst=z((3, nb1)), rwork=radau_work(p, my), err_b=z(nb1), hist_t=z(3),
-                       hist_v=z((3, nsg)), hist_d=z((3, nsg)), hz=e(6), hcoef=e((6, nsg)), hQ=e(6), sgbuf=e(nsg),
-                       nodebuf=e(4 * p * my + 4 * my), fsout=e(4 * nb1))
+    smooth = Smooth(
+        blk=Block(a=y0.copy(), a1=e(na), F0=e(na), F1=e(na), Fs=e(na), Ft=e(na), Ys=e(na), U=e((ns, na)), err=e(na)),
+        lin=Linear(core=core, ch_src=np.ascontiguousarray(ch_src, dtype=np.int64), J=z((na, nc + 1)),
+                   Jz=z((max(ne, 1), max(nz, 1))), S=e((max(na, 2 * (nc + r)), max(na, nc))),
+                   piv=e(max(na, nc + r), dtype=np.int64), wk=e(nc + r)),
+        ends=Ends(v_cur=e(nv), v_end=e(nv), u_end=e(m), thu_end=e(dims.q_used), sig_end=e(nsg),
+                  Kd=e((max(tab.H.shape[0], 1), na))))
+    first = FirstStage(
+        cpl=Coupling(bd=z(1 + p), bd_s=z(1 + p), bd_t=z(1 + p), pts_all=z(npm + 3), pdc_all=z((npm + 3, 1 + p)),
+                     cts=z(4), cdc=z((4, 1 + p))),
+        hist=History(hist_t=z(3), hist_v=z((3, nsg)), hist_d=z((3, nsg)), hz=e(6), hcoef=e((6, nsg)), hQ=e(6),
+                     sgbuf=e(nsg)),
+        col=Collocation(b=b0.copy(), theta_g0=theta_g0, mwork=e((2 * p, p)), cvals=z((4, nb1)), Om0=z((p, my)),
+                        Y0=z(my), Om_nodes=z((3, p, my)), Y_nodes=z((3, my)), Bst=z((3, nb1)), err_b=z(nb1),
+                        nodebuf=e(4 * p * my + 4 * my), fsout=e(4 * nb1)),
+        rw=radau_work(p, my))
     return smooth, first

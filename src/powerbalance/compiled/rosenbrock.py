@@ -9,21 +9,21 @@ from .kernels import _all_finite, _lagrange, _lu_factor_at, _lu_inverse_at, _lu_
 
 
 @_inline
-def _stage_bd(tau, src, npts, fw, bd_out):
+def _stage_bd(tau, src, npts, cpl, bd_out):
     """``(Delta, calY)`` at ``tau``: interpolated from the current (src 2) or previous (src 1, its last ``npts``
     nodes) first-stage collocation polynomial, or held (src 0)."""
     if src == 0:
         for i in range(bd_out.shape[0]):
-            bd_out[i] = fw.bd[i]
+            bd_out[i] = cpl.bd[i]
     elif src == 2:
-        _lagrange(fw.cts, fw.cdc, tau, bd_out)
+        _lagrange(cpl.cts, cpl.cdc, tau, bd_out)
     else:
-        _lagrange(fw.pts_all[:npts], fw.pdc_all[:npts], tau, bd_out)
+        _lagrange(cpl.pts_all[:npts], cpl.pdc_all[:npts], tau, bd_out)
 
 
 @_hot
-def _iteration_matrix(ig, gd, P, dims, ws):
-    """Factors of ``I/(h gamma) - J`` (``ig = 1/(h gamma)``) for the smooth block into ``ws.S``; False if singular.
+def _iteration_matrix(ig, gd, P, dims, lin):
+    """Factors of ``I/(h gamma) - J`` (``ig = 1/(h gamma)``) for the smooth block into ``lin.S``; False if singular.
 
     G+D: neither the plant rows nor the estimate's rows depend on the filter
     states, so the matrix is block lower triangular ``[[W_cc, 0], [W_zc, I (x) W_F]]``:
@@ -34,7 +34,7 @@ def _iteration_matrix(ig, gd, P, dims, ws):
     Gradient: the estimate's rows depend on ``z`` (through ``(Y, Omega)``);
     ``S`` is the dense matrix (core and filter columns from ``J``, ``Jz``).
     """
-    S, J, core, piv, wk = ws.S, ws.J, ws.core, ws.piv, ws.wk
+    S, J, core, piv, wk = lin.S, lin.J, lin.core, lin.piv, lin.wk
     n, nz, ne, r, o_A = dims.n, dims.nz, dims.ne, dims.r, dims.o_A
     na = J.shape[0]
     nc = core.shape[0]
@@ -65,7 +65,7 @@ def _iteration_matrix(ig, gd, P, dims, ws):
                 S[base + i, base + k] = -P[o_A + i * r + k]
     for i in range(ne):
         for j in range(nz):
-            S[n + nz + i, n + j] = -ws.Jz[i, j]
+            S[n + nz + i, n + j] = -lin.Jz[i, j]
     for i in range(na):
         S[i, i] += ig
     return _lu_factor_at(S, 0, na, piv)
@@ -81,13 +81,14 @@ def _stage_argument(a, ta, s, U, Ys):
 
 
 @_inline
-def _stage_solve(s, h, d_s, tc, gd, dims, ws):
-    """``U[s] = (I/(h gamma) - J)^-1 (F_s + d_s h f_t + sum_j C_sj/h U_j)``, ``f_t = J[:, nc]``, ``F_s = ws.Fs``.
+def _stage_solve(s, h, d_s, tc, gd, dims, blk, lin):
+    """``U[s] = (I/(h gamma) - J)^-1 (F_s + d_s h f_t + sum_j C_sj/h U_j)``, ``f_t = J[:, nc]``, ``F_s = blk.Fs``.
 
     With the factors of :func:`_iteration_matrix` (for G+D block forward
-    substitution with the blocks' inverses); ``ws.err`` and ``ws.wk`` are scratch.
+    substitution with the blocks' inverses); ``blk.err`` and ``lin.wk`` are scratch.
     """
-    Fs, J, U, S, R, core, wk = ws.Fs, ws.J, ws.U, ws.S, ws.err, ws.core, ws.wk
+    Fs, U, R = blk.Fs, blk.U, blk.err
+    J, S, core, wk = lin.J, lin.S, lin.core, lin.wk
     n, r = dims.n, dims.r
     na = Fs.shape[0]
     nc = core.shape[0]
@@ -98,7 +99,7 @@ def _stage_solve(s, h, d_s, tc, gd, dims, ws):
             acc += tc[s, j] / h * U[j, i]
         R[i] = acc
     if not gd:
-        _lu_solve_at(S, 0, na, ws.piv, R, 0)
+        _lu_solve_at(S, 0, na, lin.piv, R, 0)
         for i in range(na):
             U[s, i] = R[i]
         return
@@ -147,12 +148,13 @@ def _err_norm(err, y0, y1, atol, rtol, lo, hi):
 
 
 @_hot
-def _jacobian(model, gd, t, src, npts, autonomous, P, W, dims, ws, fw):
-    """Finite-difference columns of the core ``(x, estimate)`` and of time into ``ws.J``; ``d(estimate)/dz``
-    (gradient) into ``ws.Jz``. Returns the number of field evaluations."""
-    a, F0, J, Ys, Ft, core = ws.a, ws.F0, ws.J, ws.Ys, ws.Ft, ws.core
+def _jacobian(model, gd, t, src, npts, autonomous, P, W, dims, blk, lin, cpl, v_cur):
+    """Finite-difference columns of the core ``(x, estimate)`` and of time into ``lin.J``; ``d(estimate)/dz``
+    (gradient) into ``lin.Jz`` (``v_cur`` the filter inputs at ``t``). Returns the number of field evaluations."""
+    a, F0, Ys, Ft = blk.a, blk.F0, blk.Ys, blk.Ft
+    J, core = lin.J, lin.core
     n, nz, ne, r, o_A = dims.n, dims.nz, dims.ne, dims.r, dims.o_A
-    bd = fw.bd
+    bd = cpl.bd
     na = a.shape[0]
     nc = core.shape[0]
     nfev = 0
@@ -169,9 +171,9 @@ def _jacobian(model, gd, t, src, npts, autonomous, P, W, dims, ws, fw):
         for i in range(na):
             J[i, k] = (Ft[i] - F0[i]) / dl
     dl = 1.4901161193847656e-08 * max(abs(t), 1e-3)
-    bd_t = fw.bd_t
+    bd_t = cpl.bd_t
     if gd:
-        _stage_bd(t + dl, src, npts, fw, bd_t)
+        _stage_bd(t + dl, src, npts, cpl, bd_t)
     else:
         for i in range(bd.shape[0]):
             bd_t[i] = bd[i]
@@ -197,7 +199,7 @@ def _jacobian(model, gd, t, src, npts, autonomous, P, W, dims, ws, fw):
                 Ft[i] = F0[i]
             for c in range(dims.nch):
                 base = n + c * r
-                vc = ws.v_cur[ws.ch_src[c]]
+                vc = v_cur[lin.ch_src[c]]
                 for i in range(r):
                     s_ = P[o_A + r * r + i] * vc
                     for k in range(r):
@@ -207,39 +209,39 @@ def _jacobian(model, gd, t, src, npts, autonomous, P, W, dims, ws, fw):
             model(3, 0.0, Ys, P, bd, W, Ft)
             Ys[jj] = a[jj]
             for i in range(ne):
-                ws.Jz[i, j] = (Ft[n + nz + i] - F0[n + nz + i]) / dl
+                lin.Jz[i, j] = (Ft[n + nz + i] - F0[n + nz + i]) / dl
     return nfev
 
 
 @_hot
-def _ros_pass(model, gd, t, h, src, npts, P, W, tab, dims, ws, fw):
-    """One Rosenbrock step of the smooth block from ``ws.a`` to ``ws.a1`` (error ``ws.err``), first stage
-    from ``src`` (see :func:`_stage_bd`); ``ws.F1`` = field at the end. Returns (evaluations, finite)."""
-    a, a1, U, Ys, Fs, F1 = ws.a, ws.a1, ws.U, ws.Ys, ws.Fs, ws.F1
-    bd_s = fw.bd_s
+def _ros_pass(model, gd, t, h, src, npts, P, W, tab, dims, blk, lin, cpl):
+    """One Rosenbrock step of the smooth block from ``blk.a`` to ``blk.a1`` (error ``blk.err``), first stage
+    from ``src`` (see :func:`_stage_bd`); ``blk.F1`` = field at the end. Returns (evaluations, finite)."""
+    a, a1, U, Ys, Fs, F1 = blk.a, blk.a1, blk.U, blk.Ys, blk.Fs, blk.F1
+    bd_s = cpl.bd_s
     ns = tab.m.shape[0]
     nfev = 0
     for s in range(ns):
         ts_ = t + tab.c[s] * h
         if s == 0:   # (Delta, calY)(t) is the polynomials' common node value bd, so F0 is the stage field
             for i in range(a.shape[0]):
-                Fs[i] = ws.F0[i]
+                Fs[i] = blk.F0[i]
         else:
             _stage_argument(a, tab.a, s, U, Ys)
             if gd:
-                _stage_bd(ts_, src, npts, fw, bd_s)
+                _stage_bd(ts_, src, npts, cpl, bd_s)
                 model(0, ts_, Ys, P, bd_s, W, Fs)
             else:
-                model(0, ts_, Ys, P, fw.bd, W, Fs)
+                model(0, ts_, Ys, P, cpl.bd, W, Fs)
             nfev += 1
-        _stage_solve(s, h, tab.d[s], tab.C, gd, dims, ws)
-    _combine(a, U, tab.m, tab.e, a1, ws.err)
+        _stage_solve(s, h, tab.d[s], tab.C, gd, dims, blk, lin)
+    _combine(a, U, tab.m, tab.e, a1, blk.err)
     if not _all_finite(a1):
         return nfev, False
     if gd:
-        _stage_bd(t + h, src, npts, fw, bd_s)
+        _stage_bd(t + h, src, npts, cpl, bd_s)
         model(0, t + h, a1, P, bd_s, W, F1)
     else:
-        model(0, t + h, a1, P, fw.bd, W, F1)
+        model(0, t + h, a1, P, cpl.bd, W, F1)
     nfev += 1
     return nfev, _all_finite(F1)
