@@ -20,8 +20,12 @@ model compiled in the process: the cost of the first compiled run on a fresh ins
 ``warm`` (always): one more fresh process that makes the README's call and the plain script's run 7 times each,
 interleaved, after one of each, and reports the medians: the default call warm against the plain script.
 
+Each process runs with ``NUMBA_CACHE_DIR`` set to the run's cache directory and ``PYTHONPATH`` starting with
+``benchmarks/`` (the caller's ``PYTHONPATH`` follows, so a checkout can be measured without installing it).
 Each process of the rows above makes one call. Each row: ``total_s`` (the whole process, interpreter start to exit, measured by the
-parent), ``import_s`` and ``first_s`` (inside the process); warm calls are measured by ``bench_engines.py``.
+parent), ``import_s`` and ``first_s`` (inside the process), ``start_s`` (spawn to the first line: interpreter start,
+``site`` and ``.pth`` files) and ``exit_s`` (the last line to the parent seeing the exit: interpreter teardown), both
+by the wall clock, and ``cpu_s`` (user + system, all threads); warm calls are measured by ``bench_engines.py``.
 """
 
 from __future__ import annotations
@@ -37,15 +41,16 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
-LIB = ("import json, time; t0 = time.perf_counter(); from powerbalance.examples import circuit; "
+LIB = ("import json, time; w0 = time.time(); t0 = time.perf_counter(); from powerbalance.examples import circuit; "
        "t1 = time.perf_counter(); r = circuit.simulate('gd'{opt}); t2 = time.perf_counter(); "
        "print(json.dumps(dict(import_s=t1 - t0, first_s=t2 - t1, engine=r.settings['engine'], "
-       "theta=r.theta_hat[-1].tolist())))")
-PLAIN = ("import json, time; t0 = time.perf_counter(); import numpy as np; from scipy.integrate import solve_ivp; "
+       "theta=r.theta_hat[-1].tolist(), w0=w0, w1=time.time())))")
+PLAIN = ("import json, time; w0 = time.time(); t0 = time.perf_counter(); import numpy as np; "
+         "from scipy.integrate import solve_ivp; "
          "import bench_closed_loop as B; t1 = time.perf_counter(); sol = B.user_script(1e-9); "
          "t2 = time.perf_counter(); "
          "print(json.dumps(dict(import_s=t1 - t0, first_s=t2 - t1, engine='plain', "
-         "theta=sol.y[18:20, -1].tolist())))")
+         "theta=sol.y[18:20, -1].tolist(), w0=w0, w1=time.time())))")
 CONFIGS = {"plain script": (PLAIN, ""), "default call": (LIB, ""), "scipy engine": (LIB, ", engine='scipy'"),
            "fast engine": (LIB, ", engine='fast'")}
 
@@ -61,14 +66,18 @@ WARM = ("import json, time, statistics; from powerbalance.examples import circui
 
 def run(code: str, cache: str, **env_extra) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("POWERBALANCE_ENGINE", "POWERBALANCE_WARMUP")}
-    env.update(NUMBA_CACHE_DIR=cache, PYTHONPATH=HERE, **env_extra)
+    path = os.pathsep.join(p for p in (HERE, os.environ.get("PYTHONPATH", "")) if p)   # keep the caller's too
+    env.update(NUMBA_CACHE_DIR=cache, PYTHONPATH=path, **env_extra)
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t0 = time.perf_counter()
+    w0, t0 = time.time(), time.perf_counter()
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True, cwd=HERE)
     total = time.perf_counter() - t0
+    w1 = time.time()
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     row = json.loads(out.stdout.strip().splitlines()[-1])
     row.update(total_s=total, cpu_s=(after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime))
+    if "w0" in row:     # interpreter start (to the first line) and exit (after the last), by the wall clock
+        row.update(start_s=row.pop("w0") - w0, exit_s=w1 - row.pop("w1"))
     return row
 
 
@@ -89,8 +98,8 @@ def main(argv=None):
     for _ in range(args.repeat):
         for name, (code, opt) in CONFIGS.items():
             rows[name].append(run(code.format(opt=opt), cache))
-    med = {k: {f: _median(v, f) for f in ("total_s", "import_s", "first_s")} | {"engine": v[0]["engine"]}
-           for k, v in rows.items()}
+    med = {k: {f: _median(v, f) for f in ("total_s", "import_s", "first_s", "start_s", "exit_s", "cpu_s")}
+           | {"engine": v[0]["engine"]} for k, v in rows.items()}
     res = dict(medians=med, repeat=args.repeat)
     w = run(WARM, cache)
     w["plain / default call"] = round(w["plain_script_s"] / w["default_call_s"], 1)

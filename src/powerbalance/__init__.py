@@ -12,16 +12,46 @@ Layers, in the order data flows:
 * :mod:`.plotting`    figures (the only module importing matplotlib)
 """
 
-from .consistency import PowerBalanceMismatchWarning, check_power_balance
-from .control import CertaintyEquivalentController
-from .estimators import AbstractEstimator, GDEstimator, GradientEstimator
-from .filters import LTIFilter, first_order
-from .linalg import adjugate
-from .model import Plant, PowerBalance
-from .regression import PBEP, SampledRegression, StandardLRE
-from .results import SimulationResult
-from .simulate import ClosedLoop, simulate
-from .warmup import warmup
+import atexit as _atexit
+import os as _os
+
+from ._numba_compat import import_numba_lean
+
+import_numba_lean()   # numba's first compile or cache load would import all of scipy.linalg (0.19 s; issue 11)
+
+#: environment variable: "1" (or true/yes/on) skips the garbage collector's full collections at interpreter exit
+ENV_FAST_EXIT = "POWERBALANCE_FAST_EXIT"
+
+
+def _freeze_at_exit():
+    """At interpreter exit, move the objects alive then to the garbage collector's permanent generation.
+
+    Opt-in (``POWERBALANCE_FAST_EXIT=1``), for short processes such as the cells of a study run as separate
+    commands. Why: once numba has loaded compiled code, a process holds ~110 000 objects tracked by the
+    collector (numba's typing and lowering registries), and the full collections of the interpreter's
+    teardown took 0.1-0.2 s of a ~1 s cold ``circuit.simulate("gd")`` (perf: ``gc_collect_main``; issue 11).
+    Not the default because it changes what exit does for the user's objects too: an object that is freed
+    only by those collections is then never finalized -- measured: a file written through an object in a
+    reference cycle held by a module global loses its buffered data (Python flushes it without this).
+    """
+    import gc
+
+    gc.freeze()
+
+
+if _os.environ.get(ENV_FAST_EXIT, "").strip().lower() in ("1", "true", "yes", "on"):
+    _atexit.register(_freeze_at_exit)
+
+from .consistency import PowerBalanceMismatchWarning, check_power_balance  # noqa: E402
+from .control import CertaintyEquivalentController  # noqa: E402
+from .estimators import AbstractEstimator, GDEstimator, GradientEstimator  # noqa: E402
+from .filters import LTIFilter, first_order  # noqa: E402
+from .linalg import adjugate  # noqa: E402
+from .model import Plant, PowerBalance  # noqa: E402
+from .regression import PBEP, SampledRegression, StandardLRE  # noqa: E402
+from .results import SimulationResult  # noqa: E402
+from .simulate import ClosedLoop, simulate  # noqa: E402
+from .warmup import warmup  # noqa: E402
 
 __version__ = "0.1.0"
 

@@ -1,4 +1,5 @@
-"""The one place that relies on a numba internal (measured reason below; ``tests/test_numba_compat.py`` breaks if it moves).
+"""The one place that relies on numba internals (measured reasons below; ``tests/test_numba_compat.py`` and
+``tests/test_import_cost.py`` break if they move).
 
 Passing a compiled function as a first-class function argument (``numba.types.FunctionType``)
 makes numba derive its address at every call of the receiving function: a compile-result and
@@ -7,11 +8,73 @@ estimator kernel taking ``G`` that way (against ~5 us for the kernel's work). Nu
 Wrapper Address Protocol lets an object provide that address through ``__wrapper_address__``;
 the address of a dispatcher's compiled wrapper is obtained here with the private
 ``numba.experimental.function_type._get_wrapper_address`` once, and cached on the dispatcher.
+
+One behaviour of numba is worked around here as well (:func:`import_numba_lean`, issue 11): the first
+use of numba's CPU target in a process (compiling a function, or loading one from the disk cache)
+imports ``numba.np.arraymath``, whose import-time BLAS check ``import scipy.linalg.cython_blas``
+executes the whole ``scipy.linalg`` package (and through it ``scipy._lib._array_api``, ``numpy.f2py``,
+``numpy.testing``, ...): measured 0.19 s of the 1.0 s a fresh ``circuit.simulate("gd")`` took, for a
+check that needs one extension module. Nothing in numba is patched: the extension module is loaded by
+itself for the duration of that import, then taken out of ``sys.modules`` again, so that a later
+``import scipy.linalg`` (by the user, or by numba when it compiles a function that calls BLAS) runs
+the package normally. If numba moves the check, ``scipy.linalg`` is imported as before (only slower);
+``tests/test_import_cost.py`` fails.
 """
 
 from __future__ import annotations
 
-__all__ = ["cache_wrapper_address"]
+import sys
+
+__all__ = ["cache_wrapper_address", "import_numba_lean"]
+
+_BLAS = "scipy.linalg.cython_blas"
+#: the extension module loaded by :func:`import_numba_lean` (kept alive: it is the one scipy gets again later)
+_KEPT: list = []
+
+
+def import_numba_lean() -> None:
+    """Import ``numba.np.arraymath`` (what numba's first compile or cache load imports) without ``scipy.linalg``.
+
+    Does nothing beyond the import when ``scipy.linalg`` is imported already, or when anything fails
+    (scipy missing, an unexpected layout): numba then finds its BLAS its own way.
+    """
+    if "numba.np.arraymath" in sys.modules:
+        return
+    mod = None
+    if "scipy.linalg" not in sys.modules and _BLAS not in sys.modules:
+        try:
+            mod = _load_cython_blas()
+        except Exception:  # any surprise: let numba import scipy.linalg itself
+            mod = None
+    try:
+        import numba.np.arraymath  # noqa: F401  (runs numba's BLAS check with the module at hand)
+    finally:
+        if mod is not None and sys.modules.get(_BLAS) is mod and "scipy.linalg" not in sys.modules:
+            del sys.modules[_BLAS]
+
+
+def _load_cython_blas():
+    """``scipy.linalg.cython_blas`` loaded from its file and registered, without running ``scipy.linalg``."""
+    import importlib.machinery
+    import importlib.util
+    import os
+
+    import scipy
+
+    finder_args = (importlib.machinery.ExtensionFileLoader, importlib.machinery.EXTENSION_SUFFIXES)
+    for base in scipy.__path__:
+        spec = importlib.machinery.FileFinder(os.path.join(base, "linalg"), finder_args).find_spec(_BLAS)
+        if spec is not None:
+            mod = importlib.util.module_from_spec(spec)
+            sys.modules[_BLAS] = mod
+            try:
+                spec.loader.exec_module(mod)
+            except BaseException:
+                sys.modules.pop(_BLAS, None)
+                raise
+            _KEPT.append(mod)
+            return mod
+    return None
 
 
 def cache_wrapper_address(disp, sig) -> bool:

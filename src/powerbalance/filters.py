@@ -16,7 +16,6 @@ is exact from the first instant (remark P6 is the first-order case).
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 from ._validation import finite_array, positive_scalar
 
@@ -103,6 +102,8 @@ class LTIFilter:
         M = np.zeros((r + 1, r + 1))
         M[:r, :r] = self.A * h
         M[:r, r] = self.B * h
+        import scipy.linalg   # here: importing it costs ~0.2 s that a closed-loop run does not need (issue 11)
+
         E = scipy.linalg.expm(M)
         return E[:r, :r].copy(), E[:r, r].copy()
 

@@ -27,7 +27,6 @@ from typing import Callable
 import numpy as np
 
 from ._validation import as_vector, call_checked, integer_arg, real_array, reject_unknown
-from .filterbank import check_rows, check_times, filter_bank, foh_matrices
 from .filters import LTIFilter, as_filter
 from .model import PowerBalance
 
@@ -185,6 +184,8 @@ class FilteredRegression:
             the wrong number of rows or columns or non-finite entries; the
             message names the argument and the first offending row.
         """
+        from .filterbank import check_times, filter_bank   # here: filterbank imports scipy.linalg (~0.2 s, issue 11)
+
         t = check_times("t", t)
         N = t.shape[0]
         x = _columns("x", x, N, self.n, "n", "states")
@@ -217,6 +218,8 @@ class FilteredRegression:
 
 def _columns(name: str, value, N: int, count: int, symbol: str, what: str) -> np.ndarray:
     """``value`` as a finite C-contiguous (N, count) array; 1-D accepted when ``count == 1``."""
+    from .filterbank import check_rows
+
     arr = check_rows(name, value, N)
     if arr.ndim == 1:
         if count != 1:
@@ -333,6 +336,8 @@ class SampledRegression:
 
 def _foh_matrices(A, B, h):
     """Exact first-order-hold step ``z+ = Ad z + B0 v_k + B1 v_{k+1}`` (see :func:`powerbalance.filterbank.foh_matrices`)."""
+    from .filterbank import foh_matrices
+
     return foh_matrices(A, B, h)
 
 
