@@ -82,3 +82,18 @@ def _parameters():
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.FunctionDef):
                 yield path.name, node.name, {a.arg for a in node.args.args}
+
+
+def test_loop_argument_types_do_not_vary_between_models(monkeypatch):
+    """The loop is called through its direct entry, which does not check types: every model must hand it exactly
+    the types of its one signature. With the dispatcher's check on, a differing type raises here."""
+    from powerbalance.compiled import driver
+    from powerbalance.examples import circuit, integral, ph_lti
+
+    monkeypatch.setenv(driver.ENV_CHECK_TYPES, "1")
+    runs = [circuit.simulate("gd", engine="fast", t_final=0.05), circuit.simulate("lsd", engine="fast", t_final=0.05),
+            circuit.simulate("gradient", engine="fast", t_final=0.05),
+            circuit.simulate("gd", engine="fast", t_final=0.05, dt=0.01),
+            ph_lti.simulate("gd", engine="fast", t_final=0.05), integral.simulate("pi", engine="fast", t_final=0.05)]
+    assert all(r.status == 0 for r in runs)
+    assert len(driver._LOOP_DISPATCHER[0].signatures) == 1

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import sys
 
-__all__ = ["cache_wrapper_address", "import_numba_lean"]
+__all__ = ["cache_wrapper_address", "direct_entry", "import_numba_lean"]
 
 _BLAS = "scipy.linalg.cython_blas"
 #: the extension module loaded by :func:`import_numba_lean` (kept alive: it is the one scipy gets again later)
@@ -87,3 +87,22 @@ def cache_wrapper_address(disp, sig) -> bool:
         return False
     disp.__wrapper_address__ = lambda: addr
     return True
+
+
+def direct_entry(disp):
+    """The compiled entry of ``disp``'s one explicit signature, called without the dispatcher's type resolution;
+    ``disp`` itself if numba moved it.
+
+    Why: the dispatcher types every argument at every call, and a named tuple's fields are typed in Python,
+    not by the C fast path it uses for arrays: measured 45-55 us a run of the compiled loop, whose arguments
+    are named tuples of ~80 arrays (:mod:`powerbalance.compiled.layout`), ~2 % of a 2.5 ms run. The entry
+    does not check its arguments' types: the caller must pass exactly the types of that signature (the loop's
+    are fixed by the code that builds them; ``tests/test_engine_layout.py`` checks that they do not vary
+    between models). The first call of a run goes through the dispatcher (:func:`powerbalance.compiled.driver._driver`).
+    """
+    try:
+        (sig,) = disp.signatures
+        entry = disp.overloads[sig].entry_point
+    except Exception:  # numba internals moved (or several signatures): keep the dispatcher
+        return disp
+    return entry if callable(entry) else disp

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import numpy as np
 from numba import njit, typeof, types
 from numba.core.errors import NumbaExperimentalFeatureWarning
 
+from .._numba_compat import direct_entry
 from . import warm as _warm
 from .first_stage import _delta_calY, _first_stage_step
 from .jit import _FASTMATH, _hot, _inline
@@ -351,15 +353,22 @@ def _model_type():
     return types.FunctionType(types.void(i8, f8, v1, v1, v1, v1, v1))
 
 
-_LOOP_DISPATCHER = []
+_LOOP_DISPATCHER = []     # [the compiled loop, its direct entry]
+#: environment variable: "1" types the loop's arguments at every call (the dispatcher's check), not only the first
+ENV_CHECK_TYPES = "POWERBALANCE_CHECK_DRIVER_TYPES"
 
 
 def _driver():
     """The compiled driver ``run(y0, b0, P, W, dims, opts, tab, out, model, ch_src)``: allocates the work
     arrays (:func:`.layout.work_arrays`) and calls :func:`_loop`, compiled (or loaded from numba's cache) on
-    first use, with the signature of these named tuples."""
+    first use, with the signature of these named tuples. The first call goes through numba's dispatcher,
+    which checks the arguments against that signature; later calls through its direct entry
+    (:func:`powerbalance._numba_compat.direct_entry`: the argument types are fixed by the code that builds
+    them, and the dispatcher's typing of ~80 arrays in named tuples cost ~50 us a run)."""
     def run(y0, b0, P, W, dims, opts, tab, out, model, ch_src):
         ws, fw = work_arrays(y0, b0, P, dims, opts, tab, ch_src)
+        if len(_LOOP_DISPATCHER) == 2 and not os.environ.get(ENV_CHECK_TYPES):
+            return _LOOP_DISPATCHER[1](P, W, dims, opts, tab, out, model, ws, fw)
         if not _LOOP_DISPATCHER:
             v1 = types.float64[::1]
             sig = types.int64(v1, v1, typeof(dims), typeof(opts), typeof(tab), typeof(out), _model_type(),
@@ -370,6 +379,8 @@ def _driver():
                 _LOOP_DISPATCHER.append(njit(sig, cache=True, error_model="numpy", fastmath=_FASTMATH,
                                              _nrt=False)(_loop))
         status = _LOOP_DISPATCHER[0](P, W, dims, opts, tab, out, model, ws, fw)
+        if len(_LOOP_DISPATCHER) == 1:
+            _LOOP_DISPATCHER.append(direct_entry(_LOOP_DISPATCHER[0]))
         if not _warm._LOADED:
             _warm.mark_driver_ready(_LOOP_DISPATCHER[0])
         return status
