@@ -13,8 +13,12 @@ step with ``(y, Omega)`` held over ``dt`` (module docstring of
   ``J = -gamma Delta^2 PT dG/dtheta`` (``scipy.linalg.expm``).
 
 Both are fed the same sequence of ``(y, Omega)`` (the circuit's regression
-signals along a closed-loop run) and must give the same estimates to 1e-12.
-Reported: calls per second (median of repeats), ratio in the same run.
+signals along a closed-loop run) and must give the same estimates to 1e-12,
+with the circuit's compiled ``G`` and with the same ``G`` as a plain Python
+function (compiled by the estimator at its first ``update``; finite-difference
+Jacobian). Reported: calls per second (median of repeats), ratio in the same
+run; the issue 11 target is the plain-Python ``G`` against the lean loop
+(:class:`LeanGD`: what a user would write, explicit Euler second stage).
 
 Usage::
 
@@ -151,19 +155,29 @@ def main(argv=None):
             out[k] = est.update(Ys[k], Oms[k], dt)
         return time.perf_counter() - t0, out
 
+    def G_plain(th):
+        return np.array([th[0], th[0] ** 2, th[1]])
+
+    lean_kw = dict(kw, G=G_plain, G_jacobian=None)
+
+    def run(est):
+        return np.array([est.update(Ys[k], Oms[k], dt) for k in range(args.calls)])
+
     _, ref = run_lib()                     # compile
     _, base = run_np()
-    diff = np.abs(ref - base).max()
-    print(f"same numbers: max |library - numpy| over {args.calls} updates = {diff:.2e} (must be <= 1e-12)")
-    if not diff <= 1e-12:
-        raise SystemExit("the numpy baseline does not reproduce the library")
+    plain = run(GDEstimator(**lean_kw))    # compiles G_plain
+    base_plain = run(NumpyGD(**dict(kw, G=G_plain)))
+    for what, a, b in (("compiled G", ref, base), ("plain-Python G", plain, base_plain)):
+        diff = np.abs(a - b).max()
+        print(f"same numbers ({what}): max |library - numpy| over {args.calls} updates = {diff:.2e} "
+              "(must be <= 1e-12)")
+        if not diff <= 1e-12:
+            raise SystemExit("the numpy baseline does not reproduce the library")
 
     t_lib, t_np = [], []
     for _ in range(args.repeat):
         t_lib.append(run_lib()[0])
         t_np.append(run_np()[0])
-    def G_plain(th):
-        return np.array([th[0], th[0] ** 2, th[1]])
 
     def timed(make):
         est = make()
@@ -172,8 +186,6 @@ def main(argv=None):
             est.update(Ys[k], Oms[k], dt)
         return time.perf_counter() - t0
 
-    lean_kw = dict(kw, G=G_plain, G_jacobian=None)
-    timed(lambda: GDEstimator(**lean_kw))
     t_lean, t_plain = [], []
     for _ in range(args.repeat):
         t_lean.append(timed(lambda: LeanGD(**lean_kw)))

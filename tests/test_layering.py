@@ -143,5 +143,6 @@ def test_only_plotting_and_cli_import_matplotlib():
 def test_estimators_see_only_the_bottom_layer():
     bad = [f"{a} imports {b}" for a, deps in _graph().items() if _top(a) == "powerbalance.estimators"
            for b in deps if _top(b) not in ("powerbalance.estimators", "powerbalance._validation",
-                                            "powerbalance.linalg", "powerbalance.io")]
+                                            "powerbalance.linalg", "powerbalance.io",
+                                            "powerbalance._numba_compat")]
     assert not bad, "\n".join(bad)

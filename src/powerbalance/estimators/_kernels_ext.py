@@ -21,16 +21,23 @@ Every first-stage kernel has the signature
 ``first_stage(work, params, y, omega, dt, p, q, aux) -> status`` and leaves
 ``aux = [Delta, calY (p)]`` for the new first-stage state; statuses are those
 of :mod:`._kernels` (0 ok, 1 non-finite input, 2 non-finite result).
+
+The fast path of ``update`` is one compiled ``entry(buf, y, omega, dt) -> status``
+per kind and sizes, on one buffer holding state, constants and scratch
+(:func:`entry_layout`): :func:`make_gd_entry` for G+D and normalised G+D
+(allocation-free but for what ``G`` returns), :func:`make_buffered_entry`
+around :func:`make_mixing_step` for the others.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
+from ..linalg import phi1_times
 from ._fields import box_tangent_flat, mix_from_eig, spectral_mixing_flat
 from ._kernels import (BAD_INPUT, BAD_RESULT, OK, all_finite, gd_first_stage, gd_second_stage,
-                       gradient_update, make_jacobian, mixing)
+                       gradient_update, make_jacobian, mixing, mixing_into)
 
 _JACOBI_MAX = 12      # largest p mixed through Jacobi's eigen-decomposition in the sampled face
 
@@ -290,31 +297,254 @@ def make_mixing_step(first_stage, n1: int, p: int, q: int, G, G_jacobian=None, b
     return kernel
 
 
-def make_sampled_entry(kernel, p: int, safe: float):
-    """Compile ``entry(work, params, y, omega, dt, aux, ybuf) -> status``: ``kernel`` of :func:`make_mixing_step`
-    for one float ``y`` and a contiguous ``omega`` of shape ``(p,)``, the fast path of ``update``.
+@njit(cache=True, fastmath=False)
+def _mix3(state, buf, o_g0, o_aux):
+    """:func:`._kernels.mixing_into` for ``p = 3`` on the flat G+D state, operation for operation (same bits),
+    with ``theta_g0`` at ``buf[o_g0:]`` and ``calY`` written to ``buf[o_aux + 1:]``; returns ``Delta``.
 
-    Checks in compiled code what the Python path checks with numpy calls (measured ~1.8 us of a ~5.6 us update):
-    ``|y| <= safe``, every ``|omega_i| <= safe`` and ``|omega|^2 <= safe^2`` (BAD_INPUT otherwise, NaN
-    included: the caller then takes the general path, which names the problem); ``ybuf`` (1,) holds ``y``.
+    Inline cofactors on scalars: the call with reshaped views costs ~150 ns of a ~400 ns step (measured).
     """
+    a, b, c = -state[3] + 1.0, -state[4], -state[5]
+    d, e, f = -state[6], -state[7] + 1.0, -state[8]
+    g, h, i = -state[9], -state[10], -state[11] + 1.0
+    A00, A01, A02 = e * i - f * h, c * h - b * i, b * f - c * e
+    A10, A11, A12 = f * g - d * i, a * i - c * g, c * d - a * f
+    A20, A21, A22 = d * h - e * g, b * g - a * h, a * e - b * d
+    delta = a * A00 + b * A10 + c * A20
+    t0, t1, t2 = buf[o_g0], buf[o_g0 + 1], buf[o_g0 + 2]
+    w0 = state[0] - state[3] * t0 - state[4] * t1 - state[5] * t2
+    w1 = state[1] - state[6] * t0 - state[7] * t1 - state[8] * t2
+    w2 = state[2] - state[9] * t0 - state[10] * t1 - state[11] * t2
+    buf[o_aux + 1] = 0.0 + A00 * w0 + A01 * w1 + A02 * w2
+    buf[o_aux + 2] = 0.0 + A10 * w0 + A11 * w1 + A12 * w2
+    buf[o_aux + 3] = 0.0 + A20 * w0 + A21 * w1 + A22 * w2
+    return delta
+
+
+#: signature of the entries of ``update``: ``(buf, y, omega, dt) -> status``; explicit, so that no other types compile
+ENTRY_SIGNATURE = types.int64(types.float64[::1], types.float64, types.float64[:], types.float64)
+
+
+def entry_layout(p: int, q: int, n1: int, n_params: int, gd: bool) -> dict:
+    """Offsets in the one buffer an entry of ``update`` reads and writes (see :func:`make_gd_entry`).
+
+    ``buf = [state (n1 + q), params (n_params), aux (1 + p), scratch...]``; the
+    keys are the start of each part and ``size`` the length of the buffer.
+    """
+    n = n1 + q
+    lay = {"state": 0, "params": n, "aux": n + n_params, "new": n + n_params + 1 + p}
+    o = lay["new"] + n
+    parts = (("mix", 2 * p * p), ("th", q), ("JG", p * q), ("gp", p), ("F", q), ("J", q * q), ("term", q),
+             ("tmp", q), ("out", q)) if gd else (("y", 1), ("omega", p))
+    for name, size in parts:
+        lay[name] = o
+        o += size
+    lay["size"] = o
+    return lay
+
+
+def make_gd_entry(p: int, q: int, n_params: int, G, G_jacobian, box_offset: int, normalized: bool, safe: float):
+    """Compile ``entry(buf, y, omega, dt) -> status``: one G+D (or normalised G+D) step for a float ``y``, the fast
+    path of ``update``.
+
+    ``buf`` (layout :func:`entry_layout`) holds the state, the constants
+    ``params`` (those of :meth:`~.mixing.MixingEstimator.compiled_step`), ``aux = [Delta, calY]`` and every
+    temporary of the step, so the step allocates nothing but what ``G`` (and ``G_jacobian``) return; one
+    argument instead of seven also makes numba's dispatch cheaper (measured ~55 ns an array argument). The
+    arithmetic is that of :func:`make_mixing_step` with :func:`._kernels.gd_first_stage` (or
+    :func:`ngd_first_stage`), operation for operation, so both give the same numbers to the last bit.
+
+    Returns BAD_INPUT, leaving ``buf`` untouched, when ``omega`` is not of shape ``(p,)``, ``dt`` is not finite
+    and positive, ``|y|`` or an ``|omega_i|`` exceeds ``safe`` or ``|omega|^2`` exceeds ``safe^2`` (NaN
+    included): the caller then takes the general path, which names the problem. BAD_RESULT when ``G``, its
+    Jacobian or the new state is not finite (or ``G`` changes length); the state is then left unchanged too.
+    """
+    lay = entry_layout(p, q, p + p * p, n_params, True)
+    n1 = p + p * p
+    n = n1 + q
+    o_par, o_aux, o_new, o_mix = lay["params"], lay["aux"], lay["new"], lay["mix"]
+    o_th, o_JG, o_gp, o_F, o_J = lay["th"], lay["JG"], lay["gp"], lay["F"], lay["J"]
+    o_term, o_tmp, o_out = lay["term"], lay["tmp"], lay["out"]
+    o_PT, o_g0, o_mu = o_par + 2, o_par + 2 + q * p, o_par + 2 + q * p + p
+    box = box_offset >= 0
+    o_lo, o_hi, o_W = o_par + box_offset, o_par + box_offset + q, o_par + box_offset + 2 * q
     safe2 = safe * safe
 
-    @njit
-    def entry(work, params, y, omega, dt, aux, ybuf):
-        if not abs(y) <= safe:
+    if G_jacobian is not None:
+        @njit
+        def fill_jacobian(buf, th):
+            J_G = np.asarray(G_jacobian(th), dtype=np.float64)
+            if J_G.shape[0] != p or J_G.shape[1] != q:
+                return BAD_RESULT
+            for i in range(p):
+                for k in range(q):
+                    buf[o_JG + i * q + k] = J_G[i, k]
+            return OK
+    else:
+        @njit
+        def fill_jacobian(buf, th):
+            # central differences as ._kernels.fd_jacobian; G(th+) is copied out first, in case G returns th
+            for k in range(q):
+                tk = th[k]
+                hk = 6.0554544523933395e-06 * max(1.0, abs(tk))  # eps ** (1/3)
+                th[k] = tk + hk
+                gp = np.asarray(G(th), dtype=np.float64)
+                if gp.shape[0] != p:
+                    th[k] = tk
+                    return BAD_RESULT
+                for i in range(p):
+                    buf[o_gp + i] = gp[i]
+                th[k] = tk - hk
+                gm = np.asarray(G(th), dtype=np.float64)
+                th[k] = tk
+                if gm.shape[0] != p:
+                    return BAD_RESULT
+                for i in range(p):
+                    buf[o_JG + i * q + k] = (buf[o_gp + i] - gm[i]) / (2.0 * hk)
+            return OK
+
+    def entry(buf, y, omega, dt):
+        if omega.shape[0] != p or not (0.0 < dt < np.inf) or not abs(y) <= safe:
+            return BAD_INPUT
+        nrm2 = 0.0
+        for i in range(p):
+            if not abs(omega[i]) <= safe:
+                return BAD_INPUT
+            nrm2 += omega[i] * omega[i]
+        if not nrm2 <= safe2:
+            return BAD_INPUT
+        new = buf[o_new:o_new + n]
+        for i in range(n):
+            new[i] = buf[i]
+        h1 = dt / (1.0 + buf[o_mu] * nrm2) if normalized else dt
+        # first stage, exact for held signals (powerbalance.linalg.exact_gradient_step, one column)
+        if nrm2 != 0.0:
+            c = -np.expm1(-(buf[o_par] * h1) * nrm2) / nrm2
+            r = -y
+            for i in range(p):
+                r += omega[i] * new[i]
+            for i in range(p):
+                new[i] -= c * omega[i] * r
+            for j in range(p):
+                s = 0.0
+                for i in range(p):
+                    s += omega[i] * new[p + i * p + j]
+                for i in range(p):
+                    new[p + i * p + j] -= c * omega[i] * s
+        if p == 3:
+            delta = _mix3(new, buf, o_g0, o_aux)
+        else:
+            delta = mixing_into(new[:p], new[p:n1].reshape((p, p)), buf[o_g0:o_g0 + p],
+                                buf[o_mix:o_mix + 2 * p * p].reshape((2, p, p)), buf[o_aux + 1:o_aux + 1 + p])
+        buf[o_aux] = delta
+        th = buf[o_th:o_th + q]
+        for i in range(q):
+            th[i] = new[n1 + i]
+        G_hat = np.asarray(G(th), dtype=np.float64)
+        if G_hat.shape[0] != p:
+            return BAD_RESULT
+        for i in range(p):
+            if not np.isfinite(G_hat[i]):
+                return BAD_RESULT
+        if fill_jacobian(buf, th) != OK:
+            return BAD_RESULT
+        for i in range(p * q):
+            if not np.isfinite(buf[o_JG + i]):
+                return BAD_RESULT
+        # second stage (._kernels.gd_second_stage): F of eq. (thet), J = -gamma Delta^2 P T dG/dtheta
+        gamma = buf[o_par + 1]
+        for i in range(q):
+            s = 0.0
+            for j in range(p):
+                s += buf[o_PT + i * p + j] * (buf[o_aux + 1 + j] - delta * G_hat[j])
+            buf[o_F + i] = gamma * delta * s
+        cJ = -gamma * delta * delta
+        norm = 0.0
+        for i in range(q):
+            for j in range(q):
+                acc = 0.0
+                for k in range(p):
+                    acc += buf[o_PT + i * p + k] * buf[o_JG + k * q + j]
+                buf[o_J + i * q + j] = cJ * acc
+        for j in range(q):
+            col = 0.0
+            for i in range(q):
+                col += abs(buf[o_J + i * q + j])
+            norm = max(norm, col)
+        if abs(dt) * norm <= 0.5:
+            # the series branch of powerbalance.linalg.phi1_times, into the buffer
+            for i in range(q):
+                buf[o_term + i] = dt * buf[o_F + i]
+                buf[o_out + i] = buf[o_term + i]
+            for kk in range(1, 19):
+                tmax = 0.0
+                omax = 0.0
+                for i in range(q):
+                    acc = 0.0
+                    for m in range(q):
+                        acc += buf[o_J + i * q + m] * buf[o_term + m]
+                    buf[o_tmp + i] = dt * acc / (kk + 1)
+                for i in range(q):
+                    buf[o_term + i] = buf[o_tmp + i]
+                    buf[o_out + i] += buf[o_tmp + i]
+                    tmax = max(tmax, abs(buf[o_tmp + i]))
+                    omax = max(omax, abs(buf[o_out + i]))
+                if tmax <= 8.673617379884035e-19 * omax:
+                    break
+            for i in range(q):
+                new[n1 + i] += buf[o_out + i]
+        else:
+            inc = phi1_times(buf[o_J:o_J + q * q].reshape((q, q)), buf[o_F:o_F + q], dt)
+            for i in range(q):
+                new[n1 + i] += inc[i]
+        for i in range(n):
+            if not np.isfinite(new[i]):
+                return BAD_RESULT
+        if box:
+            box_project(new[n1:n], buf[o_lo:o_lo + q], buf[o_hi:o_hi + q], buf[o_W:o_W + q * q].reshape((q, q)))
+        for i in range(n):
+            buf[i] = new[i]
+        return OK
+
+    return njit(ENTRY_SIGNATURE)(entry)
+
+
+def make_buffered_entry(kernel, p: int, q: int, n1: int, n_params: int, safe: float):
+    """Compile ``entry(buf, y, omega, dt) -> status`` around ``kernel`` of :func:`make_mixing_step` for a float
+    ``y``: the fast path of ``update`` of the mixing estimators without a :func:`make_gd_entry`.
+
+    Same buffer (:func:`entry_layout`), checks and statuses as :func:`make_gd_entry`; the step runs on a copy of
+    the state in the buffer, committed on status 0.
+    """
+    lay = entry_layout(p, q, n1, n_params, False)
+    n = n1 + q
+    o_par, o_aux, o_new, o_y, o_om = lay["params"], lay["aux"], lay["new"], lay["y"], lay["omega"]
+    safe2 = safe * safe
+
+    def entry(buf, y, omega, dt):
+        if omega.shape[0] != p or not (0.0 < dt < np.inf) or not abs(y) <= safe:
             return BAD_INPUT
         s = 0.0
         for i in range(p):
             if not abs(omega[i]) <= safe:
                 return BAD_INPUT
             s += omega[i] * omega[i]
+            buf[o_om + i] = omega[i]
         if not s <= safe2:
             return BAD_INPUT
-        ybuf[0] = y
-        return kernel(work, params, ybuf, omega.reshape((p, 1)), dt, aux)
+        buf[o_y] = y
+        new = buf[o_new:o_new + n]
+        for i in range(n):
+            new[i] = buf[i]
+        status = kernel(new, buf[o_par:o_par + n_params], buf[o_y:o_y + 1], buf[o_om:o_om + p].reshape((p, 1)),
+                        dt, buf[o_aux:o_aux + 1 + p])
+        if status != OK:
+            return status
+        for i in range(n):
+            buf[i] = new[i]
+        return OK
 
-    return entry
+    return njit(ENTRY_SIGNATURE)(entry)
 
 
 @njit(cache=True, fastmath=False)

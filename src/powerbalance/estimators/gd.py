@@ -22,6 +22,7 @@ class _GradientFirstStage(MixingEstimator):
     """
 
     _mix_kernel = staticmethod(KX.gd_mix)
+    _entry_kind = "gd"
 
     def _init_gradient(self, G, T, P, gamma_g, gamma, theta_g0, theta0, G_jacobian) -> None:
         """Validate and store what G+D and its normalised variant share (everything but ``_params``)."""
@@ -168,6 +169,7 @@ class NormalizedGDEstimator(_GradientFirstStage):
     """
 
     _first_stage_kernel = staticmethod(KX.ngd_first_stage)
+    _entry_kind = "ngd"
 
     def __init__(self, *, G: Callable, T, P, gamma_g, gamma, mu, theta_g0, theta0,
                  G_jacobian: Callable | None = None, projection=None, **kwargs):

@@ -41,6 +41,7 @@ from typing import Callable
 import numpy as np
 from numba.core.registry import CPUDispatcher
 
+from .._numba_compat import direct_entry
 from .._validation import as_matrix, as_vector, call_checked, positive_definite, positive_scalar, real_array
 from . import _fields as FK
 from . import _kernels as K
@@ -55,19 +56,33 @@ class CompileFallbackWarning(UserWarning):
     """A plain-Python ``G`` could not be compiled for ``update``: the sampled face runs from Python."""
 
 _STEP_CACHE: dict = {}
-_ENTRY_CACHE: dict = {}
-
-
-def _sampled_entry(kernel, p: int):
-    """The fast-path entry of ``update`` around a compiled step (:func:`._kernels_ext.make_sampled_entry`), one
-    per kernel."""
-    entry = _ENTRY_CACHE.get(kernel)
-    if entry is None:
-        entry = _ENTRY_CACHE[kernel] = KX.make_sampled_entry(kernel, p, _SAFE)
-    return entry
+_ENTRY_CACHE: dict = {}      # compiled entries of update (._kernels_ext.make_gd_entry / make_buffered_entry)
 _AUTO_COMPILED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()   # plain G -> its numba compile
 _SAFE = _SAFE_MAGNITUDE      # |y|, |omega_i| above this: the general path, which names the overflow
-_SAFE2 = _SAFE * _SAFE
+_F64 = np.dtype(np.float64)
+_OK = K.OK
+
+
+def _entry_point(disp):
+    """The compiled entry's wrapper, called without numba's dispatch, or a guarded call of the dispatcher.
+
+    The dispatch (typeof of each argument, overload resolution) cost ~250 ns of a ~1.7 us ``update`` (measured),
+    and refuses read-only or unaligned arrays (TypeError: no matching definition) that the entry reads as well
+    as any other. :meth:`MixingEstimator.update` passes the wrapper only what its one signature unboxes: the
+    buffer, a float64 ndarray of ndim 1, and floats. The wrapper is numba's internal
+    (:func:`powerbalance._numba_compat.direct_entry`); without it the dispatcher is called.
+    """
+    wrapper = direct_entry(disp)
+    if wrapper is not disp:
+        return wrapper
+
+    def guarded(buf, y, omega, dt):
+        try:
+            return disp(buf, y, omega, dt)
+        except TypeError:
+            return K.BAD_INPUT
+
+    return guarded
 
 
 def _fd_jacobian_py(G, theta, G0):
@@ -111,6 +126,8 @@ class MixingEstimator(AbstractEstimator):
     _params: np.ndarray
     _first_stage_kernel: Callable
     _mix_kernel: Callable
+    #: compiled entry of ``update``: None (around the compiled step), "gd" or "ngd" (:func:`._kernels_ext.make_gd_entry`)
+    _entry_kind: str | None = None
 
     # -- construction --------------------------------------------------
     def _init_second_stage(self, *, G, T, P, gamma, theta0, p=None, p_name="G", G_jacobian=None):
@@ -153,9 +170,11 @@ class MixingEstimator(AbstractEstimator):
         if self.projection is not None:
             _check_inside(self.projection, self.theta0)
         self._aux = np.zeros(1 + self.p)
-        self._ybuf = np.zeros(1)
-        self._p_shape = (self.p,)
-        self._state = self.initial_state()
+        # The state lives at the start of the buffer of the compiled entry of update (laid out by _make_entry)
+        state = self.initial_state()
+        self._n_state = state.size
+        self._buf = state.copy()
+        self._bind_views()
         compiled_G = isinstance(self.G, CPUDispatcher) and (
             self.G_jacobian is None or isinstance(self.G_jacobian, CPUDispatcher))
         compiled_set = self.projection is None or type(self.projection) is Box
@@ -164,8 +183,37 @@ class MixingEstimator(AbstractEstimator):
         #: compile a plain-Python ``G`` (and ``G_jacobian``) with numba at the first ``update`` (False: keep Python)
         self.compile_G = True
         self._auto_pending = not compiled_G and compiled_set
-        self._compiled = None
-        self._fast = None            # (entry, params) of the fast path of update, set by the first compiled step
+        self._entry = None           # compiled entry of update, set by the first compiled step (_step)
+
+    def _bind_views(self) -> None:
+        self._sview = self._buf[:self._n_state]
+        self._theta_view = self._buf[self._n1:self._n_state]
+
+    @property
+    def _state(self) -> np.ndarray:
+        """The flat state: a view of the buffer of the compiled entry (assigning copies into it)."""
+        return self._sview
+
+    @_state.setter
+    def _state(self, value) -> None:
+        value = np.asarray(value, dtype=float)
+        if value.shape != self._sview.shape:
+            raise ValueError(f"state: expected shape {self._sview.shape}, got {value.shape}")
+        self._sview[:] = value
+
+    def __getstate__(self):
+        # views do not survive pickle or deepcopy (they become copies): rebuilt by __setstate__; the entry is
+        # found again (or compiled) at the next update
+        d = self.__dict__.copy()
+        for k in ("_sview", "_theta_view", "_entry_kernel"):
+            d.pop(k, None)
+        d["_buf"] = self._sview.copy()
+        d["_entry"] = None
+        return d
+
+    def __setstate__(self, d) -> None:
+        self.__dict__.update(d)
+        self._bind_views()
 
     # -- layout --------------------------------------------------------
     def initial_state(self) -> np.ndarray:
@@ -303,35 +351,60 @@ class MixingEstimator(AbstractEstimator):
         if self.backend != "numba":
             raise TypeError(f"compiled_step: {type(self).__name__} needs G (and G_jacobian) compiled with numba "
                             "@njit and no projection or a Box; this one runs from Python (backend 'python')")
-        if self._compiled is None:
-            box_offset = self._box_offset()
-            G, G_jac = self._G_kernels
-            key = (self._first_stage_kernel, self._n1, self.p, self.q, G, G_jac, box_offset)
-            if key not in _STEP_CACHE:
-                _STEP_CACHE[key] = KX.make_mixing_step(self._first_stage_kernel, self._n1, self.p, self.q, G, G_jac,
-                                                       box_offset)
-            params = self._params if box_offset < 0 else np.concatenate([self._params, self.projection.tail(self._W)])
-            self._compiled = (_STEP_CACHE[key], np.ascontiguousarray(params))
-        kernel, params = self._compiled
-        return kernel, params.copy(), np.zeros(1 + self.p)
+        return self._step_kernel(), self._step_params(), np.zeros(1 + self.p)
+
+    def _step_params(self) -> np.ndarray:
+        """``_params`` and the projection's tail, for the current projection."""
+        if self._box_offset() < 0:
+            return self._params.copy()
+        return np.ascontiguousarray(np.concatenate([self._params, self.projection.tail(self._W)]))
+
+    def _step_kernel(self):
+        G, G_jac = self._G_kernels
+        key = (self._first_stage_kernel, self._n1, self.p, self.q, G, G_jac, self._box_offset())
+        if key not in _STEP_CACHE:
+            _STEP_CACHE[key] = KX.make_mixing_step(self._first_stage_kernel, self._n1, self.p, self.q, G, G_jac,
+                                                   key[-1])
+        return _STEP_CACHE[key]
+
+    def _make_entry(self) -> None:
+        """Set ``_entry``, the compiled ``entry(buf, y, omega, dt) -> status`` of :meth:`update` (one per kernel
+        and sizes), and lay out its buffer ``_buf`` (:func:`._kernels_ext.entry_layout`) around the state."""
+        G, G_jac = self._G_kernels
+        box_offset, params = self._box_offset(), self._step_params()
+        n_params = params.size
+        if self._entry_kind is None:
+            kernel = self._step_kernel()
+            key = (kernel, self._n1, self.p, self.q, n_params)
+            if key not in _ENTRY_CACHE:
+                _ENTRY_CACHE[key] = KX.make_buffered_entry(kernel, self.p, self.q, self._n1, n_params, _SAFE)
+        else:
+            normalized = self._entry_kind == "ngd"
+            key = ("gd", self.p, self.q, n_params, G, G_jac, box_offset, normalized)
+            if key not in _ENTRY_CACHE:
+                _ENTRY_CACHE[key] = KX.make_gd_entry(self.p, self.q, n_params, G, G_jac, box_offset, normalized, _SAFE)
+        lay = KX.entry_layout(self.p, self.q, self._n1, n_params, self._entry_kind is not None)
+        buf = np.zeros(lay["size"])
+        buf[:self._n_state] = self._sview
+        buf[lay["params"]:lay["params"] + n_params] = params
+        self._buf = buf
+        self._bind_views()
+        # the kernel for a (p, m > 1) omega, with the constants the entry reads (a projection set later is not seen)
+        self._entry_kernel = (self._step_kernel(), buf[lay["params"]:lay["params"] + n_params])
+        self._entry = _entry_point(_ENTRY_CACHE[key])
 
     def update(self, y, omega, dt) -> np.ndarray:
         """Advance by ``dt`` with ``y``, ``omega`` held; return the new estimate (see :meth:`AbstractEstimator.update`).
 
-        Fast path (compiled backend): a float ``y``, a contiguous float64 ``omega``
-        of shape ``(p,)`` and a float ``dt`` in range go straight to the compiled
-        kernel, which checks finiteness itself; anything else, and any failure,
-        takes the general path, which names what is wrong.
+        Fast path (compiled backend, after the first call): a float ``y``, a float64 ``omega`` of shape ``(p,)``
+        and a float ``dt`` go straight to the compiled entry (:func:`._kernels_ext.make_gd_entry`), which checks
+        ranges and finiteness itself and commits the state only on success; anything else, and any failure,
+        takes the general path, which names what is wrong. Either way the result is a new array.
         """
-        fast = self._fast
-        if (fast is not None and type(omega) is np.ndarray and omega.shape == self._p_shape
-                and omega.dtype == np.float64 and type(dt) is float and 0.0 < dt < np.inf
-                and (type(y) is float or type(y) is np.float64) and omega.flags.c_contiguous):
-            entry, params = fast
-            work = self._state.copy()
-            if entry(work, params, y, omega, dt, self._aux, self._ybuf) == K.OK:
-                self._state = work
-                return work[self._n1:].copy()
+        entry = self._entry
+        if (entry is not None and type(omega) is np.ndarray and omega.ndim == 1 and omega.dtype is _F64
+                and type(dt) is float and isinstance(y, float) and entry(self._buf, y, omega, dt) == _OK):
+            return self._theta_view.copy()
         return super().update(y, omega, dt)
 
     def _auto_compile(self) -> None:
@@ -384,12 +457,17 @@ class MixingEstimator(AbstractEstimator):
     def _step(self, y, omega, dt) -> int:
         if self._auto_pending:
             self._auto_compile()
-        work = self._state.copy()
         p, q, n1 = self.p, self.q, self._n1
         if self.backend == "numba":
-            self.compiled_step()
-            kernel, params = self._compiled
-            self._fast = (_sampled_entry(kernel, self.p), params)
+            if self._entry is None:
+                self._make_entry()
+            if omega.shape[1] == 1:
+                status = self._entry(self._buf, float(y[0]), omega[:, 0], dt)
+                if status != K.BAD_INPUT:      # BAD_INPUT: |omega|^2 above the entry's bound, the kernel takes it
+                    return status
+        work = self._state.copy()
+        if self.backend == "numba":
+            kernel, params = self._entry_kernel
             status = kernel(work, params, y, omega, np.float64(dt), self._aux)
         else:
             status = self._first_stage_kernel(work, self._params, y, omega, dt, p, q, self._aux)
