@@ -260,39 +260,48 @@ def expm_small(A):
     return E
 
 
+@njit(cache=True, fastmath=False, inline="always")   # inlined: a call with five slices costs ~0.1 us of update
+def phi1_series_into(J, v, h, out, term, tmp):
+    """``out = h * phi_1(h J) v`` by its series ``sum_k (hJ)^k (h v) / (k + 1)!``, for ``|h| ||J||_1 <= 1/2``.
+
+    ``J`` is flat, row-major ``(q, q)`` with ``q = v.shape[0]``; ``term`` and ``tmp`` (q,) are scratch. Summed as
+    vectors: q^2 operations a term instead of the (q + 1)^3 of the augmented ``expm`` (measured ~0.1 us against
+    ~0.9 us for q = 2). The series branch of :func:`phi1_times`, allocation-free.
+    """
+    q = v.shape[0]
+    for i in range(q):
+        term[i] = h * v[i]
+        out[i] = term[i]
+    for k in range(1, 19):
+        tmax = 0.0
+        omax = 0.0
+        for i in range(q):
+            acc = 0.0
+            for m in range(q):
+                acc += J[i * q + m] * term[m]
+            tmp[i] = h * acc / (k + 1)
+        for i in range(q):
+            term[i] = tmp[i]
+            out[i] += tmp[i]
+            tmax = max(tmax, abs(tmp[i]))
+            omax = max(omax, abs(out[i]))
+        if tmax <= 8.673617379884035e-19 * omax:      # 2^-60 of the sum, as in expm_small
+            break
+
+
 @njit(cache=True, fastmath=False)
 def phi1_times(J, v, h):
     """Return ``h * phi_1(h J) v`` with ``phi_1(z) = (e^z - 1) / z``.
 
     Computed as the last column of ``expm([[h J, h v], [0, 0]])``, which is exact
-    for singular ``J``. This is the exponential-Euler increment used for the
+    for singular ``J`` (by :func:`phi1_series_into` when ``|h| ||J||_1 <= 1/2``, no
+    scaling needed). This is the exponential-Euler increment used for the
     second stage of the estimators: exact when the vector field is affine.
     """
     q = J.shape[0]
     if abs(h) * norm1(J) <= 0.5:
-        # no scaling needed: the last column of the series of expm, sum_k (hJ)^k (h v) / (k + 1)!, summed as
-        # vectors (q^2 operations a term instead of (q + 1)^3; measured ~0.1 us against ~0.9 us for q = 2)
         out = np.empty(q)
-        term = np.empty(q)
-        tmp = np.empty(q)
-        for i in range(q):
-            term[i] = h * v[i]
-            out[i] = term[i]
-        for k in range(1, 19):
-            tmax = 0.0
-            omax = 0.0
-            for i in range(q):
-                acc = 0.0
-                for m in range(q):
-                    acc += J[i, m] * term[m]
-                tmp[i] = h * acc / (k + 1)
-            for i in range(q):
-                term[i] = tmp[i]
-                out[i] += tmp[i]
-                tmax = max(tmax, abs(tmp[i]))
-                omax = max(omax, abs(out[i]))
-            if tmax <= 8.673617379884035e-19 * omax:      # 2^-60 of the sum, as in expm_small
-                break
+        phi1_series_into(np.ascontiguousarray(J).reshape(q * q), v, h, out, np.empty(q), np.empty(q))
         return out
     A = np.zeros((q + 1, q + 1))
     for i in range(q):

@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, types
 
-from ..linalg import phi1_times
+from ..linalg import phi1_series_into, phi1_times
 from ._fields import box_tangent_flat, mix_from_eig, spectral_mixing_flat
 from ._kernels import (BAD_INPUT, BAD_RESULT, OK, all_finite, gd_first_stage, gd_second_stage,
                        gradient_update, make_jacobian, mixing, mixing_into)
@@ -321,6 +321,22 @@ def _mix3(state, buf, o_g0, o_aux):
     return delta
 
 
+@njit(fastmath=False, inline="always")
+def _sampled_norm2(y, omega, dt, p, safe):
+    """``|omega|^2`` of the held signals of one ``update``, or -1.0 when ``omega`` is not of shape ``(p,)``, ``dt``
+    not finite and positive, or ``|y|``, an ``|omega_i|`` or ``|omega|`` exceeds ``safe`` (NaN included)."""
+    if omega.shape[0] != p or not (0.0 < dt < np.inf) or not abs(y) <= safe:
+        return -1.0
+    nrm2 = 0.0
+    for i in range(p):
+        if not abs(omega[i]) <= safe:
+            return -1.0
+        nrm2 += omega[i] * omega[i]
+    if not nrm2 <= safe * safe:
+        return -1.0
+    return nrm2
+
+
 #: signature of the entries of ``update``: ``(buf, y, omega, dt) -> status``; explicit, so that no other types compile
 ENTRY_SIGNATURE = types.int64(types.float64[::1], types.float64, types.float64[:], types.float64)
 
@@ -368,7 +384,6 @@ def make_gd_entry(p: int, q: int, n_params: int, G, G_jacobian, box_offset: int,
     o_PT, o_g0, o_mu = o_par + 2, o_par + 2 + q * p, o_par + 2 + q * p + p
     box = box_offset >= 0
     o_lo, o_hi, o_W = o_par + box_offset, o_par + box_offset + q, o_par + box_offset + 2 * q
-    safe2 = safe * safe
 
     if G_jacobian is not None:
         @njit
@@ -404,14 +419,8 @@ def make_gd_entry(p: int, q: int, n_params: int, G, G_jacobian, box_offset: int,
             return OK
 
     def entry(buf, y, omega, dt):
-        if omega.shape[0] != p or not (0.0 < dt < np.inf) or not abs(y) <= safe:
-            return BAD_INPUT
-        nrm2 = 0.0
-        for i in range(p):
-            if not abs(omega[i]) <= safe:
-                return BAD_INPUT
-            nrm2 += omega[i] * omega[i]
-        if not nrm2 <= safe2:
+        nrm2 = _sampled_norm2(y, omega, dt, p, safe)
+        if nrm2 < 0.0:
             return BAD_INPUT
         new = buf[o_new:o_new + n]
         for i in range(n):
@@ -472,25 +481,8 @@ def make_gd_entry(p: int, q: int, n_params: int, G, G_jacobian, box_offset: int,
                 col += abs(buf[o_J + i * q + j])
             norm = max(norm, col)
         if abs(dt) * norm <= 0.5:
-            # the series branch of powerbalance.linalg.phi1_times, into the buffer
-            for i in range(q):
-                buf[o_term + i] = dt * buf[o_F + i]
-                buf[o_out + i] = buf[o_term + i]
-            for kk in range(1, 19):
-                tmax = 0.0
-                omax = 0.0
-                for i in range(q):
-                    acc = 0.0
-                    for m in range(q):
-                        acc += buf[o_J + i * q + m] * buf[o_term + m]
-                    buf[o_tmp + i] = dt * acc / (kk + 1)
-                for i in range(q):
-                    buf[o_term + i] = buf[o_tmp + i]
-                    buf[o_out + i] += buf[o_tmp + i]
-                    tmax = max(tmax, abs(buf[o_tmp + i]))
-                    omax = max(omax, abs(buf[o_out + i]))
-                if tmax <= 8.673617379884035e-19 * omax:
-                    break
+            phi1_series_into(buf[o_J:o_J + q * q], buf[o_F:o_F + q], dt, buf[o_out:o_out + q],
+                             buf[o_term:o_term + q], buf[o_tmp:o_tmp + q])
             for i in range(q):
                 new[n1 + i] += buf[o_out + i]
         else:
@@ -519,19 +511,12 @@ def make_buffered_entry(kernel, p: int, q: int, n1: int, n_params: int, safe: fl
     lay = entry_layout(p, q, n1, n_params, False)
     n = n1 + q
     o_par, o_aux, o_new, o_y, o_om = lay["params"], lay["aux"], lay["new"], lay["y"], lay["omega"]
-    safe2 = safe * safe
 
     def entry(buf, y, omega, dt):
-        if omega.shape[0] != p or not (0.0 < dt < np.inf) or not abs(y) <= safe:
+        if _sampled_norm2(y, omega, dt, p, safe) < 0.0:
             return BAD_INPUT
-        s = 0.0
         for i in range(p):
-            if not abs(omega[i]) <= safe:
-                return BAD_INPUT
-            s += omega[i] * omega[i]
             buf[o_om + i] = omega[i]
-        if not s <= safe2:
-            return BAD_INPUT
         buf[o_y] = y
         new = buf[o_new:o_new + n]
         for i in range(n):
