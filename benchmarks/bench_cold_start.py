@@ -2,7 +2,7 @@
 
 Usage::
 
-    python benchmarks/bench_cold_start.py [--repeat 5] [--empty-cache] [--out FILE]
+    python benchmarks/bench_cold_start.py [--repeat 5] [--empty-cache] [--new-model] [--study 1,2,20] [--out FILE]
 
 Configurations (interleaved, medians over ``--repeat`` rounds):
 
@@ -16,6 +16,12 @@ Configurations (interleaved, medians over ``--repeat`` rounds):
 With ``--empty-cache``, once each in an empty numba cache directory: the default call (auto -> scipy, background
 compilation off so that it does not share the cores with the measurement) and ``engine="fast"`` (the driver and
 model compiled in the process: the cost of the first compiled run on a fresh install), with its CPU time.
+
+With ``--new-model``, a model this machine has never run (a copy of the circuit's module under a new name,
+written for each process, so its compiled model is never cached; the driver is ready), ``--study`` runs in one
+process: the default call (``AutoSolver``: scipy for a loop seen for the first time, compiled from its second
+run), ``engine="fast"`` (the model compiled at the first run) and ``engine="scipy"`` -- the measurement behind
+the default's choice.
 
 ``warm`` (always): one more fresh process that makes the README's call and the plain script's run 7 times each,
 interleaved, after one of each, and reports the medians: the default call warm against the plain script.
@@ -64,6 +70,28 @@ WARM = ("import json, time, statistics; from powerbalance.examples import circui
         "engine=r.settings['engine'], stalled=bool(r.stalled))))")
 
 
+NEW = ("import json, sys, time; sys.path.insert(0, {dir!r}); w0 = time.time(); t0 = time.perf_counter(); "
+       "import {mod} as circuit; t1 = time.perf_counter(); rs = [circuit.simulate('gd', stall=None{opt}) "
+       "for _ in range({n})]; t2 = time.perf_counter(); "
+       "print(json.dumps(dict(import_s=t1 - t0, first_s=t2 - t1, engine=[r.settings['engine'] for r in rs], "
+       "theta=rs[-1].theta_hat[-1].tolist(), w0=w0, w1=time.time())))")
+_SRC = os.path.join(os.path.dirname(HERE), "src", "powerbalance", "examples", "circuit.py")
+
+
+def _new_model(directory: str, tag: str) -> str:
+    """A module of the circuit that this machine has never run (its own file: a model key of its own)."""
+    import re
+
+    with open(_SRC) as fh:
+        text = fh.read()
+    text = re.sub(r"^from \.\.(\w)", r"from powerbalance.\1", text, flags=re.M)
+    text = re.sub(r"^from \.(\w)", r"from powerbalance.examples.\1", text, flags=re.M)
+    name = f"user_circuit_{tag}"
+    with open(os.path.join(directory, name + ".py"), "w") as fh:
+        fh.write(text + f"\n_TAG = {tag!r}\n")
+    return name
+
+
 def run(code: str, cache: str, **env_extra) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("POWERBALANCE_ENGINE", "POWERBALANCE_WARMUP")}
     path = os.pathsep.join(p for p in (HERE, os.environ.get("PYTHONPATH", "")) if p)   # keep the caller's too
@@ -90,6 +118,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--empty-cache", action="store_true", help="also the two empty-cache rows (~1 min)")
+    ap.add_argument("--new-model", action="store_true", help="also a model never run before, in studies")
+    ap.add_argument("--study", default="1,2,20", help="runs per process of the --new-model rows")
     ap.add_argument("--out", default=None, help="write the JSON here too")
     args = ap.parse_args(argv)
     cache = tempfile.mkdtemp(prefix="pb-cold-")
@@ -110,6 +140,19 @@ def main(argv=None):
                 run(LIB.format(opt=""), tempfile.mkdtemp(prefix="pb-cold-"), POWERBALANCE_WARMUP="0"),
             "fast engine": run(LIB.format(opt=", engine='fast'"), tempfile.mkdtemp(prefix="pb-cold-")),
         }
+    if args.new_model:
+        users = tempfile.mkdtemp(prefix="pb-user-")
+        new = {}
+        for n in (int(v) for v in args.study.split(",")):
+            for name, opt in (("default call", ""), ("fast engine", ", engine='fast'"),
+                              ("scipy engine", ", engine='scipy'")):
+                trials = []
+                for k in range(args.repeat):
+                    mod = _new_model(users, f"{n}_{name.split()[0]}_{k}")
+                    trials.append(run(NEW.format(dir=users, mod=mod, opt=opt, n=n), cache, POWERBALANCE_WARMUP="0"))
+                new[f"{name}, {n} run(s)"] = {f: _median(trials, f) for f in ("total_s", "first_s", "cpu_s")} | {
+                    "engines": trials[0]["engine"][:3] + (["..."] if n > 3 else [])}
+        res["new model (driver ready, the model never run)"] = new
     plain = med["plain script"]
     res["total / plain script's total"] = {k: round(v["total_s"] / plain["total_s"], 3) for k, v in med.items()}
     res["loadavg"] = os.getloadavg()

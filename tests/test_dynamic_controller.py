@@ -161,10 +161,14 @@ def test_a_non_compilable_controller_is_a_clear_error_and_auto_falls_back_to_sci
     auto = pb.simulate(integral.plant, integral.pbep(), _estimator("gd"), integral.controller("pi"), engine="auto",
                        n_points=11, **kw)
     assert auto.settings["engine"] == "fast", auto.settings["engine_reason"]
-    fell = pb.simulate(integral.plant, integral.pbep(), _estimator("gd"), ctrl, engine="auto", n_points=11, **kw)
-    assert fell.settings["engine"] == "scipy" and fell.engine.startswith("scipy") and fell.success
-    assert fell.settings["engine_reason"].startswith("the compiled engine cannot run this loop")
-    assert "f_c" in fell.settings["engine_reason"] and fell.xc.shape == (11, 1)
+    first = pb.simulate(integral.plant, integral.pbep(), _estimator("gd"), ctrl, engine="auto", n_points=11, **kw)
+    assert first.settings["engine"] == "scipy"      # a loop seen for the first time: scipy, no compilation
+    assert "not compiled on this machine yet" in first.settings["engine_reason"]
+    for _ in range(2):                              # then the compiled build is tried once, and remembered
+        fell = pb.simulate(integral.plant, integral.pbep(), _estimator("gd"), ctrl, engine="auto", n_points=11, **kw)
+        assert fell.settings["engine"] == "scipy" and fell.engine.startswith("scipy") and fell.success
+        assert fell.settings["engine_reason"].startswith("the compiled engine cannot run this loop")
+        assert "f_c" in fell.settings["engine_reason"] and fell.xc.shape == (11, 1)
 
 
 def test_compiled_engine_names_a_nonfinite_controller_field():

@@ -75,7 +75,7 @@ for rank, units in enumerate([
         ["filters", "filterbank", "model", "estimators", "control", "inputs", "noise", "diagnostics", "_into",
          "consistency"],
         ["regression"],
-        ["loop", "simulate", "results", "fast", "compiled"],
+        ["loop", "simulate", "solvers", "results", "fast", "compiled"],
         ["identification", "symbolic", "modelfile", "examples", "robustness", "sweeps", "robots",
          "pycontrol", "warmup"],
         ["plotting"],
@@ -146,3 +146,14 @@ def test_estimators_see_only_the_bottom_layer():
                                             "powerbalance.linalg", "powerbalance.io",
                                             "powerbalance._numba_compat")]
     assert not bad, "\n".join(bad)
+
+
+def test_nothing_simulate_builds_on_imports_it():
+    """simulate assembles the layers and hands them to a solver: the solvers, the compiled engine and the loop
+    sit below it and never import it."""
+    graph = _graph()
+    below = [a for a in graph if _top(a) in ("powerbalance.solvers", "powerbalance.compiled", "powerbalance.loop",
+                                             "powerbalance.results")]
+    assert below, "no module found below simulate"
+    bad = sorted(a for a in below if "powerbalance.simulate" in graph[a])
+    assert not bad, f"import simulate from below it: {bad}"

@@ -114,3 +114,9 @@ __all__ += ["BandLimitedNoise", "Box", "ConvexSet", "DREMEstimator", "IVLSDEstim
 from .inputs import OpenLoop, multisine  # noqa: E402
 
 __all__ += ["OpenLoop", "multisine"]
+
+# Solvers of the closed loop behind one interface (issue 11): simulate(..., solver=...).
+from . import solvers  # noqa: E402
+from .solvers import AutoSolver, CompiledSolver, ScipySolver, Solver  # noqa: E402
+
+__all__ += ["AutoSolver", "CompiledSolver", "ScipySolver", "Solver", "solvers"]

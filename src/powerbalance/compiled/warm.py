@@ -11,6 +11,14 @@ detached, low-priority process (:func:`start_background_warmup`), so that a
 later process finds it ready. ``POWERBALANCE_WARMUP=0`` turns the background
 compilation off; ``powerbalance warmup`` (or :func:`powerbalance.warmup`)
 compiles in the foreground.
+
+The same holds, per loop, for the loop's generated model (one compilation of
+a few seconds per model, then cached on disk keyed by the model's content):
+:func:`model_ready` says whether a loop's model was compiled before -- in this
+process, or in any process with the same sources (a marker file keyed by
+:func:`loop_key`) -- so ``engine="auto"`` can run a loop seen for the first
+time on scipy instead of waiting for its compilation
+(:class:`powerbalance.solvers.AutoSolver`).
 """
 
 from __future__ import annotations
@@ -21,10 +29,12 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+
 from .._gencache import CACHE_FORMAT, cache_root
 
-__all__ = ["driver_ready", "failure_path", "mark_driver_ready", "marker_path", "start_background_warmup",
-           "warmup_enabled"]
+__all__ = ["driver_ready", "failure_path", "loop_key", "mark_driver_ready", "mark_model_ready", "marker_path",
+           "model_ready", "start_background_warmup", "warmup_enabled"]
 
 #: environment variable: "0", "false", "no" or "off" disables the background compilation
 ENV_WARMUP = "POWERBALANCE_WARMUP"
@@ -32,18 +42,38 @@ ENV_WARMUP = "POWERBALANCE_WARMUP"
 _LOCK_TTL = 900.0
 #: set by the driver once its compiled entry is loaded in this process
 _LOADED: list = []
+#: keys (:func:`loop_key`) of the loops whose model is compiled in this process
+_MODELS: set = set()
+#: loop_key of each identity key (:func:`_identity`): hashing the user's code once per loop and process
+_KEYS: dict = {}
 
 
 def _sources_key() -> str:
     """Versions, the package's location and the stamp of every source file of the package (an edit anywhere
-    may change what numba compiles into the driver; numba's own cache is keyed on the same stamps)."""
+    may change what numba compiles into the driver; numba's own cache is keyed on the same stamps).
+
+    The walk over the package's files (~2 ms) is done once per process and cache directory: what numba
+    compiled in this process is what it read when it started.
+    """
+    env = (os.environ.get("NUMBA_OPT", ""), os.environ.get("NUMBA_CACHE_DIR", ""))
+    key = _SOURCES.get(env)
+    if key is None:
+        key = _SOURCES[env] = _walk_sources(*env)
+    return key
+
+
+#: _sources_key of each (NUMBA_OPT, NUMBA_CACHE_DIR) seen in this process
+_SOURCES: dict = {}
+
+
+def _walk_sources(numba_opt: str, numba_cache_dir: str) -> str:
     import numba
     import numpy
 
     pkg = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     h = hashlib.sha256()
     for part in (CACHE_FORMAT, sys.version, numba.__version__, numpy.__version__, pkg,
-                 os.environ.get("NUMBA_OPT", ""), os.environ.get("NUMBA_CACHE_DIR", "")):
+                 numba_opt, numba_cache_dir):
         h.update(part.encode() + b"\0")
     for base, dirs, files in sorted(os.walk(pkg)):
         dirs[:] = sorted(d for d in dirs if d != "__pycache__")
@@ -128,3 +158,75 @@ def start_background_warmup() -> str:
     os.write(fd, str(proc.pid).encode())
     os.close(fd)
     return f"started (pid {proc.pid})"
+
+
+def _identity(plant, regression, estimator, controller, sources) -> tuple:
+    """The objects and sizes that select a loop's generated model (user functions by identity)."""
+    from .api import _regression_key
+    from .controller import controller_key
+
+    f = regression.filter
+    return (plant.f, plant.g, plant.h, plant.j, plant.n, plant.m, plant.n_p, plant.q,
+            controller_key(controller) if hasattr(controller, "recover") else type(controller).__qualname__,
+            sources if callable(sources) else ("const", None if sources is None else int(np.size(sources))),
+            _regression_key(regression), f.order, regression.n_low, regression.n_high, regression.p, regression.m,
+            type(estimator).__qualname__, getattr(estimator, "G", None), int(np.size(estimator.state)),
+            estimator.p, type(getattr(estimator, "projection", None)).__qualname__)
+
+
+def _content(obj) -> str:
+    """A process-independent text of a piece of :func:`_identity` (functions by code, not identity)."""
+    from .._gencache import fingerprint
+
+    if isinstance(obj, tuple):
+        return "(" + ",".join(_content(o) for o in obj) + ")"
+    if callable(obj) and not isinstance(obj, type):
+        return fingerprint(obj)
+    return repr(obj)
+
+
+def loop_key(plant, regression, estimator, controller, sources) -> str:
+    """A key of the loop's compiled model that is the same in every process: the user's functions by their
+    code (:func:`powerbalance._gencache.fingerprint`), the layers' types and sizes, the package's sources.
+
+    It is a hint for :func:`model_ready` (a wrong answer costs a compilation, never a wrong result).
+    """
+    ident = _identity(plant, regression, estimator, controller, sources)
+    try:
+        key = _KEYS.get(ident)
+    except TypeError:           # an unhashable piece: no memo
+        key, ident = None, None
+    if key is None:
+        h = hashlib.sha256(_sources_key().encode())
+        h.update(_content(ident if ident is not None else
+                          _identity(plant, regression, estimator, controller, sources)).encode())
+        key = h.hexdigest()[:32]
+        if ident is not None:
+            _KEYS[ident] = key
+    return key
+
+
+def _model_marker(key: str) -> str:
+    return os.path.join(cache_root(), f"model-{key}.ok")
+
+
+def model_ready(key: str) -> bool:
+    """Whether the loop of :func:`loop_key` ``key`` runs compiled without compiling its model (compiled in this
+    process, or before on this machine with the same sources)."""
+    return key in _MODELS or os.path.exists(_model_marker(key))
+
+
+def mark_model_ready(key: str) -> None:
+    """Record that the loop's model is compiled here and, where the cache directory is writable, on disk."""
+    if key in _MODELS:
+        return
+    _MODELS.add(key)
+    from ..io import write_atomic
+
+    path = _model_marker(key)
+    try:
+        if not os.path.exists(path):
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            write_atomic(path, b"")
+    except OSError:
+        pass

@@ -210,7 +210,8 @@ class Example:
                  engine: str | None = None, method: str | None = None, rtol: float | None = None,
                  atol: float | None = None, dt: float | None = None, n_points: int = 2001,
                  measurement_noise=None, noisy_control: bool = False,
-                 stall: StallCriterion | None = StallCriterion(), x_bound: float | None = None, **gains):
+                 stall: StallCriterion | None = StallCriterion(), x_bound: float | None = None, solver=None,
+                 **gains):
         """Closed-loop run of one scheme; see the example module's ``simulate``.
 
         ``estimator`` is one of ``ESTIMATORS``. ``"default"`` runs ``default_estimator``
@@ -224,11 +225,15 @@ class Example:
         Integrator options left at None take the engine's defaults (scipy:
         LSODA, rtol 1e-9, atol 1e-11; fast: see :func:`powerbalance.fast.simulate_fast`).
         ``dt`` (fixed step) is for ``engine="fast"`` only. ``measurement_noise``,
-        ``noisy_control``, ``x_bound`` (scipy only) and ``stall`` are those of :func:`powerbalance.simulate`.
+        ``noisy_control``, ``x_bound`` (scipy only), ``stall`` and ``solver`` (a
+        :class:`powerbalance.solvers.Solver` with its options, in place of ``engine``
+        and the integrator options) are those of :func:`powerbalance.simulate`.
         """
         noisy = measurement_noise is not None
-        engine = default_engine() if engine is None else engine
-        if engine == "fast" and self.resolve(estimator, noisy=noisy) == "ivlsd":
+        if solver is None:
+            engine = default_engine() if engine is None else engine
+        name = engine if solver is None else solver if isinstance(solver, str) else getattr(solver, "name", None)
+        if name == "fast" and self.resolve(estimator, noisy=noisy) == "ivlsd":
             raise ValueError("engine: 'fast' has no compiled IV-LS+D (its auxiliary model runs in Python); "
                              "use engine='scipy' for estimator 'ivlsd'"
                              + (" (what 'default' selects with measurement_noise)" if estimator == "default" else ""))
@@ -241,19 +246,19 @@ class Example:
                 raise
             raise TypeError(f"simulate: unexpected keyword argument(s) {sorted(gains)}: the example's simulate "
                             "takes estimator, t_final, x0, theta0, theta_g0, lam, engine, method, rtol, atol, dt, "
-                            "n_points, measurement_noise, noisy_control, stall, x_bound, and passes the rest to the "
+                            "n_points, measurement_noise, noisy_control, stall, x_bound, solver, and passes the rest to the "
                             f"estimator, which refused them ({exc})") from None
         t_final = self.t_final if t_final is None else t_final
         settings.update(example=self.name, t_final=float(t_final), x0=np.asarray(x0, float).tolist(),
-                        theta_true=self.theta.tolist(), engine=engine, **self.notes)
+                        theta_true=self.theta.tolist(), engine=name, **self.notes)
         if self.symbols:
             settings["symbols"] = self.symbols         # labels of the figures (powerbalance.plotting)
-        if engine == "scipy" and dt is not None:
+        if name == "scipy" and dt is not None:
             raise ValueError("dt: a fixed step is an option of engine='fast'; scipy's integrators choose their own")
         return _simulate(self.plant, reg, est, ctrl, theta=self.theta, x0=x0, t_final=t_final, sources=self.sources,
                          n_points=n_points, theta_true_estimate=truth, settings=settings, method=method, rtol=rtol,
                          atol=atol, measurement_noise=measurement_noise, noisy_control=noisy_control, stall=stall,
-                         x_bound=x_bound, engine=engine, **({} if dt is None else {"dt": dt}))
+                         x_bound=x_bound, engine=engine, solver=solver, **({} if dt is None else {"dt": dt}))
 
 
 def _setting(value):
