@@ -179,7 +179,7 @@ def circuit_data(N, jitter, seed=0, h=1e-3):
     dt = h * (1.0 + (0.2 * rng.uniform(-1.0, 1.0, N - 1) if jitter else 0.0))
     t = np.concatenate([[0.0], np.cumsum(dt)]) if jitter else np.linspace(0.0, (N - 1) * h, N)
     u = lambda s: 1.0 + 0.5 * np.sin(2.0 * s)
-    rhs = lambda s, x: circuit.plant.dynamics(x, np.array([u(s), circuit.E_SOURCE]), circuit.THETA)
+    rhs = lambda s, x: circuit.plant.dynamics(s, x, np.array([u(s), circuit.E_SOURCE]), circuit.THETA)
     sol = solve_ivp(rhs, (0.0, t[-1]), [0.0, 0.0], method="DOP853", rtol=1e-10, atol=1e-10, dense_output=True)
     x = sol.sol(t).T
     u_p = np.column_stack([u(t), np.full(N, circuit.E_SOURCE)])

@@ -186,8 +186,8 @@ def crb(plant, theta, t, x, u_p, sigma, rate=NOISE_RATE):
     for i in range(len(t) - 1):
         h = t[i + 1] - t[i]
         xm, um = 0.5 * (x[i] + x[i + 1]), 0.5 * (u_p[i] + u_p[i + 1])
-        H[:n, :n] = _fd_jacobian(lambda z: plant.dynamics(z, um, theta), xm)
-        H[:n, n:] = _fd_jacobian(lambda th: plant.dynamics(xm, um, th), theta)
+        H[:n, :n] = _fd_jacobian(lambda z: plant.dynamics(0.0, z, um, theta), xm)
+        H[:n, n:] = _fd_jacobian(lambda th: plant.dynamics(0.0, xm, um, th), theta)
         E = _expm_small(H * h)
         S = E[:n, :n] @ S + E[:n, n:]
         while k < tk.size and tk[k] <= t[i + 1] + 1e-9 * h:

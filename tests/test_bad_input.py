@@ -61,7 +61,43 @@ CONSTRUCTION_CASES = [
     ("filter of wrong type", lambda: pb.PBEP(circuit.power_balance, "fast"), TypeError, r"filter: expected"),
     ("PBEP of a non power balance", lambda: pb.PBEP(object(), 10.0), TypeError, r"power_balance: expected a PowerBalance"),
     ("controller beta not callable", lambda: pb.CertaintyEquivalentController(3.0, m=1), TypeError, r"beta: expected a callable"),
+    ("controller law not callable", lambda: pb.CertaintyEquivalentController(law=3.0, m=1), TypeError,
+     r"law: expected a callable \(t, x, theta\)"),
+    ("controller both beta and law", lambda: pb.CertaintyEquivalentController(circuit.beta, law=circuit.beta, m=1),
+     TypeError, r"beta / law: expected exactly one.*got both"),
+    ("controller neither beta nor law", lambda: pb.CertaintyEquivalentController(m=1), TypeError,
+     r"beta / law: expected exactly one.*got neither"),
 ]
+
+_X, _TH = np.array([1.0, 2.0]), np.array([1.0, 1.0])
+_OLD = r"t: expected the time \(a real scalar\) first, as in {}; got an array of shape \(2,\) -- the order changed from {}"
+
+#: calls in the order before the (t, x, u, theta) vocabulary: a clear TypeError, never a swapped number
+OLD_ORDER_CASES = [
+    ("controller(x, theta, t)", lambda: pb.CertaintyEquivalentController(circuit.beta, m=1)(_X, _TH, 0.0),
+     _OLD.format(r"controller\(t, x, theta\)", r"\(x, theta, t\)")),
+    ("law controller(x, theta, t)", lambda: pb.CertaintyEquivalentController(law=lambda t, x, th: x[:1], m=1)(_X, _TH, 0.0),
+     _OLD.format(r"controller\(t, x, theta\)", r"\(x, theta, t\)")),
+    ("open_loop(x, theta, t)", lambda: pb.OpenLoop(np.sin)(_X, _TH, 0.4),
+     _OLD.format(r"open_loop\(t, x, theta\)", r"\(x, theta, t\)")),
+    ("dynamic_controller(x, theta, t, xc)",
+     lambda: pb.DynamicController(lambda t, x, xc, th: xc, lambda t, x, xc, th: xc, n_c=1)(_X, _TH, 0.0, xc=[0.0]),
+     _OLD.format(r"dynamic_controller\(t, x, theta, xc=\.\.\.\)", r"\(x, theta, t, xc=\.\.\.\)")),
+    ("plant.dynamics(x, u_p, theta)", lambda: circuit.plant.dynamics(_X, np.array([1.0, 15.0]), _TH),
+     _OLD.format(r"plant\.dynamics\(t, x, u_p, theta\)", r"\(x, u_p, theta\)")),
+    ("plant.output(x, u_p, theta)", lambda: circuit.plant.output(_X, np.array([1.0, 15.0]), _TH),
+     _OLD.format(r"plant\.output\(t, x, u_p, theta\)", r"\(x, u_p, theta\)")),
+    ("controller(t='0')", lambda: pb.CertaintyEquivalentController(circuit.beta, m=1)("0", _X, _TH),
+     r"t: expected the time \(a real scalar\) first.*got str '0'"),
+    ("plant.dynamics without theta", lambda: circuit.plant.dynamics(0.0, _X, np.array([1.0, 15.0])),
+     r"theta: expected the parameters \(q,\) fourth"),
+]
+
+
+@pytest.mark.parametrize("case, call, match", OLD_ORDER_CASES, ids=[c[0] for c in OLD_ORDER_CASES])
+def test_old_argument_order_is_a_clear_type_error(case, call, match):
+    with pytest.raises(TypeError, match=match):
+        call()
 
 
 @pytest.mark.parametrize("case, build, exc, match", CONSTRUCTION_CASES, ids=[c[0] for c in CONSTRUCTION_CASES])

@@ -245,8 +245,8 @@ def test_bad_arguments():
         run(DynamicController(integral.f_c, integral.h_c, n_c=1, m=2))
     dc = DynamicController(integral.f_c, integral.h_c, n_c=1)
     with pytest.raises(TypeError, match="depends on the controller state xc"):
-        dc(np.array([1.0]), integral.THETA, 0.0)
-    assert dc(np.array([1.0]), integral.THETA, 0.0, xc=[0.5])[0] == pytest.approx(
+        dc(0.0, np.array([1.0]), integral.THETA)
+    assert dc(0.0, np.array([1.0]), integral.THETA, xc=[0.5])[0] == pytest.approx(
         integral.h_c(0.0, np.array([1.0]), np.array([0.5]), integral.THETA)[0])
 
 

@@ -163,7 +163,7 @@ def _control(t):
 @pytest.fixture(scope="module")
 def circuit_traj():
     """A noise-free open-loop trajectory of the circuit (eq. (circuit)), dense, so any stamps can be sampled."""
-    rhs = lambda t, x: circuit.plant.dynamics(x, np.array([_control(t), circuit.E_SOURCE]), circuit.THETA)
+    rhs = lambda t, x: circuit.plant.dynamics(t, x, np.array([_control(t), circuit.E_SOURCE]), circuit.THETA)
     sol = solve_ivp(rhs, (0.0, 10.0), [0.0, 0.0], method="DOP853", rtol=1e-12, atol=1e-12, dense_output=True)
     assert sol.success
 

@@ -42,7 +42,7 @@ def test_openloop_and_controller_share_the_abstract_input():
     ol = pb.OpenLoop(np.sin)
     assert isinstance(ctrl, AbstractInput) and isinstance(ol, AbstractInput)
     assert ol.m == 1 and ol.x_star(0.3) is None
-    np.testing.assert_array_equal(ol(np.ones(1), np.arange(3.0), 0.4), [np.sin(0.4)])   # state, estimate ignored
+    np.testing.assert_array_equal(ol(0.4, np.ones(1), np.arange(3.0)), [np.sin(0.4)])   # state, estimate ignored
     np.testing.assert_array_equal(ol.parameters([1.0, 2.0]), [1.0, 2.0])
     with pytest.raises(TypeError, match="controller: expected a CertaintyEquivalentController or an OpenLoop"):
         run(lambda t: 0.0)
@@ -173,7 +173,7 @@ def test_multisine_seed_reproducible_and_default_grid():
     assert one.frequencies.shape == (30,)
     np.testing.assert_allclose(one.phases, -np.pi * np.arange(1, 31) * np.arange(30) / 30)   # Schroeder
     np.testing.assert_allclose(one.signal(1.23), one.sample([1.23])[0])            # scalar and vector agree
-    np.testing.assert_allclose(one(None, None, 1.23), one.sample([1.23])[0])
+    np.testing.assert_allclose(one(1.23, None, None), one.sample([1.23])[0])
 
 
 # --------------------------------------------------------------------------- bad input

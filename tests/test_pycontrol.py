@@ -57,9 +57,9 @@ def test_plant_maps_equal_the_circuit(io_plant):
         x, th, up = rng.standard_normal(2), rng.uniform(0.5, 2.0, 2), rng.standard_normal(2)
         np.testing.assert_allclose(io_plant.f(x, th), circuit.f(x, th), rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(io_plant.g(x, th), circuit.g(x, th), rtol=1e-13, atol=1e-13)
-        np.testing.assert_allclose(io_plant.dynamics(x, up, th), circuit.f(x, th) + circuit.g(x, th) @ up,
+        np.testing.assert_allclose(io_plant.dynamics(0.0, x, up, th), circuit.f(x, th) + circuit.g(x, th) @ up,
                                    rtol=1e-13, atol=1e-13)
-        np.testing.assert_allclose(io_plant.output(x, up, th), circuit.h(x, th), atol=1e-15)
+        np.testing.assert_allclose(io_plant.output(0.0, x, up, th), circuit.h(x, th), atol=1e-15)
 
 
 def test_iosys_plant_gives_the_circuit_trajectory(io_plant, reference):

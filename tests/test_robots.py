@@ -104,7 +104,7 @@ def test_two_link_agrees_with_symbolic_euler_lagrange():
     offsets = []
     for _ in range(20):
         x, u = rng.uniform(-2, 2, 4), rng.uniform(-3, 3, 2)
-        f_el, f_pin = plant.dynamics(x, u, th), robot.plant.dynamics(x, u, th)
+        f_el, f_pin = plant.dynamics(0.0, x, u, th), robot.plant.dynamics(0.0, x, u, th)
         assert np.allclose(f_pin, f_el, rtol=1e-12, atol=1e-12)
         assert np.allclose(robot.G(th), np.asarray(pbal.G(th))[-3:], rtol=1e-14)
         offsets.append(pbal.evaluate(x, u, np.zeros(2), th)["storage"] - robot.storage(x, th))

@@ -22,7 +22,7 @@ def circ_run():
     """A closed-loop run of the hand-written circuit (G+D), to replay through both implementations."""
     r = circuit.simulate("gd", t_final=4.0, n_points=401)
     u_p = np.column_stack([r.u[:, 0], np.full(r.t.size, circuit.E_SOURCE)])
-    y_p = np.array([circuit.plant.output(r.x[k], u_p[k], circuit.THETA) for k in range(r.t.size)])
+    y_p = np.array([circuit.plant.output(r.t[k], r.x[k], u_p[k], circuit.THETA) for k in range(r.t.size)])
     return r, u_p, y_p
 
 
@@ -88,7 +88,7 @@ def test_ph_lti_from_port_hamiltonian_front_end():
     assert list(m.separation.G) == [th, th ** 2] and list(m.separation.phi_s) == [m.controls[0] * s for s in m.states]
     assert m.separation.b_S == (m.states[0] ** 2 + m.states[1] ** 2) / 2
     r = ph_lti.simulate("gd", t_final=3.0, n_points=301)
-    y_p = np.array([ph_lti.plant.output(r.x[k], r.u[k], ph_lti.THETA) for k in range(r.t.size)])
+    y_p = np.array([ph_lti.plant.output(r.t[k], r.x[k], r.u[k], ph_lti.THETA) for k in range(r.t.size)])
     for sym, hand in ((m.pbep(10.0), ph_lti.pbep(10.0)), (m.standard_lre(10.0), ph_lti.standard_lre(10.0))):
         Ys, Os = sym.from_data(r.t, r.x, r.u, y_p)
         Yh, Oh = hand.from_data(r.t, r.x, r.u, y_p)
@@ -96,7 +96,7 @@ def test_ph_lti_from_port_hamiltonian_front_end():
         np.testing.assert_allclose(Os, Oh, rtol=0, atol=1e-12 * max(np.abs(Oh).max(), 1.0))
     pl = m.plant()
     for k in range(0, r.t.size, 30):
-        np.testing.assert_allclose(pl.output(r.x[k], r.u[k], ph_lti.THETA), y_p[k], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(pl.output(r.t[k], r.x[k], r.u[k], ph_lti.THETA), y_p[k], rtol=1e-12, atol=1e-14)
     res = m.check_monotone(T=[[1.0, 0.0]])
     assert res.ok and res.certified and res.global_certificate and res.rho == pytest.approx(1.0, rel=1e-9)
 
@@ -151,8 +151,8 @@ def test_promote_unknown_constant_source_P9():
     th = np.array([2.0, 0.05, 0.3])
     x = np.array([0.4, -1.2])
     pl, pl0 = m9.plant(), m.plant()
-    np.testing.assert_allclose(pl.dynamics(x, np.array([3.0]), th),
-                               pl0.dynamics(x, np.array([3.0, 0.3]), th[:2]), rtol=1e-14)
+    np.testing.assert_allclose(pl.dynamics(0.0, x, np.array([3.0]), th),
+                               pl0.dynamics(0.0, x, np.array([3.0, 0.3]), th[:2]), rtol=1e-14)
     reg = m9.pbep(10.0)
     Y, Om = reg.signals(reg.initial_state(x, np.array([3.0]), np.array([0.4])), x, np.array([3.0]), np.array([0.4]))
     assert Om.shape == (3, 1)
@@ -167,7 +167,7 @@ def test_mass_matrix_form_and_numeric_fallback():
                              dynamics=[qd, tau - q - qd / 10], outputs=[qd])
     assert model.verification["power_balance"].startswith("symbolic")
     pl = model.plant()
-    np.testing.assert_allclose(pl.dynamics(np.array([0.3, -0.2]), np.array([1.0]), np.array([2.0])),
+    np.testing.assert_allclose(pl.dynamics(0.0, np.array([0.3, -0.2]), np.array([1.0]), np.array([2.0])),
                                [-0.2, (1.0 - 0.3 + 0.02) / 2.0], rtol=1e-14)
 
 

@@ -29,6 +29,7 @@ __all__ = [
     "tolerance_arg",
     "max_step_arg",
     "bound_arg",
+    "time_first",
 ]
 
 
@@ -281,3 +282,24 @@ def bound_arg(x0, x_bound) -> float | None:
         raise ValueError(f"x0: max |x0_i| = {x0_max:g} already exceeds x_bound = {x_bound:g}; expected a start "
                          "inside the bound (or a larger x_bound)")
     return x_bound
+
+
+def time_first(t, call: str, old: str) -> None:
+    """Raise ``TypeError`` unless ``t`` is a real scalar: the time comes first, as in python-control.
+
+    ``call`` is the new form (e.g. ``"controller(t, x, theta)"``), ``old`` the order it replaced
+    (e.g. ``"(x, theta, t)"``); a call in the old order hands an array here and fails loudly
+    instead of computing with the arguments swapped.
+    """
+    if isinstance(t, (float, np.floating)) or (isinstance(t, (int, np.integer)) and not isinstance(t, bool)):
+        return
+    if isinstance(t, np.ndarray) and t.ndim == 0 and t.dtype.kind in "iuf":
+        return
+    if isinstance(t, (bool, np.bool_, str, bytes, complex, np.complexfloating)):
+        got = f"{type(t).__name__} {t!r}"
+    elif isinstance(t, (np.ndarray, list, tuple)):
+        got = f"an array of shape {np.shape(t)}"
+    else:
+        got = type(t).__name__
+    raise TypeError(f"t: expected the time (a real scalar) first, as in {call}; got {got} -- the order "
+                    f"changed from {old}")

@@ -106,8 +106,8 @@ def check_power_balance(plant: Plant, power_balance: PowerBalance, theta, *, x=N
         for k in range(X.shape[0]):
             xk, uk = X[k], U[k]
             try:
-                dx = np.asarray(plant.dynamics(xk, uk, theta), dtype=float).reshape(plant.n)
-                yk = np.asarray(plant.output(xk, uk, theta), dtype=float).reshape(plant.n_p)
+                dx = np.asarray(plant.dynamics(0.0, xk, uk, theta), dtype=float).reshape(plant.n)
+                yk = np.asarray(plant.output(0.0, xk, uk, theta), dtype=float).reshape(plant.n_p)
                 net = power_balance.evaluate(xk, uk, yk, theta)["net_supply"]
                 tau = 6.0554544523933395e-06 * (1.0 + np.abs(xk).max()) / (np.abs(dx).max() + 1e-300)
                 dS = (_storage(power_balance, xk + tau * dx, uk, yk, theta)

@@ -5,6 +5,12 @@ from its input; the certainty-equivalent controller is one,
 :class:`DynamicController` (a controller with its own state, e.g. integral
 action) another, :class:`powerbalance.inputs.OpenLoop` (an identification
 experiment) a third.
+
+Vocabulary (as in python-control): every callable that takes the time takes it
+first, then the state, the input, the parameters. Inputs are called
+``controller(t, x, theta)``; a known-parameter law is given as
+``law=fn`` with ``fn(t, x, theta)``, or positionally in the paper's form
+``beta(x, theta, t)`` (Proposition 3, the examples of §5).
 """
 
 from __future__ import annotations
@@ -14,13 +20,13 @@ from typing import Callable
 
 import numpy as np
 
-from ._validation import as_vector, integer_arg, real_array, reject_unknown
+from ._validation import as_vector, integer_arg, real_array, reject_unknown, time_first
 
 __all__ = ["AbstractInput", "CertaintyEquivalentController", "DynamicController"]
 
 
 class AbstractInput(ABC):
-    """The plant input of a simulated loop: ``u = input(x, estimate, t)``.
+    """The plant input of a simulated loop: ``u = input(t, x, estimate)``.
 
     Attributes
     ----------
@@ -31,8 +37,8 @@ class AbstractInput(ABC):
     m: int
 
     @abstractmethod
-    def __call__(self, x, estimate, t) -> np.ndarray:
-        """The control ``u`` (m,) at state ``x``, estimator output ``estimate`` and time ``t``."""
+    def __call__(self, t, x, estimate) -> np.ndarray:
+        """The control ``u`` (m,) at time ``t``, state ``x`` and estimator output ``estimate``."""
 
     @property
     def x_star_is_constant(self) -> bool:
@@ -54,28 +60,58 @@ class AbstractInput(ABC):
 class CertaintyEquivalentController(AbstractInput):
     """Certainty-equivalent controller of Proposition 3.
 
-    The user's known-parameter law ``beta(x, theta, t)`` (assumption A5) is
-    applied with the estimate in place of ``theta``: ``u = beta(x, theta_hat, t)``.
+    The user's known-parameter law (assumption A5) is applied with the estimate
+    in place of ``theta``: ``u = beta(x, theta_hat, t)`` in the paper's notation.
+    Give the law in exactly one of two forms: ``law=fn`` with ``fn(t, x, theta)``
+    (the library's vocabulary: time first, as in python-control), or positionally
+    as ``beta(x, theta, t)`` (the paper's form, which the §5 examples use). The
+    controller calls the function in the form it was given; as an input of the
+    loop it is called ``controller(t, x, theta_hat)`` either way.
 
     Parameters
     ----------
-    beta : callable ``(x, theta, t) -> (m,)``
-        Stabilising law of A5 for known parameters.
+    beta : callable ``(x, theta, t) -> (m,)``, optional
+        Stabilising law of A5 for known parameters, in the paper's argument order.
+    law : callable ``(t, x, theta) -> (m,)``, optional (keyword)
+        The same law in the time-first order. Exactly one of ``beta`` and ``law``.
     m : int >= 0
         Number of controls (an integer; ``1.0`` is accepted, ``1.7``, ``True`` or ``"1"`` are not).
     x_star : callable ``t -> (n,)`` or array_like (n,), optional
         Desired trajectory (tracking) or set point (regulation; a finite
-        vector); used for the tracking error in results, not by ``beta`` itself.
+        vector); used for the tracking error in results, not by the law itself.
     recover : callable, optional
-        Map from the estimator's output to the ``theta`` that ``beta`` takes
+        Map from the estimator's output to the ``theta`` that the law takes
         (e.g. from an overparameterised ``Theta = C(theta)`` back to ``theta``,
         remark P3). Identity by default.
+
+    Attributes
+    ----------
+    form : {"law", "beta"}
+        Which form the law was given in: ``"law"`` is called ``fn(t, x, theta)``,
+        ``"beta"`` is called ``beta(x, theta, t)``.
+    function : callable
+        The user's law (``law`` or ``beta``, whichever was given).
+    beta, law : callable or None
+        The user's function under the name it was given; the other is None.
+
+    Raises
+    ------
+    TypeError
+        Both ``beta`` and ``law`` given, or neither; a law that is not callable.
     """
 
-    def __init__(self, beta: Callable, *, m: int, x_star=None, recover: Callable | None = None, **kwargs):
+    def __init__(self, beta: Callable | None = None, *, law: Callable | None = None, m: int, x_star=None,
+                 recover: Callable | None = None, **kwargs):
         reject_unknown("CertaintyEquivalentController", kwargs)
-        if not callable(beta):
-            raise TypeError(f"beta: expected a callable (x, theta, t) -> (m,), got {type(beta).__name__}")
+        if (beta is None) == (law is None):
+            raise TypeError("beta / law: expected exactly one: law=fn with fn(t, x, theta) -> (m,) (time first) "
+                            "or the positional beta(x, theta, t) -> (m,) (the paper's form, Proposition 3); got "
+                            + ("both" if beta is not None else "neither"))
+        self.form = "beta" if beta is not None else "law"
+        fn = beta if beta is not None else law
+        if not callable(fn):
+            sig = "(x, theta, t)" if self.form == "beta" else "(t, x, theta)"
+            raise TypeError(f"{self.form}: expected a callable {sig} -> (m,), got {type(fn).__name__}")
         m = integer_arg("m", m, 0)
         if recover is not None and not callable(recover):
             raise TypeError(f"recover: expected a callable (estimator output) -> theta or None, "
@@ -85,7 +121,9 @@ class CertaintyEquivalentController(AbstractInput):
                 raise TypeError(f"x_star: expected a callable t -> (n,), an array_like (n,) or None, got "
                                 f"{type(x_star).__name__}")
             x_star = as_vector("x_star", x_star)
-        self.beta, self.m, self.recover = beta, m, recover
+        self.function, self.beta, self.law = fn, beta, law
+        self.m, self.recover = m, recover
+        self._label = f"{self.form} (controller)"
         self._x_star = x_star
 
     @property
@@ -94,15 +132,33 @@ class CertaintyEquivalentController(AbstractInput):
         return not callable(self._x_star)
 
     def parameters(self, estimate) -> np.ndarray:
-        """The ``theta`` passed to ``beta`` for a given estimator output."""
+        """The ``theta`` passed to the law for a given estimator output."""
         return estimate if self.recover is None else np.asarray(self.recover(estimate), dtype=float)
 
-    def __call__(self, x, estimate, t) -> np.ndarray:
-        """``u = beta(x, theta_hat, t)``."""
-        u = self.beta(x, self.parameters(estimate), t)
+    def __call__(self, t, x, estimate) -> np.ndarray:
+        """``u = beta(x, theta_hat, t)`` (Proposition 3), with ``theta_hat`` the recovered estimate.
+
+        Parameters
+        ----------
+        t : float
+            Time (first, as in python-control).
+        x : ndarray (n,)
+            Plant state.
+        estimate : ndarray
+            Estimator output (mapped by ``recover`` to the law's ``theta``).
+
+        Raises
+        ------
+        TypeError
+            ``t`` is not a real scalar (e.g. a call in the old order ``(x, theta, t)``).
+        """
+        if type(t) is not float:
+            time_first(t, "controller(t, x, theta)", "(x, theta, t)")
+        th = self.parameters(estimate)
+        u = self.law(t, x, th) if self.form == "law" else self.beta(x, th, t)
         if type(u) is np.ndarray and u.dtype == np.float64:
             return np.atleast_1d(u)
-        return np.atleast_1d(real_array("beta (controller)", u))
+        return np.atleast_1d(real_array(self._label, u))
 
     def x_star(self, t):
         """Desired state at time ``t`` (None when not given)."""
@@ -167,8 +223,7 @@ class DynamicController(AbstractInput):
             raise ValueError(f"names: expected {self.n_c} strings (one per controller state), got {names!r}")
         self.names = list(names)
         # x_star and recover are checked and stored exactly as for the static controller
-        self._static = CertaintyEquivalentController(lambda x, th, t: np.zeros(0), m=0, x_star=x_star,
-                                                     recover=recover)
+        self._static = CertaintyEquivalentController(law=_no_control, m=0, x_star=x_star, recover=recover)
         self.f_c, self.h_c, self.recover = f_c, h_c, recover
 
     @property
@@ -198,10 +253,23 @@ class DynamicController(AbstractInput):
             return np.atleast_1d(d)
         return np.atleast_1d(real_array("f_c (controller dynamics)", d))
 
-    def __call__(self, x, estimate, t, xc=None) -> np.ndarray:
-        """``u = h_c(t, x, xc, theta_hat)``; ``xc`` is required (the control depends on the controller state)."""
+    def __call__(self, t, x, estimate, xc=None) -> np.ndarray:
+        """``u = h_c(t, x, xc, theta_hat)``; ``xc`` is required (the control depends on the controller state).
+
+        Raises
+        ------
+        TypeError
+            ``t`` is not a real scalar (e.g. a call in the old order ``(x, theta, t)``), or ``xc`` is missing.
+        """
+        if type(t) is not float:
+            time_first(t, "dynamic_controller(t, x, theta, xc=...)", "(x, theta, t, xc=...)")
         if xc is None:
             raise TypeError("DynamicController: the control depends on the controller state xc; call "
-                            "controller(x, theta_hat, t, xc=...) or output(t, x, xc, theta_hat), or run it in a "
+                            "controller(t, x, theta_hat, xc=...) or output(t, x, xc, theta_hat), or run it in a "
                             "loop that integrates xc (powerbalance.simulate)")
         return self.output(t, x, as_vector("xc", xc, self.n_c), estimate)
+
+
+def _no_control(t, x, theta):
+    """The empty control of the static part a :class:`DynamicController` keeps for ``x_star`` and ``recover``."""
+    return np.zeros(0)

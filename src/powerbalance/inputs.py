@@ -23,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 
-from ._validation import finite_array, positive_scalar, real_array, reject_unknown
+from ._validation import finite_array, positive_scalar, real_array, reject_unknown, time_first
 from .control import AbstractInput
 
 __all__ = ["OpenLoop", "Multisine", "multisine"]
@@ -191,8 +191,16 @@ class OpenLoop(AbstractInput):
             return U
         return np.array([self.signal(tk) for tk in t]).reshape(t.size, self.m)
 
-    def __call__(self, x, estimate, t) -> np.ndarray:
-        """``u = u(t)``: state and estimate are ignored."""
+    def __call__(self, t, x, estimate) -> np.ndarray:
+        """``u = u(t)``: state and estimate are ignored (called ``open_loop(t, x, theta)`` as every input is).
+
+        Raises
+        ------
+        TypeError
+            ``t`` is not a real scalar (e.g. a call in the old order ``(x, theta, t)``).
+        """
+        if type(t) is not float:
+            time_first(t, "open_loop(t, x, theta)", "(x, theta, t)")
         return self.signal(t)
 
     def check_horizon(self, t_final: float) -> None:

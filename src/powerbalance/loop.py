@@ -154,7 +154,7 @@ class ClosedLoop:
         # f, g, h, j are called (and their shapes checked) here unless the plant overrides Plant's maps
         self._plain_dynamics = type(plant).dynamics is Plant.dynamics
         self._plain_output = type(plant).output is Plant.output
-        self._u_name = ("beta (controller)" if isinstance(controller, CertaintyEquivalentController) else
+        self._u_name = (f"{controller.form} (controller)" if isinstance(controller, CertaintyEquivalentController) else
                         "h_c (controller output)" if self._dynamic else "controller")
         xs = controller.x_star(0.0)
         if xs is not None:
@@ -199,7 +199,7 @@ class ClosedLoop:
         if self._dynamic:
             u = _called(self._u_name, self.controller.output, (t, x, xc, estimate), t)
         else:
-            u = _called(self._u_name, self.controller, (x, estimate, t), t)
+            u = _called(self._u_name, self.controller, (t, x, estimate), t)
         if u.shape != (self.plant.m,):
             raise _LoopShapeError(f"{self._u_name}: expected it to return shape ({self.plant.m},), got shape "
                                   f"{u.shape} at t = {float(t):.6g}")
@@ -223,7 +223,7 @@ class ClosedLoop:
         """Plant field ``f(x, theta) + g(x, theta) u_p``, with the shapes of ``f`` and ``g`` checked."""
         plant, n = self.plant, self.n
         if not self._plain_dynamics:
-            dx = _real("plant.dynamics", _called("plant.dynamics", plant.dynamics, (x, u_p, self.theta), t), t)
+            dx = _real("plant.dynamics", _called("plant.dynamics", plant.dynamics, (t, x, u_p, self.theta), t), t)
             if dx.shape != (n,):
                 raise _LoopShapeError(f"plant.dynamics: expected shape ({n},), got shape {dx.shape} "
                                       f"at t = {float(t):.6g}")
@@ -243,7 +243,7 @@ class ClosedLoop:
         """Port outputs ``y_p = h(x, theta) + j(x, theta) u_p``, with the shapes of ``h`` and ``j`` checked."""
         plant, n_p = self.plant, self.plant.n_p
         if not self._plain_output:
-            y = _real("plant.output", _called("plant.output", plant.output, (x, u_p, self.theta), t), t)
+            y = _real("plant.output", _called("plant.output", plant.output, (t, x, u_p, self.theta), t), t)
             if y.shape != (n_p,):
                 raise _LoopShapeError(f"plant.output: expected shape ({n_p},), got shape {y.shape} "
                                       f"at t = {float(t):.6g}")

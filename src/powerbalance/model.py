@@ -22,7 +22,7 @@ from typing import Callable
 
 import numpy as np
 
-from ._validation import as_vector, call_checked, real_array, reject_unknown
+from ._validation import as_vector, call_checked, real_array, reject_unknown, time_first
 
 __all__ = ["Plant", "PowerBalance", "QSRSupply", "qsr_supply"]
 
@@ -83,16 +83,31 @@ class Plant:
         """Number of external sources ``E`` (ports after the controls)."""
         return self.n_p - self.m
 
-    def dynamics(self, x, u_p, theta) -> np.ndarray:
-        """``f(x, theta) + g(x, theta) u_p`` (eq. (sys))."""
+    def dynamics(self, t, x, u_p, theta=None) -> np.ndarray:
+        """The field ``f(x, theta) + g(x, theta) u_p`` of eq. (sys) at time ``t`` (unused: time invariant),
+        state ``x`` (n,), ports ``u_p = col(u, E)`` (n_p,) and parameters ``theta`` (q,), in the order of
+        python-control's ``updfcn(t, x, u, params)``; a call in the old order ``(x, u_p, theta)`` is a TypeError."""
+        if type(t) is not float or theta is None:
+            _check_order(t, theta, "plant.dynamics(t, x, u_p, theta)")
         return np.asarray(self.f(x, theta), dtype=float) + np.asarray(self.g(x, theta), dtype=float) @ u_p
 
-    def output(self, x, u_p, theta) -> np.ndarray:
-        """``y_p = h(x, theta) + j(x, theta) u_p`` (eq. (sys))."""
+    def output(self, t, x, u_p, theta=None) -> np.ndarray:
+        """The port outputs ``y_p = h(x, theta) + j(x, theta) u_p`` of eq. (sys), arguments as for
+        :meth:`dynamics` (python-control's ``outfcn(t, x, u, params)``)."""
+        if type(t) is not float or theta is None:
+            _check_order(t, theta, "plant.output(t, x, u_p, theta)")
         y = np.zeros(self.n_p) if self.h is None else np.asarray(self.h(x, theta), dtype=float).reshape(self.n_p)
         if self.j is not None:
             y = y + np.asarray(self.j(x, theta), dtype=float) @ u_p
         return y
+
+
+def _check_order(t, theta, call: str) -> None:
+    """``TypeError`` for a plant map called in the old order ``(x, u_p, theta)`` (or without ``theta``)."""
+    time_first(t, call, "(x, u_p, theta)")
+    if theta is None:
+        raise TypeError(f"theta: expected the parameters (q,) fourth, as in {call}; got None -- the order "
+                        "changed from (x, u_p, theta)")
 
 
 def _rows(value, size: int, N: int):

@@ -20,7 +20,7 @@ import numpy as np
 
 from ._validation import as_vector, integer_arg, reject_unknown
 from .loop import ClosedLoop
-from .model import Plant
+from .model import Plant, _check_order
 
 __all__ = ["IOSystemPlant", "closed_loop", "plant_from_iosys", "to_time_response"]
 
@@ -93,15 +93,25 @@ class IOSystemPlant(Plant):
         h0 = self._out_f(x, theta)
         return np.column_stack([self._output(x, e, theta) - h0 for e in np.eye(self._nin)])
 
-    def dynamics(self, x, u_p, theta) -> np.ndarray:
-        """``updfcn(0, x, u_p, params(theta))`` (equal to ``f + g u_p``: the system is input affine)."""
+    def dynamics(self, t, x, u_p, theta=None) -> np.ndarray:
+        """``updfcn(0, x, u_p, params(theta))`` (equal to ``f + g u_p``: the system is input affine).
+
+        ``t`` first, as in ``updfcn(t, x, u, params)``; unused (the system is checked to be time
+        invariant, so it is evaluated at ``t = 0``). A call in the old order ``(x, u_p, theta)`` is a
+        ``TypeError``.
+        """
+        if type(t) is not float or theta is None:
+            _check_order(t, theta, "plant.dynamics(t, x, u_p, theta)")
         return self._update(x, np.asarray(u_p, dtype=float), theta)
 
-    def output(self, x, u_p, theta) -> np.ndarray:
-        """``outfcn(0, x, u_p, params(theta))`` when the outputs are the ports' (else ``h + j u_p``)."""
+    def output(self, t, x, u_p, theta=None) -> np.ndarray:
+        """``outfcn(0, x, u_p, params(theta))`` when the outputs are the ports' (else ``h + j u_p``);
+        arguments as for :meth:`dynamics`."""
+        if type(t) is not float or theta is None:
+            _check_order(t, theta, "plant.output(t, x, u_p, theta)")
         if self.h is not None and self.sys.outfcn is not None:
             return self._output(x, np.asarray(u_p, dtype=float), theta)
-        return super().output(x, u_p, theta)
+        return super().output(t, x, u_p, theta)
 
 
 def plant_from_iosys(sys, unknown, *, m: int | None = None, port_outputs: bool = False, x_probe=None,

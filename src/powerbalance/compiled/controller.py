@@ -1,7 +1,8 @@
 """The controller's part of the generated model: ``theta_used``, ``u`` and, for a dynamic controller, ``xc'``.
 
 A static certainty-equivalent controller (Proposition 3) gives
-``th_used = recover(est)``, ``u = beta(x, th_used, t)``; a
+``th_used = recover(est)`` and ``u = beta(x, th_used, t)`` or ``u = law(t, x, th_used)``,
+each called in the form the user gave it (``controller.form``); a
 :class:`~powerbalance.control.DynamicController` (remark P1) gives
 ``u = h_c(t, x, xc, th_used)`` and the rows ``xc' = f_c(t, x, xc, th_used)``.
 The controller states are smooth states of the Rosenbrock block: the model
@@ -24,7 +25,7 @@ def controller_key(controller) -> tuple:
     """The user functions and sizes that identify the controller's generated code (a cache key)."""
     if isinstance(controller, DynamicController):
         return ("dynamic", controller.f_c, controller.h_c, controller.n_c, controller.recover)
-    return ("static", controller.beta, controller.recover)
+    return ("static", controller.function, controller.form, controller.recover)
 
 
 class _ControllerCode:
@@ -80,6 +81,10 @@ class _ControllerCode:
                                        f"({self.n_c},) (n_c)")
             self.dxc_shape = self.dxc0 if self.dxc0.ndim <= 1 else self.dxc0.reshape(self.n_c)
             self.fc_probes = _probes(largs)
+        elif controller.form == "law":
+            self.law_name, self.law_call = "law", "t, x, th_used"
+            self.law = _as_dispatcher("law", controller.law)
+            largs = (0.0, x0.copy(), self.th_used0.copy())
         else:
             self.law_name, self.law_call = "beta", "x, th_used, t"
             self.law = _as_dispatcher("beta", controller.beta)
@@ -92,7 +97,7 @@ class _ControllerCode:
         self.u0 = np.asarray(u0, dtype=float).reshape(m)
 
     def emit_control(self, cg: _Codegen):
-        """``th_used = recover(est)`` (or a copy of ``est``) and ``u = beta(...)`` / ``h_c(...)``."""
+        """``th_used = recover(est)`` (or a copy of ``est``) and ``u = beta(...)`` / ``law(...)`` / ``h_c(...)``."""
         if self.recover is not None:
             cg.value("_r", "recover", self.recover, "est", self.rec_probes, self.r0)
             cg.copy("th_used", 0, "_r", self.r0 if self.r0.ndim <= 1 else self.r0.ravel())
@@ -119,6 +124,8 @@ class _ControllerCode:
         x0, th0, xc0 = self.x0, self.th_used0, self.xc0
         if self.dynamic:
             calls = [lambda t, fn=fn: fn(t, x0.copy(), xc0.copy(), th0.copy()) for fn in (self.law, self.f_c)]
+        elif self.law_name == "law":
+            calls = [lambda t: self.law(t, x0.copy(), th0.copy())]
         else:
             calls = [lambda t: self.law(x0.copy(), th0.copy(), t)]
         if sources is not None:

@@ -89,7 +89,7 @@ plant : Plant
 regression : FilteredRegression
     The regression of the loop (same filter): ``Z`` is its ``Omega`` along ``x_a``.
 controller : CertaintyEquivalentController or OpenLoop (an AbstractInput)
-    What drives the auxiliary model: ``u_a = controller(x_a, theta_m, t)``.
+    What drives the auxiliary model: ``u_a = controller(t, x_a, theta_m)``.
 x0 : array_like (n,)
     Initial state of the auxiliary model (the nominal initial state of the plant).
 sources : array_like or callable ``t -> (n_p - m,)``, optional
@@ -336,14 +336,14 @@ class IVLSDEstimator(MixingEstimator):
         return np.minimum(np.maximum(np.asarray(theta_hat, dtype=float), self.model_lower), self.model_upper)
 
     def _aux_ports(self, t, xa, th_m):
-        u = np.atleast_1d(np.asarray(self.controller(xa, th_m, t), dtype=float))
+        u = np.atleast_1d(np.asarray(self.controller(t, xa, th_m), dtype=float))
         u_p = np.concatenate([u, np.atleast_1d(np.asarray(self._sources(t), dtype=float))])
-        return u_p, self.plant.output(xa, u_p, th_m)
+        return u_p, self.plant.output(t, xa, u_p, th_m)
 
     def _aux_field(self, t, xa, za, th_m):
         """``(dx_a, dz_a, Z)`` of the auxiliary model and its regressor."""
         u_p, y_p = self._aux_ports(t, xa, th_m)
-        dxa = self.plant.dynamics(xa, u_p, th_m)
+        dxa = self.plant.dynamics(t, xa, u_p, th_m)
         dza, _, Z = self.regression.evaluate(za, xa, u_p, y_p)
         return dxa, dza, Z
 
