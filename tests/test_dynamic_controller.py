@@ -144,8 +144,9 @@ def f_c_import(t, x, xc, theta):
     return np.array([math.erf(x[0] - integral.X_STAR)])
 
 
-def test_a_non_compilable_controller_is_a_clear_error_and_auto_falls_back_to_scipy():
+def test_a_non_compilable_controller_is_a_clear_error_and_auto_falls_back_to_scipy(monkeypatch):
     from powerbalance.compiled import warm
+    from powerbalance.solvers import auto as auto_solver
     from powerbalance.fast import FastCompileError, simulate_fast
 
     ctrl = DynamicController(f_c_scipy, integral.h_c, n_c=1)
@@ -164,6 +165,7 @@ def test_a_non_compilable_controller_is_a_clear_error_and_auto_falls_back_to_sci
     first = pb.simulate(integral.plant, integral.pbep(), _estimator("gd"), ctrl, engine="auto", n_points=11, **kw)
     assert first.settings["engine"] == "scipy"      # a loop seen for the first time: scipy, no compilation
     assert "not compiled on this machine yet" in first.settings["engine_reason"]
+    monkeypatch.setattr(auto_solver, "_COMPILE_SECONDS", [0.0])   # as if the scipy runs had taken as long as a compilation
     for _ in range(2):                              # then the compiled build is tried once, and remembered
         fell = pb.simulate(integral.plant, integral.pbep(), _estimator("gd"), ctrl, engine="auto", n_points=11, **kw)
         assert fell.settings["engine"] == "scipy" and fell.engine.startswith("scipy") and fell.success

@@ -107,28 +107,45 @@ def _fresh_loop_state(monkeypatch, tmp_path):
     monkeypatch.delenv("POWERBALANCE_ENGINE", raising=False)
     monkeypatch.setattr(warm, "_MODELS", set())
     monkeypatch.setattr(warm, "_KEYS", {})
-    monkeypatch.setattr(auto, "_RUN_ON_SCIPY", set())
+    monkeypatch.setattr(auto, "_SCIPY_SECONDS", {})
     monkeypatch.setattr(auto, "_REFUSED", {})
+    monkeypatch.setattr(auto, "_COMPILE_SECONDS", [4.0])
     monkeypatch.setattr(warm, "cache_root", lambda: str(tmp_path))
 
 
-def test_auto_runs_a_new_loop_on_scipy_then_compiles_it_and_remembers_it(monkeypatch, tmp_path):
+def test_auto_runs_a_new_loop_on_scipy_until_that_took_as_long_as_a_compilation(monkeypatch, tmp_path):
     circuit.simulate("lsd", t_final=0.1, engine="fast", stall=None)      # the driver is ready in this process
     _fresh_loop_state(monkeypatch, tmp_path)
     first = circuit.simulate("lsd", t_final=0.5, stall=None)
     assert first.settings["engine"] == "scipy" and first.settings["engine_requested"] == "auto"
-    assert "not compiled on this machine yet" in first.settings["engine_reason"]
+    assert "not compiled on this machine yet (~4 s" in first.settings["engine_reason"]
+    assert "(0 s so far)" in first.settings["engine_reason"]
+    (key, spent), = auto._SCIPY_SECONDS.items()
+    assert 0.0 < spent < 4.0                                             # the run's time is on the loop's account
     second = circuit.simulate("lsd", t_final=0.5, stall=None)
-    assert second.settings["engine"] == "fast"
-    assert "ran before in this process" in second.settings["engine_reason"]
+    assert second.settings["engine"] == "scipy" and auto._SCIPY_SECONDS[key] > spent
+    monkeypatch.setattr(auto, "_COMPILE_SECONDS", [auto._SCIPY_SECONDS[key]])   # a compilation as cheap as that
+    third = circuit.simulate("lsd", t_final=0.5, stall=None)
+    assert third.settings["engine"] == "fast"
+    assert "as long as compiling its model" in third.settings["engine_reason"]
     markers = list(tmp_path.glob("model-*.ok"))
     assert len(markers) == 1                                              # a later process knows it
     monkeypatch.setattr(warm, "_MODELS", set())                          # as a new process would
-    monkeypatch.setattr(auto, "_RUN_ON_SCIPY", set())
-    third = circuit.simulate("lsd", t_final=0.5, stall=None)
-    assert third.settings["engine"] == "fast" and third.settings["engine_reason"] == "the compiled driver is ready"
-    _same(second, third)
-    np.testing.assert_allclose(first.theta_hat[-1], second.theta_hat[-1], rtol=0, atol=1e-5)
+    monkeypatch.setattr(auto, "_SCIPY_SECONDS", {})
+    fourth = circuit.simulate("lsd", t_final=0.5, stall=None)
+    assert fourth.settings["engine"] == "fast" and fourth.settings["engine_reason"] == "the compiled driver is ready"
+    _same(third, fourth)
+    np.testing.assert_allclose(first.theta_hat[-1], third.theta_hat[-1], rtol=0, atol=1e-5)
+
+
+def test_a_compilation_measured_in_the_process_sets_the_expected_cost(monkeypatch, tmp_path):
+    circuit.simulate("lsd", t_final=0.1, engine="fast", stall=None)
+    _fresh_loop_state(monkeypatch, tmp_path)
+    monkeypatch.setattr(auto, "_COMPILE_SECONDS", [0.0])                 # compile at the first run
+    monkeypatch.setattr(auto, "_BUILD_COMPILED", -1.0)                   # count this (cached) build as one
+    r = circuit.simulate("lsd", t_final=0.2, stall=None)
+    assert r.settings["engine"] == "fast"
+    assert auto._COMPILE_SECONDS[0] == r.settings["build_seconds"]
 
 
 def test_the_loop_key_follows_the_code_not_the_objects():

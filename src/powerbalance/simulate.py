@@ -105,10 +105,10 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
         ``POWERBALANCE_ENGINE`` names another; :class:`~powerbalance.solvers.AutoSolver`):
         the compiled engine when it supports the loop and nothing needs
         compiling -- its driver is compiled on this machine and the loop's
-        model was compiled before (:mod:`powerbalance.compiled.warm`) -- or the
-        loop ran before in this process; scipy otherwise (a loop seen for the
-        first time; a driver not compiled yet, which is then compiled in a
-        background process for later runs). ``settings["engine"]`` says which
+        model was compiled before (:mod:`powerbalance.compiled.warm`) -- or
+        once the loop's scipy runs in this process have taken as long as
+        compiling its model; scipy otherwise (a driver not compiled yet is
+        then compiled in a background process for later runs). ``settings["engine"]`` says which
         ran and ``settings["engine_reason"]`` why. Options of one engine only
         select it. ``"scipy"``:
         ``solve_ivp`` on :meth:`ClosedLoop.rhs`, any

@@ -285,9 +285,13 @@ def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta
     theta_g0 : array_like (3,), default 0 (G+D, normalised G+D, LS+D)
     lam : float or filter, default 10 (``"ivlsd"``: ``F2' = 25/(p+5)^2``, :data:`IVLSD_FILTER`)
     engine : {"auto", "scipy", "fast"}, optional
-        Default ``"auto"`` (see :func:`powerbalance.simulate`): the compiled engine
-        when its driver is compiled on this machine, else scipy; ``"fast"`` does
-        not run ``"ivlsd"`` (ValueError), ``"auto"`` runs it with scipy.
+        Default ``"auto"`` (:class:`powerbalance.solvers.AutoSolver`, see
+        :func:`powerbalance.simulate`): the compiled engine when its driver and
+        this loop's model are compiled on this machine (or once its scipy runs in
+        this process have taken as long as compiling it), else scipy; ``"fast"`` does not run ``"ivlsd"``
+        (ValueError), ``"auto"`` runs it with scipy. ``solver=`` (a
+        :class:`powerbalance.solvers.Solver` with its options) may replace
+        ``engine`` and the integrator options.
     **kwargs
         Gains (``gamma``, ``gamma_g``, ``T``, ``P``, ``f0``, ``beta``, ``a``, ``mu``,
         ``scale``, ``projection``, and IV-LS+D's ``T_span``, ``c_max``, ``tau_m``, ... as the

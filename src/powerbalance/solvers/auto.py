@@ -2,18 +2,22 @@
 
 The compiled solver runs the circuit's 20 s loop in ~3 ms against ~0.5 s on
 scipy, but its first use on a machine compiles the driver (40-60 s, once per
-installation) and its first run of a loop compiles the loop's model (a few
-seconds, once per model; both then cached on disk). :class:`AutoSolver`
-therefore runs a loop compiled when nothing needs compiling, or when the loop
-was run before in this process (a study: its later runs repay the model's
-compilation), and on scipy otherwise -- then the driver is compiled in a
-background process for later runs (:mod:`powerbalance.compiled.warm`).
-``settings["engine"]`` says which solver ran and ``settings["engine_reason"]`` why.
+installation) and its first run of a loop compiles the loop's model (4-6 s,
+once per model; both then cached on disk). :class:`AutoSolver` therefore runs
+a loop compiled when nothing needs compiling; a loop whose model is not
+compiled runs on scipy until its scipy runs in this process have taken as long
+as a model's compilation, and is compiled then (the rent-or-buy rule: whatever
+the number of runs, never more than twice the time of the better of "compile
+at once" and "never compile"; BENCHMARKS.md measures both); while the driver
+is not compiled, scipy runs and the driver is compiled in a background process
+for later runs (:mod:`powerbalance.compiled.warm`). ``settings["engine"]``
+says which solver ran and ``settings["engine_reason"]`` why.
 """
 
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 
@@ -31,9 +35,14 @@ ENGINES = ("auto", "scipy", "fast")
 FAST_OPTIONS = ("dt", "first_step", "min_step", "corr_tol", "max_steps", "scheme")
 #: options of the scipy solver only
 SCIPY_OPTIONS = ("allow_explicit", "max_nfev")
-#: loop keys (:func:`powerbalance.compiled.warm.loop_key`) run on scipy in this process because their model
-#: was not compiled: the next run of the same loop compiles it
-_RUN_ON_SCIPY: set = set()
+#: seconds spent in this process on scipy runs of each loop (:func:`powerbalance.compiled.warm.loop_key`)
+#: whose model was not compiled
+_SCIPY_SECONDS: dict = {}
+#: the expected cost of compiling a loop's model on this machine [s]: the last compilation measured in this
+#: process (``settings["build_seconds"]`` of a compiled run that compiled), 4 s before one
+_COMPILE_SECONDS = [4.0]
+#: a build that took longer than this compiled (loading a cached model takes ~0.03 s)
+_BUILD_COMPILED = 0.5
 #: loop keys the compiled engine refused in this process (a function numba cannot compile), with the reason:
 #: not tried again
 _REFUSED: dict = {}
@@ -51,10 +60,13 @@ class AutoSolver(Solver):
     ``x_bound``) selects ``scipy``; a driver not compiled on this machine
     selects ``scipy`` and starts its compilation in a background process; a
     loop whose compiled model is cached (run compiled before, in this or any
-    process) selects ``compiled``; a loop run before in this process (on
-    scipy, because its model was not compiled) selects ``compiled``, whose
-    first run compiles the model; a loop seen for the first time runs on
-    ``scipy``. A loop the compiled engine does not support (open loop,
+    process) selects ``compiled``; a loop whose model is not compiled runs on
+    ``scipy`` until its scipy runs in this process have taken as long as one
+    compilation of a model (measured: the last one in this process, 4 s before
+    one), and then on ``compiled``, whose first run compiles the model (the
+    rent-or-buy rule: for any number of runs of the loop, at most twice the
+    time of the better of compiling at once and never compiling). A loop the
+    compiled engine does not support (open loop,
     IV-LS+D, a function numba cannot compile) runs on scipy.
     ``settings["engine_requested"]`` is ``"auto"`` and
     ``settings["engine_reason"]`` says why.
@@ -105,13 +117,15 @@ class AutoSolver(Solver):
             return self.scipy, f"the compiled engine cannot run this loop: {_REFUSED[key]}"
         if warm.model_ready(key):
             return self.compiled, "the compiled driver is ready"
-        if key in _RUN_ON_SCIPY:
-            return self.compiled, ("the compiled driver is ready; this loop ran before in this process, so its "
-                                   "model is compiled now (once per model, then cached)")
-        _RUN_ON_SCIPY.add(key)
-        return self.scipy, ("this loop's compiled model is not compiled on this machine yet (a few seconds, "
-                            "once per model): this run is faster on scipy; the next run of this loop compiles "
-                            "it (or engine='fast' now)")
+        spent, cost = _SCIPY_SECONDS.get(key, 0.0), _COMPILE_SECONDS[0]
+        if spent >= cost:
+            return self.compiled, (f"the compiled driver is ready; this loop's scipy runs took {spent:.3g} s in this "
+                                   f"process, as long as compiling its model (~{cost:.2g} s, once per model, then "
+                                   "cached): compiled now")
+        _SCIPY_SECONDS.setdefault(key, 0.0)
+        return self.scipy, (f"this loop's compiled model is not compiled on this machine yet (~{cost:.2g} s, once "
+                            "per model): it runs on scipy until its scipy runs in this process have taken as long "
+                            f"({spent:.3g} s so far), then it is compiled (engine='fast' compiles it now)")
 
     def run(self, problem: Problem):
         """Run ``problem`` on the solver of :meth:`choose`; scipy if the compiled engine refuses the loop."""
@@ -122,15 +136,35 @@ class AutoSolver(Solver):
             from ..compiled.status import FastCompileError
 
             try:
-                return solver.run(replace(problem, settings=dict(problem.settings or {}, engine_requested="auto",
-                                                                 engine_reason=reason)))
+                result = solver.run(replace(problem, settings=dict(problem.settings or {}, engine_requested="auto",
+                                                                   engine_reason=reason)))
+                build = result.settings.get("build_seconds") or 0.0
+                if build > _BUILD_COMPILED:
+                    _COMPILE_SECONDS[0] = float(build)
+                return result
             except FastCompileError as exc:
                 if self._only is not None:
                     raise
                 solver, reason = self.scipy, f"the compiled engine cannot run this loop: {exc}"
                 _refused(problem, str(exc))
-        return solver.run(replace(problem, settings=dict(problem.settings or {}, engine="scipy",
-                                                         engine_requested="auto", engine_reason=reason)))
+        t0 = time.perf_counter()
+        result = solver.run(replace(problem, settings=dict(problem.settings or {}, engine="scipy",
+                                                           engine_requested="auto", engine_reason=reason)))
+        _count_scipy_time(problem, time.perf_counter() - t0)
+        return result
+
+
+def _count_scipy_time(problem: Problem, seconds: float) -> None:
+    """Add a scipy run's time to its loop's account, when the loop waits for its model to be compiled."""
+    from ..compiled import warm
+
+    try:
+        key = warm.loop_key(problem.plant, problem.regression, problem.estimator, problem.controller,
+                            problem.sources)
+    except (AttributeError, TypeError):
+        return
+    if key in _SCIPY_SECONDS:
+        _SCIPY_SECONDS[key] += seconds
 
 
 def _refused(problem: Problem, why: str) -> None:
