@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import sys
 
-__all__ = ["cache_wrapper_address", "direct_entry", "import_numba_lean"]
+__all__ = ["cache_compile_result", "cache_wrapper_address", "direct_entry", "import_numba_lean"]
 
 _BLAS = "scipy.linalg.cython_blas"
 #: the extension module loaded by :func:`import_numba_lean` (kept alive: it is the one scipy gets again later)
@@ -86,6 +86,30 @@ def cache_wrapper_address(disp, sig) -> bool:
     except Exception:  # numba internals moved: keep numba's own (slower) lookup
         return False
     disp.__wrapper_address__ = lambda: addr
+    return True
+
+
+def cache_compile_result(disp, sig) -> bool:
+    """Answer ``disp.get_compile_result(sig)`` from a cache; False (numba's own lookup kept) if numba moved it.
+
+    Why: a first-class function argument is unboxed at every call of the receiving function with
+    ``numba.experimental.function_type._get_jit_address(disp, sig)``, which ignores ``__wrapper_address__``
+    and asks the dispatcher for its compile result (typing the signature's return type again: measured
+    ~10 us of the ~18 us it costs a run of the compiled engine). The result for ``sig`` cannot change once
+    compiled (an explicit signature, never recompiled); every other signature goes to numba's method.
+    """
+    try:
+        cres = disp.get_compile_result(sig)
+        lookup = disp.get_compile_result
+        if getattr(cres, "fndesc", None) is None or getattr(cres, "library", None) is None:
+            return False
+    except Exception:  # numba internals moved: keep numba's own lookup
+        return False
+
+    def get_compile_result(other):
+        return cres if other == sig else lookup(other)
+
+    disp.get_compile_result = get_compile_result
     return True
 
 

@@ -287,12 +287,17 @@ class ClosedLoop:
                 raise ValueError(f"{SIGNAL_LABELS[key]}: expected finite values at t = 0, got {np.asarray(val)!r}")
         return np.concatenate([x0, z0, e0, xc0])
 
-    def start(self, x0) -> np.ndarray:
+    def start(self, x0, *, check_field: bool = True) -> np.ndarray:
         """:meth:`initial_state` and one evaluation of :meth:`rhs` at t = 0; a bad shape or a non-finite
-        signal there is a ``ValueError`` naming it (both engines call this before integrating)."""
+        signal there is a ``ValueError`` naming it (both engines call this before integrating).
+
+        ``check_field=False`` leaves out the evaluation of :meth:`rhs` (the compiled engine checks the field
+        of a loop it compiled before itself, and calls this again with the check where that finds it
+        non-finite)."""
         try:
             s0 = self.initial_state(x0)
-            self.rhs(0.0, s0)
+            if check_field:
+                self.rhs(0.0, s0)
         except _LoopShapeError as exc:
             raise ValueError(str(exc)) from None
         except _NonFiniteSignal as exc:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 
@@ -43,7 +44,7 @@ from .layout import (
     Tableau,
 )
 from .model import _assembly_maps, _generate
-from .status import _MESSAGES, _NONFINITE, FastCompileError
+from .status import _MESSAGES, _NONFINITE, _START_NONFINITE, FastCompileError
 from .tableaus import _METHODS, _RADAU_A, _RADAU_C, _RADAU_DD, _RADAU_U1
 
 _DRIVER_CACHE: dict = {}
@@ -143,35 +144,42 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         an estimator / regression type is not supported.
     """
     reject_unknown("simulate_fast", kwargs)
-    t_final = positive_scalar("t_final", t_final)
+    t_final = _positive("t_final", t_final)
     fs, field = _scheme(estimator, scheme)
     gd = fs != 0
     rtol_default = {0: 3e-8 if field is not None else 3e-7, 1: 3e-7, 2: 1.5e-7, 3: 3e-7}[fs]
-    rtol = tolerance_arg("rtol", rtol_default if rtol is None else rtol)
-    atol = tolerance_arg("atol", rtol_default * 1e-2 if atol is None else atol)
-    first_step = positive_scalar("first_step", first_step)
-    max_step = max_step_arg(max_step)
-    min_step = nonnegative_scalar("min_step", min_step)
-    corr_tol = positive_scalar("corr_tol", corr_tol)
+    rtol = _positive("rtol", rtol_default if rtol is None else rtol, tolerance_arg)
+    atol = _positive("atol", rtol_default * 1e-2 if atol is None else atol, tolerance_arg)
+    first_step = _positive("first_step", first_step)
+    max_step = math.inf if type(max_step) is float and max_step == math.inf else max_step_arg(max_step)
+    min_step = (min_step if type(min_step) is float and 0.0 <= min_step < math.inf
+                else nonnegative_scalar("min_step", min_step))
+    corr_tol = _positive("corr_tol", corr_tol)
     if dt is not None:
         dt = positive_scalar("dt", dt)
-    max_steps = integer_arg("max_steps", max_steps, 1)
+    max_steps = max_steps if type(max_steps) is int and max_steps >= 1 else integer_arg("max_steps", max_steps, 1)
     if not isinstance(method, str) or method not in _METHODS:
         raise ValueError(f"method: expected one of {sorted(_METHODS)}, got {method!r}")
     tab = _METHODS[method]
-    t_eval = np.ascontiguousarray(output_times(t_eval, n_points, t_final, from_zero=True))
+    t_eval = _output_grid(t_eval, n_points, t_final)
     if not isinstance(controller, (CertaintyEquivalentController, DynamicController)):
         raise FastCompileError(f"engine='fast': controller: an input of type {type(controller).__name__} (open "
                                "loop) is not implemented in the compiled loop; use engine='scipy'")
     proj = _projection(estimator)
     loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources)
-    s0 = loop.start(x0)
     e0 = estimator.state
     est0 = estimator.output(e0).copy()
+    key = _build_key(plant, regression, estimator, controller, sources, est0, gd, field, fs,
+                     0 if proj is None else proj.size)
+    # The field at t = 0 is checked in Python (naming a bad signal) before a model is compiled; for a model
+    # compiled already the run checks it (Opts.check_start) and the Python check runs only if the run stops at
+    # t = 0 (:func:`_run`), giving the same errors for ~0.1 ms less a call.
+    checked = key not in _DRIVER_CACHE
+    s0 = loop.start(x0, check_field=checked)
 
     t_build = time.perf_counter()
-    funcs, L, info = _build(plant, regression, estimator, controller, sources, est0, s0[:plant.n], loop.theta, gd,
-                            field, fs, 0 if proj is None else proj.size)
+    funcs, L, info = _build(key, plant, regression, estimator, controller, sources, est0, s0[:plant.n], loop.theta,
+                            gd, field, fs, 0 if proj is None else proj.size)
     t_build = time.perf_counter() - t_build
     y0, b0, P, z_size = _initial_state(loop, sources, s0, e0, est0, L, info, field, fs, proj)
     dims = Dims(n=L.n, nz=L.nz, ne=L.ne, nb=L.nb, p=L.p, q=L.q, m=L.m, my=L.my, q_used=L.q_used, nch=L.nch,
@@ -181,22 +189,14 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     opts = Opts(gam=float(tab.gamma), rtol=float(rtol), atol=float(atol), h_first=float(first_step),
                 h_max=float(min(max_step, t_final)), h_min=float(min_step), dt_fixed=0.0 if dt is None else float(dt),
                 corr_tol=float(corr_tol), U1=float(_RADAU_U1), expo=1.0 / (tab.order_err + 1),
-                autonomous=bool(info["autonomous"]), n_pred_max=_PREDICTOR_POINTS)
+                autonomous=bool(info["autonomous"]), n_pred_max=_PREDICTOR_POINTS, check_start=not checked)
     N = t_eval.size
     out = Outputs(t_eval=t_eval, t=np.zeros(N), x=np.zeros((N, L.n)), u=np.zeros((N, L.m)),
                   est=np.zeros((N, est0.size if gd else L.ne)), thu=np.zeros((N, L.q_used)), delta=np.zeros(N),
                   y=np.zeros((N, L.my)), om=np.zeros((N, L.p * L.my)), counters=np.zeros(8, dtype=np.int64),
                   fstate=np.zeros(3 + y0.size))     # t, h_min and h_max used, the last accepted smooth state
     t_run = time.perf_counter()
-    error = None
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)  # first-class functions, see _driver
-            _driver()(y0, b0, P, np.zeros(L.nW), dims, opts, _tableau(tab), out, funcs["model"], L.ch_src)
-        status = int(out.counters[STATUS])
-    except (ArithmeticError, ValueError) as exc:  # e.g. ZeroDivisionError raised in a user function
-        error = exc
-        status = _NONFINITE
+    status, error = _run(loop, x0, (y0, b0, P, L.nW, dims, opts, _tableau(tab), out, funcs["model"], L.ch_src))
     t_run = time.perf_counter() - t_run
     sl, status, message, nonfinite = _outcome(out, status, error, loop, estimator, gd, z_size, min_step, max_steps)
     n, n_c = plant.n, loop.nc
@@ -220,6 +220,57 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         status=status, message=message, nfev=int(c[NFEV]), njev=int(c[NJEV]), nlu=int(c[NLU]),
         nsteps=int(c[NSTEPS]), engine="fast", settings=settings, nonfinite=nonfinite,
         xc=sl["x"][:, n:].copy() if n_c else None)
+
+
+def _positive(name, value, check=positive_scalar):
+    """``check(name, value)`` (a finite value > 0 as a float), at once for a plain finite float > 0."""
+    if type(value) is float and 0.0 < value < math.inf:
+        return value
+    return check(name, value)
+
+
+_GRIDS: dict = {}       # (t_final, n_points) -> the default output grid (never written: read by the loop only)
+
+
+def _output_grid(t_eval, n_points, t_final):
+    """:func:`.._validation.output_times` from 0, C-contiguous; the default grid of ``n_points`` built once."""
+    if t_eval is not None or type(n_points) is not int or n_points < 2:
+        return np.ascontiguousarray(output_times(t_eval, n_points, t_final, from_zero=True))
+    grid = _GRIDS.get((t_final, n_points))
+    if grid is None:
+        if len(_GRIDS) > 64:
+            _GRIDS.clear()
+        grid = _GRIDS[(t_final, n_points)] = np.linspace(0.0, t_final, n_points)
+    return grid
+
+
+def _run(loop, x0, args):
+    """Run the compiled loop on ``args`` (those of :func:`.driver._driver`'s ``run``, ``W`` by its size);
+    ``(status, error)``, ``error`` an arithmetic or value error raised inside (status ``_NONFINITE``).
+
+    With ``opts.check_start`` (the Python check of the field at t = 0 was skipped, see :func:`simulate_fast`),
+    a run that stops before its first step runs that check (``ClosedLoop.start``), which raises the error
+    naming the signal; a run that the start check stopped but Python finds finite runs again without it.
+    """
+    y0, b0, P, nW, dims, opts, tab, out, model, ch_src = args
+    error = None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)  # first-class functions, see _driver
+            _driver()(y0, b0, P, np.zeros(nW), dims, opts, tab, out, model, ch_src)
+        status = int(out.counters[STATUS])
+    except (ArithmeticError, ValueError) as exc:  # e.g. ZeroDivisionError raised in a user function
+        error = exc
+        status = _NONFINITE
+    except Exception:
+        if opts.check_start and out.counters[NSTEPS] == 0:
+            loop.start(x0)
+        raise
+    if opts.check_start and out.counters[NSTEPS] == 0 and (status < 0 or error is not None):
+        loop.start(x0)
+        if status == _START_NONFINITE:
+            return _run(loop, x0, args[:5] + (opts._replace(check_start=False),) + args[6:])
+    return status, error
 
 
 def _scheme(estimator, scheme):
@@ -320,7 +371,7 @@ def _outcome(out, status, error, loop, estimator, gd, nz, min_step, max_steps):
         message = _MESSAGES[status].format(t=out.fstate[0], hmin=min_step, max_steps=max_steps)
     rows = ("x", "u", "est", "thu", "y", "om")
     sl = {key: getattr(out, key)[:k] for key in rows + ("t", "delta")}
-    if not all(np.isfinite(sl[key]).all() for key in rows + ("delta",)):
+    if not _all_finite([sl[key] for key in rows + ("delta",)]):
         finite = np.isfinite(sl["delta"])
         for key in rows:
             finite &= np.all(np.isfinite(sl[key]), axis=1)
@@ -332,6 +383,15 @@ def _outcome(out, status, error, loop, estimator, gd, nz, min_step, max_steps):
             nonfinite = dict(signal="state or estimate", t=float(sl["t"][-1]) if k else 0.0,
                              t_last_step=float(sl["t"][-1]) if k else 0.0)
     return sl, status, message, nonfinite
+
+
+def _all_finite(arrays) -> bool:
+    """Whether every value of ``arrays`` is finite: one sum for all (a finite sum has no NaN or inf among its
+    terms; a sum of finite values that overflows is checked element by element)."""
+    total = 0.0
+    for arr in arrays:
+        total += float(arr.sum())
+    return math.isfinite(total) or all(np.isfinite(arr).all() for arr in arrays)
 
 
 _UNKNOWN = "state or estimate (or the regression signals Y, Omega)"
@@ -401,15 +461,21 @@ def _regression_key(regression):
     return ("other", id(regression))
 
 
-def _build(plant, regression, estimator, controller, sources, est0, x0, theta, gd, field=None, fs=None, n_proj=0):
-    """Generated and compiled model code, cached on the identity of the user's functions and the structure."""
+def _build_key(plant, regression, estimator, controller, sources, est0, gd, field=None, fs=None, n_proj=0):
+    """The key of a loop's model in ``_DRIVER_CACHE``: the identity of the user's functions and the structure."""
     G = estimator.G if gd or field is not None else None
     kernels = None if field is None else (field.field, field.mix, field.params.size, field.n1, field.first_step)
     src_key = sources if callable(sources) else ("const", None if sources is None else np.size(sources))
-    key = (plant.f, plant.g, plant.h, plant.j, plant.n, plant.m, plant.n_p, plant.q, controller_key(controller),
-           src_key, _regression_key(regression), regression.filter.order,
-           regression.n_low, regression.n_high, regression.p, regression.m, G, gd, est0.size, estimator.p, kernels, fs,
-           n_proj)
+    return (plant.f, plant.g, plant.h, plant.j, plant.n, plant.m, plant.n_p, plant.q, controller_key(controller),
+            src_key, _regression_key(regression), regression.filter.order,
+            regression.n_low, regression.n_high, regression.p, regression.m, G, gd, est0.size, estimator.p, kernels,
+            fs, n_proj)
+
+
+def _build(key, plant, regression, estimator, controller, sources, est0, x0, theta, gd, field=None, fs=None,
+           n_proj=0):
+    """Generated and compiled model code, cached on ``key`` (:func:`_build_key`)."""
+    G = estimator.G if gd or field is not None else None
     hit = _DRIVER_CACHE.get(key)
     if hit is None:
         Om_map, Y_map = _assembly_maps(regression)

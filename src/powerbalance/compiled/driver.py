@@ -14,9 +14,9 @@ from . import warm as _warm
 from .first_stage import _delta_calY, _first_stage_step
 from .jit import _FASTMATH, _hot, _inline
 from .kernels import _dense, _dense_prepare, _lagrange_first, _newton_eval
-from .layout import KOUT, NCORR, NFEV, NJEV, NLU, NREJ, NSTEPS, STATUS, work_arrays
+from .layout import KOUT, NCORR, NFEV, NJEV, NLU, NREJ, NSTEPS, STATUS, give_back_work_arrays, take_work_arrays
 from .rosenbrock import _err_norm, _iteration_matrix, _jacobian, _ros_pass
-from .status import _MAX_STEPS, _NONFINITE, _SINGULAR, _STEP_TOO_SMALL
+from .status import _MAX_STEPS, _NONFINITE, _SINGULAR, _START_NONFINITE, _STEP_TOO_SMALL
 
 
 # The pieces of the loop below are inlined into it at numba IR level (``_inline``): as separate functions each
@@ -40,17 +40,21 @@ def _write_row(k, t, y, u, thu, dims, out):
 
 
 @_hot
-def _write_outputs(model, gd, t, h, t_new, k_out, n_hist, P, W, dims, tab, ws, cpl, hist, out):
-    """Outputs in ``(t, t_new]``: continuous extension of ``a``, Hermite signals, collocation polynomial of ``b``;
-    returns the next output index."""
+def _write_outputs(model, t, h, t_new, k_out, n_hist, P, W, dims, H, blk, ends, cpl, hist, out):
+    """Outputs in ``(t, t_new]``: continuous extension of ``a`` (dense-output matrix ``H`` of the tableau),
+    Hermite signals, collocation polynomial of ``b``; returns the next output index.
+
+    Receives only the groups it reads (not the whole tableau nor the linear algebra's work): every array
+    passed is copied into the call's arguments at each step (measured: a call passing ~60 arrays cost
+    ~0.5 us)."""
+    gd = dims.fs != 0
     my, p = dims.my, dims.p
-    blk, ends = ws.blk, ws.ends
     Ys, sgbuf, Ft = blk.Ys, hist.sgbuf, blk.Ft
     t_eval = out.t_eval
     na = blk.a.shape[0]
     nsg = my + p * my
     N = t_eval.shape[0]
-    nk = tab.H.shape[0]
+    nk = H.shape[0]
     prepared = False
     tol = 1e-12 * max(1.0, abs(t_new))
     while k_out < N and t_eval[k_out] <= t_new + tol:
@@ -68,7 +72,7 @@ def _write_outputs(model, gd, t, h, t_new, k_out, n_hist, P, W, dims, tab, ws, c
                 out.delta[k_out] = Ft[0]
         else:
             if not prepared:
-                _dense_prepare(tab.H, blk.U, na, ends.Kd)
+                _dense_prepare(H, blk.U, na, ends.Kd)
                 prepared = True
             _dense(nk, ends.Kd, blk.a, blk.a1, blk.F0, blk.F1, h, (to - t) / h, na, Ys)
             model(5, to, Ys, P, W, W, W)
@@ -117,6 +121,22 @@ def _start(t, model, P, W, dims, blk, ends, cpl, hist, col, out):
         out.om[0, i] = W[dims.o_Y + my + i]
     _write_row(0, t, blk.a, W[dims.o_u:], W[dims.o_thu:], dims, out)
     out.delta[0] = cpl.bd[0]
+
+
+@_inline
+def _start_finite(W, dims, blk, cpl):
+    """Whether the signals at the start (``u``, ports, outputs, plant field, every filter input, ``theta_used``,
+    ``Y``, ``Omega`` in ``W``), the field ``blk.F0`` and ``(Delta, calY)`` are finite (``Opts.check_start``)."""
+    for i in range(dims.o_Om + dims.p * dims.my):
+        if not np.isfinite(W[i]):
+            return False
+    for i in range(blk.F0.shape[0]):
+        if not np.isfinite(blk.F0[i]):
+            return False
+    for i in range(cpl.bd.shape[0]):
+        if not np.isfinite(cpl.bd[i]):
+            return False
+    return True
 
 
 @_inline
@@ -269,6 +289,10 @@ def _loop(P, W, dims, opts, tab, out, model, ws, fw):
     cnt[NFEV] = 1
     k_out = np.int64(1)           # not the literal 1 (see n_hist)
     cnt[KOUT] = 1
+    if opts.check_start and not _start_finite(W, dims, blk, cpl):
+        cnt[STATUS] = _START_NONFINITE
+        _finish(t, hmin_used, hmax_used, blk, out)
+        return _START_NONFINITE
     h = dt_fixed if dt_fixed > 0.0 else opts.h_first
     h_lu = -1.0
     jac_valid = False
@@ -320,7 +344,8 @@ def _loop(P, W, dims, opts, tab, out, model, ws, fw):
         t_new = t + h_try if not landing else t_end
         if gd:
             n_pred = _accept_first_stage(n_pred, opts.n_pred_max, dims, cpl, col)
-        k_out = _write_outputs(model, gd, t, h_try, t_new, k_out, n_hist, P, W, dims, tab, ws, cpl, hist, out)
+        k_out = _write_outputs(model, t, h_try, t_new, k_out, n_hist, P, W, dims, tab.H, blk, ends, cpl, hist,
+                               out)
         cnt[KOUT] = k_out
         _advance(gd, dims, blk, ends, hist, col)
         if gd:
@@ -359,29 +384,32 @@ ENV_CHECK_TYPES = "POWERBALANCE_CHECK_DRIVER_TYPES"
 
 
 def _driver():
-    """The compiled driver ``run(y0, b0, P, W, dims, opts, tab, out, model, ch_src)``: allocates the work
-    arrays (:func:`.layout.work_arrays`) and calls :func:`_loop`, compiled (or loaded from numba's cache) on
-    first use, with the signature of these named tuples. The first call goes through numba's dispatcher,
-    which checks the arguments against that signature; later calls through its direct entry
-    (:func:`powerbalance._numba_compat.direct_entry`: the argument types are fixed by the code that builds
-    them, and the dispatcher's typing of ~80 arrays in named tuples cost ~50 us a run)."""
+    """The compiled driver ``run(y0, b0, P, W, dims, opts, tab, out, model, ch_src)``: takes the work arrays
+    (:func:`.layout.take_work_arrays`: allocated, or an earlier run's reset) and calls :func:`_loop`, compiled
+    (or loaded from numba's cache) on first use, with the signature of these named tuples. The first call goes
+    through numba's dispatcher, which checks the arguments against that signature; later calls through its
+    direct entry (:func:`powerbalance._numba_compat.direct_entry`: the argument types are fixed by the code
+    that builds them, and the dispatcher's typing of ~80 arrays in named tuples cost ~50 us a run)."""
     def run(y0, b0, P, W, dims, opts, tab, out, model, ch_src):
-        ws, fw = work_arrays(y0, b0, P, dims, opts, tab, ch_src)
+        key, smooth, first = take_work_arrays(y0, b0, P, dims, opts, tab, ch_src)
         if len(_LOOP_DISPATCHER) == 2 and not os.environ.get(ENV_CHECK_TYPES):
-            return _LOOP_DISPATCHER[1](P, W, dims, opts, tab, out, model, ws, fw)
+            status = _LOOP_DISPATCHER[1](P, W, dims, opts, tab, out, model, smooth, first)
+            give_back_work_arrays(key, smooth, first)    # not after an exception: the next run allocates its own
+            return status
         if not _LOOP_DISPATCHER:
             v1 = types.float64[::1]
             sig = types.int64(v1, v1, typeof(dims), typeof(opts), typeof(tab), typeof(out), _model_type(),
-                              typeof(ws), typeof(fw))
+                              typeof(smooth), typeof(first))
             with warnings.catch_warnings():
                 # numba flags first-class function types as experimental; they are what lets the driver be cached
                 warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
                 _LOOP_DISPATCHER.append(njit(sig, cache=True, error_model="numpy", fastmath=_FASTMATH,
                                              _nrt=False)(_loop))
-        status = _LOOP_DISPATCHER[0](P, W, dims, opts, tab, out, model, ws, fw)
+        status = _LOOP_DISPATCHER[0](P, W, dims, opts, tab, out, model, smooth, first)
         if len(_LOOP_DISPATCHER) == 1:
             _LOOP_DISPATCHER.append(direct_entry(_LOOP_DISPATCHER[0]))
         if not _warm._LOADED:
             _warm.mark_driver_ready(_LOOP_DISPATCHER[0])
+        give_back_work_arrays(key, smooth, first)
         return status
     return run

@@ -243,9 +243,13 @@ def _radau5_error(h, g0, DD, U1, col, rw):
     return True
 
 
-@_hot
+@_inline
 def _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, col, rw):
     """Radau IIA step of the first stage with ``(Y, Omega)`` interpolated (Hermite) from the signal history.
+
+    Inlined into the loop (IR level): as a compiled function of its own, the ~55 arrays it receives were copied
+    into its arguments at every trial step (measured ~0.55 us a call, 0.28 ms of a 2.9 ms LS+D run on the
+    circuit), for no measurable change of the driver's first compile.
 
     ``hist.hist_*[2]`` holds the end of the step. Fills the collocation polynomial
     ``(cts, cvals)`` and ``(Delta, calY)`` at its nodes (``cdc``, the start ``bd``

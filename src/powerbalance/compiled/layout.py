@@ -62,6 +62,7 @@ class Opts(NamedTuple):
     expo: float         # step-size exponent 1 / (order of the error estimate + 1)
     autonomous: bool    # the model does not depend on t
     n_pred_max: int     # points of the first-stage predictor
+    check_start: bool = False   # stop with status _START_NONFINITE when a signal at t = 0 is non-finite
 
 
 class Tableau(NamedTuple):
@@ -261,3 +262,52 @@ def work_arrays(y0, b0, P, dims: Dims, opts: Opts, tab: Tableau, ch_src) -> tupl
                         nodebuf=e(4 * p * my + 4 * my), fsout=e(4 * nb1)),
         rw=radau_work(p, my))
     return smooth, first
+
+
+#: work arrays of finished runs, by :func:`_work_key` (taken out while a run uses them, so two threads never share)
+_WORK_CACHE: dict = {}
+_WORK_CACHE_MAX = 16
+
+
+def _work_key(dims: Dims, opts: Opts, tab: Tableau, ch_src) -> tuple:
+    return dims, opts.n_pred_max, tab.m.shape[0], tab.H.shape[0], np.asarray(ch_src, dtype=np.int64).tobytes()
+
+
+def take_work_arrays(y0, b0, P, dims: Dims, opts: Opts, tab: Tableau, ch_src):
+    """``(key, smooth, first)``: :func:`work_arrays`, or those of an earlier run of the same layout (given back by
+    :func:`give_back_work_arrays`) set to the state :func:`work_arrays` makes: measured ~25 us less a run.
+
+    What :func:`work_arrays` zeroes is zeroed again and the start (``a``, ``b``, ``theta_g0``) copied in; the
+    arrays it leaves uninitialised the loop writes before it reads. The outputs are never among them.
+    """
+    key = _work_key(dims, opts, tab, ch_src)
+    hit = _WORK_CACHE.pop(key, None)
+    if hit is None:
+        return (key, *work_arrays(y0, b0, P, dims, opts, tab, ch_src))
+    smooth, first = hit
+    smooth.blk.a[:] = y0
+    smooth.lin.J.fill(0.0)
+    smooth.lin.Jz.fill(0.0)
+    for arr in first.cpl:
+        arr.fill(0.0)
+    hist, col = first.hist, first.col
+    hist.hist_t.fill(0.0)
+    hist.hist_v.fill(0.0)
+    hist.hist_d.fill(0.0)
+    col.b[:] = b0
+    p = dims.p
+    if dims.fs in (1, 3):
+        o = dims.o_est + 2 + dims.q * p
+        col.theta_g0[:] = P[o:o + p]
+    else:
+        col.theta_g0.fill(0.0)
+    for arr in (col.cvals, col.Om0, col.Y0, col.Om_nodes, col.Y_nodes, col.Bst, col.err_b):
+        arr.fill(0.0)
+    return key, smooth, first
+
+
+def give_back_work_arrays(key, smooth: Smooth, first: FirstStage) -> None:
+    """Keep a finished run's work arrays for the next run of the same layout (:func:`take_work_arrays`)."""
+    if len(_WORK_CACHE) >= _WORK_CACHE_MAX:
+        _WORK_CACHE.clear()
+    _WORK_CACHE[key] = (smooth, first)

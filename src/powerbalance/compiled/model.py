@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._numba_compat import cache_wrapper_address
+from .._numba_compat import cache_compile_result, cache_wrapper_address
 from ..estimators import _fields
 from ..estimators import _kernels as K
 from ..model import Plant
@@ -253,6 +253,7 @@ def _generate(plant, regression, controller, sources, est0, x0, theta, gd, G_dis
                                            "signals", "signals_rate", "est_rows", "first_stage", "delta_at"),
                             signatures={"model": model_t.signature})
     cache_wrapper_address(funcs["model"], model_t.signature)
+    cache_compile_result(funcs["model"], model_t.signature)     # unboxed at every run (_numba_compat)
     info = dict(zero_channels=zero, E0=E0, source=src, th_used0=ctl.th_used0, n_c=ctl.n_c,
                 autonomous=ctl.time_invariant(sources if callable(sources) and plant.n_sources else None))
     return funcs, L, info

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 # status codes written by the compiled loop
 _OK, _NONFINITE, _STEP_TOO_SMALL, _KERNEL_INPUT, _SINGULAR, _MAX_STEPS = 0, -1, -2, -3, -4, -5
+#: internal: a signal or the field at t = 0 is non-finite (``Opts.check_start``); never a result's status: the
+#: caller names the signal with the Python check of ``ClosedLoop.start`` (or runs again without the check)
+_START_NONFINITE = -6
 _MESSAGES = {
     _OK: "The solver successfully reached the end of the integration interval.",
     _NONFINITE: "stopped: non-finite state or estimate (NaN or inf) at t = {t:.6g}; outputs end at the last finite point",

@@ -138,12 +138,14 @@ class MixingEstimator(AbstractEstimator):
         q = theta0.size
         if q == 0:
             raise ValueError("theta0: expected at least one parameter, got an empty vector")
-        p_G = np.atleast_1d(call_checked("G", G, (theta0.copy(),), None)).size
+        G0 = call_checked("G", G, (theta0.copy(),), None)
+        p_G = np.atleast_1d(G0).size
         if p is not None and p != p_G:
             raise ValueError(f"{p_name}, G: G(theta0) returns {p_G} value(s) but {p_name} has {p}; expected a "
                              f"{p_name} of shape ({p_G},) or a G returning shape ({p},)")
         p = p_G
-        call_checked("G", G, (theta0.copy(),), (p,))
+        if G0.shape != (p,) and not (G0.ndim == 0 and p == 1):
+            call_checked("G", G, (theta0.copy(),), (p,))        # raises the shape error
         if p < q:
             raise ValueError(f"{p_name}: A3 needs p >= q = {q}, got p = {p}")
         T_arr = real_array("T", T)
