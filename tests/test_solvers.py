@@ -171,3 +171,16 @@ def test_auto_sends_what_the_compiled_engine_cannot_run_to_scipy_without_trying(
     solver, why = AutoSolver().choose(noisy)
     assert isinstance(solver, ScipySolver) and why == "option 'x_bound' is the scipy engine's"
     assert CompiledSolver().refusal(noisy) == "x_bound: options of the scipy solver only"
+
+
+def test_the_same_engine_options_give_the_same_solver_object_and_bad_ones_still_fail():
+    from powerbalance.solvers import solver_for
+
+    assert solver_for("scipy", rtol=1e-8) is solver_for("scipy", rtol=1e-8)
+    assert solver_for("scipy", rtol=1e-8) is not solver_for("scipy", rtol=1e-7)
+    assert solver_for("auto") is solver_for("auto") and isinstance(solver_for("auto"), AutoSolver)
+    assert solver_for("scipy", max_nfev=1) != solver_for("scipy", max_nfev=2)
+    with pytest.raises(TypeError, match="max_nfev"):
+        solver_for("scipy", max_nfev=True)          # True == 1, but not an integer: the memo keys on the type
+    with pytest.raises(ValueError, match="rtol"):
+        solver_for("scipy", rtol=np.array([1e-8, 1e-9]))   # unhashable: checked (and refused) without the memo

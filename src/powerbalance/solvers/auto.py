@@ -178,15 +178,38 @@ def _refused(problem: Problem, why: str) -> None:
         pass
 
 
+#: solvers made by solver_for, by their options (a solver holds no run state: one object serves every call)
+_MADE: dict = {}
+_MADE_MAX = 64
+
+
 def solver_for(engine: str | None, *, method=None, rtol=None, atol=None, max_step=np.inf,
                allow_explicit: bool = False, max_nfev: int = MAX_NFEV, **fast_options) -> Solver:
     """The solver of ``simulate(engine=..., <options>)``: the engine's name and its options as keywords.
 
     ``engine`` None: :func:`default_engine`. Under ``"auto"`` an option of one
     solver only (``method`` of that solver, :data:`FAST_OPTIONS`, :data:`SCIPY_OPTIONS`)
-    selects it; ``rtol``, ``atol`` and ``max_step`` go to whichever runs.
+    selects it; ``rtol``, ``atol`` and ``max_step`` go to whichever runs. The
+    same options give the same object (made and checked once: ~0.15 ms a call otherwise).
     """
     engine = default_engine() if engine is None else engine
+    options = dict(method=method, rtol=rtol, atol=atol, max_step=max_step, allow_explicit=allow_explicit,
+                   max_nfev=max_nfev, **fast_options)
+    try:
+        key = (engine, *((k, type(v).__name__, v) for k, v in sorted(options.items())))
+        made = _MADE.get(key)
+    except TypeError:                        # an unhashable option: made (and refused or not) every time
+        return _make_solver(engine, **options)
+    if made is None:
+        made = _make_solver(engine, **options)
+        if len(_MADE) >= _MADE_MAX:
+            _MADE.clear()
+        _MADE[key] = made
+    return made
+
+
+def _make_solver(engine, *, method, rtol, atol, max_step, allow_explicit, max_nfev, **fast_options) -> Solver:
+    """:func:`solver_for` without the memo."""
     if not isinstance(engine, str) or engine not in ENGINES:
         raise ValueError(f"engine: expected 'auto', 'scipy' or 'fast', got {engine!r}"
                          + (f" (from the environment variable {ENV_ENGINE})" if engine == os.environ.get(ENV_ENGINE)

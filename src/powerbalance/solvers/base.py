@@ -71,7 +71,7 @@ class Solver(abc.ABC):
     :class:`~powerbalance.solvers.AutoSolver` (the default: the one that is
     fastest end to end for the call). Options are checked when the solver is
     made, so a bad option fails before anything runs; a solver holds no state
-    of a run and can be reused and shared.
+    of a run and can be reused and shared (its options are fixed when it is made).
     """
 
     #: the engine's name in ``result.settings["engine"]``
@@ -90,8 +90,11 @@ class Solver(abc.ABC):
         """Integrate ``problem``; returns a :class:`~powerbalance.results.SimulationResult` (no stall report)."""
 
     def __repr__(self) -> str:
-        opts = ", ".join(f"{k}={v!r}" for k, v in self.options().items())
-        return f"{type(self).__name__}({opts})"
+        text = self.__dict__.get("_repr")
+        if text is None:                # options are fixed when the solver is made
+            opts = ", ".join(f"{k}={v!r}" for k, v in self.options().items())
+            text = self.__dict__["_repr"] = f"{type(self).__name__}({opts})"
+        return text
 
     def __eq__(self, other) -> bool:
         return type(other) is type(self) and other.options() == self.options()
