@@ -83,7 +83,7 @@ def real_array(name: str, value) -> np.ndarray:
 def finite_array(name: str, value, dtype=float) -> np.ndarray:
     """Return ``value`` as a float array, rejecting text, bools, complex values, NaN and inf."""
     arr = real_array(name, value)
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         bad = np.argwhere(~np.isfinite(arr))
         where = "" if arr.ndim == 0 else f" at index {tuple(int(i) for i in bad[0])}"
         raise ValueError(f"{name}: expected finite values, got {arr.ravel()[~np.isfinite(arr.ravel())][0]!r}{where} "
@@ -143,7 +143,7 @@ def positive_definite(name: str, value, size: int) -> np.ndarray:
     if arr.ndim == 0 and size == 1:
         arr = arr.reshape(1, 1)
     arr = as_matrix(name, arr, (size, size))
-    if not np.allclose(arr, arr.T, rtol=1e-12, atol=1e-12):
+    if not (arr == arr.T).all() and not np.allclose(arr, arr.T, rtol=1e-12, atol=1e-12):   # exact: no allclose
         raise ValueError(f"{name}: expected a symmetric positive definite ({size}, {size}) matrix, got a non-symmetric one")
     eig = np.linalg.eigvalsh(arr)
     if eig[0] <= 0.0:
