@@ -47,20 +47,13 @@ def test_engine_functions_are_short_and_take_few_parameters():
     assert not long_ and not wide, long_ + wide
 
 
-def test_work_arrays_follow_the_named_layout():
+def test_work_arrays_follow_the_named_layout(small_layout):
     """The driver's work arrays are sized from the named fields alone (a field renamed or dropped fails here)."""
-    dims = layout.Dims(n=2, nz=6, ne=2, nb=12, p=3, q=2, m=1, my=1, q_used=2, nch=3, r=2, max_steps=10, o_u=0,
-                       o_thu=1, o_Y=3, o_Om=4, o_v=7, nv=3, o_est=10, o_A=4, fs=1, o_out=0)
-    opts = layout.Opts(gam=0.2, rtol=1e-7, atol=1e-9, h_first=1e-5, h_max=1.0, h_min=1e-12, dt_fixed=0.0,
-                       corr_tol=0.3, U1=3.6, expo=0.2, autonomous=True, n_pred_max=4)
-    s = 6
-    tab = layout.Tableau(a=np.zeros((s, s)), C=np.zeros((s, s)), m=np.zeros(s), e=np.zeros(s), c=np.zeros(s),
-                         d=np.zeros(s), H=np.zeros((3, s)), radau_c=np.zeros(3), radau_a=np.zeros((3, 3)),
-                         radau_dd=np.zeros(3))
+    dims, opts, tab = small_layout
     P = np.arange(40.0)
     ws, fw = layout.work_arrays(np.ones(10), np.ones(12), P, dims, opts, tab, np.array([0, 1, 2]))
     na = dims.n + dims.nz + dims.ne
-    assert ws.blk.a.shape == (na,) and ws.blk.U.shape == (s, na) and ws.lin.J.shape == (na, dims.n + dims.ne + 1)
+    assert ws.blk.a.shape == (na,) and ws.blk.U.shape == (tab.m.size, na) and ws.lin.J.shape == (na, dims.n + dims.ne + 1)
     assert ws.lin.core.tolist() == [0, 1, 8, 9]
     assert fw.col.theta_g0.tolist() == P[dims.o_est + 2 + dims.q * dims.p:][:dims.p].tolist()
     assert fw.cpl.pts_all.shape == (opts.n_pred_max + 3,)

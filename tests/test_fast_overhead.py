@@ -121,15 +121,8 @@ def test_repeated_runs_are_identical_and_do_not_share_outputs(compiled):
     assert a.nsteps == b.nsteps == d.nsteps and a.nfev == b.nfev == d.nfev
 
 
-def test_work_arrays_are_reset_to_a_fresh_allocation():
-    dims = layout.Dims(n=2, nz=6, ne=2, nb=12, p=3, q=2, m=1, my=1, q_used=2, nch=3, r=2, max_steps=10, o_u=0,
-                       o_thu=1, o_Y=3, o_Om=4, o_v=7, nv=3, o_est=10, o_A=4, fs=1, o_out=0)
-    opts = layout.Opts(gam=0.2, rtol=1e-7, atol=1e-9, h_first=1e-5, h_max=1.0, h_min=1e-12, dt_fixed=0.0,
-                       corr_tol=0.3, U1=3.6, expo=0.2, autonomous=True, n_pred_max=4)
-    s = 6
-    tab = layout.Tableau(a=np.zeros((s, s)), C=np.zeros((s, s)), m=np.zeros(s), e=np.zeros(s), c=np.zeros(s),
-                         d=np.zeros(s), H=np.zeros((3, s)), radau_c=np.zeros(3), radau_a=np.zeros((3, 3)),
-                         radau_dd=np.zeros(3))
+def test_work_arrays_are_reset_to_a_fresh_allocation(small_layout):
+    dims, opts, tab = small_layout
     P, ch = np.arange(40.0), np.array([0, 1, 2])
     key, ws, fw = layout.take_work_arrays(np.ones(10), np.ones(12), P, dims, opts, tab, ch)
     for group in (*ws, *fw):                     # a run leaves anything in them (but its inputs core, ch_src)

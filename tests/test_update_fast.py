@@ -128,7 +128,13 @@ CASES = {           # gains large enough for the estimate to move and the boxes 
 }
 
 
-@pytest.mark.parametrize("name", list(CASES))
+#: the default run keeps one case per entry (G+D, the mixing estimators' buffered entry with a box); the rest
+#: (~25 s) run with -m slow
+_DEFAULT_CASES = ("gd", "lsd", "drem box")
+
+
+@pytest.mark.parametrize("name", [n if n in _DEFAULT_CASES else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in CASES])
 def test_entry_matches_the_compiled_step_kernel(name):
     Y, Om = signals(300, scale=3.0, seed=1)
     est = CASES[name]()

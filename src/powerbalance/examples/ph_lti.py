@@ -236,13 +236,8 @@ def simulate(estimator: str = "gd", *, t_final=None, x0=None, theta0=None, theta
     theta_g0 : array_like (2,), default 0 (G+D only)
     lam : float or filter, default 10
     engine : {"auto", "scipy", "fast"}, optional
-        Default ``"auto"`` (:class:`powerbalance.solvers.AutoSolver`, see
-        :func:`powerbalance.simulate`): the compiled engine when its driver and
-        this loop's model are compiled on this machine (or once its scipy runs in
-        this process have taken as long as compiling it), else scipy; ``"fast"`` does not run ``"ivlsd"``
-        (ValueError), ``"auto"`` runs it with scipy. ``solver=`` (a
-        :class:`powerbalance.solvers.Solver` with its options) may replace
-        ``engine`` and the integrator options.
+        As for :func:`powerbalance.examples.circuit.simulate` (default ``"auto"``,
+        :class:`powerbalance.solvers.AutoSolver`); ``solver=`` may replace it.
     **kwargs
         Gains and integrator options, as for :func:`powerbalance.examples.circuit.simulate`.
 
