@@ -6,14 +6,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["SimulationResult", "STATUS_OK", "STATUS_STOPPED", "STATUS_NONFINITE", "STATUS_INTEGRATOR"]
+__all__ = ["SimulationResult", "STATUS_OK", "STATUS_STOPPED", "STATUS_NONFINITE", "STATUS_INTEGRATOR",
+           "STATUS_REGRESSION_NONFINITE", "STATUS_SINGULAR", "STATUS_MAX_STEPS"]
 
-#: ``SimulationResult.status`` codes shared by the engines (``engine="fast"`` adds -3 non-finite regression
-#: signals, -4 singular iteration matrix, -5 ``max_steps`` reached). ``success`` is ``status >= 0``.
+#: ``SimulationResult.status`` codes of every solver (:mod:`powerbalance.solvers`), defined here only: the
+#: compiled loop writes the same codes (:mod:`powerbalance.compiled.status`). ``success`` is ``status >= 0``.
 STATUS_OK = 0            #: reached ``t_final``
-STATUS_STOPPED = 1       #: stopped by ``x_bound`` (scipy engine), outputs up to the stop
+STATUS_STOPPED = 1       #: stopped by ``x_bound`` (scipy solver), outputs up to the stop
 STATUS_NONFINITE = -1    #: a signal became non-finite; ``nonfinite`` says which and when, outputs end before it
 STATUS_INTEGRATOR = -2   #: the integrator failed (step size underflow, error control cannot be met)
+STATUS_REGRESSION_NONFINITE = -3   #: the regression signals ``(Y, Omega)`` became non-finite (compiled solver)
+STATUS_SINGULAR = -4     #: singular iteration matrix (compiled solver)
+STATUS_MAX_STEPS = -5    #: ``max_steps`` steps taken before ``t_final`` (compiled solver)
 
 
 @dataclass

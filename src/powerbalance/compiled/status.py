@@ -2,9 +2,18 @@
 
 from __future__ import annotations
 
+from ..results import (
+    STATUS_INTEGRATOR,
+    STATUS_MAX_STEPS,
+    STATUS_NONFINITE,
+    STATUS_OK,
+    STATUS_REGRESSION_NONFINITE,
+    STATUS_SINGULAR,
+)
 
-# status codes written by the compiled loop
-_OK, _NONFINITE, _STEP_TOO_SMALL, _KERNEL_INPUT, _SINGULAR, _MAX_STEPS = 0, -1, -2, -3, -4, -5
+# status codes written by the compiled loop: the results' (one list for every solver)
+_OK, _NONFINITE, _STEP_TOO_SMALL, _KERNEL_INPUT, _SINGULAR, _MAX_STEPS = (
+    STATUS_OK, STATUS_NONFINITE, STATUS_INTEGRATOR, STATUS_REGRESSION_NONFINITE, STATUS_SINGULAR, STATUS_MAX_STEPS)
 #: internal: a signal or the field at t = 0 is non-finite (``Opts.check_start``); never a result's status: the
 #: caller names the signal with the Python check of ``ClosedLoop.start`` (or runs again without the check)
 _START_NONFINITE = -6
