@@ -82,6 +82,7 @@ def test_default_resolves_by_measurement_noise():
         bare.build("ivlsd")
 
 
+@pytest.mark.slow   # ~23 s; the default run keeps the studies' other tests
 def test_noisy_circuit_ivlsd_beats_lsd():
     """5 s at 40 dB: LS+D's estimate of theta2 is off by ~10x (errors in variables), IV-LS+D's by < 5 %."""
     noise = _noise("circuit", 40, 5.0, seed=2)

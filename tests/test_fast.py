@@ -41,7 +41,9 @@ def references():
     return get
 
 
-@pytest.mark.parametrize("example, estimator", list(TOLERANCES))
+@pytest.mark.parametrize("example, estimator", [
+    pytest.param(*k, marks=pytest.mark.slow) if k == ("ph", "gradient") else k   # its tight reference: ~20 s
+    for k in TOLERANCES])
 def test_fast_matches_tight_scipy_reference(references, example, estimator):
     ref = references(example, estimator)
     res = EXAMPLES[example].simulate(estimator, engine="fast", stall=None)

@@ -34,6 +34,7 @@ def _run(argv):
     return code, out.getvalue(), err.getvalue()
 
 
+@pytest.mark.slow   # ~23 s; the default run keeps the studies' other tests
 def test_robustness_quick_cli_on_ph(tmp_path):
     code, stdout, stderr = _run(["robustness", "ph", "--quick", "--out", str(tmp_path), "--json"])
     assert code == 0, stderr
