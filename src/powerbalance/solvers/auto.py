@@ -96,42 +96,46 @@ class AutoSolver(Solver):
 
     def choose(self, problem: Problem) -> tuple[Solver, str]:
         """``(solver, reason)``: the solver this call would start with, and why (nothing is compiled)."""
+        return self._choose(problem)[:2]
+
+    def _choose(self, problem: Problem) -> tuple[Solver, str, str | None]:
+        """:meth:`choose` and the loop's key (:func:`powerbalance.compiled.warm.loop_key`; None if not needed)."""
         if self._only is not None:
-            return (self.compiled if self._only == "fast" else self.scipy), self._why
+            return (self.compiled if self._only == "fast" else self.scipy), self._why, None
         if problem.loop_options():
-            return self.scipy, f"option {problem.loop_options()[0]!r} is the scipy engine's"
+            return self.scipy, f"option {problem.loop_options()[0]!r} is the scipy engine's", None
         why = self.compiled.refusal(problem)
         if why is not None:
-            return self.scipy, f"the compiled engine cannot run this loop: {why}"
+            return self.scipy, f"the compiled engine cannot run this loop: {why}", None
         from ..compiled import warm
 
         if not warm.driver_ready():
             return self.scipy, ("the compiled driver is not compiled on this machine yet; compiling it in the "
-                                f"background: {warm.start_background_warmup()}")
+                                f"background: {warm.start_background_warmup()}"), None
         try:
             key = warm.loop_key(problem.plant, problem.regression, problem.estimator, problem.controller,
                                 problem.sources)
         except (AttributeError, TypeError):      # a layer the compiled engine does not know: let it say so
-            return self.compiled, "the compiled driver is ready"
+            return self.compiled, "the compiled driver is ready", None
         if key in _REFUSED:
-            return self.scipy, f"the compiled engine cannot run this loop: {_REFUSED[key]}"
+            return self.scipy, f"the compiled engine cannot run this loop: {_REFUSED[key]}", key
         if warm.model_ready(key):
-            return self.compiled, "the compiled driver is ready"
+            return self.compiled, "the compiled driver is ready", key
         spent, cost = _SCIPY_SECONDS.get(key, 0.0), _COMPILE_SECONDS[0]
         if spent >= cost:
             return self.compiled, (f"the compiled driver is ready; this loop's scipy runs took {spent:.3g} s in this "
                                    f"process, as long as compiling its model (~{cost:.2g} s, once per model, then "
-                                   "cached): compiled now")
+                                   "cached): compiled now"), key
         _SCIPY_SECONDS.setdefault(key, 0.0)
         return self.scipy, (f"this loop's compiled model is not compiled on this machine yet (~{cost:.2g} s, once "
                             "per model): it runs on scipy until its scipy runs in this process have taken as long "
-                            f"({spent:.3g} s so far), then it is compiled (engine='fast' compiles it now)")
+                            f"({spent:.3g} s so far), then it is compiled (engine='fast' compiles it now)"), key
 
     def run(self, problem: Problem):
         """Run ``problem`` on the solver of :meth:`choose`; scipy if the compiled engine refuses the loop."""
         from dataclasses import replace
 
-        solver, reason = self.choose(problem)
+        solver, reason, key = self._choose(problem)
         if solver is self.compiled:
             from ..compiled.status import FastCompileError
 
@@ -146,36 +150,14 @@ class AutoSolver(Solver):
                 if self._only is not None:
                     raise
                 solver, reason = self.scipy, f"the compiled engine cannot run this loop: {exc}"
-                _refused(problem, str(exc))
+                if key is not None:       # not tried again in this process
+                    _REFUSED[key] = str(exc)
         t0 = time.perf_counter()
         result = solver.run(replace(problem, settings=dict(problem.settings or {}, engine="scipy",
                                                            engine_requested="auto", engine_reason=reason)))
-        _count_scipy_time(problem, time.perf_counter() - t0)
+        if key in _SCIPY_SECONDS:     # the loop waits for its model's compilation: count the rent
+            _SCIPY_SECONDS[key] += time.perf_counter() - t0
         return result
-
-
-def _count_scipy_time(problem: Problem, seconds: float) -> None:
-    """Add a scipy run's time to its loop's account, when the loop waits for its model to be compiled."""
-    from ..compiled import warm
-
-    try:
-        key = warm.loop_key(problem.plant, problem.regression, problem.estimator, problem.controller,
-                            problem.sources)
-    except (AttributeError, TypeError):
-        return
-    if key in _SCIPY_SECONDS:
-        _SCIPY_SECONDS[key] += seconds
-
-
-def _refused(problem: Problem, why: str) -> None:
-    """Remember that the compiled engine refused ``problem``'s loop, so that its next runs go to scipy at once."""
-    from ..compiled import warm
-
-    try:
-        _REFUSED[warm.loop_key(problem.plant, problem.regression, problem.estimator, problem.controller,
-                               problem.sources)] = why
-    except (AttributeError, TypeError):
-        pass
 
 
 #: solvers made by solver_for, by their options (a solver holds no run state: one object serves every call)
