@@ -1,9 +1,9 @@
 """The compiled engine's layout stays one a newcomer can change: small modules and functions, named fields.
 
 Issue 11's limits: no module over ~600 lines, no function over ~100 lines or ~15 parameters in the
-engine (``powerbalance.compiled``). A function's length counts its code, not its docstring; the public
-:func:`~powerbalance.compiled.simulate_fast` mirrors ``simulate``'s keyword options and is held to the
-length limit only.
+engine (``powerbalance.compiled``); the module limit holds for the whole package too. A function's length
+counts its code, not its docstring; the public :func:`~powerbalance.compiled.simulate_fast` mirrors
+``simulate``'s keyword options and is held to the length limit only.
 """
 
 from __future__ import annotations
@@ -37,6 +37,14 @@ def _functions():
 
 def test_engine_modules_are_small():
     big = {p.name: n for p in ROOT.glob("*.py") if (n := len(p.read_text().splitlines())) > 600}
+    assert not big, big
+
+
+def test_package_modules_are_small():
+    """Every module of the package, not only the engine's, stays under the ~600-line limit."""
+    package = ROOT.parent
+    big = {str(p.relative_to(package)): n for p in package.rglob("*.py")
+           if (n := len(p.read_text().splitlines())) > 600}
     assert not big, big
 
 

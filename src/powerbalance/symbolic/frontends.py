@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from .model import DissipativeModel, ModelDefinitionError, _constants, _symbols
+from .declarations import _constants, _symbols
+from .model import DissipativeModel, ModelDefinitionError
 from .separation import _finite_rows, _independent_set, evaluate, separate
 from .values import rationalise, to_expr, to_matrix
 

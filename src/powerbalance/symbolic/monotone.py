@@ -44,11 +44,11 @@ from typing import Callable
 import numpy as np
 import sympy as sp
 
+from .certify import _certify, _lam, _sampled_bound
+from .intervals import _EPS
 from .values import to_matrix
 
 __all__ = ["MonotoneResult", "MonotonicityError", "check_monotone"]
-
-_EPS = np.finfo(float).eps
 
 
 class MonotonicityError(ValueError):
@@ -109,137 +109,6 @@ class MonotoneResult:
 
     def __bool__(self) -> bool:
         return bool(self.ok)
-
-
-# ---------------------------------------------------------------------------
-# interval arithmetic (vectorised over cells), outward rounded
-# ---------------------------------------------------------------------------
-class _Unsupported(Exception):
-    pass
-
-
-def _down(v, k=1):
-    for _ in range(k):
-        v = np.nextafter(v, -np.inf)
-    return v
-
-
-def _up(v, k=1):
-    for _ in range(k):
-        v = np.nextafter(v, np.inf)
-    return v
-
-
-def _ival(expr, env, memo):
-    if expr in memo:
-        return memo[expr]
-    if expr.is_Symbol:
-        if expr not in env:
-            raise _Unsupported(f"symbol {expr} has no interval")
-        out = env[expr]
-    elif expr.is_Number:
-        v = float(expr)
-        n = next(iter(env.values()))[0].shape
-        if expr.is_Integer and abs(v) < 2 ** 52:
-            out = (np.full(n, v), np.full(n, v))
-        else:
-            out = (np.full(n, _down(v)), np.full(n, _up(v)))
-    elif expr.is_Add:
-        lo, hi = _ival(expr.args[0], env, memo)
-        for a in expr.args[1:]:
-            l2, h2 = _ival(a, env, memo)
-            lo, hi = _down(lo + l2), _up(hi + h2)
-        out = (lo, hi)
-    elif expr.is_Mul:
-        lo, hi = _ival(expr.args[0], env, memo)
-        for a in expr.args[1:]:
-            l2, h2 = _ival(a, env, memo)
-            c = np.stack([lo * l2, lo * h2, hi * l2, hi * h2])
-            c = np.where(np.isnan(c), 0.0, c)   # 0 * inf
-            lo, hi = _down(c.min(axis=0)), _up(c.max(axis=0))
-        out = (lo, hi)
-    elif expr.is_Pow:
-        out = _ipow(expr, env, memo)
-    elif isinstance(expr, sp.exp):
-        lo, hi = _ival(expr.args[0], env, memo)
-        out = (np.maximum(_down(np.exp(lo), 2), 0.0), _up(np.exp(hi), 2))
-    elif isinstance(expr, sp.log):
-        lo, hi = _ival(expr.args[0], env, memo)
-        with np.errstate(all="ignore"):
-            out = (np.where(lo > 0, _down(np.log(np.maximum(lo, 1e-300)), 2), -np.inf), _up(np.log(hi), 2))
-    elif isinstance(expr, (sp.sin, sp.cos)):
-        lo, hi = _ival(expr.args[0], env, memo)
-        shift = np.pi / 2 if isinstance(expr, sp.cos) else 0.0
-        out = _isin(lo + shift, hi + shift, lo, hi, isinstance(expr, sp.cos))
-    elif isinstance(expr, (sp.atan, sp.tanh)):
-        lo, hi = _ival(expr.args[0], env, memo)
-        f = np.arctan if isinstance(expr, sp.atan) else np.tanh
-        out = (_down(f(lo), 2), _up(f(hi), 2))
-    elif isinstance(expr, sp.Abs):
-        lo, hi = _ival(expr.args[0], env, memo)
-        alo = np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(np.abs(lo), np.abs(hi)))
-        out = (alo, np.maximum(np.abs(lo), np.abs(hi)))
-    else:
-        raise _Unsupported(f"no interval rule for {type(expr).__name__}")
-    memo[expr] = out
-    return out
-
-
-def _isin(lo_s, hi_s, lo, hi, is_cos):
-    """sin on [lo_s, hi_s] (cos x = sin(x + pi/2)); endpoints from the unshifted argument for accuracy."""
-    f = np.cos if is_cos else np.sin
-    a, b = f(lo), f(hi)
-    vlo, vhi = np.minimum(a, b), np.maximum(a, b)
-    kmax = np.ceil((lo_s - np.pi / 2) / (2 * np.pi))
-    has_max = np.pi / 2 + 2 * np.pi * kmax <= hi_s + 1e-15
-    kmin = np.ceil((lo_s + np.pi / 2) / (2 * np.pi))
-    has_min = -np.pi / 2 + 2 * np.pi * kmin <= hi_s + 1e-15
-    wide = (hi - lo) >= 2 * np.pi
-    vhi = np.where(has_max | wide, 1.0, _up(vhi, 2))
-    vlo = np.where(has_min | wide, -1.0, _down(vlo, 2))
-    return np.maximum(vlo, -1.0), np.minimum(vhi, 1.0)
-
-
-def _ipow(expr, env, memo):
-    base, ex = expr.as_base_exp()
-    if ex.free_symbols:
-        return _ival(sp.exp(ex * sp.log(base)), env, memo)
-    lo, hi = _ival(base, env, memo)
-    if ex.is_Integer:
-        k = int(ex)
-        if k == 0:
-            return np.ones_like(lo), np.ones_like(lo)
-        kk = abs(k)
-        if kk % 2 == 0:
-            alo = np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(np.abs(lo), np.abs(hi)))
-            ahi = np.maximum(np.abs(lo), np.abs(hi))
-            plo, phi = _down(alo ** kk, kk), _up(ahi ** kk, kk)
-            plo = np.maximum(plo, 0.0)
-        else:
-            plo, phi = _down(lo ** kk, kk), _up(hi ** kk, kk)
-        if k > 0:
-            return plo, phi
-        with np.errstate(all="ignore"):
-            zero_in = (plo <= 0) & (phi >= 0)
-            rlo = np.where(zero_in, -np.inf, _down(1.0 / phi))
-            rhi = np.where(zero_in, np.inf, _up(1.0 / plo))
-        return rlo, rhi
-    e = float(ex)
-    with np.errstate(all="ignore"):
-        ok = lo > 0 if e < 0 else lo >= 0
-        a, b = np.power(np.maximum(lo, 0.0), e), np.power(np.maximum(hi, 0.0), e)
-        vlo, vhi = np.minimum(a, b), np.maximum(a, b)
-        return np.where(ok, np.maximum(_down(vlo, 2), 0.0), -np.inf), np.where(ok, _up(vhi, 2), np.inf)
-
-
-def _imatmul_const(C, lo, hi):
-    """Interval product ``C @ [lo, hi]`` for a constant matrix C and interval (B, k, l) matrices."""
-    Cp, Cn = np.maximum(C, 0.0), np.minimum(C, 0.0)
-    rlo = np.einsum("ik,bkj->bij", Cp, lo) + np.einsum("ik,bkj->bij", Cn, hi)
-    rhi = np.einsum("ik,bkj->bij", Cp, hi) + np.einsum("ik,bkj->bij", Cn, lo)
-    mag = np.einsum("ik,bkj->bij", np.abs(C), np.maximum(np.abs(lo), np.abs(hi)))
-    err = 2.0 * (C.shape[1] + 1) * _EPS * mag      # bound of the floating-point summation error
-    return rlo - err, rhi + err
 
 
 # ---------------------------------------------------------------------------
@@ -357,18 +226,6 @@ def _lyapunov_P(A):
     if w[0] <= 0:
         return None
     return P / w[-1]
-
-
-def _lam(P, T, J):
-    """lambda_min(P T J + (P T J)^T) for a stack of Jacobians J (N, p, q)."""
-    A = np.einsum("ij,njk->nik", P @ T, J)
-    M = A + np.transpose(A, (0, 2, 1))
-    with np.errstate(all="ignore"):
-        bad = ~np.all(np.isfinite(M), axis=(1, 2))
-        M[bad] = 0.0
-        lam = np.linalg.eigvalsh(M)[:, 0]
-    lam[bad] = -np.inf
-    return lam
 
 
 def _samples(box, n, rng):
@@ -568,99 +425,3 @@ def _counterexample(prob, T, P, th):
         if val <= 0:
             return a, b, val
     return best if best is not None else (th, th, 0.0)
-
-
-def _certify(prob, c, max_cells):
-    if not prob.symbolic:
-        return dict(certified=False, bound=-np.inf, method="callable G: no interval evaluation", point=None)
-    T, P = c["T"], c["P"]
-    Jexpr = prob.Jexpr
-    target = 0.5 * c["smin"]
-    lo0, hi0 = prob.box[:, 0][None, :], prob.box[:, 1][None, :]
-    cells_lo, cells_hi = lo0.copy(), hi0.copy()
-    width0 = prob.box[:, 1] - prob.box[:, 0]
-    cert_min = np.inf
-    used = 0
-    while cells_lo.shape[0]:
-        if used + cells_lo.shape[0] > max_cells:
-            return dict(certified=False, bound=-np.inf, method=f"interval inconclusive after {used} cells",
-                        point=None)
-        used += cells_lo.shape[0]
-        try:
-            bound = _cell_bounds(Jexpr, prob.params, T, P, cells_lo, cells_hi)
-        except _Unsupported as exc:
-            return dict(certified=False, bound=-np.inf, method=f"interval unsupported: {exc}", point=None)
-        acc = bound >= target
-        if np.any(acc):
-            cert_min = min(cert_min, float(bound[acc].min()))
-        rest_lo, rest_hi = cells_lo[~acc], cells_hi[~acc]
-        if rest_lo.shape[0]:
-            mid = 0.5 * (rest_lo + rest_hi)
-            lam = _lam(P, T, prob.J(mid))
-            k = int(np.argmin(lam))
-            if lam[k] <= 0:
-                return dict(certified=False, bound=-np.inf, method="interval", point=mid[k],
-                            lam_at_point=float(lam[k]))
-            rel = (rest_hi - rest_lo) / width0
-            ax = np.argmax(rel, axis=1)
-            half = mid[np.arange(mid.shape[0]), ax]
-            lo_a, hi_a = rest_lo.copy(), rest_hi.copy()
-            lo_b, hi_b = rest_lo.copy(), rest_hi.copy()
-            hi_a[np.arange(mid.shape[0]), ax] = half
-            lo_b[np.arange(mid.shape[0]), ax] = half
-            cells_lo = np.vstack([lo_a, lo_b])
-            cells_hi = np.vstack([hi_a, hi_b])
-        else:
-            cells_lo = cells_lo[:0]
-    return dict(certified=True, bound=cert_min, method="interval", point=None, cells=used)
-
-
-def _cell_bounds(Jexpr, params, T, P, lo, hi):
-    B = lo.shape[0]
-    env = {s: (lo[:, k].copy(), hi[:, k].copy()) for k, s in enumerate(params)}
-    memo = {}
-    p, q = Jexpr.shape
-    Jlo, Jhi = np.empty((B, p, q)), np.empty((B, p, q))
-    for i in range(p):
-        for j in range(q):
-            e = Jexpr[i, j]
-            if e.is_Number:
-                v = float(e)
-                Jlo[:, i, j], Jhi[:, i, j] = (v, v) if (e.is_Integer or v == 0) else (_down(v), _up(v))
-            else:
-                Jlo[:, i, j], Jhi[:, i, j] = _ival(e, env, memo)
-    Alo, Ahi = _imatmul_const(P @ T, Jlo, Jhi)
-    Mlo = Alo + np.transpose(Alo, (0, 2, 1))
-    Mhi = Ahi + np.transpose(Ahi, (0, 2, 1))
-    Mlo, Mhi = _down(Mlo), _up(Mhi)
-    if not (np.all(np.isfinite(Mlo)) and np.all(np.isfinite(Mhi))):
-        fin = np.all(np.isfinite(Mlo), axis=(1, 2)) & np.all(np.isfinite(Mhi), axis=(1, 2))
-    else:
-        fin = np.ones(B, bool)
-    Mc = 0.5 * (np.where(np.isfinite(Mlo), Mlo, 0) + np.where(np.isfinite(Mhi), Mhi, 0))
-    R = _up(0.5 * (np.where(np.isfinite(Mhi), Mhi, 0) - np.where(np.isfinite(Mlo), Mlo, 0)))
-    lam = np.linalg.eigvalsh(Mc)[:, 0]
-    rnorm = np.abs(R).sum(axis=2).max(axis=1)
-    slack = 8.0 * q * _EPS * np.abs(Mc).sum(axis=(1, 2))
-    bound = lam - rnorm - slack
-    bound[~fin] = -np.inf
-    return bound
-
-
-def _sampled_bound(prob, c, n_total=4096):
-    q = prob.q
-    per = max(2, int(round(n_total ** (1.0 / q))))
-    axes = [np.linspace(lo, hi, per) for lo, hi in prob.box]
-    grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(q, -1).T
-    lam = _lam(c["P"], c["T"], prob.J(grid)).reshape([per] * q)
-    k = np.unravel_index(int(np.argmin(lam)), lam.shape)
-    gmin = float(lam[k])
-    h = (prob.box[:, 1] - prob.box[:, 0]) / (per - 1)
-    corr = 0.0
-    for ax in range(q):
-        L = np.nanmax(np.abs(np.diff(lam, axis=ax))) / h[ax]
-        corr += 2.0 * L * h[ax] / 2.0
-    bound = gmin - corr
-    point = grid[np.ravel_multi_index(k, lam.shape)]
-    return dict(certified=False, bound=bound, grid_min=gmin, method="sampled", point=point, lam_at_point=gmin,
-                cells=grid.shape[0])
