@@ -72,7 +72,7 @@ def _top(name: str) -> str:
 LAYER = {}
 for rank, units in enumerate([
         ["_validation", "io", "linalg", "_numba_compat", "_gencache"],
-        ["filters", "filterbank", "model", "estimators", "control", "inputs", "noise", "diagnostics", "_into",
+        ["filters", "filterbank", "model", "qsr", "estimators", "control", "inputs", "noise", "diagnostics", "_into",
          "consistency"],
         ["regression"],
         ["loop", "simulate", "solvers", "results", "fast", "compiled"],

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import powerbalance as pb
-from powerbalance.model import QSRSupply, qsr_supply
+from powerbalance.qsr import QSRSupply, qsr_supply
 
 C = 1.5
 THETA = np.array([1.0, 1.0])          # (a, delta); c = 1.5 <= 2 a delta

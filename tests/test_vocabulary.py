@@ -123,3 +123,29 @@ def test_plant_dynamics_is_f_plus_g_u_time_first():
         np.testing.assert_array_equal(circuit.plant.output(t, x, up, th), circuit.h(x, th))
         # time invariant: t is accepted first and unused
         np.testing.assert_array_equal(circuit.plant.dynamics(t, x, up, th), circuit.plant.dynamics(0.0, x, up, th))
+
+
+class _OldOrderPlant(pb.Plant):
+    """A plant whose ``dynamics`` override keeps the old argument order ``(x, u_p, theta)``."""
+
+    def dynamics(self, x, u_p, theta):
+        return np.asarray(self.f(x, theta)) + np.asarray(self.g(x, theta)) @ u_p
+
+
+def test_a_plant_dynamics_override_in_the_old_order_fails_naming_the_new_one():
+    plant = _OldOrderPlant(circuit.f, circuit.g, h=circuit.h, n=2, m=1, n_p=2, q=2, theta=circuit.THETA)
+    x, up = np.array([0.5, 1.0]), np.array([1.0, 15.0])
+    np.testing.assert_array_equal(plant.dynamics(x, up, circuit.THETA),       # its own calls still work
+                                  circuit.plant.dynamics(0.0, x, up, circuit.THETA))
+    reg, est, ctrl, _, _ = circuit.EXAMPLE.build("gd")
+    with pytest.raises(pb.loop.UserFunctionError,
+                       match=r"plant\.dynamics raised TypeError: .*dynamics\(\) takes 4 positional arguments but 5 "
+                             r"were given -- the order changed from \(x, u_p, theta\) to "
+                             r"plant\.dynamics\(t, x, u_p, theta\), time first"):
+        pb.simulate(plant, reg, est, ctrl, theta=circuit.THETA, x0=np.zeros(2), t_final=0.1,
+                    sources=circuit.EXAMPLE.sources, engine="scipy", stall=None)
+    # a time-first override is left as it is
+    def dynamics(self, t, x, u_p, theta):
+        return x
+
+    assert vars(type("NewOrder", (pb.Plant,), {"dynamics": dynamics}))["dynamics"] is dynamics

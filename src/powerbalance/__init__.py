@@ -80,8 +80,8 @@ _MODELFILE = {"load_model": "modelfile", "ModelFileError": "modelfile", "parse_e
               "robot_model": "robots",
               # dynamic certainty-equivalent controllers (remark P1) and QSR supply rates (remark P2), issue 13
               "DynamicController": "control",
-              "qsr_supply": "model",
-              "QSRSupply": "model"}
+              "qsr_supply": "qsr",
+              "QSRSupply": "qsr"}
 __all__ += list(_MODELFILE)
 
 

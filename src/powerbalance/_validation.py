@@ -30,6 +30,8 @@ __all__ = [
     "max_step_arg",
     "bound_arg",
     "time_first",
+    "positive_int",
+    "same_values",
 ]
 
 
@@ -303,3 +305,17 @@ def time_first(t, call: str, old: str) -> None:
         got = type(t).__name__
     raise TypeError(f"t: expected the time (a real scalar) first, as in {call}; got {got} -- the order "
                     f"changed from {old}")
+
+
+def same_values(a, b) -> bool:
+    """Whether ``a`` and ``b`` have one shape and equal entries (relative 1e-12; NaN equals NaN)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return a.shape == b.shape and bool(np.all((a == b) | (np.abs(a - b) <= 1e-12 * np.maximum(np.abs(b), 1.0))
+                                               | (np.isnan(a) & np.isnan(b))))
+
+
+def positive_int(name: str, value) -> int:
+    """``value`` as an ``int >= 1``; ``ValueError`` naming ``name`` otherwise (``bool`` refused)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name}: expected a positive integer, got {value!r}")
+    return int(value)

@@ -1,7 +1,8 @@
-"""Result of a closed-loop simulation."""
+"""Result of a closed-loop simulation, and its assembly from a solver's samples (one for every solver)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -126,3 +127,78 @@ class SimulationResult:
         from .plotting import plot_result
 
         return plot_result(self, **kwargs)
+
+
+# -- assembly, shared by the solvers (:mod:`powerbalance.solvers.scipy_ivp`, :mod:`powerbalance.compiled.api`) --
+def cut_at_nonfinite(signals: dict, unchecked: tuple = ()) -> tuple[dict, tuple[str, int] | None]:
+    """``signals`` up to their first row with a non-finite value: a run's outputs end before it.
+
+    Parameters
+    ----------
+    signals : dict of str to ndarray
+        Arrays with one row per output time (the same number of rows).
+    unchecked : tuple of str
+        Keys of ``signals`` cut with the others but not checked (output times, states carried along).
+
+    Returns
+    -------
+    signals : dict
+        ``signals`` itself when every checked value is finite, else a dict of the arrays cut.
+    first : (key, row) or None
+        The first non-finite value's row (the number of rows kept) and the key of its array (of the earliest
+        in ``signals``' order on a tie); None when every value is finite.
+    """
+    checked = [(key, arr) for key, arr in signals.items() if key not in unchecked]
+    total = 0.0
+    with np.errstate(over="ignore", invalid="ignore"):   # one sum for all: finite if no term is NaN or inf
+        for _, arr in checked:
+            total += float(arr.sum())
+    if math.isfinite(total) or all(np.isfinite(arr).all() for _, arr in checked):   # or a finite sum overflowed
+        return signals, None
+    first = None
+    for key, arr in checked:
+        ok = np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1)
+        if not ok.all() and (first is None or int(np.argmin(ok)) < first[1]):
+            first = (key, int(np.argmin(ok)))
+    return {key: arr[:first[1]] for key, arr in signals.items()}, first
+
+
+def x_star_series(controller, t: np.ndarray, n: int) -> np.ndarray | None:
+    """The controller's desired state at the output times ``t`` as an (N, n) array, None without one.
+
+    A constant set point is broadcast; a trajectory ``x_star(t)`` is evaluated at every output time.
+    """
+    x0 = controller.x_star(0.0 if t.size == 0 else float(t[0]))
+    if x0 is None:
+        return None
+    if controller.x_star_is_constant:
+        return np.broadcast_to(np.asarray(x0, dtype=float).reshape(n), (t.size, n)).copy()
+    return np.array([controller.x_star(tk) for tk in t], dtype=float).reshape(t.size, n)
+
+
+def assemble_result(loop, t: np.ndarray, *, x, u, theta_hat, theta_used, delta, y, omega, xc, settings: dict,
+                    theta_true, **run) -> SimulationResult:
+    """A solver's :class:`SimulationResult` of the signals at the output times ``t`` (cut already).
+
+    Parameters
+    ----------
+    loop : powerbalance.loop.ClosedLoop
+        The loop that was run: its controller gives ``x_star``, its signal names go to ``settings["names"]``.
+    t : ndarray (N,)
+    x, u, theta_hat, theta_used, delta, y, omega, xc : ndarray or None
+        The fields of the result of the same names, N rows each.
+    settings : dict
+        The run's settings (without ``names``).
+    theta_true : array_like or None
+        True value of what ``theta_hat`` estimates.
+    **run
+        The other fields: ``status``, ``message``, ``engine``, ``nonfinite`` and the counters
+        ``nfev, njev, nlu, nsteps``.
+    """
+    names = loop.names()
+    if names:
+        settings = dict(settings, names=names)
+    return SimulationResult(
+        t=t, x=x, u=u, theta_hat=theta_hat, theta_used=theta_used, delta=delta, y=y, omega=omega,
+        x_star=x_star_series(loop.controller, t, x.shape[1]), settings=settings, xc=xc,
+        theta_true=None if theta_true is None else np.asarray(theta_true, dtype=float), **run)

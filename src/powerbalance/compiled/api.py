@@ -25,7 +25,7 @@ from ..estimators.gradient import GradientEstimator
 from ..loop import ClosedLoop
 from ..model import Plant
 from ..regression import PBEP, FilteredRegression, StandardLRE
-from ..results import SimulationResult
+from ..results import SimulationResult, assemble_result, cut_at_nonfinite
 from .codegen import _as_dispatcher, _probe
 from .controller import controller_key
 from .driver import _driver
@@ -202,9 +202,8 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     n, n_c = plant.n, loop.nc
     if field is not None and not gd:     # the estimator's whole state was integrated: report its estimate
         sl["est"] = sl["est"][:, L.o_out:]
-    names = loop.names()
     c = out.counters
-    settings = dict(settings or {}, **({"names": names} if names else {}), engine="fast",
+    settings = dict(settings or {}, engine="fast",
                     method=(f"{tab.name} (x, {'xc, ' if n_c else ''}z, estimate) + Radau IIA (first stage)" if gd
                             else tab.name),
                     scheme=("partitioned" if gd else "block") + f" ({type(estimator).__name__})",
@@ -212,14 +211,12 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
                     corr_tol=corr_tol, h_min_used=float(out.fstate[1]) if np.isfinite(out.fstate[1]) else None,
                     h_max_used=float(out.fstate[2]), n_rejected=int(c[NREJ]), n_corrected=int(c[NCORR]),
                     build_seconds=t_build, run_seconds=t_run)
-    return SimulationResult(
-        t=sl["t"], x=sl["x"][:, :n].copy() if n_c else sl["x"], u=sl["u"], theta_hat=sl["est"], theta_used=sl["thu"],
-        delta=sl["delta"] if gd or field is not None else None, y=sl["y"], omega=sl["om"].reshape(-1, L.p, L.my),
-        x_star=_x_star_on(controller, sl["t"], n),
-        theta_true=None if theta_true_estimate is None else np.asarray(theta_true_estimate, dtype=float),
-        status=status, message=message, nfev=int(c[NFEV]), njev=int(c[NJEV]), nlu=int(c[NLU]),
-        nsteps=int(c[NSTEPS]), engine="fast", settings=settings, nonfinite=nonfinite,
-        xc=sl["x"][:, n:].copy() if n_c else None)
+    return assemble_result(
+        loop, sl["t"], x=sl["x"][:, :n].copy() if n_c else sl["x"], u=sl["u"], theta_hat=sl["est"],
+        theta_used=sl["thu"], delta=sl["delta"] if gd or field is not None else None, y=sl["y"],
+        omega=sl["om"].reshape(-1, L.p, L.my), xc=sl["x"][:, n:].copy() if n_c else None, settings=settings,
+        theta_true=theta_true_estimate, status=status, message=message, nfev=int(c[NFEV]), njev=int(c[NJEV]),
+        nlu=int(c[NLU]), nsteps=int(c[NSTEPS]), engine="fast", nonfinite=nonfinite)
 
 
 def _positive(name, value, check=positive_scalar):
@@ -369,29 +366,16 @@ def _outcome(out, status, error, loop, estimator, gd, nz, min_step, max_steps):
                    f"outputs end at t = {t_out[max(k - 1, 0)]:.6g}, the last output time before it")
     else:
         message = _MESSAGES[status].format(t=out.fstate[0], hmin=min_step, max_steps=max_steps)
-    rows = ("x", "u", "est", "thu", "y", "om")
-    sl = {key: getattr(out, key)[:k] for key in rows + ("t", "delta")}
-    if not _all_finite([sl[key] for key in rows + ("delta",)]):
-        finite = np.isfinite(sl["delta"])
-        for key in rows:
-            finite &= np.all(np.isfinite(sl[key]), axis=1)
-        k = int(np.argmin(finite))
-        sl = {key: val[:k] for key, val in sl.items()}
+    sl = {key: getattr(out, key)[:k] for key in ("x", "u", "est", "thu", "y", "om", "t", "delta")}
+    sl, first = cut_at_nonfinite(sl, unchecked=("t",))
+    if first is not None:
+        k = first[1]
         status = min(status, _NONFINITE)
         if error is None and nonfinite is None and status == _NONFINITE:
             message = _MESSAGES[_NONFINITE].format(t=sl["t"][-1] if k else 0.0)
             nonfinite = dict(signal="state or estimate", t=float(sl["t"][-1]) if k else 0.0,
                              t_last_step=float(sl["t"][-1]) if k else 0.0)
     return sl, status, message, nonfinite
-
-
-def _all_finite(arrays) -> bool:
-    """Whether every value of ``arrays`` is finite: one sum for all (a finite sum has no NaN or inf among its
-    terms; a sum of finite values that overflows is checked element by element)."""
-    total = 0.0
-    for arr in arrays:
-        total += float(arr.sum())
-    return math.isfinite(total) or all(np.isfinite(arr).all() for arr in arrays)
 
 
 _UNKNOWN = "state or estimate (or the regression signals Y, Omega)"
@@ -438,16 +422,6 @@ def _diagnose_nonfinite(loop: ClosedLoop, estimator, gd: bool, fstate, n: int, n
     if found is None:
         found = _UNKNOWN
     return dict(signal=found, t=t, t_last_step=t)
-
-
-def _x_star_on(controller, t: np.ndarray, n: int):
-    """Desired state at the output times (None without one); a constant set point is broadcast."""
-    x0 = controller.x_star(0.0 if t.size == 0 else float(t[0]))
-    if x0 is None:
-        return None
-    if controller.x_star_is_constant:
-        return np.broadcast_to(np.asarray(x0, dtype=float).reshape(n), (t.size, n)).copy()
-    return np.array([controller.x_star(tk) for tk in t]).reshape(t.size, n)
 
 
 def _regression_key(regression):

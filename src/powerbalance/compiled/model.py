@@ -279,7 +279,7 @@ def _emit_plant_side(cg, plant, regression, ctl, sources, x0, theta):
     ``high_inputs``; returns the sources at t = 0 and the structurally zero channels."""
     n, m, n_p, nE = plant.n, plant.m, plant.n_p, plant.n_sources
     cg.emit(f"def model_eval(t, {ctl.args}, theta, E, u, up, yp, dx, v, th_used, _S):", 0)
-    # controller: th_used = recover(est); u = beta(x, th_used, t) or h_c(t, x, xc, th_used)
+    # controller: th_used = recover(est); u = beta(x, th_used, t), law(t, x, th_used) or h_c(t, x, xc, th_used)
     ctl.emit_control(cg)
     u0 = ctl.u0
     cg.emit(f"for _i in range({m}):")

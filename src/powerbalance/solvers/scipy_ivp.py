@@ -29,7 +29,13 @@ from .._validation import (
 )
 from ..inputs import OpenLoop
 from ..loop import ClosedLoop, _LoopShapeError, _NonFiniteSignal
-from ..results import STATUS_INTEGRATOR, STATUS_NONFINITE, SimulationResult
+from ..results import (
+    STATUS_INTEGRATOR,
+    STATUS_NONFINITE,
+    SimulationResult,
+    assemble_result,
+    cut_at_nonfinite,
+)
 from .base import Problem, Solver
 
 __all__ = ["METHOD_NAMES", "ScipySolver"]
@@ -266,6 +272,11 @@ def _integrate(loop: ClosedLoop, s0, t_final, t_eval, method, options, events, m
 
 
 
+#: the signals of a result, as named in the message of a run whose outputs end at a non-finite one
+_LABELS = dict(x="x", u="u (controller output)", theta_hat="theta_hat",
+               theta_used="theta_used (parameter of the controller)", y="Y", omega="Omega", delta="Delta")
+
+
 def _collect(loop: ClosedLoop, t, S, *, status, message, counters, engine, theta_true_estimate, settings,
              nonfinite=None, s0=None):
     """Assemble a SimulationResult from states sampled at times ``t``.
@@ -295,39 +306,18 @@ def _collect(loop: ClosedLoop, t, S, *, status, message, counters, engine, theta
                   omega=np.asarray(Oms, dtype=float))
     if N and delta.size and not np.all(np.isnan(delta)):
         arrays["delta"] = delta
-    labels = dict(x="x", u="u (controller output)", theta_hat="theta_hat", theta_used="theta_used (parameter of "
-                  "the controller)", y="Y", omega="Omega", delta="Delta")
-    finite = np.ones(N, dtype=bool)
-    first = None
-    for key, arr in arrays.items():
-        ok = np.all(np.isfinite(arr.reshape(N, -1)), axis=1) if N else finite
-        if not ok.all():
-            k_bad = int(np.argmin(ok))
-            if first is None or k_bad < first[1]:
-                first = (key, k_bad)
-            finite &= ok
-    if first is not None:
-        key, k_bad = first
-        keep = int(np.argmin(finite))
-        if status >= 0 or nonfinite is None:
-            nonfinite = dict(signal=labels[key], t=float(t[k_bad]), t_last_step=float(t[keep - 1]) if keep else 0.0)
-            message = (f"stopped: {labels[key]} became non-finite (NaN or inf) at the output time t = "
-                       f"{t[k_bad]:.6g}; outputs end at t = {t[keep - 1] if keep else 0.0:.6g}")
-            status = STATUS_NONFINITE
-        t, S = t[:keep], S[:keep]
-        arrays = {key: arr[:keep] for key, arr in arrays.items()}
-        N = keep
-    delta_out = arrays.get("delta")
-    names = loop.names()
-    if names:
-        settings = dict(settings, names=names)
-    xs = None
-    if loop.controller.x_star(0.0) is not None:
-        xs = np.array([loop.controller.x_star(tk) for tk in t], dtype=float).reshape(N, n)
-    result = SimulationResult(
-        t=np.asarray(t, dtype=float), x=arrays["x"], u=arrays["u"], theta_hat=arrays["theta_hat"],
-        theta_used=arrays["theta_used"], delta=delta_out, y=arrays["y"], omega=arrays["omega"], x_star=xs,
-        theta_true=None if theta_true_estimate is None else np.asarray(theta_true_estimate, dtype=float),
-        status=status, message=message, engine=engine, settings=settings, nonfinite=nonfinite, **counters,
-        xc=np.asarray(S[:, n + loop.nz + loop.ne:], dtype=float).reshape(N, loop.nc).copy() if loop.nc else None)
-    return result
+    arrays, first = cut_at_nonfinite(dict(arrays, t=t, S=S), unchecked=("t", "S"))
+    if first is not None and (status >= 0 or nonfinite is None):
+        key, keep = first
+        nonfinite = dict(signal=_LABELS[key], t=float(t[keep]), t_last_step=float(t[keep - 1]) if keep else 0.0)
+        message = (f"stopped: {_LABELS[key]} became non-finite (NaN or inf) at the output time t = "
+                   f"{t[keep]:.6g}; outputs end at t = {t[keep - 1] if keep else 0.0:.6g}")
+        status = STATUS_NONFINITE
+    S = arrays["S"]
+    N = S.shape[0]
+    return assemble_result(
+        loop, np.asarray(arrays["t"], dtype=float), x=arrays["x"], u=arrays["u"], theta_hat=arrays["theta_hat"],
+        theta_used=arrays["theta_used"], delta=arrays.get("delta"), y=arrays["y"], omega=arrays["omega"],
+        xc=np.asarray(S[:, n + loop.nz + loop.ne:], dtype=float).reshape(N, loop.nc).copy() if loop.nc else None,
+        settings=settings, theta_true=theta_true_estimate, status=status, message=message, engine=engine,
+        nonfinite=nonfinite, **counters)
