@@ -15,7 +15,9 @@ Configurations (interleaved, medians over ``--repeat`` rounds):
 
 With ``--empty-cache``, once each in an empty numba cache directory: the default call (auto -> scipy, background
 compilation off so that it does not share the cores with the measurement) and ``engine="fast"`` (the driver and
-model compiled in the process: the cost of the first compiled run on a fresh install), with its CPU time.
+model compiled in the process: the cost of the first compiled run on a fresh install), with its CPU time (the
+second process that compiles the driver's kernels included), against the same with that second process off
+(``POWERBALANCE_PARALLEL_COMPILE=0``), ``--empty-repeat`` rounds interleaved.
 
 With ``--new-model``, a model this machine has never run (a copy of the circuit's module under a new name,
 written for each process, so its compiled model is never cached; the driver is ready), ``--study`` runs in one
@@ -118,6 +120,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--empty-cache", action="store_true", help="also the two empty-cache rows (~1 min)")
+    ap.add_argument("--empty-repeat", type=int, default=1, help="rounds of the empty-cache engine='fast' rows")
     ap.add_argument("--new-model", action="store_true", help="also a model never run before, in studies")
     ap.add_argument("--study", default="1,2,20", help="runs per process of the --new-model rows")
     ap.add_argument("--out", default=None, help="write the JSON here too")
@@ -135,10 +138,17 @@ def main(argv=None):
     w["plain / default call"] = round(w["plain_script_s"] / w["default_call_s"], 1)
     res["warm (same process, medians of 7)"] = w
     if args.empty_cache:
+        fast = {"fast engine (kernels in a second process)": {}, "fast engine, one process": {
+            "POWERBALANCE_PARALLEL_COMPILE": "0"}}
+        trials = {k: [] for k in fast}
+        for _ in range(args.empty_repeat):
+            for name, env in fast.items():
+                trials[name].append(run(LIB.format(opt=", engine='fast'"), tempfile.mkdtemp(prefix="pb-cold-"), **env))
         res["empty cache"] = {
             "default call (auto -> scipy, background compile off)":
                 run(LIB.format(opt=""), tempfile.mkdtemp(prefix="pb-cold-"), POWERBALANCE_WARMUP="0"),
-            "fast engine": run(LIB.format(opt=", engine='fast'"), tempfile.mkdtemp(prefix="pb-cold-")),
+            **{k: {f: _median(v, f) for f in ("total_s", "first_s", "cpu_s")} | {"n": len(v)}
+               for k, v in trials.items()},
         }
     if args.new_model:
         users = tempfile.mkdtemp(prefix="pb-user-")

@@ -32,7 +32,7 @@ def warmup(verbose: bool = False) -> float:
     t0 = time.perf_counter()
     if verbose:
         ready = warm.driver_ready()
-        print("compiled driver: " + ("cached, loading" if ready else "compiling (40-60 s, once per installation)"),
+        print("compiled driver: " + ("cached, loading" if ready else "compiling (45-70 s, once per installation)"),
               file=sys.stderr, flush=True)
     for kind in ("gd", "gradient", "default"):
         circuit.simulate(kind, engine="fast", t_final=0.1, stall=None)

@@ -26,6 +26,7 @@ from ..loop import ClosedLoop
 from ..model import Plant
 from ..regression import PBEP, FilteredRegression, StandardLRE
 from ..results import SimulationResult, assemble_result, cut_at_nonfinite
+from . import prebuild
 from .codegen import _as_dispatcher, _probe
 from .controller import controller_key
 from .driver import _driver
@@ -177,6 +178,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     checked = key not in _DRIVER_CACHE
     s0 = loop.start(x0, check_field=checked)
 
+    prebuild.start()                  # the driver is compiled in this call: a second process compiles its kernels
     t_build = time.perf_counter()
     funcs, L, info = _build(key, plant, regression, estimator, controller, sources, est0, s0[:plant.n], loop.theta,
                             gd, field, fs, 0 if proj is None else proj.size)
@@ -195,6 +197,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
                   est=np.zeros((N, est0.size if gd else L.ne)), thu=np.zeros((N, L.q_used)), delta=np.zeros(N),
                   y=np.zeros((N, L.my)), om=np.zeros((N, L.p * L.my)), counters=np.zeros(8, dtype=np.int64),
                   fstate=np.zeros(3 + y0.size))     # t, h_min and h_max used, the last accepted smooth state
+    prebuild.finish()
     t_run = time.perf_counter()
     status, error = _run(loop, x0, (y0, b0, P, L.nW, dims, opts, _tableau(tab), out, funcs["model"], L.ch_src))
     t_run = time.perf_counter() - t_run

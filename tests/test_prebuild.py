@@ -1,0 +1,108 @@
+"""The driver's first compile on two cores (powerbalance.compiled.prebuild)."""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from powerbalance.compiled import prebuild
+
+ROOT = Path(prebuild.__file__).parent
+
+
+def _decorated():
+    """``{name: decorator}`` of the engine's functions (``_hot``, ``_inline``, ``njit``, or None)."""
+    out = {}
+    for path in ROOT.glob("*.py"):
+        for node in ast.parse(path.read_text()).body:
+            if isinstance(node, ast.FunctionDef):
+                dec = node.decorator_list[0] if node.decorator_list else None
+                while isinstance(dec, ast.Call):
+                    dec = dec.func
+                out[node.name] = getattr(dec, "id", None)
+                out[node.name, "calls"] = {c.func.id for c in ast.walk(node)
+                                           if isinstance(c, ast.Call) and isinstance(c.func, ast.Name)}
+    return out
+
+
+def test_the_table_names_every_kernel_the_loop_calls():
+    """Every separately compiled function reached from the loop (directly or through inlined pieces) has its
+    argument types in the table both processes use, and nothing else is in it."""
+    dec = _decorated()
+    seen, todo, kernels = set(), ["_loop"], set()
+    while todo:
+        name = todo.pop()
+        for callee in dec.get((name, "calls"), ()):
+            if callee in seen or callee not in dec:
+                continue
+            seen.add(callee)
+            if dec[callee] == "_inline":
+                todo.append(callee)
+            elif dec[callee] in ("_hot", "njit", "_kernel"):
+                kernels.add(callee)
+    kernels.discard("_det_adj_large")        # compiled eagerly at import, with its own signature
+    assert kernels == set(prebuild.kernel_calls()), kernels ^ set(prebuild.kernel_calls())
+    assert set(prebuild.CHILD_KERNELS) < kernels
+
+
+def test_nothing_starts_when_switched_off_or_the_driver_is_loaded(monkeypatch):
+    started = []
+    monkeypatch.setattr(prebuild.subprocess, "Popen", lambda *a, **k: started.append(a))
+    monkeypatch.setenv(prebuild.ENV_SWITCH, "0")
+    assert prebuild.start() is False
+    monkeypatch.setenv(prebuild.ENV_SWITCH, "1")
+    from powerbalance.compiled import driver
+
+    monkeypatch.setattr(driver, "_LOOP_DISPATCHER", [object()])
+    assert prebuild.start() is False
+    assert not started
+    prebuild.finish()                         # no second process: nothing to wait for
+
+
+def test_a_second_process_that_does_not_finish_is_not_waited_for_forever(monkeypatch):
+    class Stuck:
+        def wait(self, timeout):
+            raise subprocess.TimeoutExpired("prebuild", timeout)
+
+    monkeypatch.setattr(prebuild, "_compile", lambda names: None)
+    monkeypatch.setattr(prebuild, "_CHILD", [Stuck(), 0.0])
+    prebuild.finish()
+    assert prebuild._CHILD == []
+
+
+_PROBE = """
+import json, time
+from numba.core import event
+rec = event.RecordingListener()
+event.register("numba:compile", rec)
+t0 = time.perf_counter()
+from powerbalance.examples import circuit
+r = circuit.simulate("gd", engine="fast", t_final=0.05, stall=None)
+from powerbalance.compiled import prebuild
+compiled = sorted({e.data["dispatcher"].py_func.__name__ for _, e in rec.buffer
+                   if e.is_start and "dispatcher" in e.data})
+sigs = {name: [str(s) for s in d.signatures] for name, (d, _) in prebuild.kernel_calls().items()}
+table = {name: str(tuple(a)) for name, (_, a) in prebuild.kernel_calls().items()}
+print(json.dumps(dict(status=r.status, seconds=time.perf_counter() - t0, compiled=compiled, sigs=sigs,
+                      table=table)))
+"""
+
+
+@pytest.mark.slow
+def test_an_empty_cache_compiles_the_childs_kernels_in_the_child(tmp_path):
+    """With an empty numba cache the loop loads the second process's kernels instead of compiling them, and
+    every kernel compiled here was compiled with the table's argument types (~45 s)."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path), POWERBALANCE_PARALLEL_COMPILE="1")
+    out = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, check=True)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["status"] == 0
+    assert not set(prebuild.CHILD_KERNELS) & set(got["compiled"]), got["compiled"]
+    assert "_loop" in got["compiled"]
+    for name, sigs in got["sigs"].items():
+        assert sigs in ([], [got["table"][name]]), (name, sigs, got["table"][name])
