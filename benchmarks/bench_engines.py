@@ -318,11 +318,17 @@ def bench_estimator(kind, args) -> dict:
     }
     if fast.get("supported"):
         contenders["fast"] = lambda: circuit.simulate(kind, engine="fast", n_points=N_POINTS, stall=None)
-    inner = {"plain": 1, "scipy": 1, "fast": 3, "casadi": 3, "casadi-cg": 3}
+    # The default call ("scipy": engine="auto") gets as many samples a round as the compiled row, and the order
+    # turns each round: a call right after the plain script pays ~0.3-0.45 ms of cold caches (measured), which
+    # the row always placed there used to carry alone.
+    inner = {"plain": 1, "scipy": 3, "fast": 3, "casadi": 3, "casadi-cg": 3}
     samples = {k: [] for k in contenders}
     outs = {}
-    for _ in range(args.repeat):
-        for name, fn in contenders.items():
+    names = list(contenders)
+    for rnd in range(args.repeat):
+        turn = rnd % len(names)
+        for name in names[turn:] + names[:turn]:
+            fn = contenders[name]
             for _ in range(inner[name]):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
