@@ -379,7 +379,7 @@ def _table(summary: dict, out: Path) -> str:
         ("", "G+D (PBEP)", "gradient (standard LRE)"),
         ("estimate, final", _fmt(gd["theta_hat_final"]), _fmt(gr["Theta_hat_final"])),
         ("true value", _fmt(gd["theta_true"]), _fmt(gr["Theta_true"])),
-        ("|error|", _fmt(gd["error_final"]), _fmt(gr["error_final"])),
+        ("|error| (2-norm)", _fmt(gd["error_final"]), _fmt(gr["error_final"])),
         ("theta used, final", _fmt(gd["theta_used_final"]), _fmt(gr["theta_used_final"])),
         ("x final", _fmt(gd["x_final"]), _fmt(gr["x_final"])),
         ("Delta final", _fmt(gd["delta_final"]), "-"),
