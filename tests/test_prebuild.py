@@ -76,6 +76,24 @@ def test_a_second_process_that_does_not_finish_is_not_waited_for_forever(monkeyp
     assert prebuild._CHILD == []
 
 
+def test_a_kernel_the_table_types_wrongly_leaves_the_compile_to_the_loop(monkeypatch):
+    """A wrong entry of the table is a numba typing error in the pre-compilation: the call goes on (the loop
+    then compiles that kernel itself), it is not the user's error."""
+    from numba.core.errors import TypingError
+
+    class Done:
+        def wait(self, timeout):
+            return 0
+
+    def wrong(names):
+        raise TypingError("the table's types do not fit the kernel")
+
+    monkeypatch.setattr(prebuild, "_compile", wrong)
+    monkeypatch.setattr(prebuild, "_CHILD", [Done(), 0.0])
+    prebuild.finish()
+    assert prebuild._CHILD == []
+
+
 _PROBE = """
 import json, time
 from numba.core import event

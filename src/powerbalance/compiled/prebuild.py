@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 from numba import typeof, types
+from numba.core.errors import NumbaError
 
 #: environment variable: "0" compiles the driver in this process only
 ENV_SWITCH = "POWERBALANCE_PARALLEL_COMPILE"
@@ -112,8 +113,10 @@ def finish() -> None:
     try:
         _compile([name for name in kernel_calls() if name not in CHILD_KERNELS])
         child.wait(timeout=WAIT_SECONDS)
-    except subprocess.TimeoutExpired:
-        pass                  # numba compiles what is missing; the child's later cache entries are still valid
+    except (subprocess.TimeoutExpired, NumbaError):
+        # a kernel the table types wrongly, or a stuck child: the loop's compile compiles what is missing (the
+        # same code, slower); tests/test_prebuild.py fails on the first
+        pass
     finally:
         _CHILD.clear()
 
