@@ -140,3 +140,79 @@ def test_x_bound_stops_an_exploding_loop():
     assert r.t[-1] < 20.0 and np.abs(r.x).max() <= 100.0 * 1.01
     ok = ph_lti.simulate("lsd", theta0=[0.25], x0=[np.cos(phi), np.sin(phi)], x_bound=100.0, n_points=401)
     assert ok.status == 0 and abs(ok.theta_hat[-1, 0] - 2.0) < 1e-6
+
+
+# -- divergence: does the estimate still explain its regression? ------------------------------------------------
+def _fake_run(theta_hat, G, N=50, p=3, seed=0, theta=None):
+    """A result-like record with Y = Omega^T G(theta) exactly (m = 1)."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(seed)
+    omega = rng.normal(size=(N, p, 1))
+    theta = np.asarray(theta_hat[-1] if theta is None else theta, dtype=float)
+    y = np.einsum("kpm,p->km", omega, G(theta))
+    return SimpleNamespace(t=np.linspace(0, 1, N), y=y, omega=omega, theta_hat=np.asarray(theta_hat, dtype=float),
+                           settings={})
+
+
+def _G(th):
+    return np.array([th[0], th[0] * th[1], th[1]])
+
+
+def test_regression_misfit_tells_an_estimate_that_explains_Y_from_one_that_does_not():
+    from powerbalance.diagnostics import regression_misfit
+
+    good = _fake_run(np.tile([1.0, 1.5], (50, 1)), _G)
+    assert regression_misfit(good, _G) < 1e-12
+    wild = _fake_run(np.tile([1.0, -4e6], (50, 1)), _G, theta=[1.0, 1.5])
+    assert regression_misfit(wild, _G) > 1e5
+    flat = _fake_run(np.tile([1.0, 1.5], (50, 1)), _G)
+    flat.y[:] = 0.0
+    assert regression_misfit(flat, _G) is None                       # Y zero on the tail: nothing to tell
+
+    def broken(th):
+        raise OverflowError("G at a wild estimate")
+
+    assert regression_misfit(good, broken) is None
+    gradient = _fake_run(np.tile(_G([1.0, 1.5]), (50, 1)), lambda th: th)   # theta_hat estimates G(theta)
+    assert regression_misfit(gradient, None) < 1e-12
+
+
+def test_a_large_estimate_that_explains_its_regression_is_not_flagged():
+    from powerbalance.diagnostics import check_divergence
+
+    th = np.minimum(np.linspace(0.0, 1.5, 50), 1.0)[:, None] * np.array([2e4, 3e4])   # grows 3e4-fold, then right
+    run = _fake_run(th, _G)
+    est = type("Est", (), {"G": staticmethod(_G)})()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        misfit = check_divergence(run, est)
+    assert misfit < 1e-9 and run.settings["regression_misfit"] == misfit
+    small = _fake_run(np.tile([1.0, 1.5], (50, 1)), _G)
+    assert check_divergence(small, est) is None and "regression_misfit" not in small.settings   # no G calls
+
+
+def test_simulate_warns_when_a_wrong_T_makes_G_D_diverge():
+    """The circuit with T acting on G's third block with the wrong sign (A4 violated): theta_hat_2 runs away
+    (to ~1e303, the run stops non-finite), the run says why; the paper's T gives no such warning."""
+    import powerbalance as pb
+    from powerbalance.diagnostics import DivergingEstimateWarning
+    from powerbalance.examples import circuit
+
+    reg = pb.PBEP(circuit.power_balance, filter=10.0)
+    ctrl = pb.CertaintyEquivalentController(circuit.beta, m=1, x_star=circuit.X_STAR)
+
+    def run(T):
+        est = pb.GDEstimator(G=circuit.G, T=T, P=np.eye(2), gamma_g=100.0, gamma=50.0, theta_g0=np.zeros(3),
+                             theta0=[0.5, 0.5])
+        # compiled: the wrong-T run blows up at t ~ 2-3 s, where LSODA grinds for ~90 s before it gives up
+        return pb.simulate(circuit.plant, reg, est, ctrl, theta=circuit.THETA, x0=[0, 0], t_final=3.0,
+                           sources=[15.0], engine="fast", stall=None)
+
+    with pytest.warns(DivergingEstimateWarning, match=r"diverged.*P-monotone \(A4\).*check_monotone"):
+        bad = run([[1, 0, 0], [0, 0, -1]])
+    assert bad.settings["regression_misfit"] > 1e3 and abs(bad.theta_hat[-1, 1]) > 1e5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DivergingEstimateWarning)
+        good = run([[1, 0, 0], [0, 0, 1]])
+    assert "regression_misfit" not in good.settings

@@ -100,15 +100,15 @@ def __getattr__(name):
 __all__ += list(_SYMBOLIC)
 
 # Estimators beyond G+D, parameter projection, excitation diagnostics and measurement noise (issue 4).
-from .diagnostics import (StallCriterion, StalledEstimatorWarning, StallReport, check_stall,  # noqa: E402
-                          detect_stall, excitation)
+from .diagnostics import (DivergingEstimateWarning, StallCriterion, StalledEstimatorWarning,  # noqa: E402
+                          StallReport, check_divergence, check_stall, detect_stall, excitation, regression_misfit)
 from .estimators import (Box, ConvexSet, DREMEstimator, IVLSDEstimator, LSDEstimator,  # noqa: E402
                          MixingEstimator, NormalizedGDEstimator)
 from .noise import BandLimitedNoise  # noqa: E402
 
 __all__ += ["BandLimitedNoise", "Box", "ConvexSet", "DREMEstimator", "IVLSDEstimator", "LSDEstimator", "MixingEstimator",
             "NormalizedGDEstimator", "StallCriterion", "StallReport", "StalledEstimatorWarning", "check_stall",
-            "detect_stall", "excitation"]
+            "detect_stall", "excitation", "DivergingEstimateWarning", "check_divergence", "regression_misfit"]
 
 # Open-loop identification experiments (issue 9): a prescribed input in place of the controller.
 from .inputs import OpenLoop, multisine  # noqa: E402

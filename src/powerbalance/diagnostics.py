@@ -36,11 +36,16 @@ from ._validation import finite_array, positive_scalar, real_array, reject_unkno
 
 __all__ = ["StalledEstimatorWarning", "StallCriterion", "StallReport", "ExcitationDiagnostics",
            "windowed_gram", "cumulative_gram", "lambda_min_window", "excitation_time", "effective_rate",
-           "excitation", "detect_stall", "check_stall"]
+           "excitation", "detect_stall", "check_stall", "DivergingEstimateWarning", "regression_misfit",
+           "check_divergence"]
 
 
 class StalledEstimatorWarning(UserWarning):
     """The estimator's excitation stayed below the threshold: its estimate has (probably) stopped converging."""
+
+
+class DivergingEstimateWarning(UserWarning):
+    """The estimate grew by orders of magnitude and no longer explains the regression that drives it."""
 
 
 @dataclass(frozen=True)
@@ -304,3 +309,84 @@ def check_stall(result, criterion: StallCriterion | None = None, *, gamma=None, 
     if warn and report.stalled:
         warnings.warn(report.message, StalledEstimatorWarning, stacklevel=2)
     return report
+
+
+# -- divergence: does the estimate still explain its regression? -------------------------------------------------
+def regression_misfit(result, G=None, *, tail: float = 0.1, points: int = 8) -> float | None:
+    """``rms(Y - Omega^T G(theta_hat)) / rms(Y)`` over the last ``tail`` of a run, at ``points`` output samples.
+
+    How much worse than the zero prediction the estimate predicts the regression ``Y = Omega^T G(theta)`` it is
+    driven by (eq. (dynext), Proposition 1): below 1 for an estimate near the truth, O(1) for one that is merely
+    poor, far above 1 for one that diverged.
+
+    Parameters
+    ----------
+    result : SimulationResult
+    G : callable ``theta -> (p,)``, optional
+        The estimator's ``G`` (the mixing estimators); None when ``theta_hat`` estimates ``G(theta)`` itself
+        (the gradient estimator).
+    tail : float in (0, 1]
+        Fraction of the output samples, from the end.
+    points : int >= 1
+
+    Returns
+    -------
+    float or None
+        None when it cannot be told: fewer than 2 samples, ``Y`` zero on the tail, a non-finite value, or ``G``
+        raising at the estimate.
+    """
+    N = result.t.size
+    if N < 2:
+        return None
+    idx = np.unique(np.linspace(N - max(1, int(tail * N)), N - 1, points).astype(int))
+    Y = np.asarray(result.y, dtype=float)[idx].reshape(idx.size, -1)
+    Om = np.asarray(result.omega, dtype=float)[idx]
+    with np.errstate(all="ignore"):
+        try:
+            Gh = np.array([result.theta_hat[k] if G is None else np.asarray(G(result.theta_hat[k]), dtype=float)
+                           for k in idx], dtype=float)
+        except Exception:  # noqa: BLE001 -- a user's G failing at a wild estimate: nothing to tell
+            return None
+        if Gh.shape != (idx.size, Om.shape[1]):
+            return None
+        err = Y - np.einsum("kpm,kp->km", Om, Gh)
+        y_rms = float(np.sqrt(np.mean(Y ** 2)))
+        e_rms = float(np.sqrt(np.mean(err ** 2)))
+    if not (y_rms > 0.0 and math.isfinite(y_rms)):
+        return None
+    return e_rms / y_rms if math.isfinite(e_rms) else math.inf
+
+
+def check_divergence(result, estimator, *, growth: float = 100.0, ratio: float = 10.0, warn: bool = True,
+                     stacklevel: int = 2) -> float | None:
+    """Warn (:class:`DivergingEstimateWarning`) when a run's estimate diverged; returns the misfit computed.
+
+    Two tests, the second only when the first holds (it costs ``G`` evaluations): the final estimate is more
+    than ``growth`` times larger than ``max(1, |theta_hat(0)|)`` (max norms), and it predicts the regression more
+    than ``ratio`` times worse than zero does (:func:`regression_misfit`). An estimate that is legitimately
+    large passes the first and fails the second. The misfit, when computed, is stored in
+    ``result.settings["regression_misfit"]``. For the mixing estimators the usual cause is a ``T`` for which
+    ``T G`` is not P-monotone (A4).
+    """
+    th = np.asarray(result.theta_hat, dtype=float)
+    if th.shape[0] < 2 or not np.all(np.isfinite(th[[0, -1]])):
+        return None
+    if np.max(np.abs(th[-1])) <= growth * max(1.0, float(np.max(np.abs(th[0])))):
+        return None
+    misfit = regression_misfit(result, getattr(estimator, "G", None))
+    if misfit is None:
+        return None
+    result.settings["regression_misfit"] = misfit
+    if warn and misfit > ratio:
+        names = result.settings.get("names", {}).get("theta")
+        final = (", ".join(f"{n} = {v:.3g}" for n, v in zip(names, th[-1])) if names and len(names) == th.shape[1]
+                 else np.array2string(th[-1], precision=3))
+        warnings.warn(
+            f"the estimate diverged: theta_hat grew from max |.| = {np.max(np.abs(th[0])):.3g} to {final} and "
+            f"predicts its regression {misfit:.3g} times worse than zero does (rms of Y - Omega^T G(theta_hat) "
+            "over rms of Y, the last 10% of the run). For G+D and the mixing estimators T G(theta) must be "
+            "P-monotone (A4) with G's blocks in their order (G_s, G_S, G_d): check T and P with "
+            "pb.check_monotone(G, box); too large a gain does this too", DivergingEstimateWarning,
+            stacklevel=stacklevel)
+    return misfit
+

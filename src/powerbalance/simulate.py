@@ -41,7 +41,7 @@ import numpy as np
 
 from .consistency import warn_if_mismatched
 from .control import CertaintyEquivalentController
-from .diagnostics import StallCriterion, StalledEstimatorWarning, check_stall
+from .diagnostics import StallCriterion, StalledEstimatorWarning, check_divergence, check_stall
 from .estimators.base import AbstractEstimator
 from .inputs import OpenLoop
 from .loop import ClosedLoop
@@ -203,6 +203,7 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
                       noisy_control=noisy_control, x_bound=x_bound)
     result = solver.run(problem)
     attach_stall_report(result, estimator, stall, stacklevel=3)
+    check_divergence(result, estimator, stacklevel=3)
     return result
 
 
