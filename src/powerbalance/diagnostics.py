@@ -368,10 +368,11 @@ def check_divergence(result, estimator, *, growth: float = 100.0, ratio: float =
     ``result.settings["regression_misfit"]``. For the mixing estimators the usual cause is a ``T`` for which
     ``T G`` is not P-monotone (A4).
     """
-    th = np.asarray(result.theta_hat, dtype=float)
-    if th.shape[0] < 2 or not np.all(np.isfinite(th[[0, -1]])):
+    th = result.theta_hat
+    if th.shape[0] < 2 or th.shape[1] == 0:
         return None
-    if np.max(np.abs(th[-1])) <= growth * max(1.0, float(np.max(np.abs(th[0])))):
+    start, end = float(np.abs(th[0]).max()), float(np.abs(th[-1]).max())   # a few us: runs after every run
+    if not (math.isfinite(start) and math.isfinite(end)) or end <= growth * max(1.0, start):
         return None
     misfit = regression_misfit(result, getattr(estimator, "G", None))
     if misfit is None:
@@ -382,7 +383,7 @@ def check_divergence(result, estimator, *, growth: float = 100.0, ratio: float =
         final = (", ".join(f"{n} = {v:.3g}" for n, v in zip(names, th[-1])) if names and len(names) == th.shape[1]
                  else np.array2string(th[-1], precision=3))
         warnings.warn(
-            f"the estimate diverged: theta_hat grew from max |.| = {np.max(np.abs(th[0])):.3g} to {final} and "
+            f"the estimate diverged: theta_hat grew from max |.| = {start:.3g} to {final} and "
             f"predicts its regression {misfit:.3g} times worse than zero does (rms of Y - Omega^T G(theta_hat) "
             "over rms of Y, the last 10% of the run). For G+D and the mixing estimators T G(theta) must be "
             "P-monotone (A4) with G's blocks in their order (G_s, G_S, G_d): check T and P with "
