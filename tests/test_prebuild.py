@@ -57,9 +57,7 @@ def test_nothing_starts_when_switched_off_or_the_driver_is_loaded(monkeypatch):
     monkeypatch.setenv(prebuild.ENV_SWITCH, "0")
     assert prebuild.start() is False
     monkeypatch.setenv(prebuild.ENV_SWITCH, "1")
-    from powerbalance.compiled import driver
-
-    monkeypatch.setattr(driver, "_LOOP_DISPATCHER", [object()])
+    monkeypatch.setattr(prebuild, "_LOOP_DISPATCHER", [object()])
     assert prebuild.start() is False
     assert not started
     prebuild.finish()                         # no second process: nothing to wait for
@@ -71,7 +69,7 @@ def test_a_second_process_that_does_not_finish_is_not_waited_for_forever(monkeyp
             raise subprocess.TimeoutExpired("prebuild", timeout)
 
     monkeypatch.setattr(prebuild, "_compile", lambda names: None)
-    monkeypatch.setattr(prebuild, "_CHILD", [Stuck(), 0.0])
+    monkeypatch.setattr(prebuild, "_CHILD", [Stuck()])
     prebuild.finish()
     assert prebuild._CHILD == []
 
@@ -89,7 +87,7 @@ def test_a_kernel_the_table_types_wrongly_leaves_the_compile_to_the_loop(monkeyp
         raise TypingError("the table's types do not fit the kernel")
 
     monkeypatch.setattr(prebuild, "_compile", wrong)
-    monkeypatch.setattr(prebuild, "_CHILD", [Done(), 0.0])
+    monkeypatch.setattr(prebuild, "_CHILD", [Done()])
     prebuild.finish()
     assert prebuild._CHILD == []
 

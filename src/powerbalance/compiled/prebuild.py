@@ -18,11 +18,13 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 
 import numpy as np
 from numba import typeof, types
 from numba.core.errors import NumbaError
+
+from . import warm
+from .driver import _LOOP_DISPATCHER
 
 #: environment variable: "0" compiles the driver in this process only
 ENV_SWITCH = "POWERBALANCE_PARALLEL_COMPILE"
@@ -31,7 +33,7 @@ CHILD_KERNELS = ("_radau_first_stage", "_write_outputs", "_delta_calY")
 #: seconds to wait for the second process once this one is done with its part (then numba compiles the rest)
 WAIT_SECONDS = 300.0
 
-_CHILD: list = []      # [the second process (Popen), its start time] while it runs for this process
+_CHILD: list = []      # [the second process (Popen)] while it runs for this process
 
 
 def kernel_calls() -> dict:
@@ -90,9 +92,6 @@ def start() -> bool:
 
     Called before the model is built, so that the model's compile runs alongside it too.
     """
-    from . import warm
-    from .driver import _LOOP_DISPATCHER
-
     if _CHILD or _LOOP_DISPATCHER or not _worthwhile() or warm.driver_ready():
         return False
     env = dict(os.environ, POWERBALANCE_WARMUP="0")
@@ -101,7 +100,7 @@ def start() -> bool:
                                  stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     except OSError:
         return False
-    _CHILD[:] = [child, time.perf_counter()]
+    _CHILD[:] = [child]
     return True
 
 
@@ -126,9 +125,7 @@ def _worthwhile() -> bool:
 
     if os.environ.get(ENV_SWITCH, "1") == "0" or config.DISABLE_JIT:
         return False
-    cores = os.process_cpu_count() if hasattr(os, "process_cpu_count") else os.cpu_count()
-    if hasattr(os, "sched_getaffinity"):
-        cores = len(os.sched_getaffinity(0))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return (cores or 1) >= 2
 
 
