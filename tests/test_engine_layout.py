@@ -96,5 +96,5 @@ def test_loop_argument_types_do_not_vary_between_models(monkeypatch):
             circuit.simulate("gradient", engine="fast", t_final=0.05),
             circuit.simulate("gd", engine="fast", t_final=0.05, dt=0.01),
             ph_lti.simulate("gd", engine="fast", t_final=0.05), integral.simulate("pi", engine="fast", t_final=0.05)]
-    assert all(r.status == 0 for r in runs)
+    assert [r.status for r in runs] == [0] * len(runs), [(r.status, r.message) for r in runs]
     assert len(driver._LOOP_DISPATCHER[0].signatures) == 1

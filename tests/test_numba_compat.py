@@ -46,3 +46,84 @@ def test_direct_entry_skips_the_dispatcher_and_gives_the_same_result():
     entry = direct_entry(dot)
     assert entry is not dot, "numba's Dispatcher.overloads[sig].entry_point moved"
     assert entry(w) == dot(w) == 3.0
+
+
+def test_cache_writes_wait_for_the_directory_lock(tmp_path):
+    """numba's ``IndexDataCacheFile.save`` is wrapped by an exclusive lock on the cache directory: a save waits
+    while another holder (here this test, on its own file descriptor) has the lock, then completes."""
+    import fcntl
+    import os
+    import threading
+
+    from numba.core.caching import IndexDataCacheFile
+
+    import powerbalance  # noqa: F401  (installs the wrapper)
+    from powerbalance._numba_compat import CACHE_LOCK_NAME
+
+    assert getattr(IndexDataCacheFile.save, "__powerbalance_locked__", False), "IndexDataCacheFile.save moved"
+    cache = IndexDataCacheFile(str(tmp_path), "f-1.py311", ("stamp", 1))
+    fd = os.open(tmp_path / CACHE_LOCK_NAME, os.O_RDWR | os.O_CREAT)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    worker = threading.Thread(target=cache.save, args=(("sig",), b"payload"))
+    worker.start()
+    worker.join(0.5)
+    blocked = worker.is_alive()
+    fcntl.flock(fd, fcntl.LOCK_UN)
+    os.close(fd)
+    worker.join(10)
+    assert blocked, "the save did not wait for the lock"
+    assert not worker.is_alive()
+    assert cache.load(("sig",)) == b"payload"
+
+
+_RACER = """
+import sys, time
+import numpy as np
+import powerbalance  # noqa: F401
+sys.path.insert(0, sys.argv[1])
+import racemod
+kind, go = int(sys.argv[2]), float(sys.argv[3])
+while time.time() < go:
+    pass
+x = (np.ones(3), np.ones(3, dtype=np.float32), np.ones(3, dtype=np.int64), np.ones(3, dtype=np.complex128))[kind]
+racemod.work(x)
+"""
+
+
+def test_processes_compiling_into_one_empty_cache_keep_every_signature(tmp_path):
+    """Four processes compile four signatures of one function into one empty cache at the same instant: the index
+    ends with all four, each naming the data of its own signature (without the lock, entries were lost in 3 of
+    16 trials and an index entry could name another signature's code)."""
+    import os
+    import pickle
+    import subprocess
+    import sys
+    import time
+
+    (tmp_path / "racemod.py").write_text(
+        "from numba import njit\n\n@njit(cache=True)\ndef work(x):\n    s = x[0]\n"
+        "    for i in range(1, x.shape[0]):\n        s += x[i]\n    return s\n")
+    cache_dir = tmp_path / "cache"
+    cache_dir.mkdir()
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache_dir))
+    go = time.time() + 4.0
+    procs = [subprocess.Popen([sys.executable, "-c", _RACER, str(tmp_path), str(k), str(go)], env=env,
+                              stderr=subprocess.PIPE) for k in range(4)]
+    errs = [p.communicate(timeout=300)[1] for p in procs]
+    assert all(p.returncode == 0 for p in procs), b"\n".join(errs).decode()[-2000:]
+    (index,) = list(cache_dir.rglob("*.nbi"))
+    with open(index, "rb") as fh:
+        pickle.load(fh)
+        _, overloads = pickle.loads(fh.read())
+    assert len(overloads) == 4
+    from numba.core.typing.templates import Signature
+
+    sys.path.insert(0, str(tmp_path))
+    try:
+        for key, name in overloads.items():
+            payload = pickle.loads((index.parent / name).read_bytes())
+            fields = payload[1] if len(payload) == 2 else payload    # (stamp, reduced result) or the result
+            sigs = [v for v in fields if isinstance(v, Signature)]
+            assert sigs and tuple(sigs[0].args) == tuple(key[0].args if isinstance(key[0], Signature) else key[0])
+    finally:
+        sys.path.remove(str(tmp_path))

@@ -19,13 +19,25 @@ itself for the duration of that import, then taken out of ``sys.modules`` again,
 ``import scipy.linalg`` (by the user, or by numba when it compiles a function that calls BLAS) runs
 the package normally. If numba moves the check, ``scipy.linalg`` is imported as before (only slower);
 ``tests/test_import_cost.py`` fails.
+
+One method of numba is wrapped (:func:`lock_cache_writes`): numba's on-disk cache keeps, per function, an
+index (signature -> data file) and numbered data files, and ``IndexDataCacheFile.save`` reads the index,
+picks the first free number and writes index and data with no lock between processes. Two processes
+compiling two signatures of one function into an empty cache (the test run's two workers; a user's
+parallel study on a fresh install) can both pick number 1: the index then names one signature and the
+data file holds the other's machine code, which a later process loads and calls with the wrong types
+(numba issue #10128). Measured: 3 of 16 trials of four processes lost an index entry, and a test run
+ended in a heap corruption (``corrupted size vs. prev_size``). The wrapper holds an exclusive file lock
+on the cache directory for the duration of the original method; nothing else changes.
+``tests/test_numba_compat.py`` fails if numba renames the method.
 """
 
 from __future__ import annotations
 
 import sys
 
-__all__ = ["cache_compile_result", "cache_wrapper_address", "direct_entry", "import_numba_lean"]
+__all__ = ["cache_compile_result", "cache_wrapper_address", "direct_entry", "import_numba_lean",
+           "lock_cache_writes"]
 
 _BLAS = "scipy.linalg.cython_blas"
 #: the extension module loaded by :func:`import_numba_lean` (kept alive: it is the one scipy gets again later)
@@ -130,3 +142,81 @@ def direct_entry(disp):
     except Exception:  # numba internals moved (or several signatures): keep the dispatcher
         return disp
     return entry if callable(entry) else disp
+
+
+#: name of the lock file :func:`lock_cache_writes` creates in each numba cache directory it writes to
+CACHE_LOCK_NAME = ".powerbalance-cache.lock"
+
+
+def lock_cache_writes() -> bool:
+    """Serialise numba's cache writes across processes (see the module's docstring); False if numba moved them.
+
+    ``numba.core.caching.IndexDataCacheFile.save(key, data)`` is replaced by a wrapper that takes an exclusive
+    ``flock`` (``msvcrt.locking`` on Windows) on ``CACHE_LOCK_NAME`` in the cache directory, then calls the
+    original. Idempotent. A directory where the lock file cannot be created is written without the lock, as
+    numba does.
+    """
+    try:
+        from numba.core.caching import IndexDataCacheFile
+
+        original = IndexDataCacheFile.save
+    except Exception:  # numba internals moved: keep numba's own (unlocked) writes
+        return False
+    if getattr(original, "__powerbalance_locked__", False):
+        return True
+
+    def save(self, key, data):
+        with _directory_lock(getattr(self, "_cache_path", None)):
+            return original(self, key, data)
+
+    save.__powerbalance_locked__ = True
+    save.__wrapped__ = original
+    save.__doc__ = original.__doc__
+    IndexDataCacheFile.save = save
+    return True
+
+
+class _directory_lock:
+    """Context manager: an exclusive lock on ``CACHE_LOCK_NAME`` in ``path`` (no lock if it cannot be had)."""
+
+    def __init__(self, path):
+        self._path = path
+        self._fd = None
+
+    def __enter__(self):
+        import os
+
+        if not self._path:
+            return self
+        try:
+            self._fd = os.open(os.path.join(self._path, CACHE_LOCK_NAME), os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError:
+            return self
+        try:
+            _lock_fd(self._fd, True)
+        except OSError:
+            os.close(self._fd)
+            self._fd = None
+        return self
+
+    def __exit__(self, *exc):
+        import os
+
+        if self._fd is not None:
+            try:
+                _lock_fd(self._fd, False)
+            finally:
+                os.close(self._fd)
+                self._fd = None
+        return False
+
+
+def _lock_fd(fd: int, lock: bool) -> None:
+    try:
+        import fcntl
+    except ImportError:  # Windows
+        import msvcrt
+
+        msvcrt.locking(fd, msvcrt.LK_LOCK if lock else msvcrt.LK_UNLCK, 1)
+        return
+    fcntl.flock(fd, fcntl.LOCK_EX if lock else fcntl.LOCK_UN)
