@@ -72,10 +72,11 @@ def test_work_arrays_follow_the_named_layout(small_layout):
 
 
 def test_no_kernel_receives_every_work_array():
-    """numba's compile time grows with the arrays a function receives: only the loop and its trial step take
-    the whole work (``ws`` and ``fw``); every other kernel takes the groups it uses."""
+    """numba's compile time grows with the arrays a function receives: only the loop and two pieces inlined into
+    it (its trial step, the pinning of the kernels' arguments) take the whole work (``ws`` and ``fw``); every
+    kernel takes the groups it uses."""
     whole = sorted(name for _, name, params in _parameters() if {"ws", "fw"} <= params)
-    assert whole == ["_loop", "_trial_step"], whole
+    assert whole == ["_loop", "_pins", "_trial_step"], whole
 
 
 def _parameters():

@@ -16,7 +16,7 @@ from numba import njit
 
 import powerbalance as pb
 from powerbalance._numba_compat import cache_compile_result
-from powerbalance.compiled import api, driver, layout
+from powerbalance.compiled import api, calls, driver, layout
 from powerbalance.compiled.status import _START_NONFINITE
 from powerbalance.examples import circuit
 from powerbalance.fast import simulate_fast
@@ -151,7 +151,7 @@ def test_cached_compile_result_is_numbas(compiled):
     """The model's compile result for its signature comes from the cache; other signatures from numba."""
     funcs = next(iter(api._DRIVER_CACHE.values()))[0]
     model = funcs["model"]
-    sig = driver._model_type().signature
+    sig = calls.model_type().signature
     cres = model.get_compile_result(sig)
     assert cres is model.overloads[tuple(sig.args)]
     from numba.experimental.function_type import _get_jit_address

@@ -127,3 +127,66 @@ def test_processes_compiling_into_one_empty_cache_keep_every_signature(tmp_path)
             assert sigs and tuple(sigs[0].args) == tuple(key[0].args if isinstance(key[0], Signature) else key[0])
     finally:
         sys.path.remove(str(tmp_path))
+
+
+def _by_address_example():
+    from typing import NamedTuple
+
+    from numba import typeof
+
+    from powerbalance._numba_compat import native_caller
+
+    class Work(NamedTuple):
+        a: np.ndarray
+        b: np.ndarray
+
+    w = Work(np.arange(3.0), np.zeros(3))
+    argtypes = (typeof(w), types.float64, types.int64)
+    restype = types.Tuple((types.int64, types.boolean))
+
+    @njit(restype(*argtypes), _nrt=False)
+    def kernel(w, x, k):
+        w.b[0] = w.a[1] * x
+        return k + 1, x > 0.0
+
+    return w, kernel, argtypes, restype, native_caller("kernel", lambda: (argtypes, restype))
+
+
+def test_a_kernel_called_by_its_address_gives_the_direct_call():
+    """``native_caller``/``native_address``: numba's calling convention through a raw address (the compiled
+    engine's loop calls its kernels so); literal arguments are cast to the compiled types."""
+    from numba import typeof
+
+    from powerbalance._numba_compat import native_address
+
+    w, kernel, argtypes, restype, call = _by_address_example()
+    addr, got = native_address(kernel, argtypes)
+    assert got == restype and isinstance(addr, int) and addr != 0
+
+    @njit(types.float64(typeof(w), types.int64), _nrt=False)
+    def loop(w, addr):
+        s = 0.0
+        for i in range(4):
+            k, ok = call(addr, (w, 0.5 * i, 2))          # 2: a literal, cast to int64
+            if ok:
+                s += k + w.b[0]
+        return s
+
+    assert loop(w, addr) == sum(3 + 1.0 * 0.5 * i for i in range(1, 4))
+
+
+def test_a_call_with_other_types_than_compiled_is_a_typing_error_naming_the_kernel():
+    import pytest
+    from numba import typeof
+    from numba.core.errors import TypingError
+
+    w, kernel, argtypes, restype, call = _by_address_example()
+
+    @njit
+    def wrong(w, addr):
+        k, ok = call(addr, (w, 1, 2))                    # an int where the kernel takes a float64
+        return k
+
+    with pytest.raises(TypingError, match=r"kernel called with 3 arguments.*argument 1: int64 \(compiled for float64\)"):
+        wrong(w, 0)
+    assert typeof(w) == argtypes[0]

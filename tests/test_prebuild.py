@@ -31,24 +31,41 @@ def _decorated():
     return out
 
 
-def test_the_table_names_every_kernel_the_loop_calls():
-    """Every separately compiled function reached from the loop (directly or through inlined pieces) has its
-    argument types in the table both processes use, and nothing else is in it."""
+def test_the_loop_calls_every_kernel_by_address_and_nothing_directly():
+    """The loop and the pieces inlined into it call no separately compiled function directly (numba would link
+    its code into the loop's module, which then waits for it and re-optimises it): every kernel goes through its
+    caller in :mod:`powerbalance.compiled.calls`, and the callers used are exactly the table's kernels."""
+    from powerbalance.compiled import calls
+
     dec = _decorated()
-    seen, todo, kernels = set(), ["_loop"], set()
+    callers = {name.lstrip("_"): name for name in calls.KERNELS}
+    seen, todo, direct, by_address = set(), ["_loop"], set(), set()
     while todo:
         name = todo.pop()
         for callee in dec.get((name, "calls"), ()):
+            if callee in callers:
+                by_address.add(callers[callee])
             if callee in seen or callee not in dec:
                 continue
             seen.add(callee)
             if dec[callee] == "_inline":
                 todo.append(callee)
             elif dec[callee] in ("_hot", "njit", "_kernel"):
-                kernels.add(callee)
-    kernels.discard("_det_adj_large")        # compiled eagerly at import, with its own signature
-    assert kernels == set(prebuild.kernel_calls()), kernels ^ set(prebuild.kernel_calls())
-    assert set(prebuild.CHILD_KERNELS) < kernels
+                direct.add(callee)
+    assert direct == set(), f"called directly from the loop: {sorted(direct)}"
+    assert by_address == set(calls.KERNELS), by_address ^ set(calls.KERNELS)
+    assert all(callable(getattr(calls, c)) for c in callers)
+    assert set(prebuild.CHILD_KERNELS) < set(calls.KERNELS)
+
+
+def test_kernel_addresses_match_the_table():
+    """Every kernel compiles to the return type the loop's callers read, and has an address."""
+    from powerbalance.compiled import calls
+
+    ka = calls.addresses()
+    assert ka.dtype.kind == "i" and ka.shape == (len(calls.KERNELS),) and (ka != 0).all()
+    for name, (disp, argtypes, restype) in calls.kernel_calls().items():
+        assert disp.overloads[tuple(argtypes)].signature.return_type == restype, name
 
 
 def test_nothing_starts_when_switched_off_or_the_driver_is_loaded(monkeypatch):
@@ -69,14 +86,15 @@ def test_a_second_process_that_does_not_finish_is_not_waited_for_forever(monkeyp
             raise subprocess.TimeoutExpired("prebuild", timeout)
 
     monkeypatch.setattr(prebuild, "_compile", lambda names: None)
+    monkeypatch.setattr(prebuild, "compile_loop", lambda *layout: None)
     monkeypatch.setattr(prebuild, "_CHILD", [Stuck()])
     prebuild.finish()
     assert prebuild._CHILD == []
 
 
-def test_a_kernel_the_table_types_wrongly_leaves_the_compile_to_the_loop(monkeypatch):
-    """A wrong entry of the table is a numba typing error in the pre-compilation: the call goes on (the loop
-    then compiles that kernel itself), it is not the user's error."""
+def test_a_typing_error_of_the_precompilation_is_left_to_the_run(monkeypatch):
+    """A numba typing error in the pre-compilation does not stop ``finish``: the run then compiles what is
+    missing, and a wrong table entry fails there, naming the kernel (``test_a_call_with_other_types...``)."""
     from numba.core.errors import TypingError
 
     class Done:
@@ -87,6 +105,7 @@ def test_a_kernel_the_table_types_wrongly_leaves_the_compile_to_the_loop(monkeyp
         raise TypingError("the table's types do not fit the kernel")
 
     monkeypatch.setattr(prebuild, "_compile", wrong)
+    monkeypatch.setattr(prebuild, "compile_loop", lambda *layout: None)
     monkeypatch.setattr(prebuild, "_CHILD", [Done()])
     prebuild.finish()
     assert prebuild._CHILD == []
@@ -103,8 +122,9 @@ r = circuit.simulate("gd", engine="fast", t_final=0.05, stall=None)
 from powerbalance.compiled import prebuild
 compiled = sorted({e.data["dispatcher"].py_func.__name__ for _, e in rec.buffer
                    if e.is_start and "dispatcher" in e.data})
-sigs = {name: [str(s) for s in d.signatures] for name, (d, _) in prebuild.kernel_calls().items()}
-table = {name: str(tuple(a)) for name, (_, a) in prebuild.kernel_calls().items()}
+from powerbalance.compiled import calls
+sigs = {name: [str(s) for s in d.signatures] for name, (d, _, _) in calls.kernel_calls().items()}
+table = {name: str(tuple(a)) for name, (_, a, _) in calls.kernel_calls().items()}
 print(json.dumps(dict(status=r.status, seconds=time.perf_counter() - t0, compiled=compiled, sigs=sigs,
                       table=table)))
 """
@@ -112,8 +132,8 @@ print(json.dumps(dict(status=r.status, seconds=time.perf_counter() - t0, compile
 
 @pytest.mark.slow
 def test_an_empty_cache_compiles_the_childs_kernels_in_the_child(tmp_path):
-    """With an empty numba cache the loop loads the second process's kernels instead of compiling them, and
-    every kernel compiled here was compiled with the table's argument types (~45 s)."""
+    """With an empty numba cache this process loads the second process's kernels instead of compiling them, and
+    every kernel compiled here was compiled with the table's argument types (~30 s)."""
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path), POWERBALANCE_PARALLEL_COMPILE="1")
     out = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, check=True)
     got = json.loads(out.stdout.strip().splitlines()[-1])

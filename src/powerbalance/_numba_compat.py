@@ -30,6 +30,17 @@ data file holds the other's machine code, which a later process loads and calls 
 ended in a heap corruption (``corrupted size vs. prev_size``). The wrapper holds an exclusive file lock
 on the cache directory for the duration of the original method; nothing else changes.
 ``tests/test_numba_compat.py`` fails if numba renames the method.
+
+A compiled function calls another by its address (:func:`native_caller`, :func:`native_address`): numba links
+every function a compiled function calls into the caller's LLVM module and optimises the whole again, so the
+compiled engine's loop re-optimised the code of every kernel it calls (~3/4 of its ~47 000 instructions: 21 s
+of its first compile) and could only be compiled after them. Called by address (numba's calling convention, the
+way numba itself calls a first-class function's compiled entry), each kernel is compiled and cached on its own,
+in any order or process. numba's first-class function arguments do the same but type their signature again at
+every call (measured 78 us per call for a kernel taking named tuples of arrays). A call by address passes its
+arguments flattened (each array 7 words), which LLVM can no longer trim to what the callee reads: 99 ns for a
+call passing four named tuples of nine arrays, against 4 ns with the tuples stored once in the caller's frame
+and passed as one address (:func:`native_pin`, :func:`native_unpin`).
 """
 
 from __future__ import annotations
@@ -37,7 +48,7 @@ from __future__ import annotations
 import sys
 
 __all__ = ["cache_compile_result", "cache_wrapper_address", "direct_entry", "import_numba_lean",
-           "lock_cache_writes"]
+           "lock_cache_writes", "native_address", "native_caller", "native_pin", "native_unpin"]
 
 _BLAS = "scipy.linalg.cython_blas"
 #: the extension module loaded by :func:`import_numba_lean` (kept alive: it is the one scipy gets again later)
@@ -220,3 +231,119 @@ def _lock_fd(fd: int, lock: bool) -> None:
         msvcrt.locking(fd, msvcrt.LK_LOCK if lock else msvcrt.LK_UNLCK, 1)
         return
     fcntl.flock(fd, fcntl.LOCK_EX if lock else fcntl.LOCK_UN)
+
+
+def native_address(disp, argtypes) -> tuple[int, object]:
+    """``(address, return type)`` of ``disp`` compiled (or loaded from numba's cache) for exactly ``argtypes``:
+    the entry that :func:`native_caller` calls. Raises ``RuntimeError`` if numba moved what this reads."""
+    argtypes = tuple(argtypes)
+    if argtypes not in disp.overloads:      # a dispatcher with explicit signatures compiles nothing more
+        disp.compile(argtypes)
+    try:
+        cres = disp.overloads[argtypes]
+        addr = cres.library.get_pointer_to_function(cres.fndesc.llvm_func_name)
+        restype = cres.signature.return_type
+    except Exception as exc:  # numba internals moved
+        raise RuntimeError(f"the compiled entry of {disp.py_func.__name__} cannot be found: {exc}") from exc
+    if not isinstance(addr, int) or addr == 0:
+        raise RuntimeError(f"the compiled entry of {disp.py_func.__name__} has no address")
+    return addr, restype
+
+
+def native_caller(name: str, signature):
+    """An intrinsic ``call(address, args)`` calling the compiled function at ``address`` (from
+    :func:`native_address`) with the tuple ``args``, in numba's calling convention.
+
+    ``signature()`` gives ``(argument types, return type)`` of the compiled function (called when a caller is
+    typed, not before: the types may come from modules that import this one's users). The call's argument types
+    must be those, up to literal values (cast here): anything else is a ``TypingError`` naming ``name``, since a
+    function called with other types than it was compiled for would read its arguments wrongly.
+    """
+    from numba.core import cgutils, types
+    from numba.core.errors import TypingError
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def call(typingctx, address, args):
+        if not isinstance(address, types.Integer) or not isinstance(args, types.BaseTuple):
+            return None
+        argtypes, restype = signature()
+        argtypes = tuple(argtypes)
+        got = tuple(types.unliteral(t) for t in args.types)
+        if got != argtypes:
+            diff = [f"argument {i}: {g} (compiled for {e})" for i, (g, e) in enumerate(zip(got, argtypes)) if g != e]
+            raise TypingError(f"{name} called with {len(got)} arguments, compiled for {len(argtypes)}: "
+                              + ("; ".join(diff) or "the counts differ"))
+
+        def codegen(context, builder, sig, llargs):
+            vals = [context.cast(builder, v, t, e)
+                    for v, t, e in zip(cgutils.unpack_tuple(builder, llargs[1], len(argtypes)), args.types, argtypes)]
+            fnty = context.call_conv.get_function_type(restype, argtypes)
+            fnptr = builder.inttoptr(llargs[0], fnty.as_pointer())
+            status, res = context.call_conv.call_function(builder, fnptr, restype, argtypes, vals)
+            with cgutils.if_unlikely(builder, status.is_error):
+                context.call_conv.return_status_propagate(builder, status)
+            return res
+
+        return restype(address, args), codegen
+
+    call.__name__ = f"call{name}"
+    return call
+
+
+def native_pin(name: str, types_of):
+    """An intrinsic ``pin(values) -> int64``: the tuple ``values`` stored in the calling function's stack frame
+    and its address, valid until that function returns; read back with :func:`native_unpin`.
+
+    ``types_of()`` gives the tuple's element types (up to literal values, cast here); others are a
+    ``TypingError`` naming ``name``.
+    """
+    from numba.core import cgutils, types
+    from numba.core.errors import TypingError
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def pin(typingctx, values):
+        if not isinstance(values, types.BaseTuple):
+            return None
+        want = tuple(types_of())
+        got = tuple(types.unliteral(t) for t in values.types)
+        if got != want:
+            diff = [f"element {i}: {g} (expected {e})" for i, (g, e) in enumerate(zip(got, want)) if g != e]
+            raise TypingError(f"{name}: pinned {len(got)} values, expected {len(want)}: "
+                              + ("; ".join(diff) or "the counts differ"))
+        target = types.Tuple(want)
+
+        def codegen(context, builder, sig, args):
+            vals = [context.cast(builder, v, t, e)
+                    for v, t, e in zip(cgutils.unpack_tuple(builder, args[0], len(want)), values.types, want)]
+            packed = context.make_tuple(builder, target, vals)
+            slot = cgutils.alloca_once_value(builder, packed)
+            return builder.ptrtoint(slot, context.get_value_type(types.int64))
+
+        return types.int64(values), codegen
+
+    pin.__name__ = f"pin{name}"
+    return pin
+
+
+def native_unpin(name: str, types_of):
+    """An intrinsic ``unpin(address)``: the tuple of ``types_of()`` stored at ``address`` by :func:`native_pin`
+    (the caller's frame must still be live: the function reading it is called from there)."""
+    from numba.core import types
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def unpin(typingctx, address):
+        if not isinstance(address, types.Integer):
+            return None
+        target = types.Tuple(tuple(types_of()))
+
+        def codegen(context, builder, sig, args):
+            ptr = builder.inttoptr(args[0], context.get_value_type(target).as_pointer())
+            return builder.load(ptr)
+
+        return target(address), codegen
+
+    unpin.__name__ = f"unpin{name}"
+    return unpin

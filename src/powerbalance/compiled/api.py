@@ -167,6 +167,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         raise FastCompileError(f"engine='fast': controller: an input of type {type(controller).__name__} (open "
                                "loop) is not implemented in the compiled loop; use engine='scipy'")
     proj = _projection(estimator)
+    prebuild.start()     # the driver is compiled in this call: a second process compiles kernels from here on
     loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources)
     e0 = estimator.state
     est0 = estimator.output(e0).copy()
@@ -178,7 +179,6 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     checked = key not in _DRIVER_CACHE
     s0 = loop.start(x0, check_field=checked)
 
-    prebuild.start()                  # the driver is compiled in this call: a second process compiles its kernels
     t_build = time.perf_counter()
     funcs, L, info = _build(key, plant, regression, estimator, controller, sources, est0, s0[:plant.n], loop.theta,
                             gd, field, fs, 0 if proj is None else proj.size)

@@ -10,98 +10,49 @@ from numba import njit, typeof, types
 from numba.core.errors import NumbaExperimentalFeatureWarning
 
 from .._numba_compat import direct_entry
+from . import calls
 from . import warm as _warm
-from .first_stage import _delta_calY, _first_stage_step
-from .jit import _FASTMATH, _hot, _inline
-from .kernels import _dense, _dense_prepare, _lagrange_first, _newton_eval
+from .calls import (K_DELTA_CALY, K_ITERATION_MATRIX, K_JACOBIAN, K_OWN, K_RADAU, K_ROS_PASS, K_WRITE_OUTPUTS,
+                    delta_calY, iteration_matrix, jacobian, own_first_stage, pin_iteration_matrix, pin_jacobian,
+                    pin_own, pin_radau, pin_ros_pass, pin_write_outputs, radau_first_stage, ros_pass, write_outputs)
+from .jit import _FASTMATH, _inline
+from .kernels import _all_finite, _hermite_newton, _newton_eval
 from .layout import KOUT, NCORR, NFEV, NJEV, NLU, NREJ, NSTEPS, STATUS, give_back_work_arrays, take_work_arrays
-from .rosenbrock import _err_norm, _iteration_matrix, _jacobian, _ros_pass
+from .outputs import _write_row
+from .rosenbrock import _err_norm
 from .status import _MAX_STEPS, _NONFINITE, _SINGULAR, _START_NONFINITE, _STEP_TOO_SMALL
 
+
+#: positions in the loop's tuple ``rf`` of pinned arguments
+R_ROS_PASS, R_JACOBIAN, R_ITERATION_MATRIX, R_WRITE_OUTPUTS, R_RADAU, R_OWN = range(6)
 
 # The pieces of the loop below are inlined into it at numba IR level (``_inline``): as separate functions each
 # would be compiled on its own and receive its work arrays as arguments, measured 8 s more of the first compile.
 
 
+
 @_inline
-def _write_row(k, t, y, u, thu, dims, out):
-    """Output row ``k``: ``t``, ``x`` and the estimate from ``y``, ``u``, ``theta_used``; the signals and
-    ``Delta`` are written by the caller."""
-    n, nz = dims.n, dims.nz
-    out.t[k] = t
-    for i in range(n):
-        out.x[k, i] = y[i]
-    for i in range(dims.ne):
-        out.est[k, i] = y[n + nz + i]
-    for i in range(dims.m):
-        out.u[k, i] = u[i]
-    for i in range(dims.q_used):
-        out.thu[k, i] = thu[i]
-
-
-@_hot
-def _write_outputs(model, t, h, t_new, k_out, n_hist, P, W, dims, H, blk, ends, cpl, hist, out):
-    """Outputs in ``(t, t_new]``: continuous extension of ``a`` (dense-output matrix ``H`` of the tableau),
-    Hermite signals, collocation polynomial of ``b``; returns the next output index.
-
-    Receives only the groups it reads (not the whole tableau nor the linear algebra's work): every array
-    passed is copied into the call's arguments at each step (measured: a call passing ~60 arrays cost
-    ~0.5 us)."""
+def _pins(model, P, W, dims, opts, tab, out, ws, fw):
+    """``rf``: the addresses of the kernels' arguments that stay the same for the run (:mod:`.calls`), stored in
+    the frame of the function this is inlined into -- the loop, which the kernels run inside. Never a compiled
+    function of its own: its frame, and the values, would be gone when it returns."""
     gd = dims.fs != 0
-    my, p = dims.my, dims.p
-    Ys, sgbuf, Ft = blk.Ys, hist.sgbuf, blk.Ft
-    t_eval = out.t_eval
-    na = blk.a.shape[0]
-    nsg = my + p * my
-    N = t_eval.shape[0]
-    nk = H.shape[0]
-    prepared = False
-    tol = 1e-12 * max(1.0, abs(t_new))
-    while k_out < N and t_eval[k_out] <= t_new + tol:
-        to = t_eval[k_out]
-        if to >= t_new - 0.1 * tol:
-            for i in range(na):
-                Ys[i] = blk.a1[i]
-            for i in range(nsg):
-                sgbuf[i] = ends.sig_end[i]
-            _write_row(k_out, to, Ys, ends.u_end, ends.thu_end, dims, out)
-            if gd:
-                out.delta[k_out] = cpl.bd[0]
-            else:
-                model(6, t_new, Ys, P, W, W, Ft)
-                out.delta[k_out] = Ft[0]
-        else:
-            if not prepared:
-                _dense_prepare(H, blk.U, na, ends.Kd)
-                prepared = True
-            _dense(nk, ends.Kd, blk.a, blk.a1, blk.F0, blk.F1, h, (to - t) / h, na, Ys)
-            model(5, to, Ys, P, W, W, W)
-            _write_row(k_out, to, Ys, W[dims.o_u:], W[dims.o_thu:], dims, out)
-            if gd:
-                _newton_eval(hist.hz, hist.hcoef, 2 * (n_hist + 1), to - t, sgbuf)
-                out.delta[k_out] = _lagrange_first(cpl.cts, cpl.cdc, to)
-            else:
-                model(1, to, Ys, P, W, W, Ft)
-                model(2, 0.0, Ys, P, W, W, Ft)
-                for i in range(nsg):
-                    sgbuf[i] = W[dims.o_Y + i]
-                model(6, to, Ys, P, W, W, Ft)
-                out.delta[k_out] = Ft[0]
-        for i in range(my):
-            out.y[k_out, i] = sgbuf[i]
-        for i in range(p * my):
-            out.om[k_out, i] = sgbuf[my + i]
-        k_out += 1
-    return k_out
+    blk, lin, ends, cpl, hist, col = ws.blk, ws.lin, ws.ends, fw.cpl, fw.hist, fw.col
+    return (pin_ros_pass((model, gd, P, W, tab, dims, blk, lin, cpl)),
+            pin_jacobian((model, gd, opts.autonomous, P, W, dims, blk, lin, cpl, ends.v_cur)),
+            pin_iteration_matrix((gd, P, dims, lin)),
+            pin_write_outputs((model, P, W, dims, tab.H, blk, ends, cpl, hist, out)),
+            pin_radau((tab.radau_a, tab.radau_dd, col, fw.rw)),
+            pin_own((model, P, W, col)))
 
 
 @_inline
-def _start(t, model, P, W, dims, blk, ends, cpl, hist, col, out):
+def _start(t, model, P, W, dims, blk, ends, cpl, hist, col, out, ka):
     """The first stage's mixing and the field at ``t``, the signal history's first point and output row 0."""
     p, my, fs = dims.p, dims.my, dims.fs
     nsg = my + p * my
     if fs == 1 or fs == 3:
-        _delta_calY(col.b, p, col.theta_g0, cpl.bd, col.mwork)
+        delta_calY(ka[K_DELTA_CALY], (col.b, p, col.theta_g0, cpl.bd, col.mwork))
     elif fs == 2:
         model(7, 0.0, col.b, P, W, W, cpl.bd)
     model(0, t, blk.a, P, cpl.bd, W, blk.F0)
@@ -153,11 +104,73 @@ def _end_of_step(W, dims, ends):
 
 
 @_inline
-def _trial_step(model, gd, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, fw):
+def _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, col, ka, rf):
+    """Radau IIA step of the first stage with ``(Y, Omega)`` interpolated (Hermite) from the signal history.
+
+    Inlined into the loop (IR level): as a compiled function of its own, the ~55 arrays it receives were copied
+    into its arguments at every trial step (measured ~0.55 us a call, 0.28 ms of a 2.9 ms LS+D run on the
+    circuit), for no measurable change of the driver's first compile.
+
+    ``hist.hist_*[2]`` holds the end of the step. Fills the collocation polynomial
+    ``(cts, cvals)`` and ``(Delta, calY)`` at its nodes (``cdc``, the start ``bd``
+    given); returns the scaled error estimate (1e300 on failure). ``dims.fs = 1, 3``:
+    G+D's first stage, normalised for ``fs = 3`` (:func:`_radau_first_stage`,
+    eq. (aydelt)); ``fs = 2``: the estimator's own step and mixing, ops 8 and 7 of
+    the generated model (``col.nodebuf``, ``col.fsout`` their flat buffers).
+    """
+    p, my, fs = dims.p, dims.my, dims.fs
+    gamma_g = P[dims.o_est]
+    mu = P[dims.o_est + 2 + dims.q * p + p] if fs == 3 else 0.0
+    b, Bst, err_b, cvals = col.b, col.Bst, col.err_b, col.cvals
+    bd, cts, cdc = cpl.bd, cpl.cts, cpl.cdc
+    Om_nodes, Y_nodes, hist_v, sgbuf = col.Om_nodes, col.Y_nodes, hist.hist_v, hist.sgbuf
+    RC = tab.radau_c
+    nb = b.shape[0]
+    k0 = 2 - n_hist
+    _hermite_newton(hist.hist_t, t, hist_v, hist.hist_d, k0, n_hist + 1, hist.hz, hist.hcoef, hist.hQ)
+    mm = 2 * (n_hist + 1)
+    for node in range(2):
+        _newton_eval(hist.hz, hist.hcoef, mm, RC[node] * h, sgbuf)
+        for i in range(my):
+            Y_nodes[node, i] = sgbuf[i]
+        for i in range(p):
+            for k in range(my):
+                Om_nodes[node, i, k] = sgbuf[my + i * my + k]
+    for i in range(my):
+        Y_nodes[2, i] = hist_v[2, i]
+    for i in range(p):
+        for k in range(my):
+            Om_nodes[2, i, k] = hist_v[2, my + i * my + k]
+    if fs != 2:
+        if not radau_first_stage(ka[K_RADAU], (rf[R_RADAU], h, gamma_g, mu, opts.U1)):
+            return 1e300
+    else:
+        own_first_stage(ka[K_OWN], (rf[R_OWN], h, p, my))
+    if not _all_finite(Bst[2]):
+        return 1e300
+    cts[0] = t
+    for i in range(nb):
+        cvals[0, i] = b[i]
+    for i in range(bd.shape[0]):
+        cdc[0, i] = bd[i]
+    for node in range(3):
+        cts[1 + node] = t + RC[node] * h
+        for i in range(nb):
+            cvals[1 + node, i] = Bst[node, i]
+        if fs != 2:
+            delta_calY(ka[K_DELTA_CALY], (Bst[node], p, col.theta_g0, cdc[1 + node], col.mwork))
+        else:
+            model(7, 0.0, Bst[node], P, W, W, cdc[1 + node])
+    return _err_norm(err_b, b, Bst[2], opts.atol, opts.rtol, 0, nb)
+
+
+@_inline
+def _trial_step(model, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, fw, ka, rf):
     """One trial step: the smooth block, then the first stage; the smooth step is redone once with this step's
     first-stage polynomial when the prediction was poor (error on the estimate's rows above ``corr_tol``).
     Returns (scaled error, 1e300 on failure; field evaluations; redone)."""
     n, nz, ne = dims.n, dims.nz, dims.ne
+    gd = dims.fs != 0
     na = n + nz + ne
     blk, cpl, hist = ws.blk, fw.cpl, fw.hist
     a, a1, F1, Ft = blk.a, blk.a1, blk.F1, blk.Ft
@@ -167,7 +180,7 @@ def _trial_step(model, gd, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, f
     redone = False
     while True:
         n_pass += 1
-        k, ok = _ros_pass(model, gd, t, h, src, npts, P, W, tab, dims, blk, ws.lin, cpl)
+        k, ok = ros_pass(ka[K_ROS_PASS], (rf[R_ROS_PASS], t, h, src, npts))
         nfev += k
         if not ok:
             return 1e300, nfev, redone
@@ -179,7 +192,7 @@ def _trial_step(model, gd, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, f
             hist.hist_v[2, i] = sig_end[i]
         model(4, 0.0, a1, P, F1, W, hist.hist_d[2])
         hist.hist_t[2] = t + h
-        eb = _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, fw.col, fw.rw)
+        eb = _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, fw.col, ka, rf)
         errn = max(errn, eb)
         if eb >= 1e300:
             return errn, nfev, redone
@@ -266,7 +279,7 @@ def _finish(t, hmin_used, hmax_used, blk, out):
             out.fstate[3 + i] = blk.a[i]
 
 
-def _loop(P, W, dims, opts, tab, out, model, ws, fw):
+def _loop(P, W, dims, opts, tab, out, model, ws, fw, ka):
     """The integration loop (see :func:`simulate_fast`) over ``out.t_eval``: step control over
     :func:`_trial_step`, outputs by :func:`_write_outputs`; the work arrays ``ws``, ``fw`` come from
     :func:`.layout.work_arrays`. Allocates nothing; returns the status (also ``out.counters[STATUS]``)."""
@@ -274,6 +287,7 @@ def _loop(P, W, dims, opts, tab, out, model, ws, fw):
     h_max, h_min, dt_fixed = opts.h_max, opts.h_min, opts.dt_fixed
     blk, lin, ends = ws.blk, ws.lin, ws.ends
     cpl, hist, col = fw.cpl, fw.hist, fw.col
+    rf = _pins(model, P, W, dims, opts, tab, out, ws, fw)
     t_eval = out.t_eval
     N = t_eval.shape[0]
     cnt = out.counters
@@ -285,7 +299,7 @@ def _loop(P, W, dims, opts, tab, out, model, ws, fw):
     hmin_used = np.inf
     hmax_used = 0.0
     t = t_eval[0]
-    _start(t, model, P, W, dims, blk, ends, cpl, hist, col, out)
+    _start(t, model, P, W, dims, blk, ends, cpl, hist, col, out, ka)
     cnt[NFEV] = 1
     k_out = np.int64(1)           # not the literal 1 (see n_hist)
     cnt[KOUT] = 1
@@ -312,17 +326,17 @@ def _loop(P, W, dims, opts, tab, out, model, ws, fw):
         src = 1 if (gd and n_pred > 0) else 0
         npts = n_pred if n_pred > 0 else 4
         if not jac_valid:
-            cnt[NFEV] += _jacobian(model, gd, t, src, npts, opts.autonomous, P, W, dims, blk, lin, cpl, ends.v_cur)
+            cnt[NFEV] += jacobian(ka[K_JACOBIAN], (rf[R_JACOBIAN], t, src, npts))
             cnt[NJEV] += 1
             jac_valid = True
             h_lu = -1.0
         if h_try != h_lu:
-            if not _iteration_matrix(1.0 / (h_try * opts.gam), gd, P, dims, lin):
+            if not iteration_matrix(ka[K_ITERATION_MATRIX], (rf[R_ITERATION_MATRIX], 1.0 / (h_try * opts.gam))):
                 status = _SINGULAR
                 break
             cnt[NLU] += 1
             h_lu = h_try
-        errn, k, redone = _trial_step(model, gd, t, h_try, src, npts, n_hist, P, W, dims, opts, tab, ws, fw)
+        errn, k, redone = _trial_step(model, t, h_try, src, npts, n_hist, P, W, dims, opts, tab, ws, fw, ka, rf)
         cnt[NFEV] += k
         if redone:
             cnt[NCORR] += 1
@@ -344,8 +358,7 @@ def _loop(P, W, dims, opts, tab, out, model, ws, fw):
         t_new = t + h_try if not landing else t_end
         if gd:
             n_pred = _accept_first_stage(n_pred, opts.n_pred_max, dims, cpl, col)
-        k_out = _write_outputs(model, t, h_try, t_new, k_out, n_hist, P, W, dims, tab.H, blk, ends, cpl, hist,
-                               out)
+        k_out = write_outputs(ka[K_WRITE_OUTPUTS], (rf[R_WRITE_OUTPUTS], t, h_try, t_new, k_out, n_hist))
         cnt[KOUT] = k_out
         _advance(gd, dims, blk, ends, hist, col)
         if gd:
@@ -370,42 +383,43 @@ def _loop(P, W, dims, opts, tab, out, model, ws, fw):
     return status
 
 
-def _model_type():
-    """numba type of the generated model ``model(op, t, y, P, bd, W, out)`` (see :func:`.model._generate`): one
-    first-class function argument of the driver, so that the driver is compiled once and kept in numba's on-disk
-    cache for every model."""
-    f8, i8, v1 = types.float64, types.int64, types.float64[::1]
-    return types.FunctionType(types.void(i8, f8, v1, v1, v1, v1, v1))
-
-
 _LOOP_DISPATCHER = []     # [the compiled loop, its direct entry]
 #: environment variable: "1" types the loop's arguments at every call (the dispatcher's check), not only the first
 ENV_CHECK_TYPES = "POWERBALANCE_CHECK_DRIVER_TYPES"
 
 
+def compile_loop(dims, opts, tab, out, smooth, first):
+    """The loop's dispatcher, compiled (or loaded from numba's cache) on the first call in a process for the
+    types of these named tuples (the same for every model: ``tests/test_engine_layout.py``). The kernels it
+    calls are not compiled here (:mod:`.calls`)."""
+    if not _LOOP_DISPATCHER:
+        calls.kernel_calls()          # the table the calls are typed against, built before the loop's typing
+        v1 = types.float64[::1]
+        sig = types.int64(v1, v1, typeof(dims), typeof(opts), typeof(tab), typeof(out), calls.model_type(),
+                          typeof(smooth), typeof(first), types.int64[::1])
+        with warnings.catch_warnings():
+            # numba flags first-class function types as experimental; they are what lets the driver be cached
+            warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
+            _LOOP_DISPATCHER.append(njit(sig, cache=True, error_model="numpy", fastmath=_FASTMATH,
+                                         _nrt=False)(_loop))
+    return _LOOP_DISPATCHER[0]
+
+
 def _driver():
     """The compiled driver ``run(y0, b0, P, W, dims, opts, tab, out, model, ch_src)``: takes the work arrays
-    (:func:`.layout.take_work_arrays`: allocated, or an earlier run's reset) and calls :func:`_loop`, compiled
-    (or loaded from numba's cache) on first use, with the signature of these named tuples. The first call goes
-    through numba's dispatcher, which checks the arguments against that signature; later calls through its
+    (:func:`.layout.take_work_arrays`: allocated, or an earlier run's reset) and calls :func:`_loop` (see
+    :func:`compile_loop`) with the kernels' addresses (:func:`.calls.addresses`). The first call goes
+    through numba's dispatcher, which checks the arguments against the loop's signature; later calls through its
     direct entry (:func:`powerbalance._numba_compat.direct_entry`: the argument types are fixed by the code
     that builds them, and the dispatcher's typing of ~80 arrays in named tuples cost ~50 us a run)."""
     def run(y0, b0, P, W, dims, opts, tab, out, model, ch_src):
         key, smooth, first = take_work_arrays(y0, b0, P, dims, opts, tab, ch_src)
         if len(_LOOP_DISPATCHER) == 2 and not os.environ.get(ENV_CHECK_TYPES):
-            status = _LOOP_DISPATCHER[1](P, W, dims, opts, tab, out, model, smooth, first)
+            status = _LOOP_DISPATCHER[1](P, W, dims, opts, tab, out, model, smooth, first, calls.addresses())
             give_back_work_arrays(key, smooth, first)    # not after an exception: the next run allocates its own
             return status
-        if not _LOOP_DISPATCHER:
-            v1 = types.float64[::1]
-            sig = types.int64(v1, v1, typeof(dims), typeof(opts), typeof(tab), typeof(out), _model_type(),
-                              typeof(smooth), typeof(first))
-            with warnings.catch_warnings():
-                # numba flags first-class function types as experimental; they are what lets the driver be cached
-                warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
-                _LOOP_DISPATCHER.append(njit(sig, cache=True, error_model="numpy", fastmath=_FASTMATH,
-                                             _nrt=False)(_loop))
-        status = _LOOP_DISPATCHER[0](P, W, dims, opts, tab, out, model, smooth, first)
+        loop = compile_loop(dims, opts, tab, out, smooth, first)
+        status = loop(P, W, dims, opts, tab, out, model, smooth, first, calls.addresses())
         if len(_LOOP_DISPATCHER) == 1:
             _LOOP_DISPATCHER.append(direct_entry(_LOOP_DISPATCHER[0]))
         if not _warm._LOADED:

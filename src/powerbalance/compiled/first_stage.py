@@ -243,67 +243,6 @@ def _radau5_error(h, g0, DD, U1, col, rw):
     return True
 
 
-@_inline
-def _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, col, rw):
-    """Radau IIA step of the first stage with ``(Y, Omega)`` interpolated (Hermite) from the signal history.
-
-    Inlined into the loop (IR level): as a compiled function of its own, the ~55 arrays it receives were copied
-    into its arguments at every trial step (measured ~0.55 us a call, 0.28 ms of a 2.9 ms LS+D run on the
-    circuit), for no measurable change of the driver's first compile.
-
-    ``hist.hist_*[2]`` holds the end of the step. Fills the collocation polynomial
-    ``(cts, cvals)`` and ``(Delta, calY)`` at its nodes (``cdc``, the start ``bd``
-    given); returns the scaled error estimate (1e300 on failure). ``dims.fs = 1, 3``:
-    G+D's first stage, normalised for ``fs = 3`` (:func:`_radau_first_stage`,
-    eq. (aydelt)); ``fs = 2``: the estimator's own step and mixing, ops 8 and 7 of
-    the generated model (``col.nodebuf``, ``col.fsout`` their flat buffers).
-    """
-    p, my, fs = dims.p, dims.my, dims.fs
-    gamma_g = P[dims.o_est]
-    mu = P[dims.o_est + 2 + dims.q * p + p] if fs == 3 else 0.0
-    b, Bst, err_b, cvals = col.b, col.Bst, col.err_b, col.cvals
-    bd, cts, cdc = cpl.bd, cpl.cts, cpl.cdc
-    Om_nodes, Y_nodes, hist_v, sgbuf = col.Om_nodes, col.Y_nodes, hist.hist_v, hist.sgbuf
-    RC = tab.radau_c
-    nb = b.shape[0]
-    k0 = 2 - n_hist
-    _hermite_newton(hist.hist_t, t, hist_v, hist.hist_d, k0, n_hist + 1, hist.hz, hist.hcoef, hist.hQ)
-    mm = 2 * (n_hist + 1)
-    for node in range(2):
-        _newton_eval(hist.hz, hist.hcoef, mm, RC[node] * h, sgbuf)
-        for i in range(my):
-            Y_nodes[node, i] = sgbuf[i]
-        for i in range(p):
-            for k in range(my):
-                Om_nodes[node, i, k] = sgbuf[my + i * my + k]
-    for i in range(my):
-        Y_nodes[2, i] = hist_v[2, i]
-    for i in range(p):
-        for k in range(my):
-            Om_nodes[2, i, k] = hist_v[2, my + i * my + k]
-    if fs != 2:
-        if not _radau_first_stage(h, gamma_g, mu, tab.radau_a, tab.radau_dd, opts.U1, col, rw):
-            return 1e300
-    else:
-        _own_first_stage(h, model, P, W, p, my, col)
-    if not _all_finite(Bst[2]):
-        return 1e300
-    cts[0] = t
-    for i in range(nb):
-        cvals[0, i] = b[i]
-    for i in range(bd.shape[0]):
-        cdc[0, i] = bd[i]
-    for node in range(3):
-        cts[1 + node] = t + RC[node] * h
-        for i in range(nb):
-            cvals[1 + node, i] = Bst[node, i]
-        if fs != 2:
-            _delta_calY(Bst[node], p, col.theta_g0, cdc[1 + node], col.mwork)
-        else:
-            model(7, 0.0, Bst[node], P, W, W, cdc[1 + node])
-    return _err_norm(err_b, b, Bst[2], opts.atol, opts.rtol, 0, nb)
-
-
 @_hot
 def _own_first_stage(h, model, P, W, p, my, col):
     """The estimator's own first-stage step (op 8 of the generated model) from the node data, into ``col.Bst``

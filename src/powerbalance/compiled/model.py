@@ -11,7 +11,7 @@ from ..model import Plant
 from ..regression import PBEP, FilteredRegression, StandardLRE
 from .codegen import _as_dispatcher, _Codegen, _probe, _probes
 from .controller import _ControllerCode
-from .driver import _model_type
+from .calls import model_type as _model_type
 from .status import FastCompileError
 from .tableaus import _RADAU_A, _RADAU_DD, _RADAU_U1
 
