@@ -74,3 +74,16 @@ def test_model_method_uses_its_domain():
 
     res = circuit.symbolic_model().check_monotone()
     assert res.ok and res.certified
+
+
+@pytest.mark.parametrize("G, match", [
+    (lambda a, b: [sp.gamma(a), b], r"G: uses gamma, outside the functions check_monotone evaluates"),
+    (lambda a, b: [sp.besselj(0, a), b], r"G: uses besselj, outside"),
+    (lambda a, b: [sp.Abs(a) + b, b], r"G: its Jacobian in a, b keeps Derivative\(.*declare the parameters real"),
+])
+def test_a_sympy_G_numpy_cannot_evaluate_is_named(G, match):
+    """A function numpy has no counterpart for, or a Jacobian sympy leaves unevaluated, is a ValueError naming
+    it (not a NameError or a printer error from inside lambdify)."""
+    a, b = sp.symbols("a b")
+    with pytest.raises(ValueError, match=match):
+        pb.check_monotone(G(a, b), {a: (0.5, 3.0), b: (0.1, 2.0)})

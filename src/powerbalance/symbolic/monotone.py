@@ -132,8 +132,15 @@ class _Problem:
             self.params = params
             self.Gexpr = Gm
             self.Jexpr = Gm.jacobian(params)
-            self._G = sp.lambdify(params, list(Gm), "numpy")
-            self._J = [sp.lambdify(params, e, "numpy") for e in self.Jexpr]
+            _closed_form_jacobian(self.Jexpr, params)
+            try:
+                self._G = sp.lambdify(params, list(Gm), "numpy")
+                self._J = [sp.lambdify(params, e, "numpy") for e in self.Jexpr]
+                mid = [0.5 * (float(lo) + float(hi)) for lo, hi in box]
+                np.asarray(self._G(*mid), dtype=float)
+                [float(j(*mid)) for j in self._J]
+            except Exception as exc:  # a function numpy does not have, or one sympy cannot print
+                _unsupported("G", Gm, exc)
         else:
             if not callable(G):
                 raise TypeError(f"G: expected a sympy vector or a callable theta -> (p,), got {type(G).__name__}")
@@ -176,6 +183,29 @@ class _Problem:
             else:
                 out[k] = _fd(self.G, pts[k], self.box)
         return out
+
+
+def _unsupported(name, M, exc):
+    """The ``ValueError`` for a sympy ``M`` that numpy cannot evaluate, naming its functions outside the
+    expression whitelist (:data:`.parse.FUNCTIONS`)."""
+    from .parse import FUNCTIONS
+
+    allowed = {fn for fn, _ in FUNCTIONS.values()}
+    bad = sorted({str(f.func) for f in M.atoms(sp.Function) if f.func not in allowed})
+    what = f"uses {', '.join(bad)}, outside" if bad else "cannot be evaluated with"
+    raise ValueError(f"{name}: {what} the functions check_monotone evaluates ({', '.join(sorted(FUNCTIONS))}): "
+                     f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}; pass G as a callable "
+                     "theta -> (p,) with jacobian=") from None
+
+
+def _closed_form_jacobian(J, params):
+    """``ValueError`` if the Jacobian of a sympy ``G`` keeps unevaluated derivatives (``Abs`` or ``sign`` of a
+    symbol not declared real), which numpy cannot evaluate."""
+    left = J.atoms(sp.Derivative) | J.atoms(sp.re) | J.atoms(sp.im)
+    if left:
+        raise ValueError(f"G: its Jacobian in {', '.join(map(str, params))} keeps {sorted(map(str, left))[0]}; "
+                         "declare the parameters real (sympy.symbols(..., real=True)) or pass G as a callable "
+                         "with jacobian=")
 
 
 def _is_sympy(G):
