@@ -242,3 +242,13 @@ def test_combined_form_P10_closed_loop(circ):
     resid = r.y[:, 0] - r.omega[:, :, 0] @ G(circuit.THETA)
     assert np.abs(resid).max() < 1e-6 * np.abs(r.y).max()
     assert np.abs(r.theta_hat[-1] - circuit.THETA).max() < 1e-3
+
+
+def test_verification_says_when_the_power_balance_was_not_checked():
+    """``verify=False`` with dynamics is recorded as such, not as 'no dynamics'."""
+    x1, x2, u, k, c = sp.symbols("x1 x2 u k c")
+    kw = dict(states=[x1, x2], controls=[u], params=[k, c], storage=k * x1 ** 2 / 2 + x2 ** 2 / 2,
+              dissipation=c * x2 ** 2, supply=x2 * u, numba=False)
+    skipped = pb.DissipativeModel(dynamics=[x2, -k * x1 - c * x2 + u], verify=False, **kw)
+    assert skipped.verification["power_balance"] == "not checked (verify=False)"
+    assert pb.DissipativeModel(verify=False, **kw).verification["power_balance"] == "not checked (no dynamics)"

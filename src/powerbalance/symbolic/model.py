@@ -230,8 +230,8 @@ class DissipativeModel:
         self.verification = {"power_balance": "not checked (no dynamics)"}
         if self.dynamics is not None:
             check_input_affine(self)
-            if verify:
-                self.verification["power_balance"] = verify_power_balance(self)
+            self.verification["power_balance"] = (verify_power_balance(self) if verify
+                                                  else "not checked (verify=False)")
         check_nonnegative(self)
         missing = [str(s) for s in self.params if not any(s in g.free_symbols for g in self.separation.G)]
         if missing:
