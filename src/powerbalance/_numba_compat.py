@@ -260,7 +260,6 @@ def native_caller(name: str, signature):
     function called with other types than it was compiled for would read its arguments wrongly.
     """
     from numba.core import cgutils, types
-    from numba.core.errors import TypingError
     from numba.extending import intrinsic
 
     @intrinsic
@@ -269,15 +268,11 @@ def native_caller(name: str, signature):
             return None
         argtypes, restype = signature()
         argtypes = tuple(argtypes)
-        got = tuple(types.unliteral(t) for t in args.types)
-        if got != argtypes:
-            diff = [f"argument {i}: {g} (compiled for {e})" for i, (g, e) in enumerate(zip(got, argtypes)) if g != e]
-            raise TypingError(f"{name} called with {len(got)} arguments, compiled for {len(argtypes)}: "
-                              + ("; ".join(diff) or "the counts differ"))
+        _require_types(args.types, argtypes, f"{name} called with {{got}} arguments, compiled for {{want}}",
+                       "argument {i}: {g} (compiled for {e})")
 
         def codegen(context, builder, sig, llargs):
-            vals = [context.cast(builder, v, t, e)
-                    for v, t, e in zip(cgutils.unpack_tuple(builder, llargs[1], len(argtypes)), args.types, argtypes)]
+            vals = _cast_elements(context, builder, llargs[1], args.types, argtypes)
             fnty = context.call_conv.get_function_type(restype, argtypes)
             fnptr = builder.inttoptr(llargs[0], fnty.as_pointer())
             status, res = context.call_conv.call_function(builder, fnptr, restype, argtypes, vals)
@@ -291,6 +286,27 @@ def native_caller(name: str, signature):
     return call
 
 
+def _require_types(given, want, head: str, item: str) -> None:
+    """``TypingError`` unless ``given`` (a call's or a pin's element types) are ``want`` up to literal values;
+    ``head`` and ``item`` format the message (``{got}``/``{want}`` counts; ``{i}``, ``{g}``, ``{e}`` per element)."""
+    from numba.core import types
+    from numba.core.errors import TypingError
+
+    got = tuple(types.unliteral(t) for t in given)
+    if got != tuple(want):
+        diff = [item.format(i=i, g=g, e=e) for i, (g, e) in enumerate(zip(got, want)) if g != e]
+        raise TypingError(head.format(got=len(got), want=len(want)) + ": "
+                          + ("; ".join(diff) or "the counts differ"))
+
+
+def _cast_elements(context, builder, tup, given, want) -> list:
+    """The elements of the LLVM tuple ``tup`` (numba types ``given``) cast to ``want`` (literal -> plain)."""
+    from numba.core import cgutils
+
+    vals = cgutils.unpack_tuple(builder, tup, len(want))
+    return [context.cast(builder, v, t, e) for v, t, e in zip(vals, given, want)]
+
+
 def native_pin(name: str, types_of):
     """An intrinsic ``pin(values) -> int64``: the tuple ``values`` stored in the calling function's stack frame
     and its address, valid until that function returns; read back with :func:`native_unpin`.
@@ -299,7 +315,6 @@ def native_pin(name: str, types_of):
     ``TypingError`` naming ``name``.
     """
     from numba.core import cgutils, types
-    from numba.core.errors import TypingError
     from numba.extending import intrinsic
 
     @intrinsic
@@ -307,16 +322,12 @@ def native_pin(name: str, types_of):
         if not isinstance(values, types.BaseTuple):
             return None
         want = tuple(types_of())
-        got = tuple(types.unliteral(t) for t in values.types)
-        if got != want:
-            diff = [f"element {i}: {g} (expected {e})" for i, (g, e) in enumerate(zip(got, want)) if g != e]
-            raise TypingError(f"{name}: pinned {len(got)} values, expected {len(want)}: "
-                              + ("; ".join(diff) or "the counts differ"))
+        _require_types(values.types, want, f"{name}: pinned {{got}} values, expected {{want}}",
+                       "element {i}: {g} (expected {e})")
         target = types.Tuple(want)
 
         def codegen(context, builder, sig, args):
-            vals = [context.cast(builder, v, t, e)
-                    for v, t, e in zip(cgutils.unpack_tuple(builder, args[0], len(want)), values.types, want)]
+            vals = _cast_elements(context, builder, args[0], values.types, want)
             packed = context.make_tuple(builder, target, vals)
             slot = cgutils.alloca_once_value(builder, packed)
             return builder.ptrtoint(slot, context.get_value_type(types.int64))

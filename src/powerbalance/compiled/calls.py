@@ -56,7 +56,7 @@ def _spec() -> dict:
     """``{name: (pinned types, passed types, return type)}``: the arguments of each kernel the loop pins once per
     run (the work arrays and the run's constants: :func:`powerbalance._numba_compat.native_pin`) and those it
     passes at each call, with the types of the calls in driver.py."""
-    dims, opts, tab, out, smooth, first = example_layout()
+    dims, _, tab, out, smooth, first = example_layout()
     f8, i8, b1, v1 = types.float64, types.int64, types.boolean, types.float64[::1]
     model = model_type()
     T = typeof
@@ -80,11 +80,8 @@ def kernel_calls() -> dict:
     """``{name: (dispatcher, argument types, return type)}`` of what is compiled for each kernel of
     :data:`KERNELS` and called by its address: the kernel's entry below (the pinned arguments' address, then the
     passed ones), or the kernel itself where nothing is pinned."""
-    out = {}
-    for name, (pinned, passed, restype) in _spec().items():
-        entry = _ENTRIES.get(name)
-        out[name] = (entry, (types.int64, *passed), restype) if pinned else (_KERNEL_OF[name], passed, restype)
-    return out
+    return {name: (_ENTRIES[name], (types.int64, *passed) if pinned else passed, restype)
+            for name, (pinned, passed, restype) in _spec().items()}
 
 
 def example_layout():
@@ -105,16 +102,14 @@ def example_layout():
     return dims, opts, tab, out, smooth, first
 
 
-def compile_kernels(names) -> None:
-    """Compile (or load from numba's cache) the kernels ``names`` for the table's types."""
+def compile_kernels(names) -> dict:
+    """``{name: (address, return type)}`` of the kernels ``names``, each compiled (or loaded from numba's cache)
+    for the table's types."""
     calls = kernel_calls()
     with warnings.catch_warnings():
         # numba flags first-class function types (the model) as experimental; they are what lets a kernel be cached
         warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
-        for name in names:
-            disp, argtypes, _ = calls[name]
-            if tuple(argtypes) not in disp.overloads:
-                disp.compile(argtypes)
+        return {name: native_address(*calls[name][:2]) for name in names}
 
 
 _ADDRESSES: list = []    # [the int64 array ``ka``] once every kernel is compiled in this process
@@ -127,9 +122,9 @@ def addresses() -> np.ndarray:
     if _ADDRESSES:
         return _ADDRESSES[0]
     ka = np.zeros(len(KERNELS), dtype=np.int64)
-    compile_kernels(KERNELS)
-    for i, (name, (disp, argtypes, restype)) in enumerate(kernel_calls().items()):
-        addr, got = native_address(disp, argtypes)
+    compiled = compile_kernels(KERNELS)
+    for i, (name, (_, _, restype)) in enumerate(kernel_calls().items()):
+        addr, got = compiled[name]
         if got != restype:
             raise RuntimeError(f"kernel {name} returns {got}; the loop calls it for {restype} "
                                "(powerbalance.compiled.calls.kernel_calls)")
@@ -201,12 +196,10 @@ def _own_first_stage_at(ref, h, p, my):
     _own_first_stage(h, model, P, W, p, my, col)
 
 
-_KERNEL_OF = {"_ros_pass": _ros_pass, "_jacobian": _jacobian, "_iteration_matrix": _iteration_matrix,
-              "_write_outputs": _write_outputs, "_radau_first_stage": _radau_first_stage,
-              "_own_first_stage": _own_first_stage, "_delta_calY": _delta_calY}
+#: what is compiled and called for each kernel: its entry, or the kernel itself where nothing is pinned
 _ENTRIES = {"_ros_pass": _ros_pass_at, "_jacobian": _jacobian_at, "_iteration_matrix": _iteration_matrix_at,
             "_write_outputs": _write_outputs_at, "_radau_first_stage": _radau_first_stage_at,
-            "_own_first_stage": _own_first_stage_at}
+            "_own_first_stage": _own_first_stage_at, "_delta_calY": _delta_calY}
 
 #: the loop's pins (``pin_x(values) -> ref``, once a run) and calls (``x(ka[K_X], (ref, passed...))``)
 pin_ros_pass = _pin("_ros_pass")

@@ -285,7 +285,7 @@ def _loop(P, W, dims, opts, tab, out, model, ws, fw, ka):
     :func:`.layout.work_arrays`. Allocates nothing; returns the status (also ``out.counters[STATUS]``)."""
     gd = dims.fs != 0                # partitioned scheme
     h_max, h_min, dt_fixed = opts.h_max, opts.h_min, opts.dt_fixed
-    blk, lin, ends = ws.blk, ws.lin, ws.ends
+    blk, ends = ws.blk, ws.ends
     cpl, hist, col = fw.cpl, fw.hist, fw.col
     rf = _pins(model, P, W, dims, opts, tab, out, ws, fw)
     t_eval = out.t_eval

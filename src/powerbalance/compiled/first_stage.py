@@ -6,8 +6,7 @@ from numba import njit, types
 
 from ..linalg import det_adj_into, det_adj_small_into
 from .jit import _FASTMATH, _hot, _inline
-from .kernels import _all_finite, _hermite_newton, _lu_factor_at, _lu_inverse_at, _newton_eval
-from .rosenbrock import _err_norm
+from .kernels import _lu_factor_at, _lu_inverse_at
 
 
 @njit(types.float64(types.float64[:, ::1], types.float64[:, ::1]), cache=True, error_model="numpy",

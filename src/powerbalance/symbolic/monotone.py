@@ -203,7 +203,7 @@ def _closed_form_jacobian(J, params):
     symbol not declared real), which numpy cannot evaluate."""
     left = J.atoms(sp.Derivative) | J.atoms(sp.re) | J.atoms(sp.im)
     if left:
-        raise ValueError(f"G: its Jacobian in {', '.join(map(str, params))} keeps {sorted(map(str, left))[0]}; "
+        raise ValueError(f"G: its Jacobian in {', '.join(map(str, params))} keeps {min(map(str, left))}; "
                          "declare the parameters real (sympy.symbols(..., real=True)) or pass G as a callable "
                          "with jacobian=")
 
