@@ -75,6 +75,28 @@ def test_nonfinite_field_at_start_is_named_on_a_cached_model(compiled, kind):
     assert "dx/dt" in str(info.value) and "t = 0" in str(info.value)
 
 
+@pytest.mark.parametrize("kind", ["lsd", "gd"])
+def test_the_call_compiling_the_driver_leaves_the_start_check_to_the_run(compiled, kind, monkeypatch):
+    """While the driver is compiled (an empty cache), the Python check at t = 0 is not run first (it would compile
+    the estimator's Python-side kernels on the critical path); a bad signal is named all the same, after the run."""
+    checks = []
+    real_start = ClosedLoop.start
+
+    def start(self, x0, *, check_field=True):
+        checks.append(check_field)
+        return real_start(self, x0, check_field=check_field)
+
+    monkeypatch.setattr(api.prebuild, "driver_pending", lambda: True)
+    monkeypatch.setattr(ClosedLoop, "start", start)
+    monkeypatch.setattr(api, "_DRIVER_CACHE", {})     # no model compiled: otherwise this call would check first
+    with pytest.raises(ValueError) as info:
+        run([0.0, 4.0], kind)
+    assert checks[0] is False and checks[-1] is True     # skipped before the run, run after it stopped at t = 0
+    assert (info.type, str(info.value)) == python_start_error([0.0, 4.0], kind)
+    res = run([0.0, 0.0], kind)
+    assert res.status == 0 and checks[-1] is False
+
+
 def test_user_error_at_start_is_named_on_a_cached_model(compiled):
     with pytest.raises(pb.loop.UserFunctionError) as info:
         run([0.0, -1.0])

@@ -145,3 +145,45 @@ def test_phi1_vector_series_and_scaled_expm_agree_with_scipy(q, scale, rng):
         ref = expm(A)[:q, q]
         tol = 2e-15 if scale <= 0.5 else 1e-11
         np.testing.assert_allclose(phi1_times(J, v, h), ref, rtol=0, atol=tol * np.abs(ref).max())
+
+
+def _svd_adjugate(A):
+    """Reference: ``adj(A) = det(U) det(V) V diag(prod_{j != k} s_j) U^T`` from numpy's SVD."""
+    U, s, Vt = np.linalg.svd(A)
+    sign = np.linalg.det(U) * np.linalg.det(Vt)
+    cof = np.array([np.prod(np.delete(s, k)) for k in range(s.size)])
+    return sign * np.prod(s), sign * (Vt.T * cof) @ U.T
+
+
+@pytest.mark.parametrize("p", [4, 5, 6, 8])
+@pytest.mark.parametrize("rank", ["full", "p-1", "p-2", "zero", "unexcited"])
+def test_lu_adjugate_matches_svd_reference(rng, p, rank):
+    from powerbalance.linalg import det_adj_lu_into
+
+    if rank == "full":
+        A = rng.normal(size=(p, p))
+    elif rank == "p-1":
+        A = rng.normal(size=(p, p - 1)) @ rng.normal(size=(p - 1, p))
+    elif rank == "p-2":
+        A = rng.normal(size=(p, p - 2)) @ rng.normal(size=(p - 2, p))
+    elif rank == "zero":
+        A = np.zeros((p, p))
+    else:                                   # G+D's I - Phi with one direction never excited: an exact zero row
+        A = np.eye(p) - np.diag(np.r_[1.0, rng.uniform(0.1, 0.9, p - 1)])
+        A[1:, 0] = rng.normal(size=p - 1)
+    W = np.full((p + 2, p), np.nan)
+    W[:p] = A
+    adj = np.full((p, p), np.nan)
+    d = det_adj_lu_into(W, adj)
+    d_ref, adj_ref = _svd_adjugate(A)
+    assert np.all(np.isfinite(adj)) and np.isfinite(d)
+    assert d == pytest.approx(d_ref, rel=1e-10, abs=1e-12)
+    scale = max(1.0, np.abs(A).max()) ** (p - 1)
+    np.testing.assert_allclose(adj, adj_ref, rtol=1e-9, atol=1e-11 * scale)
+    np.testing.assert_allclose(adj @ A, d * np.eye(p), atol=1e-10 * scale)
+    if rank == "zero":
+        assert np.all(adj == 0.0) and d == 0.0       # exact zeros, not rounding noise
+    if rank in ("p-1", "unexcited"):
+        assert np.linalg.norm(adj) > 1e-6            # rank one, not zero
+    d2, adj2 = det_adj(A)                            # the allocating form runs the same factorisation
+    assert d2 == d and np.array_equal(adj2, adj)

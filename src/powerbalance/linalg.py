@@ -23,6 +23,7 @@ __all__ = [
     "adjugate",
     "det_adj",
     "det_adj_into",
+    "det_adj_lu_into",
     "exact_gradient_step",
     "expm_small",
     "phi1_times",
@@ -37,10 +38,10 @@ __all__ = [
 def det_adj(A):
     """Determinant and adjugate of a square matrix, finite when ``A`` is singular.
 
-    Cofactor formulas for size <= 3; for larger sizes an SVD
-    ``A = U diag(s) V^T`` gives ``adj(A) = det(U) det(V) V diag(prod_{j!=i} s_j) U^T``,
-    which stays finite (and exact up to rounding) at rank deficiency, where
-    ``det(A) * inv(A)`` or a solve would return NaN or raise.
+    Cofactor formulas for size <= 3; for larger sizes an LU factorisation
+    with complete pivoting (:func:`det_adj_lu_into`), which stays finite (and
+    exact up to rounding) at rank deficiency, where ``det(A) * inv(A)`` or a
+    solve would return NaN or raise.
 
     Parameters
     ----------
@@ -62,24 +63,93 @@ def det_adj_into(A, adj):
     p = A.shape[0]
     if p <= 3:
         return det_adj_small_into(A, adj)
-    U, s, Vt = np.linalg.svd(A)
-    sign = np.linalg.det(U) * np.linalg.det(Vt)
-    cof = np.empty(p)
+    lu = np.empty((p + 2, p))
+    for i in range(p):
+        for j in range(p):
+            lu[i, j] = A[i, j]
+    return det_adj_lu_into(lu, adj)
+
+
+@njit(cache=True, _nrt=False, fastmath=False)
+def det_adj_lu_into(W, adj):
+    """Determinant and adjugate of ``A = W[:p]`` (overwritten) into ``adj`` (p, p); ``W`` is (p + 2, p).
+
+    Complete pivoting gives ``P A Q = L U`` with ``|u_11| >= |u_22| >= ...``
+    and a zero trailing block at rank deficiency. From ``adj(XY) = adj(Y) adj(X)``
+    and ``adj(X) = det(X) X^-1`` for the permutations and ``L``,
+
+        ``adj(A) = det(P) det(Q) Q adj(U) L^-1 P``,
+
+    where column ``j`` of ``adj(U)`` solves ``U x = det(U) e_j`` with
+    ``x_j = prod_{k != j} u_kk`` and back substitution dividing by ``u_ii``
+    for ``i < j`` only. That is exact for rank ``p`` and ``p - 1`` (the only
+    zero pivot is the last) and ``adj(A) = 0`` below; nothing divides by a
+    zero or tiny pivot. The last two rows of ``W`` hold the pivot indices.
+    Allocates nothing.
+    """
+    p = adj.shape[0]
+    rows = W[p]
+    cols = W[p + 1]
+    sign = 1.0
+    rank = p
     for k in range(p):
-        prod = 1.0
+        r, c, amax = k, k, 0.0
+        for i in range(k, p):
+            for j in range(k, p):
+                if abs(W[i, j]) > amax:
+                    r, c, amax = i, j, abs(W[i, j])
+        rows[k] = r
+        cols[k] = c
+        if amax == 0.0:
+            rank = k
+            break
+        if r != k:
+            sign = -sign
+            for j in range(p):
+                W[k, j], W[r, j] = W[r, j], W[k, j]
+        if c != k:
+            sign = -sign
+            for i in range(p):
+                W[i, k], W[i, c] = W[i, c], W[i, k]
+        for i in range(k + 1, p):
+            W[i, k] /= W[k, k]
+            for j in range(k + 1, p):
+                W[i, j] -= W[i, k] * W[k, j]
+    for i in range(p):
         for j in range(p):
-            if j != k:
-                prod *= s[j]
-        cof[k] = prod
+            adj[i, j] = 0.0
+    if rank < p - 1:
+        return 0.0
     det = sign
-    for j in range(p):
-        det *= s[j]
-    for i in range(p):               # adj = sign V diag(cof) U^T, in loops: no broadcasting checks to compile
-        for j in range(p):
-            acc = 0.0
-            for k in range(p):
-                acc += Vt[k, i] * cof[k] * U[j, k]
-            adj[i, j] = sign * acc
+    for k in range(p):
+        det *= W[k, k]
+    for j in range(p):                  # adj(U), upper triangular, column by column
+        x = sign
+        for k in range(p):
+            if k != j:
+                x *= W[k, k]
+        adj[j, j] = x
+        for i in range(j - 1, -1, -1):
+            s = 0.0
+            for k in range(i + 1, j + 1):
+                s += W[i, k] * adj[k, j]
+            adj[i, j] = -s / W[i, i]
+    for r in range(p):                  # times L^-1 from the right: solve m L = n row by row
+        for k in range(p - 2, -1, -1):
+            s = adj[r, k]
+            for i in range(k + 1, p):
+                s -= adj[r, i] * W[i, k]
+            adj[r, k] = s
+    for k in range(p - 1, -1, -1):      # Q (.) : the column swaps, as row swaps, last first
+        c = int(cols[k])
+        if c != k:
+            for j in range(p):
+                adj[k, j], adj[c, j] = adj[c, j], adj[k, j]
+    for k in range(p - 1, -1, -1):      # (.) P : the row swaps, as column swaps, last first
+        r = int(rows[k])
+        if r != k:
+            for i in range(p):
+                adj[i, k], adj[i, r] = adj[i, r], adj[i, k]
     return det
 
 

@@ -173,10 +173,12 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     est0 = estimator.output(e0).copy()
     key = _build_key(plant, regression, estimator, controller, sources, est0, gd, field, fs,
                      0 if proj is None else proj.size)
-    # The field at t = 0 is checked in Python (naming a bad signal) before a model is compiled; for a model
+    # The field at t = 0 is checked in Python (naming a bad signal) before a model is compiled. For a model
     # compiled already the run checks it (Opts.check_start) and the Python check runs only if the run stops at
-    # t = 0 (:func:`_run`), giving the same errors for ~0.1 ms less a call.
-    checked = key not in _DRIVER_CACHE
+    # t = 0 (:func:`_run`), giving the same errors for ~0.1 ms less a call. So does the call that compiles the
+    # driver: the Python check would compile the estimator's Python-side kernels first (5-7 s of an empty
+    # cache, on the critical path), for an error the run reports after the compile all the same.
+    checked = key not in _DRIVER_CACHE and not prebuild.driver_pending()
     s0 = loop.start(x0, check_field=checked)
 
     t_build = time.perf_counter()

@@ -2,38 +2,24 @@
 
 from __future__ import annotations
 
-from numba import njit, types
-
-from ..linalg import det_adj_into, det_adj_small_into
+from ..linalg import det_adj_lu_into, det_adj_small_into
 from .jit import _FASTMATH, _hot, _inline
 from .kernels import _lu_factor_at, _lu_inverse_at
 
 
-@njit(types.float64(types.float64[:, ::1], types.float64[:, ::1]), cache=True, error_model="numpy",
-      fastmath=_FASTMATH)
-def _det_adj_large(A, adj):
-    """:func:`powerbalance.linalg.det_adj_into` for ``p > 3`` (SVD: allocates).
-
-    Compiled eagerly, with reference counting: a kernel compiled without it
-    that calls a function not compiled yet passes that setting on, and the
-    callee's allocations would then fail to compile.
-    """
-    return det_adj_into(A, adj)
-
-
 @_hot
 def _delta_calY(b, p, theta_g0, bd, work):
-    """``bd = (Delta, calY)`` of a first-stage state ``b = (theta_g, Phi)`` (eq. (aydelt)); ``work`` (2p, p).
+    """``bd = (Delta, calY)`` of a first-stage state ``b = (theta_g, Phi)`` (eq. (aydelt)); ``work`` (2p + 2, p).
 
     The arithmetic of :func:`powerbalance.estimators._kernels.mixing`, on the flat layout.
     """
     I_Phi = work[:p]
-    adj = work[p:]
+    adj = work[p + 2:]
     for i in range(p):
         for j in range(p):
             I_Phi[i, j] = -b[p + i * p + j]
         I_Phi[i, i] += 1.0
-    bd[0] = det_adj_small_into(I_Phi, adj) if p <= 3 else _det_adj_large(I_Phi, adj)
+    bd[0] = det_adj_small_into(I_Phi, adj) if p <= 3 else det_adj_lu_into(work[:p + 2], adj)
     for i in range(p):
         s = 0.0
         for j in range(p):
