@@ -65,32 +65,31 @@ def _radau_first_stage(h, gamma_g, mu, RA, DD, U1, col, rw):
     hw1 = _node_gain(h, gamma_g, mu, Om_nodes[1])
     hw2 = _node_gain(h, gamma_g, mu, Om_nodes[2])
     g0 = _node_gain(1.0, gamma_g, mu, Om0)
-    if not _radau_collocation(hw0, hw1, hw2, RA, col, rw):
-        return False
-    return _radau5_error(h, g0, DD, U1, col, rw)
+    _radau_matrices(hw0, hw1, hw2, RA, g0 / (U1 / h), col, rw)
+    m = Om0.shape[1]
+    # both matrices through one call site of the factorisation and the inverse (inlined at numba IR level: a
+    # second site compiles their code again)
+    for i in range(2):
+        A = rw.K if i == 0 else rw.Wm
+        Ai = rw.Ki if i == 0 else rw.Wmi
+        piv = rw.pv if i == 0 else rw.pw
+        nn = 3 * m if i == 0 else m
+        if not _lu_factor_at(A, 0, nn, piv):
+            return False
+        _lu_inverse_at(A, 0, nn, piv, Ai, 0, rw.x)
+    _radau_collocation(hw0, hw1, hw2, RA, col, rw)
+    _radau5_error(h, g0, DD, U1, col, rw)
+    return True
 
 
-@_hot
-def _radau_collocation(hw0, hw1, hw2, RA, col, rw):
-    """The stage values of :func:`_radau_first_stage` (``hwj = h g`` at node ``j``) into ``col.Bst``.
-
-    The field has rank ``m``: with ``s_j = Omega_j^T B_j`` the collocation
-    equations ``B_i = w + h sum_j a_ij g_j Omega_j (c Y_j - s_j)`` reduce
-    to a ``3m x 3m`` system for the ``s_j`` (``K``), solved for all columns
-    ``w`` at once (``c = 1`` for ``theta_g``, 0 for ``Phi``'s columns).
-    False if ``K`` is singular.
-    """
-    Wc, Gr, K, Ki, Rv, Sv, Bc, pv, x = rw.Wc, rw.Gr, rw.K, rw.Ki, rw.Rv, rw.Sv, rw.Bc, rw.pv, rw.x
-    b0, Om_nodes, Y_nodes, B = col.b, col.Om_nodes, col.Y_nodes, col.Bst
-    p, m = col.Om0.shape
-    ncol = p + 1
-    nK = 3 * m
-    # columns of b: 0 = theta_g, c = Phi[:, c - 1]
-    for i in range(p):
-        Wc[i, 0] = b0[i]
-        for c in range(1, ncol):
-            Wc[i, c] = b0[p + i * p + (c - 1)]
-    # K = I + h gamma_g [a_kj Omega_k^T Omega_j]; Gram blocks kept for the forcing
+@_inline
+def _radau_matrices(hw0, hw1, hw2, RA, c, col, rw):
+    """The two matrices of :func:`_radau_first_stage`: the collocation's ``K = I + [h g_j a_kj Omega_k^T Omega_j]``
+    (``3m x 3m``, its Gram blocks in ``rw.Gr``) and the error estimate's ``Wm = I + c Om0^T Om0`` (``m x m``,
+    ``c = g0 / (U1 / h)``)."""
+    Gr, K, Wm = rw.Gr, rw.K, rw.Wm
+    Om_nodes, Om0 = col.Om_nodes, col.Om0
+    p, m = Om0.shape
     for k in range(3):
         for al in range(m):
             for j in range(3):
@@ -101,11 +100,37 @@ def _radau_collocation(hw0, hw1, hw2, RA, col, rw):
                         g += Om_nodes[k, i, al] * Om_nodes[j, i, be]
                     Gr[k * m + al, j * m + be] = g
                     K[k * m + al, j * m + be] = w * g
-    for i in range(nK):
+    for i in range(3 * m):
         K[i, i] += 1.0
-    if not _lu_factor_at(K, 0, nK, pv):
-        return False
-    _lu_inverse_at(K, 0, nK, pv, Ki, 0, x)
+    for k in range(m):
+        for l in range(m):
+            g = 0.0
+            for i in range(p):
+                g += Om0[i, k] * Om0[i, l]
+            Wm[k, l] = c * g
+        Wm[k, k] += 1.0
+
+
+@_hot
+def _radau_collocation(hw0, hw1, hw2, RA, col, rw):
+    """The stage values of :func:`_radau_first_stage` (``hwj = h g`` at node ``j``) into ``col.Bst``.
+
+    The field has rank ``m``: with ``s_j = Omega_j^T B_j`` the collocation
+    equations ``B_i = w + h sum_j a_ij g_j Omega_j (c Y_j - s_j)`` reduce
+    to a ``3m x 3m`` system for the ``s_j`` (``K``), solved for all columns
+    ``w`` at once (``c = 1`` for ``theta_g``, 0 for ``Phi``'s columns), with
+    ``K^-1`` in ``rw.Ki`` and the Gram blocks in ``rw.Gr`` (:func:`_radau_matrices`).
+    """
+    Wc, Gr, Ki, Rv, Sv, Bc = rw.Wc, rw.Gr, rw.Ki, rw.Rv, rw.Sv, rw.Bc
+    b0, Om_nodes, Y_nodes, B = col.b, col.Om_nodes, col.Y_nodes, col.Bst
+    p, m = col.Om0.shape
+    ncol = p + 1
+    nK = 3 * m
+    # columns of b: 0 = theta_g, c = Phi[:, c - 1]
+    for i in range(p):
+        Wc[i, 0] = b0[i]
+        for c in range(1, ncol):
+            Wc[i, c] = b0[p + i * p + (c - 1)]
     # right-hand sides Omega_k^T w, plus the forcing for theta_g
     for k in range(3):
         for al in range(m):
@@ -149,7 +174,6 @@ def _radau_collocation(hw0, hw1, hw2, RA, col, rw):
             B[i3, i] = Bc[i3, i, 0]
             for c in range(1, ncol):
                 B[i3, p + i * p + (c - 1)] = Bc[i3, i, c]
-    return True
 
 
 @_hot
@@ -158,25 +182,15 @@ def _radau5_error(h, g0, DD, U1, col, rw):
 
     Hairer & Wanner, with the refinement at ``y0 + err``:
     ``e = (U1/h I - J)^-1 (f(t0, w [+ e]) + sum_i DD_i (B_i - w) / h)``, ``J = -g0 Om0 Om0^T``,
-    the inverse by Sherman-Morrison-Woodbury through the m x m matrix ``I + (g0 h / U1) Om0^T Om0``.
-    False if that matrix is singular.
+    the inverse by Sherman-Morrison-Woodbury through the m x m matrix ``Wm = I + (g0 h / U1) Om0^T Om0``
+    (its inverse in ``rw.Wmi``, :func:`_radau_matrices`).
     """
-    Wc, Rv, Bc, Wm, Wmi, pw, E = rw.Wc, rw.Rv, rw.Bc, rw.Wm, rw.Wmi, rw.pw, rw.E
-    base, T, Cw, x = rw.base, rw.T, rw.Cw, rw.x
+    Wc, Rv, Bc, Wmi, E = rw.Wc, rw.Rv, rw.Bc, rw.Wmi, rw.E
+    base, T, Cw = rw.base, rw.T, rw.Cw
     Om0, Y0, err = col.Om0, col.Y0, col.err_b
     p, m = Om0.shape
     ncol = p + 1
     al_ = U1 / h
-    for k in range(m):
-        for l in range(m):
-            g = 0.0
-            for i in range(p):
-                g += Om0[i, k] * Om0[i, l]
-            Wm[k, l] = g0 / al_ * g
-        Wm[k, k] += 1.0
-    if not _lu_factor_at(Wm, 0, m, pw):
-        return False
-    _lu_inverse_at(Wm, 0, m, pw, Wmi, 0, x)
     for i in range(p):
         for c in range(ncol):
             acc = 0.0
@@ -225,7 +239,6 @@ def _radau5_error(h, g0, DD, U1, col, rw):
         err[i] = E[i, 0]
         for c in range(1, ncol):
             err[p + i * p + (c - 1)] = E[i, c]
-    return True
 
 
 @_hot

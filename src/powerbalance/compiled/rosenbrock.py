@@ -35,7 +35,7 @@ def _iteration_matrix(ig, gd, P, dims, lin):
     ``S`` is the dense matrix (core and filter columns from ``J``, ``Jz``).
     """
     S, J, core, piv, wk = lin.S, lin.J, lin.core, lin.piv, lin.wk
-    n, nz, ne, r, o_A = dims.n, dims.nz, dims.ne, dims.r, dims.o_A
+    r, o_A = dims.r, dims.o_A
     na = J.shape[0]
     nc = core.shape[0]
     if gd:
@@ -47,11 +47,27 @@ def _iteration_matrix(ig, gd, P, dims, lin):
             for k in range(r):
                 S[nc + i, k] = -P[o_A + i * r + k]
             S[nc + i, i] += ig
-        if not (_lu_factor_at(S, 0, nc, piv) and _lu_factor_at(S, nc, r, piv)):
+    else:
+        _dense_matrix(ig, P, dims, lin)
+    # one call site each for the factorisation and the inverse (inlined at numba IR level: a second site
+    # compiles their code again): the blocks [0, nc) and [nc, nc + r) for G+D, the whole matrix otherwise
+    for ib in range(2 if gd else 1):
+        o = 0 if ib == 0 else nc
+        nn = r if ib == 1 else (nc if gd else na)
+        if not _lu_factor_at(S, o, nn, piv):
             return False
-        _lu_inverse_at(S, 0, nc, piv, S, nc + r, wk)
-        _lu_inverse_at(S, nc, r, piv, S, 2 * nc + r, wk)
-        return True
+        if gd:
+            _lu_inverse_at(S, o, nn, piv, S, nc + r + o, wk)
+    return True
+
+
+@_inline
+def _dense_matrix(ig, P, dims, lin):
+    """``S = I/(h gamma) - J`` for the gradient schemes (dense: core and filter columns from ``J``, ``Jz``)."""
+    S, J, core = lin.S, lin.J, lin.core
+    n, nz, ne, r, o_A = dims.n, dims.nz, dims.ne, dims.r, dims.o_A
+    na = J.shape[0]
+    nc = core.shape[0]
     for i in range(na):
         for k in range(na):
             S[i, k] = 0.0
@@ -68,7 +84,6 @@ def _iteration_matrix(ig, gd, P, dims, lin):
             S[n + nz + i, n + j] = -lin.Jz[i, j]
     for i in range(na):
         S[i, i] += ig
-    return _lu_factor_at(S, 0, na, piv)
 
 
 @_inline
