@@ -1,7 +1,7 @@
 """The compiled engine's per-call shortcuts give the same errors and numbers as the long way (issue 11).
 
-A loop whose model is compiled already skips the Python evaluation of the field at t = 0 (the run checks it,
-``Opts.check_start``), reuses the work arrays of an earlier run of the same layout and answers numba's lookup
+The compiled engine skips the Python evaluation of the field at t = 0 (the run checks it, ``Opts.check_start``),
+reuses the work arrays of an earlier run of the same layout and answers numba's lookup
 of the model's compile result from a cache. Pinned here: a bad signal at t = 0 still raises the ValueError
 naming it (the one ``ClosedLoop.start`` raises), a user function raising at t = 0 still raises its
 ``UserFunctionError``, a run the start check stops although Python finds the field finite runs again as
@@ -76,9 +76,9 @@ def test_nonfinite_field_at_start_is_named_on_a_cached_model(compiled, kind):
 
 
 @pytest.mark.parametrize("kind", ["lsd", "gd"])
-def test_the_call_compiling_the_driver_leaves_the_start_check_to_the_run(compiled, kind, monkeypatch):
-    """While the driver is compiled (an empty cache), the Python check at t = 0 is not run first (it would compile
-    the estimator's Python-side kernels on the critical path); a bad signal is named all the same, after the run."""
+def test_a_model_not_compiled_yet_leaves_the_start_check_to_the_run(compiled, kind, monkeypatch):
+    """The Python check at t = 0 never runs before the compiled run (it would compile the estimator's Python-side
+    kernels, 4-6 s with an empty cache); a bad signal is named all the same, after the run stopped at t = 0."""
     checks = []
     real_start = ClosedLoop.start
 
@@ -86,9 +86,8 @@ def test_the_call_compiling_the_driver_leaves_the_start_check_to_the_run(compile
         checks.append(check_field)
         return real_start(self, x0, check_field=check_field)
 
-    monkeypatch.setattr(api.prebuild, "driver_pending", lambda: True)
     monkeypatch.setattr(ClosedLoop, "start", start)
-    monkeypatch.setattr(api, "_DRIVER_CACHE", {})     # no model compiled: otherwise this call would check first
+    monkeypatch.setattr(api, "_DRIVER_CACHE", {})     # no model compiled in this process
     with pytest.raises(ValueError) as info:
         run([0.0, 4.0], kind)
     assert checks[0] is False and checks[-1] is True     # skipped before the run, run after it stopped at t = 0

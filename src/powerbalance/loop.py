@@ -292,8 +292,7 @@ class ClosedLoop:
         signal there is a ``ValueError`` naming it (both engines call this before integrating).
 
         ``check_field=False`` leaves out the evaluation of :meth:`rhs` (the compiled engine checks the field
-        of a loop it compiled before itself, and calls this again with the check where that finds it
-        non-finite)."""
+        in its run, and calls this again with the check where that finds it non-finite)."""
         try:
             s0 = self.initial_state(x0)
             if check_field:

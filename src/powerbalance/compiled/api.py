@@ -173,13 +173,11 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     est0 = estimator.output(e0).copy()
     key = _build_key(plant, regression, estimator, controller, sources, est0, gd, field, fs,
                      0 if proj is None else proj.size)
-    # The field at t = 0 is checked in Python (naming a bad signal) before a model is compiled. For a model
-    # compiled already the run checks it (Opts.check_start) and the Python check runs only if the run stops at
-    # t = 0 (:func:`_run`), giving the same errors for ~0.1 ms less a call. So does the call that compiles the
-    # driver: the Python check would compile the estimator's Python-side kernels first (5-7 s of an empty
-    # cache, on the critical path), for an error the run reports after the compile all the same.
-    checked = key not in _DRIVER_CACHE and not prebuild.driver_pending()
-    s0 = loop.start(x0, check_field=checked)
+    # The run checks the field at t = 0 (Opts.check_start); the Python check, which names a bad signal, runs only
+    # if the run stops there (:func:`_run`): the same errors, ~0.1 ms less a call, and no compile of the
+    # estimator's Python-side kernels (4-6 s when they are not in numba's cache: on the critical path of a first
+    # compile, and after an engine="fast" run on a fresh install, in the next process's first call).
+    s0 = loop.start(x0, check_field=False)
 
     t_build = time.perf_counter()
     funcs, L, info = _build(key, plant, regression, estimator, controller, sources, est0, s0[:plant.n], loop.theta,
@@ -193,7 +191,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     opts = Opts(gam=float(tab.gamma), rtol=float(rtol), atol=float(atol), h_first=float(first_step),
                 h_max=float(min(max_step, t_final)), h_min=float(min_step), dt_fixed=0.0 if dt is None else float(dt),
                 corr_tol=float(corr_tol), U1=float(_RADAU_U1), expo=1.0 / (tab.order_err + 1),
-                autonomous=bool(info["autonomous"]), n_pred_max=_PREDICTOR_POINTS, check_start=not checked)
+                autonomous=bool(info["autonomous"]), n_pred_max=_PREDICTOR_POINTS, check_start=True)
     N = t_eval.size
     out = Outputs(t_eval=t_eval, t=np.zeros(N), x=np.zeros((N, L.n)), u=np.zeros((N, L.m)),
                   est=np.zeros((N, est0.size if gd else L.ne)), thu=np.zeros((N, L.q_used)), delta=np.zeros(N),
