@@ -349,9 +349,15 @@ def test_rosenbrock_tableaus_reach_their_order(tab):
 
 def test_radau_first_stage_keeps_the_gd_identity():
     """With Y = Omega^T G, theta_g - Phi theta_g0 = (I - Phi) G survives stiff steps (gamma_g |Omega|^2 h ~ 1e4)."""
+    from numba import njit
+
     from powerbalance.compiled import layout
     from powerbalance.compiled.first_stage import _radau_first_stage
     from powerbalance.compiled.tableaus import _RADAU_A, _RADAU_DD, _RADAU_U1
+
+    @njit
+    def radau_step(h, gamma_g, mu, RA, DD, U1, col, rw):     # the kernel has no Python wrapper: a compiled caller
+        return _radau_first_stage(h, gamma_g, mu, RA, DD, U1, col, rw)
 
     rng = np.random.default_rng(7)
     p, m = 3, 1
@@ -372,7 +378,7 @@ def test_radau_first_stage_keeps_the_gd_identity():
         col.Y_nodes[:] = Y
         col.Om0[:] = Om[0]
         col.Y0[:] = Y[0]
-        assert _radau_first_stage(1.0, 100.0, 0.0, _RADAU_A, _RADAU_DD, _RADAU_U1, col, fw.rw)
+        assert radau_step(1.0, 100.0, 0.0, _RADAU_A, _RADAU_DD, _RADAU_U1, col, fw.rw)
         col.b[:] = col.Bst[2]
     tg, Phi = col.b[:p], col.b[p:].reshape(p, p)
     np.testing.assert_allclose(tg - Phi @ tg0, (np.eye(p) - Phi) @ G, atol=1e-10)

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from ..linalg import det_adj_lu_into, det_adj_small_into
-from .jit import _FASTMATH, _hot, _inline
+from .jit import _entry, _inline
 from .kernels import _lu_factor_at, _lu_inverse_at
 
 
-@_hot
+@_entry
 def _delta_calY(b, p, theta_g0, bd, work):
     """``bd = (Delta, calY)`` of a first-stage state ``b = (theta_g, Phi)`` (eq. (aydelt)); ``work`` (2p + 2, p).
 
@@ -43,7 +43,7 @@ def _node_gain(h, gamma_g, mu, Om):
     return h * gamma_g / (1.0 + mu * s)
 
 
-@_hot
+@_entry
 def _radau_first_stage(h, gamma_g, mu, RA, DD, U1, col, rw):
     """One Radau IIA step of ``b' = -g Omega Omega^T b + g Omega Y`` for ``b = (theta_g, Phi)`` (``col.b``).
 
@@ -111,7 +111,7 @@ def _radau_matrices(hw0, hw1, hw2, RA, c, col, rw):
         Wm[k, k] += 1.0
 
 
-@_hot
+@_entry
 def _radau_collocation(hw0, hw1, hw2, RA, col, rw):
     """The stage values of :func:`_radau_first_stage` (``hwj = h g`` at node ``j``) into ``col.Bst``.
 
@@ -176,7 +176,7 @@ def _radau_collocation(hw0, hw1, hw2, RA, col, rw):
                 B[i3, p + i * p + (c - 1)] = Bc[i3, i, c]
 
 
-@_hot
+@_entry
 def _radau5_error(h, g0, DD, U1, col, rw):
     """RADAU5's error estimate of :func:`_radau_first_stage` into ``col.err_b`` (``g0`` the gain at the start).
 
@@ -241,7 +241,7 @@ def _radau5_error(h, g0, DD, U1, col, rw):
             err[p + i * p + (c - 1)] = E[i, c]
 
 
-@_hot
+@_entry
 def _own_first_stage(h, model, P, W, p, my, col):
     """The estimator's own first-stage step (op 8 of the generated model) from the node data, into ``col.Bst``
     and ``col.err_b``."""

@@ -18,7 +18,9 @@ _hot = njit(cache=True, error_model="numpy", fastmath=_FASTMATH, _nrt=False)
 #: Decorator of the small helpers called per stage or per output: inlined into their callers at numba IR
 #: level (measured: a call passing array views costs ~0.1 us, more than a 1x1 or 4x4 solve itself).
 _inline = njit(error_model="numpy", fastmath=_FASTMATH, inline="always")
-#: Decorator of the entries the loop calls by their address (:mod:`.calls`): as :data:`_hot`, without the Python
-#: and C wrappers numba otherwise compiles for every function (nothing calls these from Python or C).
+#: Decorator of the entries the loop calls by their address (:mod:`.calls`) and of the kernels only they call: as
+#: :data:`_hot`, without the Python and C wrappers numba otherwise compiles for every function (nothing calls these
+#: from Python or C; a wrapper unboxing a kernel's named tuples of arrays is as large as many a kernel: measured
+#: 0.4-0.7 s of compile a kernel).
 _entry = njit(cache=True, error_model="numpy", fastmath=_FASTMATH, _nrt=False, no_cpython_wrapper=True,
               no_cfunc_wrapper=True)

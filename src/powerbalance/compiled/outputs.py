@@ -3,7 +3,7 @@ continuous extension (:func:`_write_outputs`, a kernel called by its address, :m
 
 from __future__ import annotations
 
-from .jit import _hot, _inline
+from .jit import _entry, _inline
 from .kernels import _dense, _dense_prepare, _lagrange_first, _newton_eval
 
 
@@ -23,7 +23,7 @@ def _write_row(k, t, y, u, thu, dims, out):
         out.thu[k, i] = thu[i]
 
 
-@_hot
+@_entry
 def _write_outputs(model, t, h, t_new, k_out, n_hist, P, W, dims, H, blk, ends, cpl, hist, out):
     """Outputs in ``(t, t_new]``: continuous extension of ``a`` (dense-output matrix ``H`` of the tableau),
     Hermite signals, collocation polynomial of ``b``; returns the next output index.

@@ -26,7 +26,7 @@ from .driver import _LOOP_DISPATCHER, compile_loop
 ENV_SWITCH = "POWERBALANCE_PARALLEL_COMPILE"
 #: the kernels the second process compiles (about half of the CPU time of the first compile; the model, the loop
 #: and the other kernels are compiled here)
-CHILD_KERNELS = ("_radau_first_stage", "_write_outputs", "_ros_pass", "_iteration_matrix")
+CHILD_KERNELS = ("_radau_first_stage", "_write_outputs", "_ros_pass", "_iteration_matrix", "_own_first_stage")
 #: seconds to wait for the second process once this one is done with its part (then numba compiles the rest)
 WAIT_SECONDS = 300.0
 

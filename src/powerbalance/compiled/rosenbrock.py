@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .jit import _hot, _inline
+from .jit import _entry, _inline
 from .kernels import _all_finite, _lagrange, _lu_factor_at, _lu_inverse_at, _lu_solve_at
 
 
@@ -21,7 +21,7 @@ def _stage_bd(tau, src, npts, cpl, bd_out):
         _lagrange(cpl.pts_all[:npts], cpl.pdc_all[:npts], tau, bd_out)
 
 
-@_hot
+@_entry
 def _iteration_matrix(ig, gd, P, dims, lin):
     """Factors of ``I/(h gamma) - J`` (``ig = 1/(h gamma)``) for the smooth block into ``lin.S``; False if singular.
 
@@ -162,7 +162,7 @@ def _err_norm(err, y0, y1, atol, rtol, lo, hi):
     return np.sqrt(acc / max(hi - lo, 1))
 
 
-@_hot
+@_entry
 def _jacobian(model, gd, t, src, npts, autonomous, P, W, dims, blk, lin, cpl, v_cur):
     """Finite-difference columns of the core ``(x, estimate)`` and of time into ``lin.J``; ``d(estimate)/dz``
     (gradient) into ``lin.Jz`` (``v_cur`` the filter inputs at ``t``). Returns the number of field evaluations."""
@@ -228,7 +228,7 @@ def _jacobian(model, gd, t, src, npts, autonomous, P, W, dims, blk, lin, cpl, v_
     return nfev
 
 
-@_hot
+@_entry
 def _ros_pass(model, gd, t, h, src, npts, P, W, tab, dims, blk, lin, cpl):
     """One Rosenbrock step of the smooth block from ``blk.a`` to ``blk.a1`` (error ``blk.err``), first stage
     from ``src`` (see :func:`_stage_bd`); ``blk.F1`` = field at the end. Returns (evaluations, finite)."""
