@@ -42,7 +42,7 @@ def start() -> bool:
 
     Called before the model is built, so that the model's compile runs alongside it too.
     """
-    if _CHILD or not driver_pending() or not _worthwhile():
+    if _CHILD or _LOOP_DISPATCHER or not _worthwhile() or warm.driver_ready():
         return False
     env = dict(os.environ, POWERBALANCE_WARMUP="0")
     try:
@@ -52,11 +52,6 @@ def start() -> bool:
         return False
     _CHILD[:] = [child]
     return True
-
-
-def driver_pending() -> bool:
-    """True if the driver is neither compiled in this process nor marked compiled on disk (a run compiles it)."""
-    return not (_LOOP_DISPATCHER or warm.driver_ready())
 
 
 def finish() -> None:

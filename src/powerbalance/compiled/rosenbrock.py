@@ -63,7 +63,8 @@ def _iteration_matrix(ig, gd, P, dims, lin):
 
 @_inline
 def _dense_matrix(ig, P, dims, lin):
-    """``S = I/(h gamma) - J`` for the gradient schemes (dense: core and filter columns from ``J``, ``Jz``)."""
+    """``S = I/(h gamma) - J`` of :func:`_iteration_matrix` outside G+D's partitioned scheme (dense: core and
+    filter columns from ``J``, ``Jz``)."""
     S, J, core = lin.S, lin.J, lin.core
     n, nz, ne, r, o_A = dims.n, dims.nz, dims.ne, dims.r, dims.o_A
     na = J.shape[0]
