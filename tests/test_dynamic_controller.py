@@ -158,7 +158,7 @@ def test_a_non_compilable_controller_is_a_clear_error_and_auto_falls_back_to_sci
         simulate_fast(integral.plant, integral.pbep(), _estimator("gd"), DynamicController(f_c_import, integral.h_c,
                                                                                            n_c=1), **kw)
     ok = pb.simulate(integral.plant, integral.pbep(), _estimator("gd"), integral.controller("pi"), engine="fast", **kw)
-    assert ok.success and warm.driver_ready()           # the compiled driver is ready in this process
+    assert ok.success and warm.driver_ready(1)          # the compiled driver is ready in this process (G+D's kernels)
     auto = pb.simulate(integral.plant, integral.pbep(), _estimator("gd"), integral.controller("pi"), engine="auto",
                        n_points=11, **kw)
     assert auto.settings["engine"] == "fast", auto.settings["engine_reason"]

@@ -33,7 +33,7 @@ print(json.dumps({"engine": r.settings["engine"], "reason": r.settings["engine_r
 
 def test_auto_runs_compiled_once_the_driver_is_ready_and_matches_the_explicit_engines():
     fast = circuit.simulate("gd", t_final=2.0, engine="fast")    # compiles (or loads) the driver: ready from now
-    assert warm.driver_ready()
+    assert warm.driver_ready(1)
     auto = circuit.simulate("gd", t_final=2.0, engine="auto")
     assert auto.settings["engine"] == "fast" and auto.settings["engine_requested"] == "auto"
     assert auto.settings["engine_reason"] == "the compiled driver is ready"
@@ -100,7 +100,7 @@ def test_background_warmup_starts_once_and_honours_the_switch(monkeypatch, tmp_p
     assert started[0][1:3] == ["-m", "powerbalance.warmup"]
     assert warm.start_background_warmup() == "running (another process)"     # the lock is fresh
     assert len(started) == 1
-    lock = warm.marker_path()[:-3] + ".lock"
+    lock = warm.lock_path()
     os.utime(lock, (0, 0))                                                   # a stale lock: its process died
     assert warm.start_background_warmup() == "started (pid 4242)"
     assert len(started) == 2
@@ -126,7 +126,7 @@ def test_a_failed_background_compilation_is_not_restarted_at_every_call(monkeypa
         raise RuntimeError("numba said no")
 
     monkeypatch.setattr(wu, "warmup", broken)
-    lock = warm.marker_path()[:-3] + ".lock"
+    lock = warm.lock_path()
     os.makedirs(os.path.dirname(lock))
     open(lock, "w").close()
     assert wu.main(["--quiet", "--lock", lock]) == 1             # what the background child runs

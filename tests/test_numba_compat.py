@@ -3,7 +3,7 @@
 import numpy as np
 from numba import njit, types
 
-from powerbalance._numba_compat import cache_wrapper_address, direct_entry
+from powerbalance._numba_compat import cache_wrapper_address, direct_entry, llvm_opt
 
 
 def test_wrapper_address_is_cached_and_used():
@@ -23,6 +23,37 @@ def test_wrapper_address_is_cached_and_used():
 
     assert call(f, 1.5) == 3.0
     assert np.isclose(call(f, -2.0), -4.0)
+
+
+def _sum_of_squares(a):
+    s = 0.0
+    for i in range(a.shape[0]):
+        s += a[i] * a[i]
+    return s
+
+
+def test_llvm_opt_sets_the_pipeline_of_the_compiles_inside_it_and_restores_it(monkeypatch):
+    """numba builds each pass pipeline from ``config.OPT`` (``NUMBA_OPT``): a compile inside ``llvm_opt(0)`` keeps
+    the stack slots that level 3's SROA removes; the setting is restored, and never raised."""
+    from numba.core import config
+
+    sig = types.float64(types.float64[::1])
+    before = config.OPT
+    if int(before) == 0:
+        import pytest
+
+        pytest.skip("NUMBA_OPT=0: nothing to lower")
+    with llvm_opt(0):
+        low = njit(sig)(_sum_of_squares)
+    assert config.OPT == before
+    full = njit(sig)(_sum_of_squares)
+    assert low(np.arange(3.0)) == full(np.arange(3.0)) == 5.0
+    n_low, n_full = (d.inspect_llvm(sig.args).count(" alloca ") for d in (low, full))
+    assert n_low > n_full, "numba no longer reads config.OPT when it builds a pass pipeline"
+    monkeypatch.setattr(config, "OPT", type(before)(1))
+    with llvm_opt(2):
+        assert int(config.OPT) == 1                              # a lower level the user chose is kept
+    assert int(config.OPT) == 1
 
 
 def test_direct_entry_skips_the_dispatcher_and_gives_the_same_result():

@@ -31,6 +31,12 @@ ended in a heap corruption (``corrupted size vs. prev_size``). The wrapper holds
 on the cache directory for the duration of the original method; nothing else changes.
 ``tests/test_numba_compat.py`` fails if numba renames the method.
 
+The compiled engine's kernels are compiled with LLVM's pipeline at level 2 instead of numba's 3
+(:func:`llvm_opt`): measured ~22 % less CPU time for their first compile, and warm runs within the machine's
+noise. numba builds each pass pipeline from ``numba.config.OPT`` (what ``NUMBA_OPT`` sets) when it compiles,
+so the value is lowered around those compiles only; ``tests/test_numba_compat.py`` fails if numba stops reading
+it there (the compile inside ``llvm_opt(0)`` then keeps no more stack slots than one at level 3).
+
 A compiled function calls another by its address (:func:`native_caller`, :func:`native_address`): numba links
 every function a compiled function calls into the caller's LLVM module and optimises the whole again, so the
 compiled engine's loop re-optimised the code of every kernel it calls (~3/4 of its ~47 000 instructions: 21 s
@@ -45,10 +51,11 @@ and passed as one address (:func:`native_pin`, :func:`native_unpin`).
 
 from __future__ import annotations
 
+import contextlib
 import sys
 
 __all__ = ["cache_compile_result", "cache_wrapper_address", "direct_entry", "import_numba_lean",
-           "lock_cache_writes", "native_address", "native_caller", "native_pin", "native_unpin"]
+           "llvm_opt", "lock_cache_writes", "native_address", "native_caller", "native_pin", "native_unpin"]
 
 _BLAS = "scipy.linalg.cython_blas"
 #: the extension module loaded by :func:`import_numba_lean` (kept alive: it is the one scipy gets again later)
@@ -98,6 +105,31 @@ def _load_cython_blas():
             _KEPT.append(mod)
             return mod
     return None
+
+
+@contextlib.contextmanager
+def llvm_opt(level: int):
+    """Compile with LLVM's optimisation pipeline at ``level`` (``NUMBA_OPT``'s scale) inside the block.
+
+    Lowers ``numba.config.OPT`` (what ``NUMBA_OPT`` sets) for the duration, never raises it: a process run with
+    ``NUMBA_OPT`` below ``level``, or ``max``, keeps its setting. Nothing is changed if numba moved it.
+    """
+    from numba.core import config
+
+    old = getattr(config, "OPT", None)
+    try:
+        lower = isinstance(old, int) and not getattr(old, "is_opt_max", False) and old > level
+        new = type(old)(level) if lower else None
+    except Exception:  # numba moved its setting: compile at the process's own level
+        new = None
+    if new is None:
+        yield
+        return
+    config.OPT = new
+    try:
+        yield
+    finally:
+        config.OPT = old
 
 
 def cache_wrapper_address(disp, sig) -> bool:

@@ -146,7 +146,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     """
     reject_unknown("simulate_fast", kwargs)
     t_final = _positive("t_final", t_final)
-    fs, field = _scheme(estimator, scheme)
+    fs, field = scheme_of(estimator, scheme)
     gd = fs != 0
     rtol_default = {0: 3e-8 if field is not None else 3e-7, 1: 3e-7, 2: 1.5e-7, 3: 3e-7}[fs]
     rtol = _positive("rtol", rtol_default if rtol is None else rtol, tolerance_arg)
@@ -167,7 +167,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
         raise FastCompileError(f"engine='fast': controller: an input of type {type(controller).__name__} (open "
                                "loop) is not implemented in the compiled loop; use engine='scipy'")
     proj = _projection(estimator)
-    prebuild.start()     # the driver is compiled in this call: a second process compiles kernels from here on
+    prebuild.start(fs)   # the driver is compiled in this call: a second process compiles kernels from here on
     loop = ClosedLoop(plant, regression, estimator, controller, theta=theta, sources=sources)
     e0 = estimator.state
     est0 = estimator.output(e0).copy()
@@ -273,8 +273,9 @@ def _run(loop, x0, args):
     return status, error
 
 
-def _scheme(estimator, scheme):
-    """``(fs, field)``: where the estimator's first stage runs (``Dims.fs``) and its compiled faces, if any."""
+def scheme_of(estimator, scheme: str = "auto"):
+    """``(fs, field)``: where the estimator's first stage runs (``Dims.fs``: 0 in the Rosenbrock block, 1 G+D's
+    Radau step, 2 the estimator's own step, 3 normalised G+D's) and its compiled faces, if any."""
     if scheme not in ("auto", "partitioned", "block"):
         raise ValueError(f"scheme: expected 'auto', 'partitioned' or 'block', got {scheme!r}")
     if isinstance(estimator, (GDEstimator, NormalizedGDEstimator)):

@@ -30,13 +30,14 @@ import numpy as np
 from numba import typeof, types
 from numba.core.errors import NumbaExperimentalFeatureWarning
 
-from .._numba_compat import native_address, native_caller, native_pin, native_unpin
+from .._numba_compat import llvm_opt, native_address, native_caller, native_pin, native_unpin
 from .first_stage import _delta_calY, _own_first_stage, _radau_first_stage
 from .jit import _entry
 from .outputs import _write_outputs
 from .rosenbrock import _iteration_matrix, _jacobian, _ros_pass
 
-__all__ = ["KERNELS", "addresses", "compile_kernels", "kernel_calls", "model_type"]
+__all__ = ["KERNELS", "OPT_LEVEL", "addresses", "compile_kernels", "kernel_calls", "kernels_of", "model_type",
+           "scheme_group"]
 
 #: the kernels, in the order of their addresses in ``ka``
 KERNELS = ("_ros_pass", "_jacobian", "_iteration_matrix", "_write_outputs", "_radau_first_stage",
@@ -102,6 +103,27 @@ def example_layout():
     return dims, opts, tab, out, smooth, first
 
 
+def kernels_of(fs: int) -> tuple:
+    """The kernels a loop of scheme ``fs`` (:attr:`.layout.Dims.fs`) calls: the Rosenbrock block's four, and the
+    first stage's -- G+D's Radau step and mixing (``fs`` 1 and 3) or the estimator's own step (``fs`` 2)."""
+    block = ("_ros_pass", "_jacobian", "_iteration_matrix", "_write_outputs")
+    if fs in (1, 3):
+        return block + ("_radau_first_stage", "_delta_calY")
+    return block + ("_own_first_stage",) if fs == 2 else block
+
+
+def scheme_group(fs: int) -> str:
+    """The name of the kernels of :func:`kernels_of` ``fs`` ("gd", "own" or "block"): one readiness marker each
+    (:func:`.warm.driver_ready`)."""
+    return "gd" if fs in (1, 3) else ("own" if fs == 2 else "block")
+
+
+#: LLVM's optimisation level of the kernels and the loop (``NUMBA_OPT``'s scale; numba's default is 3). Measured
+#: on the circuit: level 2 compiles the kernels in ~22 % less CPU time (the second process's part 20-22 -> 15-18
+#: s), and the warm runs stay within the machine's noise (BENCHMARKS.md).
+OPT_LEVEL = 2
+
+
 def compile_kernels(names) -> dict:
     """``{name: (address, return type)}`` of the kernels ``names``, each compiled (or loaded from numba's cache)
     for the table's types."""
@@ -109,27 +131,32 @@ def compile_kernels(names) -> dict:
     with warnings.catch_warnings():
         # numba flags first-class function types (the model) as experimental; they are what lets a kernel be cached
         warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
-        return {name: native_address(*calls[name][:2]) for name in names}
+        with llvm_opt(OPT_LEVEL):
+            return {name: native_address(*calls[name][:2]) for name in names}
 
 
-_ADDRESSES: list = []    # [the int64 array ``ka``] once every kernel is compiled in this process
+_ADDRESSES: list = []    # [the int64 array ``ka``]: 0 where a kernel is not compiled in this process yet
+_SCHEMES: set = set()    # the schemes whose kernels are all in ``ka``
 
 
-def addresses() -> np.ndarray:
-    """``ka``: the address of every kernel of :data:`KERNELS` (each compiled or loaded from numba's cache on the
-    first call in a process). Raises ``RuntimeError`` if a kernel compiles to another return type than the
-    table's (the loop would read its result wrongly)."""
-    if _ADDRESSES:
+def addresses(fs: int) -> np.ndarray:
+    """``ka``: the address of each kernel of :data:`KERNELS` that a loop of scheme ``fs`` calls
+    (:func:`kernels_of`), each compiled or loaded from numba's cache on the first need in a process; 0 for the
+    others until a run of their scheme (the loop never calls them). Raises ``RuntimeError`` if a kernel compiles
+    to another return type than the table's (the loop would read its result wrongly)."""
+    if fs in _SCHEMES:
         return _ADDRESSES[0]
-    ka = np.zeros(len(KERNELS), dtype=np.int64)
-    compiled = compile_kernels(KERNELS)
-    for i, (name, (_, _, restype)) in enumerate(kernel_calls().items()):
-        addr, got = compiled[name]
-        if got != restype:
-            raise RuntimeError(f"kernel {name} returns {got}; the loop calls it for {restype} "
+    if not _ADDRESSES:
+        _ADDRESSES.append(np.zeros(len(KERNELS), dtype=np.int64))
+    ka = _ADDRESSES[0]
+    missing = [name for name in kernels_of(fs) if ka[KERNELS.index(name)] == 0]
+    table = kernel_calls()
+    for name, (addr, got) in compile_kernels(missing).items():
+        if got != table[name][2]:
+            raise RuntimeError(f"kernel {name} returns {got}; the loop calls it for {table[name][2]} "
                                "(powerbalance.compiled.calls.kernel_calls)")
-        ka[i] = addr
-    _ADDRESSES.append(ka)
+        ka[KERNELS.index(name)] = addr
+    _SCHEMES.add(fs)
     return ka
 
 

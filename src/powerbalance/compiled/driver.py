@@ -9,7 +9,7 @@ import numpy as np
 from numba import njit, typeof, types
 from numba.core.errors import NumbaExperimentalFeatureWarning
 
-from .._numba_compat import direct_entry
+from .._numba_compat import direct_entry, llvm_opt
 from . import calls
 from . import warm as _warm
 from .calls import (K_DELTA_CALY, K_ITERATION_MATRIX, K_JACOBIAN, K_OWN, K_RADAU, K_ROS_PASS, K_WRITE_OUTPUTS,
@@ -400,8 +400,9 @@ def compile_loop(dims, opts, tab, out, smooth, first):
         with warnings.catch_warnings():
             # numba flags first-class function types as experimental; they are what lets the driver be cached
             warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
-            _LOOP_DISPATCHER.append(njit(sig, cache=True, error_model="numpy", fastmath=_FASTMATH,
-                                         _nrt=False)(_loop))
+            with llvm_opt(calls.OPT_LEVEL):
+                _LOOP_DISPATCHER.append(njit(sig, cache=True, error_model="numpy", fastmath=_FASTMATH,
+                                             _nrt=False)(_loop))
     return _LOOP_DISPATCHER[0]
 
 
@@ -414,16 +415,16 @@ def _driver():
     that builds them, and the dispatcher's typing of ~80 arrays in named tuples cost ~50 us a run)."""
     def run(y0, b0, P, W, dims, opts, tab, out, model, ch_src):
         key, smooth, first = take_work_arrays(y0, b0, P, dims, opts, tab, ch_src)
+        ka = calls.addresses(dims.fs)
         if len(_LOOP_DISPATCHER) == 2 and not os.environ.get(ENV_CHECK_TYPES):
-            status = _LOOP_DISPATCHER[1](P, W, dims, opts, tab, out, model, smooth, first, calls.addresses())
-            give_back_work_arrays(key, smooth, first)    # not after an exception: the next run allocates its own
-            return status
-        loop = compile_loop(dims, opts, tab, out, smooth, first)
-        status = loop(P, W, dims, opts, tab, out, model, smooth, first, calls.addresses())
+            loop = _LOOP_DISPATCHER[1]
+        else:
+            loop = compile_loop(dims, opts, tab, out, smooth, first)
+        status = loop(P, W, dims, opts, tab, out, model, smooth, first, ka)
         if len(_LOOP_DISPATCHER) == 1:
             _LOOP_DISPATCHER.append(direct_entry(_LOOP_DISPATCHER[0]))
-        if not _warm._LOADED:
-            _warm.mark_driver_ready(_LOOP_DISPATCHER[0])
-        give_back_work_arrays(key, smooth, first)
+        if calls.scheme_group(dims.fs) not in _warm._LOADED:
+            _warm.mark_driver_ready(_LOOP_DISPATCHER[0], dims.fs)
+        give_back_work_arrays(key, smooth, first)    # not after an exception: the next run allocates its own
         return status
     return run

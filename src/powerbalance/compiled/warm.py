@@ -32,16 +32,17 @@ import time
 import numpy as np
 
 from .._gencache import CACHE_FORMAT, cache_root
+from .calls import scheme_group
 
-__all__ = ["driver_ready", "failure_path", "loop_key", "mark_driver_ready", "mark_model_ready", "marker_path",
-           "model_ready", "start_background_warmup", "warmup_enabled"]
+__all__ = ["driver_ready", "failure_path", "lock_path", "loop_key", "mark_driver_ready", "mark_model_ready",
+           "marker_path", "model_ready", "start_background_warmup", "warmup_enabled"]
 
 #: environment variable: "0", "false", "no" or "off" disables the background compilation
 ENV_WARMUP = "POWERBALANCE_WARMUP"
 #: a lock younger than this (seconds) means a warm-up is running: none is started beside it
 _LOCK_TTL = 900.0
-#: set by the driver once its compiled entry is loaded in this process
-_LOADED: list = []
+#: the groups of kernels (:func:`.calls.scheme_group`) the driver has run with in this process
+_LOADED: set = set()
 #: keys (:func:`loop_key`) of the loops whose model is compiled in this process
 _MODELS: set = set()
 #: loop_key of each identity key (:func:`_identity`): hashing the user's code once per loop and process
@@ -84,37 +85,57 @@ def _walk_sources(numba_opt: str, numba_cache_dir: str) -> str:
     return h.hexdigest()[:32]
 
 
-def marker_path() -> str:
-    """The file whose existence says the driver was compiled (and cached) with these sources."""
-    return os.path.join(cache_root(), f"driver-{_sources_key()}.ok")
+def _driver_base() -> str:
+    return os.path.join(cache_root(), f"driver-{_sources_key()}")
+
+
+def marker_path(fs: int = 1) -> str:
+    """The file whose existence says the driver and the kernels of scheme ``fs`` (:attr:`.layout.Dims.fs`; G+D's
+    by default) were compiled (and cached) with these sources: one file for each group of
+    :func:`.calls.scheme_group`."""
+    return f"{_driver_base()}-{scheme_group(fs)}.ok"
 
 
 def failure_path() -> str:
     """The file where a background compilation that failed (or could not be cached) left its reason."""
-    return marker_path()[:-3] + ".failed"
+    return _driver_base() + ".failed"
 
 
-def driver_ready() -> bool:
-    """Whether running the compiled engine now costs no driver compilation (loaded, or in the disk cache)."""
-    return bool(_LOADED) or os.path.exists(marker_path())
+def lock_path() -> str:
+    """The file that says a background compilation is running (:func:`start_background_warmup`)."""
+    return _driver_base() + ".lock"
 
 
-def mark_driver_ready(dispatcher) -> None:
-    """Record that the driver is loaded in this process and, when numba cached it on disk, on this machine."""
-    _LOADED.append(True)
+#: one scheme of each group of :func:`.calls.scheme_group`: ``powerbalance warmup`` compiles them all
+_SCHEMES = (1, 2, 0)
+
+
+def driver_ready(fs: int | None = None) -> bool:
+    """Whether running the compiled engine now costs no compilation of the driver and of the kernels of scheme
+    ``fs`` (loaded in this process, or in the disk cache); ``fs=None``: of every scheme."""
+    return all(scheme_group(k) in _LOADED or os.path.exists(marker_path(k))
+               for k in (_SCHEMES if fs is None else (fs,)))
+
+
+def mark_driver_ready(dispatcher, fs: int) -> None:
+    """Record that the driver and the kernels of scheme ``fs`` are loaded in this process and, when numba cached
+    the driver on disk, on this machine (the Rosenbrock block's kernels, which every scheme calls, too)."""
+    groups = {scheme_group(fs), scheme_group(0)}
+    _LOADED.update(groups)
     stats = getattr(dispatcher, "stats", None)
     cache_dir = getattr(stats, "cache_path", None)
     if not (cache_dir and os.path.isdir(cache_dir)):
         return              # numba could not cache it: every process compiles, so claim nothing on disk
     from ..io import write_atomic
 
-    try:
-        path = marker_path()
-        if not os.path.exists(path):
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            write_atomic(path, b"")
-    except OSError:
-        pass
+    for k in {fs, 0}:
+        try:
+            path = marker_path(k)
+            if not os.path.exists(path):
+                os.makedirs(os.path.dirname(path), exist_ok=True)
+                write_atomic(path, b"")
+        except OSError:
+            pass
 
 
 def warmup_enabled() -> bool:
@@ -133,7 +154,7 @@ def start_background_warmup() -> str:
     failed = failure_path()
     if os.path.exists(failed):     # not again at every call: `powerbalance warmup` retries in the foreground
         return f"not started: an earlier background compilation failed (reason in {failed}; `powerbalance warmup` retries)"
-    lock = marker_path()[:-3] + ".lock"
+    lock = lock_path()
     try:
         os.makedirs(os.path.dirname(lock), exist_ok=True)
         try:

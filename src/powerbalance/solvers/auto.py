@@ -109,7 +109,7 @@ class AutoSolver(Solver):
             return self.scipy, f"the compiled engine cannot run this loop: {why}", None
         from ..compiled import warm
 
-        if not warm.driver_ready():
+        if not warm.driver_ready(self.compiled.kernel_scheme(problem)):
             return self.scipy, ("the compiled driver is not compiled on this machine yet; compiling it in the "
                                 f"background: {warm.start_background_warmup()}"), None
         try:

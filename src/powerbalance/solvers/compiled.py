@@ -94,6 +94,13 @@ class CompiledSolver(Solver):
                     "implemented in the compiled loop")
         return _estimator_refusal(problem.estimator)
 
+    def kernel_scheme(self, problem: Problem) -> int:
+        """Where ``problem``'s estimator runs its first stage in the compiled loop (``Dims.fs``, which selects the
+        kernels the run needs: :func:`powerbalance.compiled.calls.kernels_of`); nothing is compiled."""
+        from ..compiled.api import scheme_of
+
+        return scheme_of(problem.estimator, self._kwargs["scheme"])[0]
+
     def run(self, problem: Problem):
         """The compiled run of ``problem`` (raises :class:`~powerbalance.compiled.status.FastCompileError` for a
         loop the engine does not support, ``ValueError`` for a loop option it does not offer)."""
