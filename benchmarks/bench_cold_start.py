@@ -2,7 +2,7 @@
 
 Usage::
 
-    python benchmarks/bench_cold_start.py [--repeat 5] [--empty-cache] [--new-model] [--study 1,2,20] [--out FILE]
+    python benchmarks/bench_cold_start.py [--repeat 5] [--empty-cache [--empty-estimators gd,default]] [--new-model] [--study 1,2,20] [--out FILE]
 
 Configurations (interleaved, medians over ``--repeat`` rounds):
 
@@ -17,7 +17,8 @@ With ``--empty-cache``, once each in an empty numba cache directory: the default
 compilation off so that it does not share the cores with the measurement) and ``engine="fast"`` (the driver and
 model compiled in the process: the cost of the first compiled run on a fresh install), with its CPU time (the
 second process that compiles the driver's kernels included), against the same with that second process off
-(``POWERBALANCE_PARALLEL_COMPILE=0``), ``--empty-repeat`` rounds interleaved.
+(``POWERBALANCE_PARALLEL_COMPILE=0``), ``--empty-repeat`` rounds interleaved, for each estimator of
+``--empty-estimators`` (G+D by default; ``default`` is LS+D, whose scheme compiles other kernels).
 
 With ``--new-model``, a model this machine has never run (a copy of the circuit's module under a new name,
 written for each process, so its compiled model is never cached; the driver is ready), ``--study`` runs in one
@@ -50,7 +51,7 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 LIB = ("import json, time; w0 = time.time(); t0 = time.perf_counter(); from powerbalance.examples import circuit; "
-       "t1 = time.perf_counter(); r = circuit.simulate('gd'{opt}); t2 = time.perf_counter(); "
+       "t1 = time.perf_counter(); r = circuit.simulate('{est}'{opt}); t2 = time.perf_counter(); "
        "print(json.dumps(dict(import_s=t1 - t0, first_s=t2 - t1, engine=r.settings['engine'], "
        "theta=r.theta_hat[-1].tolist(), w0=w0, w1=time.time())))")
 PLAIN = ("import json, time; w0 = time.time(); t0 = time.perf_counter(); import numpy as np; "
@@ -121,16 +122,18 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--empty-cache", action="store_true", help="also the two empty-cache rows (~1 min)")
     ap.add_argument("--empty-repeat", type=int, default=1, help="rounds of the empty-cache engine='fast' rows")
+    ap.add_argument("--empty-estimators", default="gd",
+                    help="the circuit's estimators of the empty-cache engine='fast' rows, e.g. gd,default (LS+D)")
     ap.add_argument("--new-model", action="store_true", help="also a model never run before, in studies")
     ap.add_argument("--study", default="1,2,20", help="runs per process of the --new-model rows")
     ap.add_argument("--out", default=None, help="write the JSON here too")
     args = ap.parse_args(argv)
     cache = tempfile.mkdtemp(prefix="pb-cold-")
-    run(LIB.format(opt=", engine='fast'"), cache)           # the driver and the model compiled once: "ready"
+    run(LIB.format(est="gd", opt=", engine='fast'"), cache)           # the driver and the model compiled once: "ready"
     rows = {k: [] for k in CONFIGS}
     for _ in range(args.repeat):
         for name, (code, opt) in CONFIGS.items():
-            rows[name].append(run(code.format(opt=opt), cache))
+            rows[name].append(run(code.format(est="gd", opt=opt), cache))
     med = {k: {f: _median(v, f) for f in ("total_s", "import_s", "first_s", "start_s", "exit_s", "cpu_s")}
            | {"engine": v[0]["engine"]} for k, v in rows.items()}
     res = dict(medians=med, repeat=args.repeat)
@@ -138,15 +141,19 @@ def main(argv=None):
     w["plain / default call"] = round(w["plain_script_s"] / w["default_call_s"], 1)
     res["warm (same process, medians of 7)"] = w
     if args.empty_cache:
-        fast = {"fast engine (kernels in a second process)": {}, "fast engine, one process": {
-            "POWERBALANCE_PARALLEL_COMPILE": "0"}}
+        fast = {}
+        for est in args.empty_estimators.split(","):
+            suffix = "" if est == "gd" else f", {est!r}"
+            fast[f"fast engine (kernels in a second process){suffix}"] = (est, {})
+            fast[f"fast engine, one process{suffix}"] = (est, {"POWERBALANCE_PARALLEL_COMPILE": "0"})
         trials = {k: [] for k in fast}
         for _ in range(args.empty_repeat):
-            for name, env in fast.items():
-                trials[name].append(run(LIB.format(opt=", engine='fast'"), tempfile.mkdtemp(prefix="pb-cold-"), **env))
+            for name, (est, env) in fast.items():
+                trials[name].append(run(LIB.format(est=est, opt=", engine='fast'"), tempfile.mkdtemp(prefix="pb-cold-"),
+                                        **env))
         res["empty cache"] = {
             "default call (auto -> scipy, background compile off)":
-                run(LIB.format(opt=""), tempfile.mkdtemp(prefix="pb-cold-"), POWERBALANCE_WARMUP="0"),
+                run(LIB.format(est="gd", opt=""), tempfile.mkdtemp(prefix="pb-cold-"), POWERBALANCE_WARMUP="0"),
             **{k: {f: _median(v, f) for f in ("total_s", "first_s", "cpu_s")} | {"n": len(v)}
                for k, v in trials.items()},
         }
