@@ -137,3 +137,31 @@ def test_a_failed_background_compilation_is_not_restarted_at_every_call(monkeypa
     monkeypatch.setattr(wu, "warmup", lambda verbose=False: 0.0)
     wu.main(["--quiet"])                                          # the foreground command clears and retries
     assert not os.path.exists(warm.failure_path())
+
+
+def test_readiness_is_kept_per_group_of_kernels(monkeypatch, tmp_path):
+    """A run marks its scheme's kernels (and the block's, which every scheme calls) ready, in this process and on
+    disk; a new process reads the markers; ``driver_ready()`` asks for every scheme."""
+    from types import SimpleNamespace
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(warm, "_LOADED", set())
+    driver = SimpleNamespace(stats=SimpleNamespace(cache_path=str(tmp_path)))
+    assert not any(warm.driver_ready(fs) for fs in (0, 1, 2, 3))
+    warm.mark_driver_ready(driver, 2)                             # an LS+D run
+    assert warm.driver_ready(2) and warm.driver_ready(0)
+    assert not warm.driver_ready(1) and not warm.driver_ready(3) and not warm.driver_ready()
+    monkeypatch.setattr(warm, "_LOADED", set())                   # a new process
+    assert warm.driver_ready(2) and not warm.driver_ready(1)
+    warm.mark_driver_ready(driver, 3)                             # normalised G+D: G+D's kernels
+    assert warm.driver_ready(1) and warm.driver_ready()
+    assert sorted(p.name.split("-")[-1] for p in tmp_path.rglob("driver-*.ok")) == ["block.ok", "gd.ok", "own.ok"]
+
+
+def test_auto_says_which_scheme_s_kernels_are_missing(monkeypatch, tmp_path):
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("POWERBALANCE_WARMUP", "0")
+    monkeypatch.setattr(warm, "_LOADED", {"gd", "block"})           # G+D ran here, LS+D did not
+    r = circuit.simulate("default", t_final=0.2, engine="auto")
+    assert r.settings["engine"] == "scipy"
+    assert "kernels for this estimator's scheme (own) are not compiled" in r.settings["engine_reason"]

@@ -109,8 +109,11 @@ class AutoSolver(Solver):
             return self.scipy, f"the compiled engine cannot run this loop: {why}", None
         from ..compiled import warm
 
-        if not warm.driver_ready(self.compiled.kernel_scheme(problem)):
-            return self.scipy, ("the compiled driver is not compiled on this machine yet; compiling it in the "
+        fs = self.compiled.kernel_scheme(problem)
+        if not warm.driver_ready(fs):
+            what = ("the compiled driver is" if not any(warm.driver_ready(k) for k in (0, 1, 2)) else
+                    f"the compiled driver's kernels for this estimator's scheme ({warm.scheme_group(fs)}) are")
+            return self.scipy, (f"{what} not compiled on this machine yet; compiling it in the "
                                 f"background: {warm.start_background_warmup()}"), None
         try:
             key = warm.loop_key(problem.plant, problem.regression, problem.estimator, problem.controller,
