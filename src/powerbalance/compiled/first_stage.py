@@ -43,7 +43,7 @@ def _node_gain(h, gamma_g, mu, Om):
     return h * gamma_g / (1.0 + mu * s)
 
 
-@_entry
+@_inline
 def _radau_first_stage(h, gamma_g, mu, RA, DD, U1, col, rw):
     """One Radau IIA step of ``b' = -g Omega Omega^T b + g Omega Y`` for ``b = (theta_g, Phi)`` (``col.b``).
 
@@ -59,6 +59,10 @@ def _radau_first_stage(h, gamma_g, mu, RA, DD, U1, col, rw):
     Fills ``col.Bst`` (3, nb) with the stage values (:func:`_radau_collocation`) and
     ``col.err_b`` (nb,) with the RADAU5 error estimate (:func:`_radau5_error`);
     returns False if a matrix is singular; ``rw`` is its scratch.
+
+    Inlined into its entry (:mod:`.calls`) at numba IR level, the entry being its only caller: compiled on its own
+    and linked there, LLVM optimised and emitted its code once in each library (measured, alone with an empty
+    cache: 6.3 -> 5.4-5.7 s, LLVM 3.8 -> 2.4 s).
     """
     Om_nodes, Om0 = col.Om_nodes, col.Om0
     hw0 = _node_gain(h, gamma_g, mu, Om_nodes[0])

@@ -18,9 +18,12 @@ _hot = njit(cache=True, error_model="numpy", fastmath=_FASTMATH, _nrt=False)
 #: Decorator of the small helpers called per stage or per output: inlined into their callers at numba IR
 #: level (measured: a call passing array views costs ~0.1 us, more than a 1x1 or 4x4 solve itself).
 _inline = njit(error_model="numpy", fastmath=_FASTMATH, inline="always")
-#: Decorator of the entries the loop calls by their address (:mod:`.calls`) and of the kernels only they call: as
-#: :data:`_hot`, without the Python and C wrappers numba otherwise compiles for every function (nothing calls these
-#: from Python or C; a wrapper unboxing a kernel's named tuples of arrays is as large as many a kernel: measured
-#: 0.4-0.7 s of compile a kernel).
+#: Decorator of the entries the loop calls by their address (:mod:`.calls`) and of the kernels only they call and
+#: link: as :data:`_hot`, without the Python and C wrappers numba otherwise compiles for every function (nothing
+#: calls these from Python or C; a wrapper unboxing a kernel's named tuples of arrays is as large as many a kernel:
+#: measured 0.4-0.7 s of compile a kernel). A kernel an entry links is optimised and emitted by LLVM in both
+#: libraries; the Radau step, ``_jacobian`` and ``_write_outputs`` are therefore inlined into their entries
+#: (:data:`_inline`), while ``_ros_pass`` and ``_iteration_matrix``, whose own inlined helpers numba would copy
+#: again, measured slower inlined (3.6 -> 4.6 s and 2.0 -> 2.1 s) and stay linked.
 _entry = njit(cache=True, error_model="numpy", fastmath=_FASTMATH, _nrt=False, no_cpython_wrapper=True,
               no_cfunc_wrapper=True)

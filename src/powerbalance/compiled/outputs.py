@@ -23,14 +23,19 @@ def _write_row(k, t, y, u, thu, dims, out):
         out.thu[k, i] = thu[i]
 
 
-@_entry
+@_inline
 def _write_outputs(model, t, h, t_new, k_out, n_hist, P, W, dims, H, blk, ends, cpl, hist, out):
     """Outputs in ``(t, t_new]``: continuous extension of ``a`` (dense-output matrix ``H`` of the tableau),
     Hermite signals, collocation polynomial of ``b``; returns the next output index.
 
     Receives only the groups it reads (not the whole tableau nor the linear algebra's work): every array
     passed is copied into the call's arguments at each step (measured: a call passing ~60 arrays cost
-    ~0.5 us)."""
+    ~0.5 us).
+
+    Inlined into its entry (:mod:`.calls`) at numba IR level, the entry being its only caller: compiled on its own
+    and linked there, LLVM optimised and emitted its code once in each library (measured, alone with an empty
+    cache: 2.7 -> 2.4 s).
+    """
     gd = dims.fs != 0
     my, p = dims.my, dims.p
     Ys, sgbuf, Ft = blk.Ys, hist.sgbuf, blk.Ft

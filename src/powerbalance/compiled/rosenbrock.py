@@ -163,10 +163,15 @@ def _err_norm(err, y0, y1, atol, rtol, lo, hi):
     return np.sqrt(acc / max(hi - lo, 1))
 
 
-@_entry
+@_inline
 def _jacobian(model, gd, t, src, npts, autonomous, P, W, dims, blk, lin, cpl, v_cur):
     """Finite-difference columns of the core ``(x, estimate)`` and of time into ``lin.J``; ``d(estimate)/dz``
-    (gradient) into ``lin.Jz`` (``v_cur`` the filter inputs at ``t``). Returns the number of field evaluations."""
+    (gradient) into ``lin.Jz`` (``v_cur`` the filter inputs at ``t``). Returns the number of field evaluations.
+
+    Inlined into its entry (:mod:`.calls`) at numba IR level, the entry being its only caller: compiled on its own
+    and linked there, LLVM optimised and emitted its code once in each library (measured, alone with an empty
+    cache: 2.2 -> 1.8 s).
+    """
     a, F0, Ys, Ft = blk.a, blk.F0, blk.Ys, blk.Ft
     J, core = lin.J, lin.core
     n, nz, ne, r, o_A = dims.n, dims.nz, dims.ne, dims.r, dims.o_A
