@@ -112,7 +112,8 @@ def llvm_opt(level: int):
     """Compile with LLVM's optimisation pipeline at ``level`` (``NUMBA_OPT``'s scale) inside the block.
 
     Lowers ``numba.config.OPT`` (what ``NUMBA_OPT`` sets) for the duration, never raises it: a process run with
-    ``NUMBA_OPT`` below ``level``, or ``max``, keeps its setting. Nothing is changed if numba moved it.
+    ``NUMBA_OPT`` below ``level``, or ``max``, keeps its setting. Nothing is changed if numba moved it. The
+    setting is the process's: a compile in another thread during the block gets the level too.
     """
     from numba.core import config
 

@@ -107,14 +107,14 @@ def lock_path() -> str:
 
 
 #: one scheme of each group of :func:`.calls.scheme_group`: ``powerbalance warmup`` compiles them all
-_SCHEMES = (1, 2, 0)
+_ONE_SCHEME_A_GROUP = (1, 2, 0)
 
 
 def driver_ready(fs: int | None = None) -> bool:
     """Whether running the compiled engine now costs no compilation of the driver and of the kernels of scheme
     ``fs`` (loaded in this process, or in the disk cache); ``fs=None``: of every scheme."""
     return all(scheme_group(k) in _LOADED or os.path.exists(marker_path(k))
-               for k in (_SCHEMES if fs is None else (fs,)))
+               for k in (_ONE_SCHEME_A_GROUP if fs is None else (fs,)))
 
 
 def mark_driver_ready(dispatcher, fs: int) -> None:

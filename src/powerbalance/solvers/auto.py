@@ -111,7 +111,7 @@ class AutoSolver(Solver):
 
         fs = self.compiled.kernel_scheme(problem)
         if not warm.driver_ready(fs):
-            what = ("the compiled driver is" if not any(warm.driver_ready(k) for k in (0, 1, 2)) else
+            what = ("the compiled driver is" if not warm.driver_ready(0) else
                     f"the compiled driver's kernels for this estimator's scheme ({warm.scheme_group(fs)}) are")
             return self.scipy, (f"{what} not compiled on this machine yet; compiling it in the "
                                 f"background: {warm.start_background_warmup()}"), None
