@@ -10,10 +10,10 @@ in this process or a second one (:mod:`.prebuild`).
 
 A call by address passes its arguments flattened (seven words an array) and LLVM can no longer drop those the
 callee does not read: for the ~250 words of a kernel taking the work arrays, ~100 ns a call, ~4 % of a run.
-So each kernel has an entry here (``_ros_pass_at``, ...) that takes the address of the arguments that stay
-the same for a run (the work arrays, the model, the run's constants), pinned once in the loop's frame
-(:func:`powerbalance._numba_compat.native_pin`), and the varying scalars by value; ``_delta_calY``, with five
-small arguments, is called as it is.
+So each kernel is an entry (``_ros_pass_at``, ... in the kernels' modules) that takes the address of the arguments
+that stay the same for a run (the work arrays, the model, the run's constants), pinned once in the loop's frame
+(:func:`powerbalance._numba_compat.native_pin`) and read back by its first line (:func:`.jit._unpin`), and the
+varying scalars by value; ``_delta_calY``, with five small arguments, is called as it is.
 
 :func:`_spec` is the one table of every kernel's pinned, passed and return types, built from a small layout of
 the same named tuples (numba types do not depend on array sizes). The entries are compiled for exactly those
@@ -30,14 +30,13 @@ import numpy as np
 from numba import typeof, types
 from numba.core.errors import NumbaExperimentalFeatureWarning
 
-from .._numba_compat import llvm_opt, native_address, native_caller, native_pin, native_unpin
-from .first_stage import _delta_calY, _own_first_stage, _radau_first_stage
-from .jit import _entry
-from .outputs import _write_outputs
-from .rosenbrock import _iteration_matrix, _jacobian, _ros_pass
+from .._numba_compat import llvm_opt, native_address, native_caller, native_pin
+from .first_stage import _delta_calY, _own_first_stage_at, _radau_first_stage_at
+from .outputs import _write_outputs_at
+from .rosenbrock import _iteration_matrix_at, _jacobian_at, _ros_pass_at
 
 __all__ = ["KERNELS", "OPT_LEVEL", "addresses", "compile_kernels", "kernel_calls", "kernels_of", "model_type",
-           "scheme_group"]
+           "pinned_types", "scheme_group"]
 
 #: the kernels, in the order of their addresses in ``ka``
 KERNELS = ("_ros_pass", "_jacobian", "_iteration_matrix", "_write_outputs", "_radau_first_stage",
@@ -167,63 +166,17 @@ def _caller(name: str):
     return native_caller(name, signature)
 
 
-def _pinned(name: str):
-    return lambda: _spec()[name][0]
+def pinned_types(name: str) -> tuple:
+    """The types of the arguments the loop pins for kernel ``name`` (what its entry unpins, :func:`.jit._unpin`)."""
+    return _spec()[name][0]
 
 
 def _pin(name: str):
-    return native_pin(name, _pinned(name))
+    return native_pin(name, lambda: pinned_types(name))
 
 
-def _unpin(name: str):
-    return native_unpin(name, _pinned(name))
-
-
-_unpin_ros_pass = _unpin("_ros_pass")
-_unpin_jacobian = _unpin("_jacobian")
-_unpin_iteration_matrix = _unpin("_iteration_matrix")
-_unpin_write_outputs = _unpin("_write_outputs")
-_unpin_radau = _unpin("_radau_first_stage")
-_unpin_own = _unpin("_own_first_stage")
-
-
-@_entry
-def _ros_pass_at(ref, t, h, src, npts):
-    model, gd, P, W, tab, dims, blk, lin, cpl = _unpin_ros_pass(ref)
-    return _ros_pass(model, gd, t, h, src, npts, P, W, tab, dims, blk, lin, cpl)
-
-
-@_entry
-def _jacobian_at(ref, t, src, npts):
-    model, gd, autonomous, P, W, dims, blk, lin, cpl, v_cur = _unpin_jacobian(ref)
-    return _jacobian(model, gd, t, src, npts, autonomous, P, W, dims, blk, lin, cpl, v_cur)
-
-
-@_entry
-def _iteration_matrix_at(ref, ig):
-    gd, P, dims, lin = _unpin_iteration_matrix(ref)
-    return _iteration_matrix(ig, gd, P, dims, lin)
-
-
-@_entry
-def _write_outputs_at(ref, t, h, t_new, k_out, n_hist):
-    model, P, W, dims, H, blk, ends, cpl, hist, out = _unpin_write_outputs(ref)
-    return _write_outputs(model, t, h, t_new, k_out, n_hist, P, W, dims, H, blk, ends, cpl, hist, out)
-
-
-@_entry
-def _radau_first_stage_at(ref, h, gamma_g, mu, U1):
-    RA, DD, col, rw = _unpin_radau(ref)
-    return _radau_first_stage(h, gamma_g, mu, RA, DD, U1, col, rw)
-
-
-@_entry
-def _own_first_stage_at(ref, h, p, my):
-    model, P, W, col = _unpin_own(ref)
-    _own_first_stage(h, model, P, W, p, my, col)
-
-
-#: what is compiled and called for each kernel: its entry, or the kernel itself where nothing is pinned
+#: what is compiled and called for each kernel: its entry (the kernel, reading its pinned arguments), or the kernel
+#: with plain arguments where nothing is pinned
 _ENTRIES = {"_ros_pass": _ros_pass_at, "_jacobian": _jacobian_at, "_iteration_matrix": _iteration_matrix_at,
             "_write_outputs": _write_outputs_at, "_radau_first_stage": _radau_first_stage_at,
             "_own_first_stage": _own_first_stage_at, "_delta_calY": _delta_calY}

@@ -281,7 +281,7 @@ def _finish(t, hmin_used, hmax_used, blk, out):
 
 def _loop(P, W, dims, opts, tab, out, model, ws, fw, ka):
     """The integration loop (see :func:`simulate_fast`) over ``out.t_eval``: step control over
-    :func:`_trial_step`, outputs by :func:`_write_outputs`; the work arrays ``ws``, ``fw`` come from
+    :func:`_trial_step`, outputs by :func:`.outputs._write_outputs_at`; the work arrays ``ws``, ``fw`` come from
     :func:`.layout.work_arrays`. Allocates nothing; returns the status (also ``out.counters[STATUS]``)."""
     gd = dims.fs != 0                # partitioned scheme
     h_max, h_min, dt_fixed = opts.h_max, opts.h_min, opts.dt_fixed

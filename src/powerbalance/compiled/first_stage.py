@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..linalg import det_adj_lu_into, det_adj_small_into
-from .jit import _entry, _inline
+from .jit import _entry, _inline, _unpin
 from .kernels import _lu_factor_at, _lu_inverse_at
 
 
@@ -60,9 +60,9 @@ def _radau_first_stage(h, gamma_g, mu, RA, DD, U1, col, rw):
     ``col.err_b`` (nb,) with the RADAU5 error estimate (:func:`_radau5_error`);
     returns False if a matrix is singular; ``rw`` is its scratch.
 
-    Inlined into its entry (:mod:`.calls`) at numba IR level, the entry being its only caller: compiled on its own
-    and linked there, LLVM optimised and emitted its code once in each library (measured, alone with an empty
-    cache: 6.3 -> 5.4-5.7 s, LLVM 3.8 -> 2.4 s).
+    Inlined into its entry :func:`_radau_first_stage_at` at numba IR level (its unit test calls it with plain
+    arguments): compiled on its own and linked there, LLVM optimised and emitted its code in both libraries
+    (measured, alone with an empty cache: 6.3 -> 5.4-5.7 s, LLVM 3.8 -> 2.4 s).
     """
     Om_nodes, Om0 = col.Om_nodes, col.Om0
     hw0 = _node_gain(h, gamma_g, mu, Om_nodes[0])
@@ -84,6 +84,17 @@ def _radau_first_stage(h, gamma_g, mu, RA, DD, U1, col, rw):
     _radau_collocation(hw0, hw1, hw2, RA, col, rw)
     _radau5_error(h, g0, DD, U1, col, rw)
     return True
+
+
+_unpin_radau = _unpin("_radau_first_stage")
+_unpin_own = _unpin("_own_first_stage")
+
+
+@_entry
+def _radau_first_stage_at(ref, h, gamma_g, mu, U1):
+    """:func:`_radau_first_stage` with the run's ``(RA, DD, col, rw)`` at ``ref`` (:mod:`.calls`)."""
+    RA, DD, col, rw = _unpin_radau(ref)
+    return _radau_first_stage(h, gamma_g, mu, RA, DD, U1, col, rw)
 
 
 @_inline
@@ -246,9 +257,10 @@ def _radau5_error(h, g0, DD, U1, col, rw):
 
 
 @_entry
-def _own_first_stage(h, model, P, W, p, my, col):
+def _own_first_stage_at(ref, h, p, my):
     """The estimator's own first-stage step (op 8 of the generated model) from the node data, into ``col.Bst``
-    and ``col.err_b``."""
+    and ``col.err_b`` (``ref``: the run's ``(model, P, W, col)``)."""
+    model, P, W, col = _unpin_own(ref)
     nb = col.b.shape[0]
     npm = p * my
     nodebuf, fsout, Om_nodes, Y_nodes, Om0, Y0 = col.nodebuf, col.fsout, col.Om_nodes, col.Y_nodes, col.Om0, col.Y0

@@ -1,9 +1,9 @@
 """The loop's outputs: a row of ``t``, ``x``, the estimate, ``u`` and ``theta_used``, and the rows of a step's
-continuous extension (:func:`_write_outputs`, a kernel called by its address, :mod:`.calls`)."""
+continuous extension (:func:`_write_outputs_at`, a kernel called by its address, :mod:`.calls`)."""
 
 from __future__ import annotations
 
-from .jit import _entry, _inline
+from .jit import _entry, _inline, _unpin
 from .kernels import _dense, _dense_prepare, _lagrange_first, _newton_eval
 
 
@@ -23,19 +23,15 @@ def _write_row(k, t, y, u, thu, dims, out):
         out.thu[k, i] = thu[i]
 
 
-@_inline
-def _write_outputs(model, t, h, t_new, k_out, n_hist, P, W, dims, H, blk, ends, cpl, hist, out):
+_unpin_write_outputs = _unpin("_write_outputs")
+
+
+@_entry
+def _write_outputs_at(ref, t, h, t_new, k_out, n_hist):
     """Outputs in ``(t, t_new]``: continuous extension of ``a`` (dense-output matrix ``H`` of the tableau),
-    Hermite signals, collocation polynomial of ``b``; returns the next output index.
-
-    Receives only the groups it reads (not the whole tableau nor the linear algebra's work): every array
-    passed is copied into the call's arguments at each step (measured: a call passing ~60 arrays cost
-    ~0.5 us).
-
-    Inlined into its entry (:mod:`.calls`) at numba IR level, the entry being its only caller: compiled on its own
-    and linked there, LLVM optimised and emitted its code once in each library (measured, alone with an empty
-    cache: 2.7 -> 2.4 s).
-    """
+    Hermite signals, collocation polynomial of ``b``; returns the next output index (``ref``: the run's
+    ``(model, P, W, dims, H, blk, ends, cpl, hist, out)``, only the groups it reads)."""
+    model, P, W, dims, H, blk, ends, cpl, hist, out = _unpin_write_outputs(ref)
     gd = dims.fs != 0
     my, p = dims.my, dims.p
     Ys, sgbuf, Ft = blk.Ys, hist.sgbuf, blk.Ft

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .jit import _entry, _inline
+from .jit import _entry, _inline, _unpin
 from .kernels import _all_finite, _lagrange, _lu_factor_at, _lu_inverse_at, _lu_solve_at
 
 
@@ -21,9 +21,15 @@ def _stage_bd(tau, src, npts, cpl, bd_out):
         _lagrange(cpl.pts_all[:npts], cpl.pdc_all[:npts], tau, bd_out)
 
 
+_unpin_iteration_matrix = _unpin("_iteration_matrix")
+_unpin_jacobian = _unpin("_jacobian")
+_unpin_ros_pass = _unpin("_ros_pass")
+
+
 @_entry
-def _iteration_matrix(ig, gd, P, dims, lin):
-    """Factors of ``I/(h gamma) - J`` (``ig = 1/(h gamma)``) for the smooth block into ``lin.S``; False if singular.
+def _iteration_matrix_at(ref, ig):
+    """Factors of ``I/(h gamma) - J`` (``ig = 1/(h gamma)``) for the smooth block into ``lin.S``; False if singular
+    (``ref``: the run's ``(gd, P, dims, lin)``, :mod:`.calls`).
 
     G+D: neither the plant rows nor the estimate's rows depend on the filter
     states, so the matrix is block lower triangular ``[[W_cc, 0], [W_zc, I (x) W_F]]``:
@@ -34,6 +40,7 @@ def _iteration_matrix(ig, gd, P, dims, lin):
     Gradient: the estimate's rows depend on ``z`` (through ``(Y, Omega)``);
     ``S`` is the dense matrix (core and filter columns from ``J``, ``Jz``).
     """
+    gd, P, dims, lin = _unpin_iteration_matrix(ref)
     S, J, core, piv, wk = lin.S, lin.J, lin.core, lin.piv, lin.wk
     r, o_A = dims.r, dims.o_A
     na = J.shape[0]
@@ -163,15 +170,12 @@ def _err_norm(err, y0, y1, atol, rtol, lo, hi):
     return np.sqrt(acc / max(hi - lo, 1))
 
 
-@_inline
-def _jacobian(model, gd, t, src, npts, autonomous, P, W, dims, blk, lin, cpl, v_cur):
+@_entry
+def _jacobian_at(ref, t, src, npts):
     """Finite-difference columns of the core ``(x, estimate)`` and of time into ``lin.J``; ``d(estimate)/dz``
-    (gradient) into ``lin.Jz`` (``v_cur`` the filter inputs at ``t``). Returns the number of field evaluations.
-
-    Inlined into its entry (:mod:`.calls`) at numba IR level, the entry being its only caller: compiled on its own
-    and linked there, LLVM optimised and emitted its code once in each library (measured, alone with an empty
-    cache: 2.2 -> 1.8 s).
-    """
+    (gradient) into ``lin.Jz`` (``v_cur`` the filter inputs at ``t``; ``ref``: the run's ``(model, gd, autonomous,
+    P, W, dims, blk, lin, cpl, v_cur)``). Returns the number of field evaluations."""
+    model, gd, autonomous, P, W, dims, blk, lin, cpl, v_cur = _unpin_jacobian(ref)
     a, F0, Ys, Ft = blk.a, blk.F0, blk.Ys, blk.Ft
     J, core = lin.J, lin.core
     n, nz, ne, r, o_A = dims.n, dims.nz, dims.ne, dims.r, dims.o_A
@@ -235,9 +239,11 @@ def _jacobian(model, gd, t, src, npts, autonomous, P, W, dims, blk, lin, cpl, v_
 
 
 @_entry
-def _ros_pass(model, gd, t, h, src, npts, P, W, tab, dims, blk, lin, cpl):
+def _ros_pass_at(ref, t, h, src, npts):
     """One Rosenbrock step of the smooth block from ``blk.a`` to ``blk.a1`` (error ``blk.err``), first stage
-    from ``src`` (see :func:`_stage_bd`); ``blk.F1`` = field at the end. Returns (evaluations, finite)."""
+    from ``src`` (see :func:`_stage_bd`); ``blk.F1`` = field at the end (``ref``: the run's ``(model, gd, P, W,
+    tab, dims, blk, lin, cpl)``). Returns (evaluations, finite)."""
+    model, gd, P, W, tab, dims, blk, lin, cpl = _unpin_ros_pass(ref)
     a, a1, U, Ys, Fs, F1 = blk.a, blk.a1, blk.U, blk.Ys, blk.Fs, blk.F1
     bd_s = cpl.bd_s
     ns = tab.m.shape[0]
