@@ -23,7 +23,7 @@ _inline = njit(error_model="numpy", fastmath=_FASTMATH, inline="always")
 #: from Python or C; a wrapper unboxing a kernel's named tuples of arrays is as large as many a kernel: measured
 #: 0.4-0.7 s of compile a kernel). A kernel is its own entry (its first line unpins the run's arguments,
 #: :func:`_unpin`): a kernel an entry linked was optimised and emitted by LLVM in both libraries (measured alone,
-#: empty cache: ``_ros_pass`` 3.6 -> 2.8 s), and inlined into it at numba IR level numba copied its IR, with its
+#: empty cache: ``_ros_pass`` 3.6 -> 2.9 s), and inlined into it at numba IR level numba copied its IR, with its
 #: own inlined helpers, again (``_ros_pass`` 4.6 s). The Radau step, which its unit test calls with plain
 #: arguments, is inlined into its entry (6.3 -> 5.4-5.7 s).
 _entry = njit(cache=True, error_model="numpy", fastmath=_FASTMATH, _nrt=False, no_cpython_wrapper=True,
