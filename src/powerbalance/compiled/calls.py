@@ -102,19 +102,22 @@ def example_layout():
     return dims, opts, tab, out, smooth, first
 
 
-def kernels_of(fs: int) -> tuple:
-    """The kernels a loop of scheme ``fs`` (:attr:`.layout.Dims.fs`) calls: the Rosenbrock block's four, and the
-    first stage's -- G+D's Radau step and mixing (``fs`` 1 and 3) or the estimator's own step (``fs`` 2)."""
-    block = ("_ros_pass", "_jacobian", "_iteration_matrix", "_write_outputs")
-    if fs in (1, 3):
-        return block + ("_radau_first_stage", "_delta_calY")
-    return block + ("_own_first_stage",) if fs == 2 else block
+_BLOCK = ("_ros_pass", "_jacobian", "_iteration_matrix", "_write_outputs")
+#: the kernels of each group of :func:`scheme_group`: the Rosenbrock block's four, and the first stage's
+_GROUP_KERNELS = {"block": _BLOCK, "gd": _BLOCK + ("_radau_first_stage", "_delta_calY"),
+                  "own": _BLOCK + ("_own_first_stage",)}
 
 
 def scheme_group(fs: int) -> str:
-    """The name of the kernels of :func:`kernels_of` ``fs`` ("gd", "own" or "block"): one readiness marker each
-    (:func:`.warm.driver_ready`)."""
+    """The group of kernels a loop of scheme ``fs`` (:attr:`.layout.Dims.fs`) calls: "gd" (G+D's Radau step and
+    mixing, ``fs`` 1 and 3), "own" (the estimator's own first-stage step, ``fs`` 2) or "block" (``fs`` 0); one
+    readiness marker each (:func:`.warm.driver_ready`)."""
     return "gd" if fs in (1, 3) else ("own" if fs == 2 else "block")
+
+
+def kernels_of(fs: int) -> tuple:
+    """The kernels a loop of scheme ``fs`` calls (those of its :func:`scheme_group`)."""
+    return _GROUP_KERNELS[scheme_group(fs)]
 
 
 #: LLVM's optimisation level of the kernels and the loop (``NUMBA_OPT``'s scale; numba's default is 3). Measured
