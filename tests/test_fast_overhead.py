@@ -176,7 +176,10 @@ def test_cached_compile_result_is_numbas(compiled):
     cres = model.get_compile_result(sig)
     assert cres is model.overloads[tuple(sig.args)]
     from numba.experimental.function_type import _get_jit_address
-    assert _get_jit_address(model, sig) == cres.library.get_pointer_to_function(cres.fndesc.llvm_func_name)
+    name = cres.fndesc.llvm_func_name
+    assert _get_jit_address(model, sig) == cres.library.get_pointer_to_function(name)
+    assert cres.library._powerbalance_addresses[name] == _get_jit_address(model, sig)   # the symbol's address kept
+    assert cres.library._powerbalance_lookup(name) == cres.library._powerbalance_addresses[name]   # numba's own
 
     @njit
     def plus(a):

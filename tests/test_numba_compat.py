@@ -221,3 +221,37 @@ def test_a_call_with_other_types_than_compiled_is_a_typing_error_naming_the_kern
     with pytest.raises(TypingError, match=r"kernel called with 3 arguments.*argument 1: int64 \(compiled for float64\)"):
         wrong(w, 0)
     assert typeof(w) == argtypes[0]
+
+
+_NAMER = """
+import powerbalance
+from numba import njit
+
+@njit
+def same(x):
+    return x + 1.0
+
+same(1.0)
+(cres,) = same.overloads.values()
+print(cres.fndesc.llvm_func_name)
+"""
+
+
+def test_each_process_numbers_its_functions_from_an_offset_of_its_own():
+    """numba's counter of compiled functions continues at a random offset once powerbalance is imported: the
+    same function compiled first in two processes gets two symbol names (with numba's counter both get one,
+    and a process loading both from the cache runs one body for both, numba issue #10486)."""
+    import subprocess
+    import sys
+
+    from numba.core.bytecode import FunctionIdentity
+
+    from powerbalance._numba_compat import distinct_function_ids
+
+    assert getattr(FunctionIdentity._unique_ids, "__powerbalance__", False)    # installed by the import
+    before = next(FunctionIdentity._unique_ids)
+    assert distinct_function_ids()                                               # idempotent
+    assert next(FunctionIdentity._unique_ids) == before + 1
+    names = {subprocess.run([sys.executable, "-c", _NAMER], capture_output=True, text=True, check=True,
+                            timeout=300).stdout.strip() for _ in range(2)}
+    assert len(names) == 2 and all(n.startswith("_ZN8__main__4same") for n in names)

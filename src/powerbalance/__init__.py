@@ -15,10 +15,11 @@ Layers, in the order data flows:
 import atexit as _atexit
 import os as _os
 
-from ._numba_compat import import_numba_lean, lock_cache_writes
+from ._numba_compat import distinct_function_ids, import_numba_lean, lock_cache_writes
 
 import_numba_lean()   # numba's first compile or cache load would import all of scipy.linalg (0.19 s; issue 11)
 lock_cache_writes()   # two processes compiling into one empty numba cache can pair an index entry with the wrong code
+distinct_function_ids()   # two cache entries of one name, compiled in two processes, would run one body for both
 
 #: environment variable: "1" (or true/yes/on) skips the garbage collector's full collections at interpreter exit
 ENV_FAST_EXIT = "POWERBALANCE_FAST_EXIT"

@@ -14,7 +14,7 @@ import os
 
 import numpy as np
 
-__all__ = ["CACHE_FORMAT", "cache_root", "fingerprint", "generated_file"]
+__all__ = ["CACHE_FORMAT", "cache_root", "distinct_name", "fingerprint", "generated_file"]
 
 
 def _code_key(code) -> str:
@@ -52,7 +52,7 @@ def fingerprint(obj) -> str:
 
 
 #: Part of every generated file's key: bump it when the way the file is written or loaded changes.
-CACHE_FORMAT = "pbfast-4"
+CACHE_FORMAT = "pbfast-5"
 
 
 def cache_root() -> str:
@@ -97,3 +97,21 @@ def generated_file(src: str, globals_: dict) -> str | None:
     except OSError:
         return None
     return path
+
+
+def distinct_name(func, text: str, path: str | None):
+    """Give ``func``, defined by the generated ``text`` (written to ``path``), a qualified name of its own.
+
+    numba names a compiled function's machine code by its module, qualified name and a counter of the
+    process that compiled it, and one process loading two cache entries compiled elsewhere under the same
+    name runs one body for both (numba issue #10486). Every generated model is ``model`` in the same
+    module, and processes that compile in the same order give it the same counter: measured, a DREM run
+    after a G+D model was loaded returned its initial estimate with status 0. The name gets the digest of
+    the file (of ``text`` where there is no file), which differs wherever the code does.
+    """
+    import hashlib
+
+    digest = (os.path.basename(path)[len("pbfast_"):-len(".py")] if path
+              else hashlib.sha256(text.encode()).hexdigest()[:32])
+    func.__qualname__ = f"{func.__qualname__}_{digest[:20]}"
+    return func

@@ -39,7 +39,7 @@ import numpy as np
 from numba import njit
 from numba.core.registry import CPUDispatcher
 
-from ._gencache import generated_file
+from ._gencache import distinct_name, generated_file
 
 __all__ = ["into_variant"]
 
@@ -288,7 +288,7 @@ def into_variant(disp: CPUDispatcher, probes: Sequence[tuple], ref_shape: tuple[
         env = dict(ns)
         try:
             exec(compile(text, path or f"<powerbalance into-variant of {py.__qualname__}>", "exec"), env)
-            var = njit(**opts, **flags, **({"cache": True} if path else {}))(env[name])
+            var = njit(**opts, **flags, **({"cache": True} if path else {}))(distinct_name(env[name], text, path))
             return var if _check(disp, var, probes, shape) else None
         except Exception:
             return None

@@ -37,6 +37,15 @@ noise. numba builds each pass pipeline from ``numba.config.OPT`` (what ``NUMBA_O
 so the value is lowered around those compiles only; ``tests/test_numba_compat.py`` fails if numba stops reading
 it there (the compile inside ``llvm_opt(0)`` then keeps no more stack slots than one at level 3).
 
+numba's counter of compiled functions is started at a random offset in each process
+(:func:`distinct_function_ids`): numba names a function's machine code by its module, qualified name and
+that counter, and one process loading two cache entries with the same name, compiled in different
+processes, runs one body for both (numba issue #10486). Two processes that compile in the same order give a
+function the same number; measured: a DREM run after a G+D model was loaded returned its initial estimate
+with status 0 (the generated models also get names of their own, :func:`powerbalance._gencache.distinct_name`;
+the offset covers the user's functions linked into them, e.g. closures of one factory). Only the numbers
+change; ``tests/test_numba_compat.py`` fails if numba moves the counter.
+
 A compiled function calls another by its address (:func:`native_caller`, :func:`native_address`): numba links
 every function a compiled function calls into the caller's LLVM module and optimises the whole again, so the
 compiled engine's loop re-optimised the code of every kernel it calls (~3/4 of its ~47 000 instructions: 21 s
@@ -54,7 +63,7 @@ from __future__ import annotations
 import contextlib
 import sys
 
-__all__ = ["cache_compile_result", "cache_wrapper_address", "direct_entry", "import_numba_lean",
+__all__ = ["cache_compile_result", "cache_wrapper_address", "direct_entry", "distinct_function_ids", "import_numba_lean",
            "llvm_opt", "lock_cache_writes", "native_address", "native_caller", "native_pin", "native_unpin"]
 
 _BLAS = "scipy.linalg.cython_blas"
@@ -81,6 +90,45 @@ def import_numba_lean() -> None:
     finally:
         if mod is not None and sys.modules.get(_BLAS) is mod and "scipy.linalg" not in sys.modules:
             del sys.modules[_BLAS]
+
+
+class _OffsetIds:
+    """numba's counter of function identities, from ``start`` (see :func:`distinct_function_ids`)."""
+
+    __powerbalance__ = True
+
+    def __init__(self, start: int):
+        import itertools
+
+        self._count = itertools.count(start)
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> int:
+        return next(self._count)
+
+
+def distinct_function_ids() -> bool:
+    """Continue numba's counter of compiled functions at a random offset of this process; False if numba
+    moved it. Idempotent.
+
+    The offset is a multiple of 2**20 drawn from 2**40 values, above every number handed out already: two
+    processes compiling fewer than 2**20 functions each share a number with probability 2**-40.
+    """
+    try:
+        from numba.core.bytecode import FunctionIdentity
+
+        ids = FunctionIdentity._unique_ids
+    except Exception:  # numba internals moved: keep its counter
+        return False
+    if getattr(ids, "__powerbalance__", False):
+        return True
+    import secrets
+
+    used = next(ids)
+    FunctionIdentity._unique_ids = _OffsetIds(used + 1 + (secrets.randbits(40) << 20))
+    return True
 
 
 def _load_cython_blas():
@@ -153,18 +201,38 @@ def cache_compile_result(disp, sig) -> bool:
     and asks the dispatcher for its compile result (typing the signature's return type again: measured
     ~10 us of the ~18 us it costs a run of the compiled engine). The result for ``sig`` cannot change once
     compiled (an explicit signature, never recompiled); every other signature goes to numba's method.
+    The address it then asks the library for (``get_pointer_to_function``, an LLVM symbol lookup: measured
+    9 us a call) is kept too: a finalized library's symbols do not move.
     """
     try:
         cres = disp.get_compile_result(sig)
         lookup = disp.get_compile_result
-        if getattr(cres, "fndesc", None) is None or getattr(cres, "library", None) is None:
+        library = cres.library
+        if getattr(cres, "fndesc", None) is None or not callable(getattr(library, "get_pointer_to_function", None)):
             return False
     except Exception:  # numba internals moved: keep numba's own lookup
         return False
 
     def get_compile_result(other):
-        return cres if other == sig else lookup(other)
+        return cres if other is sig or other == sig else lookup(other)
 
+    if not getattr(library, "_powerbalance_addresses", None):
+        find, found = library.get_pointer_to_function, {}
+
+        def get_pointer_to_function(name):
+            addr = found.get(name)
+            if addr is None:
+                addr = find(name)
+                if addr:
+                    found[name] = addr
+            return addr
+
+        try:
+            library.get_pointer_to_function = get_pointer_to_function
+            library._powerbalance_addresses = found
+            library._powerbalance_lookup = find
+        except (AttributeError, TypeError):  # a library without instance attributes: numba's lookup every time
+            pass
     disp.get_compile_result = get_compile_result
     return True
 

@@ -67,6 +67,8 @@ def real_array(name: str, value) -> np.ndarray:
                 return real_array(name, v)
         try:
             return raw.astype(float)
+        except OverflowError:
+            raise ValueError(f"{name}: expected finite values, got an integer too large for a float") from None
         except (TypeError, ValueError):
             bad = next((v for v in items if not isinstance(v, (int, float, np.number))), items[:1])
             raise TypeError(f"{name}: expected real numbers, got {type(bad).__name__} {bad!r}") from None
@@ -82,10 +84,22 @@ def real_array(name: str, value) -> np.ndarray:
     return raw.astype(float, copy=False)
 
 
+#: arrays up to this size are checked for NaN/inf element by element in Python (~0.3 us against ~1.8 us for
+#: ``np.isfinite(a).all()``, whose two ufunc calls dominate for the small vectors and matrices users pass)
+_SMALL = 32
+
+
+def all_finite(arr: np.ndarray) -> bool:
+    """Whether every entry of the float array ``arr`` is finite (no NaN, no inf)."""
+    if arr.size <= _SMALL:
+        return all(map(math.isfinite, arr.ravel().tolist()))
+    return bool(np.isfinite(arr).all())
+
+
 def finite_array(name: str, value, dtype=float) -> np.ndarray:
     """Return ``value`` as a float array, rejecting text, bools, complex values, NaN and inf."""
     arr = real_array(name, value)
-    if not np.isfinite(arr).all():
+    if not all_finite(arr):
         bad = np.argwhere(~np.isfinite(arr))
         where = "" if arr.ndim == 0 else f" at index {tuple(int(i) for i in bad[0])}"
         raise ValueError(f"{name}: expected finite values, got {arr.ravel()[~np.isfinite(arr.ravel())][0]!r}{where} "
@@ -117,8 +131,17 @@ def as_matrix(name: str, value, shape: tuple[int | None, int | None]) -> np.ndar
     return arr.copy()
 
 
+def _plain_number(value) -> bool:
+    """A Python float, or an int a float holds exactly (not a bool, not a huge int)."""
+    return type(value) is float or (type(value) is int and -(1 << 53) <= value <= 1 << 53)
+
+
 def positive_scalar(name: str, value) -> float:
     """Return ``value`` as a float, requiring it finite and > 0."""
+    if _plain_number(value):      # the common case, without building an array
+        v = float(value)
+        if 0.0 < v < math.inf:
+            return v
     arr = finite_array(name, value)
     if arr.ndim != 0 and arr.size != 1:
         raise ValueError(f"{name}: expected a positive scalar, got {_describe(value)}")
@@ -130,6 +153,10 @@ def positive_scalar(name: str, value) -> float:
 
 def nonnegative_scalar(name: str, value) -> float:
     """Return ``value`` as a float, requiring it finite and >= 0."""
+    if _plain_number(value):
+        v = float(value)
+        if 0.0 <= v < math.inf:
+            return v
     arr = finite_array(name, value)
     if arr.size != 1:
         raise ValueError(f"{name}: expected a non-negative scalar, got {_describe(value)}")
@@ -145,7 +172,8 @@ def positive_definite(name: str, value, size: int) -> np.ndarray:
     if arr.ndim == 0 and size == 1:
         arr = arr.reshape(1, 1)
     arr = as_matrix(name, arr, (size, size))
-    if not (arr == arr.T).all() and not np.allclose(arr, arr.T, rtol=1e-12, atol=1e-12):   # exact: no allclose
+    symmetric = arr.tolist() == arr.T.tolist() if arr.size <= _SMALL else bool((arr == arr.T).all())
+    if not symmetric and not np.allclose(arr, arr.T, rtol=1e-12, atol=1e-12):
         raise ValueError(f"{name}: expected a symmetric positive definite ({size}, {size}) matrix, got a non-symmetric one")
     eig = np.linalg.eigvalsh(arr)
     if eig[0] <= 0.0:
@@ -172,7 +200,7 @@ def call_checked(name: str, func: Callable, args: tuple, shape: tuple[int, ...] 
     except Exception as exc:  # report the user function that failed and with what
         raise ValueError(f"{name}: calling it at the probe point raised {type(exc).__name__}: {exc}") from exc
     arr = real_array(name, out)
-    if finite and not np.all(np.isfinite(arr)):
+    if finite and not all_finite(arr):
         raise ValueError(f"{name}: expected finite values at the probe point {_probe_text(args)}, got "
                          f"{arr.tolist() if arr.size <= 8 else 'an array'} (NaN or inf)")
     if shape is not None:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import as_sources, as_vector, call_checked, real_array, reject_unknown
+from ._validation import all_finite, as_sources, as_vector, call_checked, real_array, reject_unknown
 from .control import AbstractInput, CertaintyEquivalentController, DynamicController
 from .estimators.base import AbstractEstimator
 from .inputs import OpenLoop
@@ -279,7 +279,7 @@ class ClosedLoop:
         z0 = np.asarray(self.regression.initial_state(xm, u_p, y_p), dtype=float)
         for key, val in (("e", e0), ("estimate", estimate), ("noise", xm), ("u", u), ("E", u_p), ("y_p", y_p),
                          ("z", z0)):
-            if not np.all(np.isfinite(val)):
+            if not all_finite(np.asarray(val, dtype=float)):
                 if key == "z":
                     raise ValueError(f"x0: the regression's maps overflow at x0 = {x0.tolist()} (the filter start "
                                      f"{SIGNAL_LABELS['z']} is {np.asarray(val).tolist()}); expected a start where "

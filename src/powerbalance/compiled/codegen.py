@@ -10,6 +10,7 @@ from numba import njit
 from numba.core.errors import NumbaError
 from numba.core.registry import CPUDispatcher
 
+from .._gencache import distinct_name as _distinct_name
 from .._gencache import generated_file as _generated_file
 from .._into import into_variant
 from .status import FastCompileError
@@ -215,7 +216,7 @@ class _Codegen:
                 if nm in inline:
                     out[nm] = njit(inline="always", **nrt)(ns[nm])
                 elif nm in signatures:      # the entry point: cached on disk with the generated file
-                    out[nm] = njit(signatures[nm], **nrt, **cache)(ns[nm])
+                    out[nm] = njit(signatures[nm], **nrt, **cache)(_distinct_name(ns[nm], text, path))
                 else:
                     out[nm] = njit(**nrt)(ns[nm])
                 ns[nm] = out[nm]
