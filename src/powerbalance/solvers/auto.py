@@ -143,8 +143,8 @@ class AutoSolver(Solver):
             from ..compiled.status import FastCompileError
 
             try:
-                result = solver.run(replace(problem, settings=dict(problem.settings or {}, engine_requested="auto",
-                                                                   engine_reason=reason)))
+                result = solver._run(replace(problem, settings=dict(problem.settings or {}, engine_requested="auto",
+                                                                    engine_reason=reason)), key)
                 build = result.settings.get("build_seconds") or 0.0
                 if build > _BUILD_COMPILED:
                     _COMPILE_SECONDS[0] = float(build)

@@ -104,6 +104,10 @@ class CompiledSolver(Solver):
     def run(self, problem: Problem):
         """The compiled run of ``problem`` (raises :class:`~powerbalance.compiled.status.FastCompileError` for a
         loop the engine does not support, ``ValueError`` for a loop option it does not offer)."""
+        return self._run(problem, None)
+
+    def _run(self, problem: Problem, key: str | None):
+        """:meth:`run`; ``key`` is the loop's :func:`~powerbalance.compiled.warm.loop_key` where the caller has it."""
         given = problem.loop_options()
         if given:
             raise ValueError(f"{', '.join(given)}: options of engine='scipy' only")
@@ -114,7 +118,8 @@ class CompiledSolver(Solver):
         result = simulate_fast(p.plant, p.regression, p.estimator, p.controller, theta=p.theta, x0=p.x0,
                                t_final=p.t_final, sources=p.sources, t_eval=p.t_eval, n_points=p.n_points,
                                theta_true_estimate=p.theta_true_estimate, settings=p.settings, **self._kwargs)
-        warm.mark_model_ready(warm.loop_key(p.plant, p.regression, p.estimator, p.controller, p.sources))
+        warm.mark_model_ready(key if key is not None else
+                              warm.loop_key(p.plant, p.regression, p.estimator, p.controller, p.sources))
         return result
 
 
