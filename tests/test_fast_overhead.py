@@ -178,8 +178,13 @@ def test_cached_compile_result_is_numbas(compiled):
     from numba.experimental.function_type import _get_jit_address
     name = cres.fndesc.llvm_func_name
     assert _get_jit_address(model, sig) == cres.library.get_pointer_to_function(name)
-    assert cres.library._powerbalance_addresses[name] == _get_jit_address(model, sig)   # the symbol's address kept
-    assert cres.library._powerbalance_lookup(name) == cres.library._powerbalance_addresses[name]   # numba's own
+    memo = cres.library._powerbalance_addresses
+    assert memo[name] == _get_jit_address(model, sig)   # the symbol's address kept
+    # kept from numba's own lookup. (Asked again now, numba may answer with another library's copy of the symbol:
+    # a test above builds this model a second time, loading it from the cache, so the engine holds the name twice,
+    # the same code -- the name carries its file's digest.)
+    memo.clear()
+    assert _get_jit_address(model, sig) == memo[name] == cres.library._powerbalance_lookup(name)
 
     @njit
     def plus(a):

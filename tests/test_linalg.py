@@ -187,3 +187,89 @@ def test_lu_adjugate_matches_svd_reference(rng, p, rank):
         assert np.linalg.norm(adj) > 1e-6            # rank one, not zero
     d2, adj2 = det_adj(A)                            # the allocating form runs the same factorisation
     assert d2 == d and np.array_equal(adj2, adj)
+
+
+def _graded(rng, p, cond):
+    """``D C D``: ``C`` with eigenvalues geometric from 1 to ``1/cond``, ``D`` spanning eight decades."""
+    Q, _ = np.linalg.qr(rng.standard_normal((p, p)))
+    C = Q @ np.diag(np.geomspace(1.0, 1.0 / cond, p)) @ Q.T
+    D = np.diag(10.0 ** rng.uniform(-4.0, 4.0, p))
+    A = D @ C @ D
+    return 0.5 * (A + A.T)
+
+
+def test_mixing_is_accurate_relative_to_the_scaled_condition():
+    """Both paths of spectral_mixing_flat (Cholesky above CHOLESKY_GATE, Jacobi below) against 50-digit arithmetic
+    on graded matrices: Delta and calY to ~eps / det of M scaled to a unit diagonal. Jacobi with a stopping rule
+    relative to ||A||_F (not to the diagonal) was off by factors up to ~100 below a scaled det of 1e-8 here; with
+    the rule of Demmel & Veselic, ~1e-7 at worst down to 1e-19 (3 000 draws)."""
+    mp = pytest.importorskip("mpmath")
+    from powerbalance.estimators import _fields as F
+
+    mp.mp.dps = 50
+    rng = np.random.default_rng(3)
+    worst = {"chol": 0.0, "jacobi": 0.0}
+    taken = {"chol": 0, "jacobi": 0}
+    for _ in range(240):
+        p = int(rng.choice([2, 3, 5]))
+        A = _graded(rng, p, 10.0 ** rng.uniform(0.0, 12.0))
+        N = rng.standard_normal(p)
+        sat = bool(rng.integers(2))
+        s, psi = (1.0, 10.0 ** rng.uniform(-6.0, 0.0)) if sat else (30.0, 0.0)
+        path = "chol" if F.cholesky_mixing(A.ravel().copy(), N, s, psi, sat, p, np.zeros(p), np.zeros(p * p),
+                                           np.zeros(p)) >= 0.0 else "jacobi"
+        calY = np.zeros(p)
+        d = F.spectral_mixing_flat(A.ravel().copy(), N, s, psi, sat, p, calY, np.zeros(F.SCRATCH(p)))
+        Am = mp.matrix(A.tolist())
+        exact = mp.det(Am) / mp.det(Am + mp.mpf(psi) * mp.eye(p)) if sat else mp.det(s * Am)
+        cy = exact * (Am ** -1 * mp.matrix(N.tolist()))
+        scaled = float(mp.det(Am) / mp.fprod([Am[i, i] for i in range(p)]))
+        err = max([float(abs(d - exact) / abs(exact))] + [float(abs(calY[i] - cy[i]) / abs(cy[i])) for i in range(p)])
+        taken[path] += 1
+        worst[path] = max(worst[path], err)
+        if path == "chol":
+            assert scaled >= 0.5 * F.CHOLESKY_GATE and err * scaled < 1e-13
+    assert taken["chol"] > 50 and taken["jacobi"] > 50
+    # measured 1.1e-10 and 1.7e-5 (scaled det down to ~1e-30); Jacobi stopping relative to ||A||_F: 1.1e4
+    assert worst["chol"] < 1e-9 and worst["jacobi"] < 1e-4, worst
+
+
+@pytest.mark.parametrize("case", ["zero", "rank_one", "negative", "ill_conditioned", "s_nonpositive", "huge_range"])
+def test_cholesky_mixing_declines_what_it_cannot_answer(case):
+    """-1 (the eigen path answers) for a singular, indefinite, ill-conditioned or extreme M and for s <= 0; the
+    answer of spectral_mixing_flat stays finite and equals the Jacobi path's."""
+    from powerbalance.estimators import _fields as F
+
+    p, s, psi = 3, 1.0, 1e-4
+    v = np.array([1.0, 2.0, 3.0])
+    A = {"zero": np.zeros((3, 3)), "rank_one": np.outer(v, v), "negative": np.diag([1.0, -1e-9, 2.0]),
+         "ill_conditioned": np.outer(v, v) + 1e-9 * np.eye(3), "s_nonpositive": np.eye(3),
+         "huge_range": np.diag([1e-300, 1.0, 1e300])}[case]
+    if case == "s_nonpositive":
+        s = 0.0
+    N = np.array([0.3, -1.0, 2.0])
+    assert F.cholesky_mixing(A.ravel().copy(), N, s, psi, True, p, np.zeros(p), np.zeros(9), np.zeros(p)) == -1.0
+    calY = np.zeros(p)
+    d = F.spectral_mixing_flat(A.ravel().copy(), N, s, psi, True, p, calY, np.zeros(F.SCRATCH(p)))
+    assert np.isfinite(d) and np.all(np.isfinite(calY))
+
+
+def test_cholesky_and_jacobi_paths_agree_where_both_answer():
+    """On well-conditioned M the two paths give the same Delta and calY to rounding (LS+D and DREM forms)."""
+    from powerbalance.estimators import _fields as F
+    from powerbalance.linalg import sym_eig_into
+
+    rng = np.random.default_rng(4)
+    for p in (1, 2, 3, 4, 6):
+        for sat in (True, False):
+            B = rng.standard_normal((p, 2 * p + 1))
+            A, N = B @ B.T, rng.standard_normal(p)
+            s, psi = (1.0, 0.3) if sat else (30.0, 0.0)
+            c1 = np.zeros(p)
+            d1 = F.cholesky_mixing(A.ravel().copy(), N, s, psi, sat, p, c1, np.zeros(p * p), np.zeros(p))
+            assert d1 >= 0.0
+            a, lam, V, c2 = A.ravel().copy(), np.zeros(p), np.zeros(p * p), np.zeros(p)
+            sym_eig_into(a, p, lam, V)
+            d2 = F.mix_from_eig(lam, V, N, s, psi, sat, p, c2, np.zeros(p))
+            assert d1 == pytest.approx(d2, rel=1e-12)
+            np.testing.assert_allclose(c1, c2, rtol=1e-10, atol=1e-13 * np.abs(c2).max())

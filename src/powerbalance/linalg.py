@@ -450,25 +450,24 @@ def sym_eig_into(A, p, lam, V):
     determines small eigenvalues of a positive semidefinite matrix to high
     relative accuracy (Demmel & Veselic, SIAM J. Matrix Anal. Appl. 13, 1992),
     which the mixing of LS+D and DREM needs in barely excited directions.
-    Sweeps stop when the off-diagonal mass is below ``(eps ||A||_F)^2`` (at most 60).
+    A pair is rotated while ``|a_ij| > eps sqrt(|a_ii a_jj|)`` and sweeps stop
+    when none is (at most 60): the criterion relative to the diagonal that the
+    relative accuracy needs (Demmel & Veselic, §2); one relative to ``||A||_F``
+    stops before a graded matrix's small eigenvalues are resolved (measured:
+    ``Delta`` of the mixing off by a factor up to ~100 at a scaled determinant
+    below 1e-8, 2e-6 relative at 1e-6; 5e-8 and 2e-10 with this one).
     """
     for i in range(p):
         for j in range(p):
             V[i * p + j] = 1.0 if i == j else 0.0
     for _sweep in range(60):
-        off = 0.0
-        tot = 0.0
-        for i in range(p):
-            tot += A[i * p + i] * A[i * p + i]
-            for j in range(i + 1, p):
-                off += A[i * p + j] * A[i * p + j]
-        if off <= 1.2e-32 * (tot + 2.0 * off):
-            break
+        rotated = False
         for i in range(p - 1):
             for j in range(i + 1, p):
                 apq = A[i * p + j]
-                if apq == 0.0:
+                if not abs(apq) > 1.1e-16 * np.sqrt(abs(A[i * p + i])) * np.sqrt(abs(A[j * p + j])):
                     continue
+                rotated = True
                 tau = (A[j * p + j] - A[i * p + i]) / (2.0 * apq)
                 if abs(tau) > 1e150:
                     t = 0.5 / tau
@@ -495,5 +494,7 @@ def sym_eig_into(A, p, lam, V):
                     vkj = V[k * p + j]
                     V[k * p + i] = c * vki - s * vkj
                     V[k * p + j] = s * vki + c * vkj
+        if not rotated:
+            break
     for i in range(p):
         lam[i] = A[i * p + i]

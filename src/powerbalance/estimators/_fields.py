@@ -29,7 +29,7 @@ from numba import njit
 from ..linalg import sym_eig_into
 from ._kernels import second_stage_field_into
 
-__all__ = ["SCRATCH", "PROJ_SCRATCH", "box_tangent_flat", "CompiledField", "lsd_field", "lsd_mix", "lsd_first_step", "drem_field", "drem_mix",
+__all__ = ["SCRATCH", "PROJ_SCRATCH", "box_tangent_flat", "CompiledField", "CHOLESKY_GATE", "cholesky_mixing", "lsd_field", "lsd_mix", "lsd_first_step", "drem_field", "drem_mix",
            "drem_first_step"]
 
 
@@ -78,7 +78,9 @@ def spectral_mixing_flat(M, N, s, psi, saturate, p, calY, scratch):
     entries one at a time); ``scratch`` (2 p^2 + p) holds the matrix, its
     eigenvectors and eigenvalues. ``Delta = prod mu_i / (mu_i + psi)``
     (``saturate``, LS+D) or ``prod mu_i`` (DREM) with ``mu_i = s max(lambda_i, 0)``;
-    ``calY = sum_i c_i v_i v_i^T N`` with ``c_i lambda_i = Delta``.
+    ``calY = sum_i c_i v_i v_i^T N`` with ``c_i lambda_i = Delta``. A well-conditioned
+    ``M`` is mixed by :func:`cholesky_mixing` (the same numbers, ~10x less work), any
+    other through the eigenpairs.
     """
     A = scratch[:p * p]
     V = scratch[p * p:2 * p * p]
@@ -86,8 +88,96 @@ def spectral_mixing_flat(M, N, s, psi, saturate, p, calY, scratch):
     for i in range(p):
         for j in range(p):
             A[i * p + j] = 0.5 * (M[i * p + j] + M[j * p + i])
+    delta = cholesky_mixing(A, N, s, psi, saturate, p, calY, V, lam)
+    if delta >= 0.0:
+        return delta
+    for i in range(p):
+        for j in range(p):
+            A[i * p + j] = 0.5 * (M[i * p + j] + M[j * p + i])
     sym_eig_into(A, p, lam, V)
     return mix_from_eig(lam, V, N, s, psi, saturate, p, calY, A)
+
+
+#: smallest ``det`` of ``M`` scaled to a unit diagonal for which :func:`cholesky_mixing` answers
+CHOLESKY_GATE = 1e-6
+
+
+@njit(cache=True, fastmath=False)
+def cholesky_mixing(A, N, s, psi, saturate, p, calY, L, y):
+    """:func:`spectral_mixing_flat` by Cholesky factors, for a positive definite ``A = sym(M)``; -1 where not.
+
+    With ``A = L L^T`` (pivots ``d_j = L_jj^2``): ``Delta = det(s A) = s^p prod d_j``
+    (DREM) or ``det(A) / det(A + psi/s I) = prod d_j / d'_j`` (``saturate``, LS+D;
+    ``d'_j`` the pivots of ``A + psi/s I``, factored in place in ``A``), and
+    ``calY = Delta A^{-1} N`` (the eigen form's ``sum_i c_i v_i v_i^T N`` with
+    ``c_i lambda_i = Delta``). Cholesky's backward error is componentwise
+    relative to ``sqrt(A_ii A_jj)`` (Demmel & Veselic 1992), so ``Delta`` is
+    accurate relative to ``eps / lambda_min`` of ``A`` scaled to a unit
+    diagonal, as Jacobi's is; it answers only when that scaled ``det`` is at
+    least :data:`CHOLESKY_GATE` (and ``s > 0``, every pivot ``> 0``, the result
+    finite, ``Delta >= 1e-280``) and returns -1 otherwise, leaving the eigen-decomposition to the
+    caller. ``L`` (p*p) and ``y`` (p) are scratch; ``A`` is overwritten.
+    Measured on the circuit's LS+D run: ~10x less than the Jacobi sweeps.
+    """
+    if not s > 0.0:
+        return -1.0
+    scaled = 1.0
+    dprod = 1.0
+    for j in range(p):
+        d = A[j * p + j]
+        for k in range(j):
+            d -= L[j * p + k] * L[j * p + k]
+        if not d > 0.0:
+            return -1.0
+        scaled *= d / A[j * p + j]
+        dprod *= s * d if not saturate else 1.0
+        ljj = np.sqrt(d)
+        L[j * p + j] = ljj
+        for i in range(j + 1, p):
+            v = A[i * p + j]
+            for k in range(j):
+                v -= L[i * p + k] * L[j * p + k]
+            L[i * p + j] = v / ljj
+    if not scaled >= CHOLESKY_GATE:
+        return -1.0
+    if saturate:
+        shift = psi / s
+        if not shift >= 0.0:
+            return -1.0
+        for j in range(p):
+            A[j * p + j] += shift
+        for j in range(p):
+            d = A[j * p + j]
+            for k in range(j):
+                d -= A[j * p + k] * A[j * p + k]
+            if not d > 0.0:
+                return -1.0
+            dprod *= (L[j * p + j] * L[j * p + j]) / d
+            ljj = np.sqrt(d)
+            A[j * p + j] = ljj
+            for i in range(j + 1, p):
+                v = A[i * p + j]
+                for k in range(j):
+                    v -= A[i * p + k] * A[j * p + k]
+                A[i * p + j] = v / ljj
+    for i in range(p):
+        v = N[i]
+        for k in range(i):
+            v -= L[i * p + k] * y[k]
+        y[i] = v / L[i * p + i]
+    for i in range(p - 1, -1, -1):
+        v = y[i]
+        for k in range(i + 1, p):
+            v -= L[k * p + i] * y[k]
+        y[i] = v / L[i * p + i]
+    if not 1e-280 <= dprod < np.inf:      # an underflowed Delta would zero calY, which the eigen form keeps
+        return -1.0
+    for i in range(p):
+        c = dprod * y[i]
+        if not np.isfinite(c):
+            return -1.0
+        calY[i] = c
+    return dprod
 
 
 @njit(cache=True, fastmath=False)

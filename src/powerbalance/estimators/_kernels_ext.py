@@ -157,13 +157,16 @@ def spectral_mixing(M, N, s, psi, saturate, calY):
     * otherwise (DREM): ``Delta = prod_i mu_i = det(s M)``, ``calY = adj(s M) s N``.
 
     Both are ``calY = sum_i c_i v_i v_i^T N`` with ``c_i lambda_i = Delta``, so
-    ``N = M G`` gives ``calY = Delta G`` to rounding. The eigen-decomposition is
-    Jacobi's (:func:`powerbalance.linalg.sym_eig_into`), accurate to rounding
-    *relative* to each eigenvalue of a positive semidefinite ``M``: measured on
-    graded 1x1..8x8 matrices, ``Delta`` to 2e-11 relative against 60-digit
-    arithmetic, where LAPACK's ``eigh`` (error ``eps ||M||`` per eigenvalue) was
-    off by up to 2.4 %, and cofactors of an ill-conditioned ``M`` lose ``Delta``
-    entirely. A vanishing denominator (``psi`` underflowed with ``M`` singular)
+    ``N = M G`` gives ``calY = Delta G`` to rounding. A positive definite ``M``
+    whose determinant scaled to a unit diagonal is at least
+    :data:`._fields.CHOLESKY_GATE` is mixed from its Cholesky factors
+    (:func:`._fields.cholesky_mixing`), any other by Jacobi's eigen-decomposition
+    (:func:`powerbalance.linalg.sym_eig_into`); both are accurate *relative* to
+    the eigenvalues of a graded ``M``: measured on graded 2x2..5x5 matrices against
+    50-digit arithmetic, ``Delta`` and ``calY`` to 1.1e-10 (Cholesky) and 1.7e-5
+    (Jacobi, scaled determinants down to ~1e-30), where LAPACK's ``eigh`` (error
+    ``eps ||M||`` per eigenvalue) was off by up to 2.4 %, and cofactors of an
+    ill-conditioned ``M`` lose ``Delta`` entirely. A vanishing denominator (``psi`` underflowed with ``M`` singular)
     gives ``Delta = 0``, ``calY = 0``: no update, never NaN. The arithmetic is
     :func:`._fields.spectral_mixing_flat`, shared with the compiled engine.
     Above ``p = 12`` LAPACK's ``eigh`` is used instead (Jacobi's sweeps cost
