@@ -119,47 +119,24 @@ def cholesky_mixing(A, N, s, psi, saturate, p, calY, L, y):
     caller. ``L`` (p*p) and ``y`` (p) are scratch; ``A`` is overwritten.
     Measured on the circuit's LS+D run: ~10x less than the Jacobi sweeps.
     """
-    if not s > 0.0:
+    if not s > 0.0 or not _cholesky_into(A, 0.0, p, L):
         return -1.0
     scaled = 1.0
     dprod = 1.0
     for j in range(p):
-        d = A[j * p + j]
-        for k in range(j):
-            d -= L[j * p + k] * L[j * p + k]
-        if not d > 0.0:
-            return -1.0
+        d = L[j * p + j] * L[j * p + j]
         scaled *= d / A[j * p + j]
-        dprod *= s * d if not saturate else 1.0
-        ljj = np.sqrt(d)
-        L[j * p + j] = ljj
-        for i in range(j + 1, p):
-            v = A[i * p + j]
-            for k in range(j):
-                v -= L[i * p + k] * L[j * p + k]
-            L[i * p + j] = v / ljj
+        if not saturate:
+            dprod *= s * d
     if not scaled >= CHOLESKY_GATE:
         return -1.0
     if saturate:
         shift = psi / s
-        if not shift >= 0.0:
+        if not shift >= 0.0 or not _cholesky_into(A, shift, p, A):
             return -1.0
         for j in range(p):
-            A[j * p + j] += shift
-        for j in range(p):
-            d = A[j * p + j]
-            for k in range(j):
-                d -= A[j * p + k] * A[j * p + k]
-            if not d > 0.0:
-                return -1.0
-            dprod *= (L[j * p + j] * L[j * p + j]) / d
-            ljj = np.sqrt(d)
-            A[j * p + j] = ljj
-            for i in range(j + 1, p):
-                v = A[i * p + j]
-                for k in range(j):
-                    v -= A[i * p + k] * A[j * p + k]
-                A[i * p + j] = v / ljj
+            r = L[j * p + j] / A[j * p + j]
+            dprod *= r * r
     for i in range(p):
         v = N[i]
         for k in range(i):
@@ -178,6 +155,26 @@ def cholesky_mixing(A, N, s, psi, saturate, p, calY, L, y):
             return -1.0
         calY[i] = c
     return dprod
+
+
+@njit(cache=True, fastmath=False)
+def _cholesky_into(A, shift, p, L):
+    """Lower Cholesky factor of ``A + shift I`` (flat, row major; ``L`` may be ``A``); False unless positive
+    definite."""
+    for j in range(p):
+        d = A[j * p + j] + shift
+        for k in range(j):
+            d -= L[j * p + k] * L[j * p + k]
+        if not d > 0.0:
+            return False
+        ljj = np.sqrt(d)
+        L[j * p + j] = ljj
+        for i in range(j + 1, p):
+            v = A[i * p + j]
+            for k in range(j):
+                v -= L[i * p + k] * L[j * p + k]
+            L[i * p + j] = v / ljj
+    return True
 
 
 @njit(cache=True, fastmath=False)
