@@ -541,6 +541,34 @@ def test_function_fingerprint_is_the_same_in_two_processes(tmp_path):
     assert len(keys) == 1
 
 
+def test_function_fingerprint_survives_a_profiled_call():
+    """numba rewrites a jitted function's co_flags the first time it is called under a profiler (0x1000003 ->
+    0x2 with numba 0.68, Python 3.11): the function's key, and the loop's, must not change with it."""
+    import cProfile
+
+    from numba import njit
+
+    from powerbalance._gencache import _code_key, fingerprint
+
+    ns = {}
+    exec(compile("from __future__ import annotations\nimport numpy as np\n"
+                 "def G(theta):\n    return np.array([theta[0], theta[0] ** 2, theta[1]])\n",
+                 __file__, "exec"), ns)
+    G = njit(ns["G"])
+    G(np.ones(2))
+    before = fingerprint(G)
+    profiler = cProfile.Profile()
+    profiler.enable()
+    try:
+        G(np.ones(2))
+    finally:
+        profiler.disable()
+    assert fingerprint(G) == before
+    code = G.py_func.__code__
+    assert _code_key(code.replace(co_flags=0x2)) == _code_key(code.replace(co_flags=0x1000003))
+    assert _code_key(code.replace(co_flags=code.co_flags | 0x20)) != _code_key(code)   # a generator is not
+
+
 def test_simulate_runs_either_engine_with_one_interface():
     """pb.simulate(engine="fast") is the compiled engine with the scipy engine's result and stall report."""
     import powerbalance as pb

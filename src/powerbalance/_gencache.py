@@ -10,6 +10,7 @@ global it uses (:func:`fingerprint`), and compiled from there with
 
 from __future__ import annotations
 
+import inspect
 import os
 
 import numpy as np
@@ -17,18 +18,30 @@ import numpy as np
 __all__ = ["CACHE_FORMAT", "cache_root", "distinct_name", "fingerprint", "generated_file"]
 
 
+#: the flags of a code object that change what it does (``co_flags`` also carries ``CO_OPTIMIZED``,
+#: ``CO_NEWLOCALS`` and the ``__future__`` features, which numba rewrites: see :func:`_code_key`)
+_CODE_FLAGS = (inspect.CO_VARARGS | inspect.CO_VARKEYWORDS | inspect.CO_NESTED | inspect.CO_GENERATOR
+               | inspect.CO_COROUTINE | inspect.CO_ITERABLE_COROUTINE | inspect.CO_ASYNC_GENERATOR)
+
+
 def _code_key(code) -> str:
     """A text of a code object that is the same in every process (``marshal.dumps`` is not: it records
-    which objects happen to be shared, measured to differ for the same source compiled in two processes)."""
+    which objects happen to be shared, measured to differ for the same source compiled in two processes).
+
+    Of ``co_flags`` only :data:`_CODE_FLAGS` count: numba sets a jitted function's ``co_flags`` to
+    ``CO_NEWLOCALS`` alone, for good, the first time the dispatcher is called under a profiler or tracer
+    (measured with numba 0.68 on Python 3.11: 0x1000003 -> 0x2 after one call under ``cProfile``), which
+    otherwise gave the loop a new key -- the default call then ran on scipy, and ``engine="fast"`` compiled
+    its model again.
+    """
     consts = [_code_key(c) if hasattr(c, "co_code") else repr(c) for c in code.co_consts]
     return "|".join([code.co_code.hex(), repr(code.co_names), repr(code.co_varnames), repr(code.co_freevars),
-                     repr(code.co_cellvars), str(code.co_argcount), str(code.co_flags), *consts])
+                     repr(code.co_cellvars), str(code.co_argcount), str(code.co_flags & _CODE_FLAGS), *consts])
 
 
 def fingerprint(obj) -> str:
     """What a global of the generated code contributes to its cache key (code and data, not identity)."""
     import hashlib
-    import inspect
 
     if isinstance(obj, np.ndarray):
         return f"array{obj.dtype}{obj.shape}:{hashlib.sha256(np.ascontiguousarray(obj).tobytes()).hexdigest()}"
