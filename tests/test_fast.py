@@ -541,6 +541,36 @@ def test_function_fingerprint_is_the_same_in_two_processes(tmp_path):
     assert len(keys) == 1
 
 
+def test_function_fingerprint_holds_what_a_closure_captures_and_its_defaults():
+    """Two closures of one factory (or two functions differing in a default) compile to different code: their
+    keys must differ, and a function capturing itself must not recurse for ever."""
+    from powerbalance._gencache import fingerprint
+
+    def make(alpha, w):
+        def G(theta, scale=1.0, *, shift=0.0):
+            return np.array([alpha * theta[0], w @ theta, theta[1]]) * scale + shift
+        return G
+
+    def make_defaults(scale, shift):
+        def G(theta, scale=scale, *, shift=shift):
+            return theta * scale + shift
+        return G
+
+    base = fingerprint(make(2.0, np.ones(2)))
+    assert base == fingerprint(make(2.0, np.ones(2)))
+    assert base != fingerprint(make(3.0, np.ones(2)))
+    assert base != fingerprint(make(2.0, np.array([1.0, 2.0])))
+    assert fingerprint(make_defaults(1.0, 0.0)) != fingerprint(make_defaults(2.0, 0.0))
+    assert fingerprint(make_defaults(1.0, 0.0)) != fingerprint(make_defaults(1.0, 0.5))
+
+    def recursive():
+        def f(n):
+            return 0 if n <= 0 else f(n - 1)
+        return f
+
+    assert fingerprint(recursive()) == fingerprint(recursive())
+
+
 def test_function_fingerprint_survives_a_profiled_call():
     """numba rewrites a jitted function's co_flags the first time it is called under a profiler (0x1000003 ->
     0x2 with numba 0.68, Python 3.11): the function's key, and the loop's, must not change with it."""

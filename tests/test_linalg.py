@@ -200,19 +200,19 @@ def _graded(rng, p, cond):
 
 def test_mixing_is_accurate_relative_to_the_scaled_condition():
     """Both paths of spectral_mixing_flat (Cholesky above CHOLESKY_GATE, Jacobi below) against 50-digit arithmetic
-    on graded matrices: Delta and calY to ~eps / det of M scaled to a unit diagonal. Jacobi with a stopping rule
-    relative to ||A||_F (not to the diagonal) was off by factors up to ~100 below a scaled det of 1e-8 here; with
-    the rule of Demmel & Veselic, ~1e-7 at worst down to 1e-19 (3 000 draws)."""
+    on graded matrices: Delta and calY to a few eps times the condition of M scaled to a unit diagonal. Jacobi
+    stopped by a rule relative to ||A||_F (not to the diagonal) was off by factors up to ~1e4 here."""
     mp = pytest.importorskip("mpmath")
     from powerbalance.estimators import _fields as F
 
     mp.mp.dps = 50
     rng = np.random.default_rng(3)
-    worst = {"chol": 0.0, "jacobi": 0.0}
+    worst = {"chol": 0.0, "jacobi": 0.0}     # relative error / (eps * cond)
     taken = {"chol": 0, "jacobi": 0}
     for _ in range(240):
         p = int(rng.choice([2, 3, 5]))
-        A = _graded(rng, p, 10.0 ** rng.uniform(0.0, 12.0))
+        cond = 10.0 ** rng.uniform(0.0, 12.0)
+        A = _graded(rng, p, cond)
         N = rng.standard_normal(p)
         sat = bool(rng.integers(2))
         s, psi = (1.0, 10.0 ** rng.uniform(-6.0, 0.0)) if sat else (30.0, 0.0)
@@ -226,12 +226,12 @@ def test_mixing_is_accurate_relative_to_the_scaled_condition():
         scaled = float(mp.det(Am) / mp.fprod([Am[i, i] for i in range(p)]))
         err = max([float(abs(d - exact) / abs(exact))] + [float(abs(calY[i] - cy[i]) / abs(cy[i])) for i in range(p)])
         taken[path] += 1
-        worst[path] = max(worst[path], err)
+        worst[path] = max(worst[path], err / (2.2e-16 * cond))
         if path == "chol":
-            assert scaled >= 0.5 * F.CHOLESKY_GATE and err * scaled < 1e-13
+            assert scaled >= 0.5 * F.CHOLESKY_GATE and err < 1e-9 and err * scaled < 1e-13
     assert taken["chol"] > 50 and taken["jacobi"] > 50
-    # measured 1.1e-10 and 1.7e-5 (scaled det down to ~1e-30); Jacobi stopping relative to ||A||_F: 1.1e4
-    assert worst["chol"] < 1e-9 and worst["jacobi"] < 1e-4, worst
+    # measured over seeds 0-39: at most 45 (Cholesky) and 98 (Jacobi); this seed 5.9 and 0.36; the old rule: ~1e15
+    assert worst["chol"] < 1000.0 and worst["jacobi"] < 1000.0, worst
 
 
 @pytest.mark.parametrize("case", ["zero", "rank_one", "negative", "ill_conditioned", "s_nonpositive", "huge_range"])
@@ -239,6 +239,7 @@ def test_cholesky_mixing_declines_what_it_cannot_answer(case):
     """-1 (the eigen path answers) for a singular, indefinite, ill-conditioned or extreme M and for s <= 0; the
     answer of spectral_mixing_flat stays finite and equals the Jacobi path's."""
     from powerbalance.estimators import _fields as F
+    from powerbalance.linalg import sym_eig_into
 
     p, s, psi = 3, 1.0, 1e-4
     v = np.array([1.0, 2.0, 3.0])
@@ -252,6 +253,25 @@ def test_cholesky_mixing_declines_what_it_cannot_answer(case):
     calY = np.zeros(p)
     d = F.spectral_mixing_flat(A.ravel().copy(), N, s, psi, True, p, calY, np.zeros(F.SCRATCH(p)))
     assert np.isfinite(d) and np.all(np.isfinite(calY))
+    a, lam, V, ref = A.ravel().copy(), np.zeros(p), np.zeros(9), np.zeros(p)
+    sym_eig_into(a, p, lam, V)
+    assert d == F.mix_from_eig(lam, V, N, s, psi, True, p, ref, np.zeros(p)) and calY.tolist() == ref.tolist()
+
+
+@pytest.mark.parametrize("saturate", [True, False])
+def test_mixing_of_a_nan_matrix_is_no_finite_update(saturate):
+    """A NaN in M gives NaN (DREM) or no update (LS+D: Delta = 0, calY = 0), never a finite made-up mixing: the
+    Jacobi rotations spread a NaN rather than skip it."""
+    from powerbalance.estimators import _fields as F
+
+    M = np.array([[1.0, np.nan, 0.5], [np.nan, 2.0, 0.1], [0.5, 0.1, 3.0]])
+    calY = np.zeros(3)
+    d = F.spectral_mixing_flat(M.ravel().copy(), np.array([1.0, 2.0, 3.0]), 1.0 if saturate else 30.0,
+                               1e-3 if saturate else 0.0, saturate, 3, calY, np.zeros(F.SCRATCH(3)))
+    if saturate:
+        assert d == 0.0 and not np.any(calY)
+    else:
+        assert np.isnan(d)
 
 
 def test_cholesky_and_jacobi_paths_agree_where_both_answer():
@@ -260,11 +280,10 @@ def test_cholesky_and_jacobi_paths_agree_where_both_answer():
     from powerbalance.linalg import sym_eig_into
 
     rng = np.random.default_rng(4)
-    for p in (1, 2, 3, 4, 6):
-        for sat in (True, False):
+    for p in (1, 2, 3, 4, 6, 8):
+        for sat, s, psi in ((True, 1.0, 0.3), (True, 2.5, 0.0), (True, 0.01, 5.0), (False, 30.0, 0.0)):
             B = rng.standard_normal((p, 2 * p + 1))
             A, N = B @ B.T, rng.standard_normal(p)
-            s, psi = (1.0, 0.3) if sat else (30.0, 0.0)
             c1 = np.zeros(p)
             d1 = F.cholesky_mixing(A.ravel().copy(), N, s, psi, sat, p, c1, np.zeros(p * p), np.zeros(p))
             assert d1 >= 0.0

@@ -39,8 +39,13 @@ def _code_key(code) -> str:
                      repr(code.co_cellvars), str(code.co_argcount), str(code.co_flags & _CODE_FLAGS), *consts])
 
 
-def fingerprint(obj) -> str:
-    """What a global of the generated code contributes to its cache key (code and data, not identity)."""
+def fingerprint(obj, _depth: int = 0) -> str:
+    """What a global of the generated code contributes to its cache key (code and data, not identity).
+
+    A function counts by its code, its defining file's stamp, the numeric globals it reads, and the values
+    its closure captures and its defaults hold (numba compiles those in as constants: two closures of one
+    factory differ only there); a captured function by its own fingerprint, three levels deep at most.
+    """
     import hashlib
 
     if isinstance(obj, np.ndarray):
@@ -60,6 +65,16 @@ def fingerprint(obj) -> str:
             g = getattr(py, "__globals__", {}).get(name)
             if isinstance(g, (np.ndarray, bool, int, float)) and not isinstance(g, type):
                 parts.append(f"{name}={fingerprint(g)}")
+        held = []
+        for name, cell in zip(code.co_freevars, getattr(py, "__closure__", None) or ()):
+            try:
+                held.append((name, cell.cell_contents))
+            except ValueError:                 # a cell not filled yet
+                pass
+        held += [(f"default{i}", d) for i, d in enumerate(getattr(py, "__defaults__", None) or ())]
+        held += sorted((getattr(py, "__kwdefaults__", None) or {}).items())
+        for name, value in held:
+            parts.append(f"{name}:={fingerprint(value, _depth + 1) if _depth < 3 else type(value).__qualname__}")
         return "|".join(parts)
     return type(obj).__qualname__
 

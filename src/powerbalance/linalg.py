@@ -465,8 +465,8 @@ def sym_eig_into(A, p, lam, V):
         for i in range(p - 1):
             for j in range(i + 1, p):
                 apq = A[i * p + j]
-                if not abs(apq) > 1.1e-16 * np.sqrt(abs(A[i * p + i])) * np.sqrt(abs(A[j * p + j])):
-                    continue
+                if abs(apq) <= 1.1e-16 * np.sqrt(abs(A[i * p + i])) * np.sqrt(abs(A[j * p + j])):
+                    continue            # (a NaN is rotated: it spreads to lam and V rather than being skipped)
                 rotated = True
                 tau = (A[j * p + j] - A[i * p + i]) / (2.0 * apq)
                 if abs(tau) > 1e150:
