@@ -216,7 +216,7 @@ def cache_compile_result(disp, sig) -> bool:
     def get_compile_result(other):
         return cres if other is sig or other == sig else lookup(other)
 
-    if not getattr(library, "_powerbalance_addresses", None):
+    if getattr(library, "_powerbalance_addresses", None) is None:     # (an empty memo is wrapped already)
         find, found = library.get_pointer_to_function, {}
 
         def get_pointer_to_function(name):

@@ -153,8 +153,7 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     atol = _positive("atol", rtol_default * 1e-2 if atol is None else atol, tolerance_arg)
     first_step = _positive("first_step", first_step)
     max_step = math.inf if type(max_step) is float and max_step == math.inf else max_step_arg(max_step)
-    min_step = (min_step if type(min_step) is float and 0.0 <= min_step < math.inf
-                else nonnegative_scalar("min_step", min_step))
+    min_step = nonnegative_scalar("min_step", min_step)
     corr_tol = _positive("corr_tol", corr_tol)
     if dt is not None:
         dt = positive_scalar("dt", dt)

@@ -91,9 +91,6 @@ def spectral_mixing_flat(M, N, s, psi, saturate, p, calY, scratch):
     delta = cholesky_mixing(A, N, s, psi, saturate, p, calY, V, lam)
     if delta >= 0.0:
         return delta
-    for i in range(p):
-        for j in range(p):
-            A[i * p + j] = 0.5 * (M[i * p + j] + M[j * p + i])
     sym_eig_into(A, p, lam, V)
     return mix_from_eig(lam, V, N, s, psi, saturate, p, calY, A)
 
@@ -108,7 +105,7 @@ def cholesky_mixing(A, N, s, psi, saturate, p, calY, L, y):
 
     With ``A = L L^T`` (pivots ``d_j = L_jj^2``): ``Delta = det(s A) = s^p prod d_j``
     (DREM) or ``det(A) / det(A + psi/s I) = prod d_j / d'_j`` (``saturate``, LS+D;
-    ``d'_j`` the pivots of ``A + psi/s I``, factored in place in ``A``), and
+    ``d'_j`` the pivots of ``A + psi/s I``), and
     ``calY = Delta A^{-1} N`` (the eigen form's ``sum_i c_i v_i v_i^T N`` with
     ``c_i lambda_i = Delta``). Cholesky's backward error is componentwise
     relative to ``sqrt(A_ii A_jj)`` (Demmel & Veselic 1992), so ``Delta`` is
@@ -116,7 +113,7 @@ def cholesky_mixing(A, N, s, psi, saturate, p, calY, L, y):
     diagonal, as Jacobi's is; it answers only when that scaled ``det`` is at
     least :data:`CHOLESKY_GATE` (and ``s > 0``, every pivot ``> 0``, the result
     finite, ``Delta >= 1e-280``) and returns -1 otherwise, leaving the eigen-decomposition to the
-    caller. ``L`` (p*p) and ``y`` (p) are scratch; ``A`` is overwritten.
+    caller. ``L`` (p*p), ``y`` (p) and ``calY`` until it is written are scratch; ``A`` is left as it is.
     Measured on the circuit's LS+D run: ~10x less than the Jacobi sweeps.
     """
     if not s > 0.0 or not _cholesky_into(A, 0.0, p, L):
@@ -130,13 +127,6 @@ def cholesky_mixing(A, N, s, psi, saturate, p, calY, L, y):
             dprod *= s * d
     if not scaled >= CHOLESKY_GATE:
         return -1.0
-    if saturate:
-        shift = psi / s
-        if not shift >= 0.0 or not _cholesky_into(A, shift, p, A):
-            return -1.0
-        for j in range(p):
-            r = L[j * p + j] / A[j * p + j]
-            dprod *= r * r
     for i in range(p):
         v = N[i]
         for k in range(i):
@@ -147,6 +137,15 @@ def cholesky_mixing(A, N, s, psi, saturate, p, calY, L, y):
         for k in range(i + 1, p):
             v -= L[k * p + i] * y[k]
         y[i] = v / L[i * p + i]
+    if saturate:
+        shift = psi / s
+        for j in range(p):
+            calY[j] = L[j * p + j]
+        if not shift >= 0.0 or not _cholesky_into(A, shift, p, L):
+            return -1.0
+        for j in range(p):
+            r = calY[j] / L[j * p + j]
+            dprod *= r * r
     if not 1e-280 <= dprod < np.inf:      # an underflowed Delta would zero calY, which the eigen form keeps
         return -1.0
     for i in range(p):
@@ -159,7 +158,7 @@ def cholesky_mixing(A, N, s, psi, saturate, p, calY, L, y):
 
 @njit(cache=True, fastmath=False)
 def _cholesky_into(A, shift, p, L):
-    """Lower Cholesky factor of ``A + shift I`` (flat, row major; ``L`` may be ``A``); False unless positive
+    """Lower Cholesky factor of ``A + shift I`` into ``L`` (both flat, row major); False unless positive
     definite."""
     for j in range(p):
         d = A[j * p + j] + shift
