@@ -357,7 +357,7 @@ def test_radau_first_stage_keeps_the_gd_identity():
 
     @njit
     def radau_step(h, gamma_g, mu, RA, DD, U1, col, rw):     # the kernel has no Python wrapper: a compiled caller
-        return _radau_first_stage(h, gamma_g, mu, RA, DD, U1, col, rw)
+        return _radau_first_stage(h, gamma_g, mu, RA, DD, U1, 1e-9, 1e-7, col, rw)
 
     rng = np.random.default_rng(7)
     p, m = 3, 1

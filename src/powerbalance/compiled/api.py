@@ -190,7 +190,8 @@ def simulate_fast(plant: Plant, regression: FilteredRegression, estimator: Abstr
     opts = Opts(gam=float(tab.gamma), rtol=float(rtol), atol=float(atol), h_first=float(first_step),
                 h_max=float(min(max_step, t_final)), h_min=float(min_step), dt_fixed=0.0 if dt is None else float(dt),
                 corr_tol=float(corr_tol), U1=float(_RADAU_U1), expo=1.0 / (tab.order_err + 1),
-                autonomous=bool(info["autonomous"]), n_pred_max=_PREDICTOR_POINTS, check_start=True)
+                autonomous=bool(info["autonomous"]), n_pred_max=_PREDICTOR_POINTS, check_start=True,
+                refresh_first_stage=fs != 2)
     N = t_eval.size
     out = Outputs(t_eval=t_eval, t=np.zeros(N), x=np.zeros((N, L.n)), u=np.zeros((N, L.m)),
                   est=np.zeros((N, est0.size if gd else L.ne)), thu=np.zeros((N, L.q_used)), delta=np.zeros(N),

@@ -67,7 +67,7 @@ def _spec() -> dict:
         "_jacobian": ((model, b1, b1, v1, v1, T(dims), blk, lin, cpl, T(smooth.ends.v_cur)), (f8, i8, i8), i8),
         "_iteration_matrix": ((b1, v1, T(dims), lin), (f8,), b1),
         "_write_outputs": ((model, v1, v1, T(dims), T(tab.H), blk, ends, cpl, hist, T(out)), (f8, f8, f8, i8, i8), i8),
-        "_radau_first_stage": ((T(tab.radau_a), T(tab.radau_dd), col, rw), (f8, f8, f8, f8), b1),
+        "_radau_first_stage": ((T(tab.radau_a), T(tab.radau_dd), col, rw), (f8, f8, f8, f8, f8, f8), b1),
         "_own_first_stage": ((model, v1, v1, col), (f8, i8, i8), types.none),
         "_delta_calY": ((), (T(first.col.b), i8, T(first.col.theta_g0), T(first.cpl.bd), T(first.col.mwork)),
                         types.none),
@@ -93,7 +93,8 @@ def example_layout():
     dims = Dims(n=2, nz=6, ne=2, nb=12, p=3, q=2, m=1, my=1, q_used=2, nch=3, r=2, max_steps=10, o_u=0, o_thu=1,
                 o_Y=3, o_Om=4, o_v=7, nv=3, o_est=10, o_A=4, fs=1, o_out=0)
     opts = Opts(gam=0.2, rtol=1e-7, atol=1e-9, h_first=1e-5, h_max=1.0, h_min=1e-12, dt_fixed=0.0, corr_tol=0.3,
-                U1=3.6, expo=0.2, autonomous=True, n_pred_max=4, check_start=False)
+                U1=3.6, expo=0.2, autonomous=True, n_pred_max=4, check_start=False,
+                refresh_first_stage=True)
     tab = _tableau(_METHODS["rodas5p"])
     z = np.zeros
     out = Outputs(t_eval=z(2), t=z(2), x=z((2, 2)), u=z((2, 1)), est=z((2, 2)), thu=z((2, 2)), delta=z(2),

@@ -142,7 +142,7 @@ def _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, col
         for k in range(my):
             Om_nodes[2, i, k] = hist_v[2, my + i * my + k]
     if fs != 2:
-        if not radau_first_stage(ka[K_RADAU], (rf[R_RADAU], h, gamma_g, mu, opts.U1)):
+        if not radau_first_stage(ka[K_RADAU], (rf[R_RADAU], h, gamma_g, mu, opts.U1, opts.atol, opts.rtol)):
             return 1e300
     else:
         own_first_stage(ka[K_OWN], (rf[R_OWN], h, p, my))
@@ -168,7 +168,14 @@ def _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, col
 def _trial_step(model, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, fw, ka, rf):
     """One trial step: the smooth block, then the first stage; the smooth step is redone once with this step's
     first-stage polynomial when the prediction was poor (error on the estimate's rows above ``corr_tol``).
-    Returns (scaled error, 1e300 on failure; field evaluations; redone)."""
+    Returns (scaled error, 1e300 on failure; field evaluations; redone).
+
+    The redone pass moves the signals that drive the first stage. With ``opts.refresh_first_stage`` (G+D: its
+    first stage has the gain ``gamma_g``, ~100 on the circuit) the first stage is integrated again on them;
+    without (LS+D, DREM: integrals and filters of the signals, rate ~1) the first pass's is kept, the end of
+    the redone pass already being its end, and only the signals' interpolant is rebuilt. Measured on the
+    circuit (BENCHMARKS.md): G+D kept would move ``theta_hat`` by up to 1.6e-7 (4.5e-7 -> 6.0e-7 from the
+    reference); LS+D's stays at 5.6e-7 and DREM's goes 3.1e-7 -> 2.0e-7, 4-10 % faster."""
     n, nz, ne = dims.n, dims.nz, dims.ne
     gd = dims.fs != 0
     na = n + nz + ne
@@ -178,6 +185,7 @@ def _trial_step(model, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, fw, k
     nfev = 0
     n_pass = 0
     redone = False
+    eb_first = 0.0
     while True:
         n_pass += 1
         k, ok = ros_pass(ka[K_ROS_PASS], (rf[R_ROS_PASS], t, h, src, npts))
@@ -192,7 +200,13 @@ def _trial_step(model, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, fw, k
             hist.hist_v[2, i] = sig_end[i]
         model(4, 0.0, a1, P, F1, W, hist.hist_d[2])
         hist.hist_t[2] = t + h
+        if n_pass == 2 and not opts.refresh_first_stage:
+            # the signals' interpolant (the outputs' y, Omega) on the redone pass's end
+            _hermite_newton(hist.hist_t, t, hist.hist_v, hist.hist_d, 2 - n_hist, n_hist + 1, hist.hz, hist.hcoef,
+                            hist.hQ)
+            return max(errn, eb_first), nfev, redone
         eb = _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, fw.col, ka, rf)
+        eb_first = eb
         errn = max(errn, eb)
         if eb >= 1e300:
             return errn, nfev, redone

@@ -63,6 +63,7 @@ class Opts(NamedTuple):
     autonomous: bool    # the model does not depend on t
     n_pred_max: int     # points of the first-stage predictor
     check_start: bool = False   # stop with status _START_NONFINITE when a signal at t = 0 is non-finite
+    refresh_first_stage: bool = True   # a redone smooth pass integrates the first stage again (driver._trial_step)
 
 
 class Tableau(NamedTuple):
