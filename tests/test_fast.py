@@ -91,6 +91,35 @@ def test_both_schemes_report_the_estimate_and_its_delta(references, estimator):
     assert field.n1 == est.n_states - 2 and field.first_step is not None
 
 
+def test_a_redone_pass_keeps_an_own_first_stage_and_integrates_gd_again(monkeypatch, references):
+    """``Opts.refresh_first_stage``: G+D (gain gamma_g) integrates its first stage again on a redone pass's
+    signals, LS+D and DREM keep theirs; kept or integrated again, LS+D stays within 1e-6 of the reference and
+    the two runs within 1e-7 of each other."""
+    from powerbalance.compiled import api
+
+    seen = []
+    run = api._run
+
+    def spy(loop, x0, args, refresh=None):
+        opts = args[5]
+        seen.append(opts.refresh_first_stage)
+        if refresh is not None:
+            args = args[:5] + (opts._replace(refresh_first_stage=refresh),) + args[6:]
+        return run(loop, x0, args)
+
+    monkeypatch.setattr(api, "_run", spy)
+    kept = circuit.simulate("lsd", engine="fast", stall=None)
+    circuit.simulate("gd", engine="fast", t_final=1.0, stall=None)
+    assert seen == [False, True]
+    monkeypatch.setattr(api, "_run", lambda loop, x0, args: spy(loop, x0, args, refresh=True))
+    again = circuit.simulate("lsd", engine="fast", stall=None)
+    ref = references("circuit", "lsd")
+    assert kept.settings["n_corrected"] > 0
+    for res in (kept, again):
+        assert res.status == 0 and np.abs(res.theta_hat - ref.theta_hat).max() < 1e-6
+    assert np.abs(kept.theta_hat - again.theta_hat).max() < 1e-7
+
+
 def test_scheme_argument_is_checked():
     reg, est, ctrl, _, _ = circuit.EXAMPLE.build("gd")
     kw = dict(theta=circuit.THETA, x0=np.zeros(2), t_final=0.1, sources=circuit.EXAMPLE.sources)
@@ -382,6 +411,56 @@ def test_radau_first_stage_keeps_the_gd_identity():
         col.b[:] = col.Bst[2]
     tg, Phi = col.b[:p], col.b[p:].reshape(p, p)
     np.testing.assert_allclose(tg - Phi @ tg0, (np.eye(p) - Phi) @ G, atol=1e-10)
+
+
+@pytest.mark.parametrize("tol, refined", [(1e30, False), (1e-30, True)])
+def test_radau5_error_is_refined_only_where_it_would_reject(tol, refined):
+    """The first-stage error estimate (Hairer & Wanner IV.8) against numpy: the first sweep
+    ``e1 = (U1/h - J)^-1 (f(w) + sum DD_i (B_i - w) / h)`` where it passes the tolerance, the refined
+    ``e2 = (U1/h - J)^-1 (f(w + e1) + ...)`` where it would reject the step."""
+    from powerbalance.compiled import layout
+    from powerbalance.compiled.first_stage import _radau_first_stage
+    from powerbalance.compiled.tableaus import _RADAU_A, _RADAU_DD, _RADAU_U1
+
+    @njit
+    def radau_step(h, gamma_g, RA, DD, U1, atol, rtol, col, rw):
+        return _radau_first_stage(h, gamma_g, 0.0, RA, DD, U1, atol, rtol, col, rw)
+
+    rng = np.random.default_rng(3)
+    p, m, h, g = 3, 1, 0.05, 100.0
+    dims = layout.Dims(n=2, nz=2, ne=2, nb=p + p * p, p=p, q=2, m=1, my=m, q_used=2, nch=1, r=2, max_steps=1,
+                       o_u=0, o_thu=1, o_Y=3, o_Om=4, o_v=7, nv=1, o_est=0, o_A=0, fs=1, o_out=0)
+    opts = layout.Opts(gam=0.2, rtol=1e-7, atol=1e-9, h_first=1e-5, h_max=1.0, h_min=1e-12, dt_fixed=0.0,
+                       corr_tol=0.3, U1=_RADAU_U1, expo=0.2, autonomous=True, n_pred_max=4)
+    tab = layout.Tableau(*(np.zeros((6, 6)) if k in ("a", "C", "H") else np.zeros(6) for k in layout.Tableau._fields))
+    b0 = np.concatenate([rng.standard_normal(p), 0.1 * rng.standard_normal(p * p)])
+    _, fw = layout.work_arrays(np.zeros(6), b0, np.zeros(40), dims, opts, tab, np.zeros(1, dtype=np.int64))
+    col = fw.col
+    col.b[:] = b0
+    Om = rng.standard_normal((3, p, m))
+    Y = rng.standard_normal((3, m))
+    col.Om_nodes[:], col.Y_nodes[:] = Om, Y
+    col.Om0[:], col.Y0[:] = 0.5 * Om[0], Y[0]
+    assert radau_step(h, g, _RADAU_A, _RADAU_DD, _RADAU_U1, tol, tol, col, fw.rw)
+
+    def cols(b):     # (theta_g, Phi) as p x (p + 1) columns
+        return np.column_stack([b[:p], b[p:].reshape(p, p)])
+
+    W, B = cols(b0), [cols(col.Bst[i]) for i in range(3)]
+    Om0, Y0 = col.Om0, col.Y0
+    forcing = np.zeros((m, p + 1))
+    forcing[:, 0] = Y0
+
+    def f(w):        # b' = -g Om0 (Om0^T w - c Y0) at the start, column by column
+        return g * Om0 @ (forcing - Om0.T @ w)
+
+    base = sum(_RADAU_DD[i] * (B[i] - W) for i in range(3)) / h
+    M = _RADAU_U1 / h * np.eye(p) + g * Om0 @ Om0.T
+    e1 = np.linalg.solve(M, f(W) + base)
+    e2 = np.linalg.solve(M, f(W + e1) + base)
+    expected = e2 if refined else e1
+    assert not np.allclose(e1, e2, rtol=1e-6, atol=0.0)       # the refinement changes this stiff step's estimate
+    np.testing.assert_allclose(cols(col.err_b), expected, rtol=1e-9, atol=1e-14)
 
 
 def test_hermite_interpolation_reproduces_quintics():
