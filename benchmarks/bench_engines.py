@@ -157,12 +157,20 @@ def timed(fn):
 
 
 def summary(samples) -> dict:
+    """Medians of ``(wall, cpu, load[, position])`` samples; with positions (the call's index in its round's group
+    of calls), also the median of the first calls (right after another contender: cold caches) and of the
+    repeats."""
     w = [s[0] for s in samples]
     c = [s[1] for s in samples]
     ld = [s[2] for s in samples]
-    return {"wall_median_s": float(np.median(w)), "wall_min_s": float(np.min(w)), "wall_max_s": float(np.max(w)),
-            "cpu_median_s": float(np.median(c)), "n": len(w), "load_median": float(np.median(ld)),
-            "load_max": float(np.max(ld))}
+    out = {"wall_median_s": float(np.median(w)), "wall_min_s": float(np.min(w)), "wall_max_s": float(np.max(w)),
+           "cpu_median_s": float(np.median(c)), "n": len(w), "load_median": float(np.median(ld)),
+           "load_max": float(np.max(ld))}
+    first = [s[0] for s in samples if len(s) > 3 and s[3] == 0]
+    repeats = [s[0] for s in samples if len(s) > 3 and s[3] > 0]
+    if first and repeats:
+        out.update(wall_median_first_s=float(np.median(first)), wall_median_repeat_s=float(np.median(repeats)))
+    return out
 
 
 def atomic_write(path, text):
@@ -329,11 +337,11 @@ def bench_estimator(kind, args) -> dict:
         turn = rnd % len(names)
         for name in names[turn:] + names[:turn]:
             fn = contenders[name]
-            for _ in range(inner[name]):
+            for position in range(inner[name]):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
                     out, w, c, l0 = timed(fn)
-                samples[name].append((w, c, l0))
+                samples[name].append((w, c, l0, position))
                 outs[name] = out
     warm = {k: summary(v) for k, v in samples.items()}
     sol, x, th = outs["plain"]
@@ -355,7 +363,9 @@ def bench_estimator(kind, args) -> dict:
     res["warm"] = warm
     for k, v in warm.items():
         print(f"warm {k:10s} {v['wall_median_s'] * 1e3:9.2f} ms (x{v['speedup_vs_plain']:.0f} vs plain) "
-              f"theta {v['accuracy']['theta_max_abs']:.1e} load {v['load_median']:.2f}", flush=True)
+              f"theta {v['accuracy']['theta_max_abs']:.1e} load {v['load_median']:.2f}"
+              + (f" first {v['wall_median_first_s'] * 1e3:.2f} ms, repeats {v['wall_median_repeat_s'] * 1e3:.2f} ms"
+                 if "wall_median_first_s" in v else ""), flush=True)
 
     # cold
     if not args.no_cold:
@@ -503,7 +513,8 @@ def table(res) -> str:
              f"load average at start {res['load_start']:.2f}, at end {res['load_end']:.2f}. Warm: median of "
              f"interleaved repeats ({res['repeat']} rounds); ratios are of medians from the same run. Accuracy "
              "against LSODA at rtol = atol = 1e-12: theta_hat(20) relative error, theta_hat and x max abs error "
-             "over the 2001-point grid.", ""]
+             "over the 2001-point grid. 'first / repeats': medians of a round's first call of the contender (right "
+             "after another contender's, on cold caches) and of its next calls.", ""]
     for kind, r in res["estimators"].items():
         lines += [f"## {kind}", ""]
         if "error" in r:
@@ -514,9 +525,9 @@ def table(res) -> str:
                      f"Accuracy target for the CasADi tolerance choice: theta_hat within "
                      f"{r['target']['theta_max_abs']:.1e} ({r['target']['why']}). " + _cvodes_ref_note(r["reference"]))
         lines.append("")
-        lines.append("| engine | settings | warm median | min | x plain | load (median) | theta(20) rel err | "
-                     "theta max err | x max err | cold (fresh process) |")
-        lines.append("|---|---|---|---|---|---|---|---|---|---|")
+        lines.append("| engine | settings | warm median | first / repeats | min | x plain | load (median) | "
+                     "theta(20) rel err | theta max err | x max err | cold (fresh process) |")
+        lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
         cold = r.get("cold", {})
         for name, w in r["warm"].items():
             if name == "plain":
@@ -541,11 +552,13 @@ def table(res) -> str:
                                for k, v in cold.items() if k.startswith("casadi-cg")) or "-"
             else:
                 cs = fmt_ms(c.get("process_s")) if c else "-"
-            lines.append(f"| {name} | {st} | {fmt_ms(w['wall_median_s'])} | {fmt_ms(w['wall_min_s'])} | "
+            fr = (f"{fmt_ms(w['wall_median_first_s'])} / {fmt_ms(w['wall_median_repeat_s'])}"
+                  if "wall_median_first_s" in w else "-")
+            lines.append(f"| {name} | {st} | {fmt_ms(w['wall_median_s'])} | {fr} | {fmt_ms(w['wall_min_s'])} | "
                          f"{_ratio(w['speedup_vs_plain'])} | {w['load_median']:.2f} | {a['theta_final_rel']:.1e} | "
                          f"{a['theta_max_abs']:.1e} | {a['x_max_abs']:.1e} | {cs} |")
         if not fast.get("supported"):
-            lines.append(f"| fast | not supported: {fast.get('error', fast.get('note'))} | | | | | | | | |")
+            lines.append(f"| fast | not supported: {fast.get('error', fast.get('note'))} | | | | | | | | | |")
         b = r["batch"]
         if "n_runs" not in b:
             lines += ["", f"Batch: {b.get('note', 'not run')}", ""]
