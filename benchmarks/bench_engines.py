@@ -489,7 +489,9 @@ def bench_batch(kind, n, rtol, atol, fast_ok) -> dict:
 # table
 # ----------------------------------------------------------------------------------------------
 def fmt_ms(s):
-    return "-" if s is None else (f"{s * 1e3:.1f} ms" if s < 10 else f"{s:.1f} s")
+    if s is None:
+        return "-"
+    return f"{s * 1e3:.2f} ms" if s < 0.01 else (f"{s * 1e3:.1f} ms" if s < 10 else f"{s:.1f} s")
 
 
 def _ratio(r) -> str:
@@ -534,10 +536,10 @@ def table(res) -> str:
                 st = f"LSODA rtol=1e-9 atol={w['atol']:.0e}, nfev {w['nfev']}"
                 c = cold.get("plain", {})
             elif name == "scipy":
-                st = f"{w['engine']} rtol={w['rtol']:.0e} atol={w['atol']:.0e}, nfev {w['nfev']}"
+                st = f"{w['engine']} rtol={w['rtol']:.2g} atol={w['atol']:.2g}, nfev {w['nfev']}"
                 c = cold.get("scipy", {})
             elif name == "fast":
-                st = f"{w['method']}, rtol={w['rtol']:.0e} atol={w['atol']:.0e}, nfev {w['nfev']}"
+                st = f"{w['method']}, rtol={w['rtol']:.2g} atol={w['atol']:.2g}, nfev {w['nfev']}"
                 c = None
             else:
                 st = (f"CVODES BDF rtol={w['rtol']:.0e} atol={w['atol']:.0e}, {w.get('nsteps')} steps, "
