@@ -175,7 +175,7 @@ def _trial_step(model, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, fw, k
     without (LS+D, DREM: integrals and filters of the signals, rate ~1) the first pass's is kept, the end of
     the redone pass already being its end, and only the signals' interpolant is rebuilt. Measured on the
     circuit (BENCHMARKS.md): G+D kept would move ``theta_hat`` by up to 1.6e-7 (4.5e-7 -> 6.0e-7 from the
-    reference); LS+D's stays at 5.6e-7 and DREM's goes 3.1e-7 -> 2.0e-7, 4-10 % faster."""
+    reference); LS+D's stays at 5.6e-7 and DREM's goes 3.1e-7 -> 2.0e-7, 5-6 % faster."""
     n, nz, ne = dims.n, dims.nz, dims.ne
     gd = dims.fs != 0
     na = n + nz + ne

@@ -195,7 +195,7 @@ def _radau_collocation(hw0, hw1, hw2, RA, col, rw):
 def _radau5_error(h, g0, DD, U1, atol, rtol, col, rw):
     """RADAU5's error estimate of :func:`_radau_first_stage` into ``col.err_b`` (``g0`` the gain at the start).
 
-    Hairer & Wanner (Solving ODEs II, IV.8, eq. (8.19)-(8.20)):
+    Hairer & Wanner (Solving ODEs II, Sect. IV.8, RADAU5's error estimation):
     ``e = (U1/h I - J)^-1 (f(t0, w [+ e]) + sum_i DD_i (B_i - w) / h)``, ``J = -g0 Om0 Om0^T``,
     the inverse by Sherman-Morrison-Woodbury through the m x m matrix ``Wm = I + (g0 h / U1) Om0^T Om0``
     (its inverse in ``rw.Wmi``, :func:`_radau_matrices`). As in RADAU5, the refinement at ``w + e`` (a second
