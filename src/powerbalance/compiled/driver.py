@@ -105,7 +105,8 @@ def _end_of_step(W, dims, ends):
 
 @_inline
 def _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, col, ka, rf):
-    """Radau IIA step of the first stage with ``(Y, Omega)`` interpolated (Hermite) from the signal history.
+    """Radau IIA step of the first stage with ``(Y, Omega)`` interpolated from the signal history (the Hermite
+    interpolant ``hist.hz``, ``hist.hcoef`` that :func:`_trial_step` builds).
 
     Inlined into the loop (IR level): as a compiled function of its own, the ~55 arrays it receives were copied
     into its arguments at every trial step (measured ~0.55 us a call, 0.28 ms of a 2.9 ms LS+D run on the
@@ -126,8 +127,6 @@ def _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, col
     Om_nodes, Y_nodes, hist_v, sgbuf = col.Om_nodes, col.Y_nodes, hist.hist_v, hist.sgbuf
     RC = tab.radau_c
     nb = b.shape[0]
-    k0 = 2 - n_hist
-    _hermite_newton(hist.hist_t, t, hist_v, hist.hist_d, k0, n_hist + 1, hist.hz, hist.hcoef, hist.hQ)
     mm = 2 * (n_hist + 1)
     for node in range(2):
         _newton_eval(hist.hz, hist.hcoef, mm, RC[node] * h, sgbuf)
@@ -200,10 +199,10 @@ def _trial_step(model, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, fw, k
             hist.hist_v[2, i] = sig_end[i]
         model(4, 0.0, a1, P, F1, W, hist.hist_d[2])
         hist.hist_t[2] = t + h
+        # the signals' interpolant over the history and this pass's end (the first stage's node data, the outputs)
+        _hermite_newton(hist.hist_t, t, hist.hist_v, hist.hist_d, 2 - n_hist, n_hist + 1, hist.hz, hist.hcoef,
+                        hist.hQ)
         if n_pass == 2 and not opts.refresh_first_stage:
-            # the signals' interpolant (the outputs' y, Omega) on the redone pass's end
-            _hermite_newton(hist.hist_t, t, hist.hist_v, hist.hist_d, 2 - n_hist, n_hist + 1, hist.hz, hist.hcoef,
-                            hist.hQ)
             return max(errn, eb_first), nfev, redone
         eb = _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, fw.col, ka, rf)
         eb_first = eb

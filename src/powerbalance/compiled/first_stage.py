@@ -5,6 +5,7 @@ from __future__ import annotations
 from ..linalg import det_adj_lu_into, det_adj_small_into
 from .jit import _entry, _inline, _unpin
 from .kernels import _lu_factor_at, _lu_inverse_at
+from .rosenbrock import _err_norm
 
 
 @_entry
@@ -200,7 +201,8 @@ def _radau5_error(h, g0, DD, U1, atol, rtol, col, rw):
     the inverse by Sherman-Morrison-Woodbury through the m x m matrix ``Wm = I + (g0 h / U1) Om0^T Om0``
     (its inverse in ``rw.Wmi``, :func:`_radau_matrices`). As in RADAU5, the refinement at ``w + e`` (a second
     sweep, which damps the estimate's stiff components) is made only when the first estimate's RMS norm at
-    ``atol + rtol max(|w|, |B_3|)`` is >= 1, i.e. where the step would otherwise be rejected (measured on the
+    ``atol + rtol max(|w|, |B_3|)`` (:func:`.rosenbrock._err_norm`, as the driver takes it) is > 1, i.e. where the
+    step would otherwise be rejected (measured on the
     circuit's G+D run: 2-3 % of the warm run, the same accuracy).
     """
     Wc, Rv, Bc, Wmi, E = rw.Wc, rw.Rv, rw.Bc, rw.Wmi, rw.E
@@ -253,25 +255,12 @@ def _radau5_error(h, g0, DD, U1, atol, rtol, col, rw):
                 for k in range(m):
                     acc -= g0 * Om0[i, k] * Cw[k, c]
                 E[i, c] = acc / al_
-        if sweep == 0 and _rms_below_one(E, col.b, col.Bst[2], p, ncol, atol, rtol):
-            break
-    for i in range(p):
-        err[i] = E[i, 0]
-        for c in range(1, ncol):
-            err[p + i * p + (c - 1)] = E[i, c]
-
-
-@_inline
-def _rms_below_one(E, b, b1, p, ncol, atol, rtol):
-    """Whether the RMS of the estimate ``E`` (p, p + 1: columns theta_g, Phi) at ``atol + rtol max(|b|, |b1|)``
-    on the flat layout ``b = (theta_g, Phi)`` is below 1 (the driver's norm of ``col.err_b``)."""
-    acc = 0.0
-    for i in range(p):
-        for c in range(ncol):
-            k = i if c == 0 else p + i * p + (c - 1)
-            sc = atol + rtol * max(abs(b[k]), abs(b1[k]))
-            acc += (E[i, c] / sc) ** 2
-    return acc < p * ncol
+        for i in range(p):
+            err[i] = E[i, 0]
+            for c in range(1, ncol):
+                err[p + i * p + (c - 1)] = E[i, c]
+        if sweep == 0 and _err_norm(err, col.b, col.Bst[2], atol, rtol, 0, err.shape[0]) <= 1.0:
+            break      # the step passes on the first estimate: the driver's norm of the same err_b
 
 
 @_entry
