@@ -413,6 +413,56 @@ def test_radau_first_stage_keeps_the_gd_identity():
     np.testing.assert_allclose(tg - Phi @ tg0, (np.eye(p) - Phi) @ G, atol=1e-10)
 
 
+@pytest.mark.parametrize("p", [1, 2, 3, 5])
+def test_rank_one_radau_step_equals_the_general_collocation(p):
+    """One output (``m = 1``, every PBEP) takes its own arithmetic (``_radau_rank_one``): its stage values and
+    error estimate equal those of the general ``3m x 3m`` collocation (LU, inverse, Woodbury), on stiff and
+    mild steps, G+D and normalised G+D, both branches of the refinement."""
+    from powerbalance.compiled import layout
+    from powerbalance.compiled.first_stage import (_node_gain, _radau5_error, _radau_collocation, _radau_matrices,
+                                                   _radau_rank_one)
+    from powerbalance.compiled.kernels import _lu_factor_at, _lu_inverse_at
+    from powerbalance.compiled.tableaus import _RADAU_A, _RADAU_DD, _RADAU_U1
+
+    @njit
+    def both(h, gamma_g, mu, RA, DD, U1, atol, rtol, col, rw):
+        hw0 = _node_gain(h, gamma_g, mu, col.Om_nodes[0])
+        hw1 = _node_gain(h, gamma_g, mu, col.Om_nodes[1])
+        hw2 = _node_gain(h, gamma_g, mu, col.Om_nodes[2])
+        g0 = _node_gain(1.0, gamma_g, mu, col.Om0)
+        ok = _radau_rank_one(hw0, hw1, hw2, h, g0, RA, DD, U1, atol, rtol, col, rw)
+        one = np.concatenate((col.Bst.ravel(), col.err_b))
+        _radau_matrices(hw0, hw1, hw2, RA, g0 / (U1 / h), col, rw)
+        ok2 = _lu_factor_at(rw.K, 0, 3, rw.pv) and _lu_factor_at(rw.Wm, 0, 1, rw.pw)
+        _lu_inverse_at(rw.K, 0, 3, rw.pv, rw.Ki, 0, rw.x)
+        _lu_inverse_at(rw.Wm, 0, 1, rw.pw, rw.Wmi, 0, rw.x)
+        _radau_collocation(hw0, hw1, hw2, RA, col, rw)
+        _radau5_error(h, g0, DD, U1, atol, rtol, col, rw)
+        return ok, ok2, one, np.concatenate((col.Bst.ravel(), col.err_b))
+
+    rng = np.random.default_rng(11 + p)
+    dims = layout.Dims(n=2, nz=2, ne=2, nb=p + p * p, p=p, q=2, m=1, my=1, q_used=2, nch=1, r=2, max_steps=1,
+                       o_u=0, o_thu=1, o_Y=3, o_Om=4, o_v=7, nv=1, o_est=0, o_A=0, fs=1, o_out=0)
+    opts = layout.Opts(gam=0.2, rtol=1e-7, atol=1e-9, h_first=1e-5, h_max=1.0, h_min=1e-12, dt_fixed=0.0,
+                       corr_tol=0.3, U1=_RADAU_U1, expo=0.2, autonomous=True, n_pred_max=4)
+    tab = layout.Tableau(*(np.zeros((6, 6)) if k in ("a", "C", "H") else np.zeros(6) for k in layout.Tableau._fields))
+    for h, scale, mu, tol in [(0.05, 1.0, 0.0, 1e30), (0.05, 1.0, 0.0, 1e-30), (1.0, 10.0, 0.0, 1e-7),
+                              (0.3, 3.0, 0.5, 1e-9), (1e-4, 0.1, 0.0, 1e-30), (0.2, 1.0, 2.0, 1e30)]:
+        b0 = np.concatenate([rng.standard_normal(p), 0.3 * rng.standard_normal(p * p)])
+        _, fw = layout.work_arrays(np.zeros(6), b0, np.zeros(40), dims, opts, tab, np.zeros(1, dtype=np.int64))
+        col = fw.col
+        col.b[:] = b0
+        Om = rng.standard_normal((3, p, 1)) * scale
+        col.Om_nodes[:], col.Y_nodes[:] = Om, rng.standard_normal((3, 1))
+        col.Om0[:], col.Y0[:] = 0.7 * Om[0], rng.standard_normal(1)
+        ok, ok2, one, general = both(h, 100.0, mu, _RADAU_A, _RADAU_DD, _RADAU_U1, tol, tol, col, fw.rw)
+        assert ok and ok2
+        nB = 3 * (p + p * p)          # stage values, then the error estimate (a difference of them: their rounding)
+        scale_B = np.abs(general[:nB]).max()
+        np.testing.assert_allclose(one[:nB], general[:nB], rtol=1e-11, atol=1e-13 * scale_B)
+        np.testing.assert_allclose(one[nB:], general[nB:], rtol=1e-9, atol=1e-11 * scale_B)
+
+
 @pytest.mark.parametrize("tol, refined", [(1e30, False), (1e-30, True)])
 def test_radau5_error_is_refined_only_where_it_would_reject(tol, refined):
     """The first-stage error estimate (Hairer & Wanner IV.8) against numpy: the first sweep

@@ -61,6 +61,8 @@ def _radau_first_stage(h, gamma_g, mu, RA, DD, U1, atol, rtol, col, rw):
     ``col.err_b`` (nb,) with the RADAU5 error estimate (:func:`_radau5_error`, refined only where it
     would reject the step at ``atol``, ``rtol``); returns False if a matrix is singular; ``rw`` is its scratch.
 
+    One output (``m = 1``: a power balance's scalar ``Y``, every PBEP) takes :func:`_radau_rank_one`.
+
     Inlined into its entry :func:`_radau_first_stage_at` at numba IR level (its unit test calls it with plain
     arguments): compiled on its own and linked there, LLVM optimised and emitted its code in both libraries
     (measured, alone with an empty cache: 6.3 -> 5.4-5.7 s, LLVM 3.8 -> 2.4 s).
@@ -70,8 +72,10 @@ def _radau_first_stage(h, gamma_g, mu, RA, DD, U1, atol, rtol, col, rw):
     hw1 = _node_gain(h, gamma_g, mu, Om_nodes[1])
     hw2 = _node_gain(h, gamma_g, mu, Om_nodes[2])
     g0 = _node_gain(1.0, gamma_g, mu, Om0)
-    _radau_matrices(hw0, hw1, hw2, RA, g0 / (U1 / h), col, rw)
     m = Om0.shape[1]
+    if m == 1:
+        return _radau_rank_one(hw0, hw1, hw2, h, g0, RA, DD, U1, atol, rtol, col, rw)
+    _radau_matrices(hw0, hw1, hw2, RA, g0 / (U1 / h), col, rw)
     # both matrices through one call site of the factorisation and the inverse (inlined at numba IR level: a
     # second site compiles their code again)
     for i in range(2):
@@ -86,6 +90,131 @@ def _radau_first_stage(h, gamma_g, mu, RA, DD, U1, atol, rtol, col, rw):
     _radau5_error(h, g0, DD, U1, atol, rtol, col, rw)
     return True
 
+
+
+@_inline
+def _radau_rank_one(hw0, hw1, hw2, h, g0, RA, DD, U1, atol, rtol, col, rw):
+    """:func:`_radau_first_stage` for one output (``m = 1``): the same collocation and RADAU5 error estimate,
+    written for ``Omega_j`` a vector ``o_j`` (p,) at each node.
+
+    ``K[k, j] = delta_kj + hw_j a_kj o_k.o_j`` (3 x 3) is inverted by its cofactors; each column ``w`` of
+    ``b = (theta_g, Phi)`` then takes one pass: ``s = K^-1 r``, ``r_k = o_k.w (+ sum_j hw_j a_kj o_k.o_j Y_j
+    for theta_g)``, the stage values ``B_i = w + sum_j hw_j a_ij o_j (c Y_j - s_j)`` and the first sweep of
+    ``e = (U1/h - J)^-1 (f(w [+ e]) + sum_i DD_i (B_i - w) / h)``, ``J = -g0 o_0 o_0^T``, through the scalar
+    ``Wm = 1 + (g0 h / U1) o_0.o_0`` (Sherman-Morrison). The second sweep is made only where the first
+    estimate's norm would reject the step, as in :func:`_radau5_error`. ``rw.base`` and ``rw.E`` keep the
+    first sweep's terms by column. Returns False if ``K`` is singular.
+
+    Measured alone (p = 3, m = 1): 0.99 -> 0.43 us a step against the general path (its 3 x 3 LU and inverse,
+    the 1 x 1 Woodbury matrix, a pass per piece), the same values to rounding; the circuit's warm G+D run
+    1.32 -> 1.04 ms with the same steps, rejections, corrections and estimates.
+    """
+    Om, Yn, Om0, Y0, b, B, err = col.Om_nodes, col.Y_nodes, col.Om0, col.Y0, col.b, col.Bst, col.err_b
+    base, E = rw.base, rw.E
+    p = Om0.shape[0]
+    s00 = 0.0
+    s01 = 0.0
+    s02 = 0.0
+    s11 = 0.0
+    s12 = 0.0
+    s22 = 0.0
+    zz = 0.0
+    for i in range(p):
+        o0 = Om[0, i, 0]
+        o1 = Om[1, i, 0]
+        o2 = Om[2, i, 0]
+        s00 += o0 * o0
+        s01 += o0 * o1
+        s02 += o0 * o2
+        s11 += o1 * o1
+        s12 += o1 * o2
+        s22 += o2 * o2
+        zz += Om0[i, 0] * Om0[i, 0]
+    a00, a01, a02 = hw0 * RA[0, 0], hw1 * RA[0, 1], hw2 * RA[0, 2]
+    a10, a11, a12 = hw0 * RA[1, 0], hw1 * RA[1, 1], hw2 * RA[1, 2]
+    a20, a21, a22 = hw0 * RA[2, 0], hw1 * RA[2, 1], hw2 * RA[2, 2]
+    g00, g01, g02 = a00 * s00, a01 * s01, a02 * s02
+    g10, g11, g12 = a10 * s01, a11 * s11, a12 * s12
+    g20, g21, g22 = a20 * s02, a21 * s12, a22 * s22
+    c00, c11, c22 = 1.0 + g00, 1.0 + g11, 1.0 + g22
+    k00 = c11 * c22 - g12 * g21
+    k01 = g02 * g21 - g01 * c22
+    k02 = g01 * g12 - g02 * c11
+    k10 = g12 * g20 - g10 * c22
+    k11 = c00 * c22 - g02 * g20
+    k12 = g02 * g10 - c00 * g12
+    k20 = g10 * g21 - c11 * g20
+    k21 = g01 * g20 - c00 * g21
+    k22 = c00 * c11 - g01 * g10
+    det = c00 * k00 + g01 * k10 + g02 * k20
+    if det == 0.0:
+        return False
+    yn0, yn1, yn2 = Yn[0, 0], Yn[1, 0], Yn[2, 0]
+    f0 = g00 * yn0 + g01 * yn1 + g02 * yn2       # theta_g's forcing of r
+    f1 = g10 * yn0 + g11 * yn1 + g12 * yn2
+    f2 = g20 * yn0 + g21 * yn1 + g22 * yn2
+    al = U1 / h
+    wmi = 1.0 / (1.0 + g0 / al * zz)
+    d0, d1, d2 = DD[0] / h, DD[1] / h, DD[2] / h
+    for c in range(p + 1):
+        r0 = 0.0
+        r1 = 0.0
+        r2 = 0.0
+        for i in range(p):
+            w = b[i] if c == 0 else b[p + i * p + c - 1]
+            r0 += Om[0, i, 0] * w
+            r1 += Om[1, i, 0] * w
+            r2 += Om[2, i, 0] * w
+        v0 = 0.0
+        v1 = 0.0
+        v2 = 0.0
+        if c == 0:
+            r0 += f0
+            r1 += f1
+            r2 += f2
+            v0, v1, v2 = yn0, yn1, yn2
+        v0 -= (k00 * r0 + k01 * r1 + k02 * r2) / det
+        v1 -= (k10 * r0 + k11 * r1 + k12 * r2) / det
+        v2 -= (k20 * r0 + k21 * r1 + k22 * r2) / det
+        yc = Y0[0] if c == 0 else 0.0
+        ow = 0.0
+        for i in range(p):
+            j = i if c == 0 else p + i * p + c - 1
+            w = b[j]
+            u0, u1, u2 = Om[0, i, 0] * v0, Om[1, i, 0] * v1, Om[2, i, 0] * v2
+            B0 = w + a00 * u0 + a01 * u1 + a02 * u2
+            B1 = w + a10 * u0 + a11 * u1 + a12 * u2
+            B2 = w + a20 * u0 + a21 * u1 + a22 * u2
+            B[0, j] = B0
+            B[1, j] = B1
+            B[2, j] = B2
+            base[i, c] = d0 * (B0 - w) + d1 * (B1 - w) + d2 * (B2 - w)
+            ow += Om0[i, 0] * w
+        _rank_one_sweep(g0, al, wmi, g0 * (yc - ow), b, c, base, E, err, Om0)
+    if _err_norm(err, b, B[2], atol, rtol, 0, err.shape[0]) > 1.0:
+        for c in range(p + 1):      # the refinement at w + e, where the step would otherwise be rejected
+            ow = 0.0
+            for i in range(p):
+                j = i if c == 0 else p + i * p + c - 1
+                ow += Om0[i, 0] * (b[j] + E[i, c])
+            _rank_one_sweep(g0, al, wmi, g0 * ((Y0[0] if c == 0 else 0.0) - ow), b, c, base, E, err, Om0)
+    return True
+
+
+@_inline
+def _rank_one_sweep(g0, al, wmi, fw, b, c, base, E, err, Om0):
+    """One sweep of :func:`_radau_rank_one`'s error estimate for column ``c``, ``fw = g0 (c Y0 - o_0.(w [+ e]))``
+    the field's scalar factor at the start: ``T = base + o_0 fw``, ``e = (T - g0 o_0 wmi o_0.T / al) / al``."""
+    p = Om0.shape[0]
+    ot = 0.0
+    for i in range(p):
+        ot += Om0[i, 0] * (base[i, c] + Om0[i, 0] * fw)
+    q = g0 * wmi * ot / al
+    for i in range(p):
+        o = Om0[i, 0]
+        e = (base[i, c] + o * fw - o * q) / al
+        E[i, c] = e
+        err[i if c == 0 else p + i * p + c - 1] = e
 
 _unpin_radau = _unpin("_radau_first_stage")
 _unpin_own = _unpin("_own_first_stage")
