@@ -161,6 +161,22 @@ def _newton_eval(z, coef, mm, tau, out):
 
 
 @_inline
+def _newton_divided(ts, vals, k, z, coef):
+    """Newton form of the polynomial through ``(ts[i], vals[i])``, ``i < k`` (rows of ``vals``): nodes ``z[:k]``
+    and divided differences ``coef[:k]``, evaluated by :func:`_newton_eval` at ``k`` multiply-adds a value."""
+    nv = vals.shape[1]
+    for i in range(k):
+        z[i] = ts[i]
+        for c in range(nv):
+            coef[i, c] = vals[i, c]
+    for j in range(1, k):
+        for i in range(k - 1, j - 1, -1):
+            inv = 1.0 / (z[i] - z[i - j])
+            for c in range(nv):
+                coef[i, c] = (coef[i, c] - coef[i - 1, c]) * inv
+
+
+@_inline
 def _lagrange(ts, vals, tau, out):
     """Value at ``tau`` of the polynomial through ``(ts[i], vals[i])`` (rows of ``vals``)."""
     k = ts.shape[0]

@@ -159,6 +159,8 @@ class Coupling(NamedTuple):
     pdc_all: np.ndarray
     cts: np.ndarray         # this step's collocation polynomial: times, (Delta, calY)
     cdc: np.ndarray
+    pz: np.ndarray          # the polynomial a Rosenbrock pass reads, in Newton form: nodes, divided differences
+    pcoef: np.ndarray
 
 
 class History(NamedTuple):
@@ -255,7 +257,7 @@ def work_arrays(y0, b0, P, dims: Dims, opts: Opts, tab: Tableau, ch_src) -> tupl
                   Kd=e((max(tab.H.shape[0], 1), na))))
     first = FirstStage(
         cpl=Coupling(bd=z(1 + p), bd_s=z(1 + p), bd_t=z(1 + p), pts_all=z(npm + 3), pdc_all=z((npm + 3, 1 + p)),
-                     cts=z(4), cdc=z((4, 1 + p))),
+                     cts=z(4), cdc=z((4, 1 + p)), pz=z(max(npm + 3, 4)), pcoef=z((max(npm + 3, 4), 1 + p))),
         hist=History(hist_t=z(3), hist_v=z((3, nsg)), hist_d=z((3, nsg)), hz=e(6), hcoef=e((6, nsg)), hQ=e(6),
                      sgbuf=e(nsg)),
         col=Collocation(b=b0.copy(), theta_g0=theta_g0, mwork=e((2 * p + 2, p)), cvals=z((4, nb1)), Om0=z((p, my)),

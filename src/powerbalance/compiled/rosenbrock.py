@@ -5,20 +5,33 @@ from __future__ import annotations
 import numpy as np
 
 from .jit import _entry, _inline, _unpin
-from .kernels import _all_finite, _lagrange, _lu_factor_at, _lu_inverse_at, _lu_solve_at
+from .kernels import _all_finite, _lu_factor_at, _lu_inverse_at, _lu_solve_at, _newton_divided, _newton_eval
 
 
 @_inline
-def _stage_bd(tau, src, npts, cpl, bd_out):
-    """``(Delta, calY)`` at ``tau``: interpolated from the current (src 2) or previous (src 1, its last ``npts``
-    nodes) first-stage collocation polynomial, or held (src 0)."""
+def _stage_poly(src, npts, cpl):
+    """The polynomial :func:`_stage_bd` evaluates, in Newton form (``cpl.pz``, ``cpl.pcoef``): the current (src 2)
+    or previous (src 1, its last ``npts`` nodes) first-stage collocation polynomial of ``(Delta, calY)``; returns
+    its number of nodes, 0 for ``(Delta, calY)`` held (src 0). Built once a pass, evaluated at each of its stages
+    by Horner's rule (measured against the Lagrange form at each stage: the circuit's warm LS+D run 0.958 ->
+    0.946 ms, A/B in fresh processes)."""
     if src == 0:
+        return 0
+    if src == 2:
+        _newton_divided(cpl.cts, cpl.cdc, 4, cpl.pz, cpl.pcoef)
+        return 4
+    _newton_divided(cpl.pts_all, cpl.pdc_all, npts, cpl.pz, cpl.pcoef)
+    return npts
+
+
+@_inline
+def _stage_bd(tau, k, cpl, bd_out):
+    """``(Delta, calY)`` at ``tau`` from the polynomial of :func:`_stage_poly` (``k`` nodes), held for ``k = 0``."""
+    if k == 0:
         for i in range(bd_out.shape[0]):
             bd_out[i] = cpl.bd[i]
-    elif src == 2:
-        _lagrange(cpl.cts, cpl.cdc, tau, bd_out)
     else:
-        _lagrange(cpl.pts_all[:npts], cpl.pdc_all[:npts], tau, bd_out)
+        _newton_eval(cpl.pz, cpl.pcoef, k, tau, bd_out)
 
 
 _unpin_iteration_matrix = _unpin("_iteration_matrix")
@@ -198,7 +211,7 @@ def _jacobian_at(ref, t, src, npts):
     dl = 1.4901161193847656e-08 * max(abs(t), 1e-3)
     bd_t = cpl.bd_t
     if gd:
-        _stage_bd(t + dl, src, npts, cpl, bd_t)
+        _stage_bd(t + dl, _stage_poly(src, npts, cpl), cpl, bd_t)
     else:
         for i in range(bd.shape[0]):
             bd_t[i] = bd[i]
@@ -248,6 +261,7 @@ def _ros_pass_at(ref, t, h, src, npts):
     bd_s = cpl.bd_s
     ns = tab.m.shape[0]
     nfev = 0
+    k_poly = _stage_poly(src, npts, cpl) if gd else 0
     for s in range(ns):
         ts_ = t + tab.c[s] * h
         if s == 0:   # (Delta, calY)(t) is the polynomials' common node value bd, so F0 is the stage field
@@ -256,7 +270,7 @@ def _ros_pass_at(ref, t, h, src, npts):
         else:
             _stage_argument(a, tab.a, s, U, Ys)
             if gd:
-                _stage_bd(ts_, src, npts, cpl, bd_s)
+                _stage_bd(ts_, k_poly, cpl, bd_s)
                 model(0, ts_, Ys, P, bd_s, W, Fs)
             else:
                 model(0, ts_, Ys, P, cpl.bd, W, Fs)
@@ -266,7 +280,7 @@ def _ros_pass_at(ref, t, h, src, npts):
     if not _all_finite(a1):
         return nfev, False
     if gd:
-        _stage_bd(t + h, src, npts, cpl, bd_s)
+        _stage_bd(t + h, k_poly, cpl, bd_s)
         model(0, t + h, a1, P, bd_s, W, F1)
     else:
         model(0, t + h, a1, P, cpl.bd, W, F1)
