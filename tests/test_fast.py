@@ -421,7 +421,7 @@ def test_rank_one_radau_step_equals_the_general_collocation(p):
     from powerbalance.compiled import layout
     from powerbalance.compiled.first_stage import (_node_gain, _radau5_error, _radau_collocation, _radau_matrices,
                                                    _radau_rank_one)
-    from powerbalance.compiled.kernels import _lu_factor_at, _lu_inverse_at
+    from powerbalance.compiled.kernels import _inverse_at
     from powerbalance.compiled.tableaus import _RADAU_A, _RADAU_DD, _RADAU_U1
 
     @njit
@@ -433,9 +433,7 @@ def test_rank_one_radau_step_equals_the_general_collocation(p):
         ok = _radau_rank_one(hw0, hw1, hw2, h, g0, RA, DD, U1, atol, rtol, col, rw)
         one = np.concatenate((col.Bst.ravel(), col.err_b))
         _radau_matrices(hw0, hw1, hw2, RA, g0 / (U1 / h), col, rw)
-        ok2 = _lu_factor_at(rw.K, 0, 3, rw.pv) and _lu_factor_at(rw.Wm, 0, 1, rw.pw)
-        _lu_inverse_at(rw.K, 0, 3, rw.pv, rw.Ki, 0, rw.x)
-        _lu_inverse_at(rw.Wm, 0, 1, rw.pw, rw.Wmi, 0, rw.x)
+        ok2 = _inverse_at(rw.K, 0, 3, rw.Ki, 0, rw.pv) and _inverse_at(rw.Wm, 0, 1, rw.Wmi, 0, rw.pw)
         _radau_collocation(hw0, hw1, hw2, RA, col, rw)
         _radau5_error(h, g0, DD, U1, atol, rtol, col, rw)
         return ok, ok2, one, np.concatenate((col.Bst.ravel(), col.err_b))
@@ -511,6 +509,36 @@ def test_radau5_error_is_refined_only_where_it_would_reject(tol, refined):
     expected = e2 if refined else e1
     assert not np.allclose(e1, e2, rtol=1e-6, atol=0.0)       # the refinement changes this stiff step's estimate
     np.testing.assert_allclose(cols(col.err_b), expected, rtol=1e-9, atol=1e-14)
+
+
+def test_gauss_jordan_inverse_against_numpy():
+    """``_inverse_at`` (Gauss-Jordan, partial pivoting) at an offset: numpy's inverse for 1-8 rows, a matrix whose
+    leading entries are zero (pivoting needed), an ill-conditioned one within its condition; False on a singular one."""
+    from powerbalance.compiled.kernels import _inverse_at
+
+    @njit
+    def inv(A, o):
+        n = A.shape[1]
+        S = np.zeros((o + 2 * n, n))
+        S[o:o + n] = A
+        piv = np.zeros(o + 2 * n, dtype=np.int64)
+        ok = _inverse_at(S, o, n, S, o + n, piv)
+        return ok, S[o + n:o + 2 * n].copy()
+
+    rng = np.random.default_rng(2)
+    cases = [rng.standard_normal((n, n)) + (n if n > 4 else 0) * np.eye(n) for n in range(1, 9)]
+    cases.append(np.array([[0.0, 2.0, 1.0], [0.0, 0.0, 3.0], [4.0, 1.0, 0.0]]))
+    U, _ = np.linalg.qr(rng.standard_normal((5, 5)))
+    cases.append(U @ np.diag([1.0, 1e-2, 1e-4, 1e-6, 1e-8]) @ U.T)
+    for A in cases:
+        for o in (0, 3):
+            ok, Ai = inv(A, o)
+            assert ok
+            ref = np.linalg.inv(A)
+            cond = np.linalg.cond(A)
+            assert np.abs(Ai - ref).max() <= 1e-13 * cond * np.abs(ref).max()
+    ok, _ = inv(np.array([[1.0, 2.0], [2.0, 4.0]]), 1)
+    assert not ok
 
 
 def test_newton_form_of_the_stage_polynomial_equals_lagrange():

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from ..linalg import det_adj_lu_into, det_adj_small_into
 from .jit import _entry, _inline, _unpin
-from .kernels import _lu_factor_at, _lu_inverse_at
+from .kernels import _inverse_at
 from .rosenbrock import _err_norm
 
 
@@ -83,9 +83,8 @@ def _radau_first_stage(h, gamma_g, mu, RA, DD, U1, atol, rtol, col, rw):
         Ai = rw.Ki if i == 0 else rw.Wmi
         piv = rw.pv if i == 0 else rw.pw
         nn = 3 * m if i == 0 else m
-        if not _lu_factor_at(A, 0, nn, piv):
+        if not _inverse_at(A, 0, nn, Ai, 0, piv):
             return False
-        _lu_inverse_at(A, 0, nn, piv, Ai, 0, rw.x)
     _radau_collocation(hw0, hw1, hw2, RA, col, rw)
     _radau5_error(h, g0, DD, U1, atol, rtol, col, rw)
     return True

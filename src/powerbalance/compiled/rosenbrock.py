@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .jit import _entry, _inline, _unpin
-from .kernels import _all_finite, _lu_factor_at, _lu_inverse_at, _lu_solve_at, _newton_divided, _newton_eval
+from .kernels import _all_finite, _inverse_at, _lu_factor_at, _lu_solve_at, _newton_divided, _newton_eval
 
 
 @_inline
@@ -74,10 +74,11 @@ def _iteration_matrix_at(ref, ig):
     for ib in range(2 if gd else 1):
         o = 0 if ib == 0 else nc
         nn = r if ib == 1 else (nc if gd else na)
-        if not _lu_factor_at(S, o, nn, piv):
-            return False
         if gd:
-            _lu_inverse_at(S, o, nn, piv, S, nc + r + o, wk)
+            if not _inverse_at(S, o, nn, S, nc + r + o, piv):
+                return False
+        elif not _lu_factor_at(S, o, nn, piv):
+            return False
     return True
 
 
