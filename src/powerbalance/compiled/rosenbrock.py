@@ -110,11 +110,13 @@ def _dense_matrix(ig, P, dims, lin):
 
 @_inline
 def _stage_argument(a, ta, s, U, Ys):
-    for i in range(a.shape[0]):
-        acc = a[i]
-        for j in range(s):
-            acc += ta[s, j] * U[j, i]
-        Ys[i] = acc
+    na = a.shape[0]
+    for i in range(na):
+        Ys[i] = a[i]
+    for j in range(s):      # the state's components innermost: contiguous rows of U, vectorised
+        w = ta[s, j]
+        for i in range(na):
+            Ys[i] += w * U[j, i]
 
 
 @_inline
@@ -131,10 +133,11 @@ def _stage_solve(s, h, d_s, tc, gd, dims, blk, lin):
     nc = core.shape[0]
     hd = d_s * h
     for i in range(na):
-        acc = Fs[i] + hd * J[i, nc]
-        for j in range(s):
-            acc += tc[s, j] / h * U[j, i]
-        R[i] = acc
+        R[i] = Fs[i] + hd * J[i, nc]
+    for j in range(s):
+        w = tc[s, j] / h
+        for i in range(na):
+            R[i] += w * U[j, i]
     if not gd:
         _lu_solve_at(S, 0, na, lin.piv, R, 0)
         for i in range(na):
@@ -164,14 +167,15 @@ def _stage_solve(s, h, d_s, tc, gd, dims, blk, lin):
 
 @_inline
 def _combine(a, U, tm, tme, a1, err):
-    for i in range(a.shape[0]):
-        acc = a[i]
-        e = 0.0
-        for s in range(U.shape[0]):
-            acc += tm[s] * U[s, i]
-            e += tme[s] * U[s, i]
-        a1[i] = acc
-        err[i] = e
+    na = a.shape[0]
+    for i in range(na):
+        a1[i] = a[i]
+        err[i] = 0.0
+    for s in range(U.shape[0]):
+        w, we = tm[s], tme[s]
+        for i in range(na):
+            a1[i] += w * U[s, i]
+            err[i] += we * U[s, i]
 
 
 @_inline
