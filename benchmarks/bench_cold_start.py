@@ -2,7 +2,11 @@
 
 Usage::
 
-    python benchmarks/bench_cold_start.py [--repeat 5] [--empty-cache [--empty-estimators gd,default]] [--new-model] [--study 1,2,20] [--out FILE]
+    python benchmarks/bench_cold_start.py [--repeat 5] [--empty-cache [--empty-estimators gd,default]] [--new-model] [--study 1,2,20] [--no-byte-code] [--out FILE]
+
+The package's and ``benchmarks/``' byte code is compiled first (what ``pip install .`` does for the package; in an
+editable install under ``PYTHONDONTWRITEBYTECODE=1`` each process would compile them from source), unless
+``--no-byte-code``.
 
 Configurations (interleaved, medians over ``--repeat`` rounds):
 
@@ -117,6 +121,23 @@ def _median(rows, key):
     return vals[len(vals) // 2]
 
 
+def compile_byte_code() -> str:
+    """Compile the byte code of the imported package and of ``benchmarks/``, as ``pip install .`` (the README's
+    install) does for the package: in an editable install under ``PYTHONDONTWRITEBYTECODE=1`` every process
+    otherwise compiles the package's ~40 modules from source (measured 0.03-0.05 s of its imports, and 0.025 s of
+    the first call, which imports the compiled engine's modules). Returns what was compiled."""
+    import compileall
+    import importlib.util
+
+    spec = importlib.util.find_spec("powerbalance")
+    pkg = os.path.dirname(spec.origin) if spec is not None and spec.origin else None
+    done = []
+    for d in (pkg, HERE):
+        if d and os.access(d, os.W_OK) and compileall.compile_dir(d, quiet=1, workers=1):
+            done.append(d)
+    return "compiled: " + ", ".join(done) if done else "not compiled (directories not writable)"
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
@@ -127,7 +148,10 @@ def main(argv=None):
     ap.add_argument("--new-model", action="store_true", help="also a model never run before, in studies")
     ap.add_argument("--study", default="1,2,20", help="runs per process of the --new-model rows")
     ap.add_argument("--out", default=None, help="write the JSON here too")
+    ap.add_argument("--no-byte-code", action="store_true",
+                    help="measure the package and benchmarks/ as they are, without compiling their byte code first")
     args = ap.parse_args(argv)
+    byte_code = "as found" if args.no_byte_code else compile_byte_code()
     cache = tempfile.mkdtemp(prefix="pb-cold-")
     run(LIB.format(est="gd", opt=", engine='fast'"), cache)           # the driver and the model compiled once: "ready"
     rows = {k: [] for k in CONFIGS}
@@ -136,7 +160,7 @@ def main(argv=None):
             rows[name].append(run(code.format(est="gd", opt=opt), cache))
     med = {k: {f: _median(v, f) for f in ("total_s", "import_s", "first_s", "start_s", "exit_s", "cpu_s")}
            | {"engine": v[0]["engine"]} for k, v in rows.items()}
-    res = dict(medians=med, repeat=args.repeat)
+    res = dict(medians=med, repeat=args.repeat, byte_code=byte_code)
     w = run(WARM, cache)
     w["plain / default call"] = round(w["plain_script_s"] / w["default_call_s"], 1)
     res["warm (same process, medians of 7)"] = w

@@ -578,7 +578,7 @@ def test_hermite_interpolation_reproduces_quintics():
     vals = np.polyval(c, ts).reshape(3, 1)
     ders = np.polyval(np.polyder(c), ts).reshape(3, 1)
     z, coef, out = np.empty(6), np.empty((6, 1)), np.empty(1)
-    _hermite_newton(ts + 1.0, 1.0, vals, ders, 0, 3, z, coef, np.empty(6))
+    _hermite_newton(ts + 1.0, 1.0, vals, ders, 0, 3, z, coef)
     for tau in (-0.3, 0.1, 0.55):
         _newton_eval(z, coef, 6, tau, out)
         assert abs(out[0] - np.polyval(c, tau)) < 1e-12

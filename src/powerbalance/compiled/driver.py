@@ -200,8 +200,7 @@ def _trial_step(model, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, fw, k
         model(4, 0.0, a1, P, F1, W, hist.hist_d[2])
         hist.hist_t[2] = t + h
         # the signals' interpolant over the history and this pass's end (the first stage's node data, the outputs)
-        _hermite_newton(hist.hist_t, t, hist.hist_v, hist.hist_d, 2 - n_hist, n_hist + 1, hist.hz, hist.hcoef,
-                        hist.hQ)
+        _hermite_newton(hist.hist_t, t, hist.hist_v, hist.hist_d, 2 - n_hist, n_hist + 1, hist.hz, hist.hcoef)
         if n_pass == 2 and not opts.refresh_first_stage:
             return max(errn, eb_first), nfev, redone
         eb = _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, fw.col, ka, rf)

@@ -171,7 +171,6 @@ class History(NamedTuple):
     hist_d: np.ndarray
     hz: np.ndarray          # Newton form
     hcoef: np.ndarray
-    hQ: np.ndarray
     sgbuf: np.ndarray       # the interpolated signals (Y, Omega)
 
 
@@ -258,7 +257,7 @@ def work_arrays(y0, b0, P, dims: Dims, opts: Opts, tab: Tableau, ch_src) -> tupl
     first = FirstStage(
         cpl=Coupling(bd=z(1 + p), bd_s=z(1 + p), bd_t=z(1 + p), pts_all=z(npm + 3), pdc_all=z((npm + 3, 1 + p)),
                      cts=z(4), cdc=z((4, 1 + p)), pz=z(max(npm + 3, 4)), pcoef=z((max(npm + 3, 4), 1 + p))),
-        hist=History(hist_t=z(3), hist_v=z((3, nsg)), hist_d=z((3, nsg)), hz=e(6), hcoef=e((6, nsg)), hQ=e(6),
+        hist=History(hist_t=z(3), hist_v=z((3, nsg)), hist_d=z((3, nsg)), hz=e(6), hcoef=e((6, nsg)),
                      sgbuf=e(nsg)),
         col=Collocation(b=b0.copy(), theta_g0=theta_g0, mwork=e((2 * p + 2, p)), cvals=z((4, nb1)), Om0=z((p, my)),
                         Y0=z(my), Om_nodes=z((3, p, my)), Y_nodes=z((3, my)), Bst=z((3, nb1)), err_b=z(nb1),
