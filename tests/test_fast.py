@@ -542,32 +542,35 @@ def test_gauss_jordan_inverse_against_numpy():
 
 
 def test_newton_form_of_the_stage_polynomial_equals_lagrange():
-    """The Rosenbrock pass reads ``(Delta, calY)`` from the Newton form of the collocation polynomial
-    (``_newton_divided`` + ``_newton_eval``): it reproduces a cubic through 4 nodes at absolute times, and equals
-    the Lagrange form through 2-7 nodes."""
-    from powerbalance.compiled.kernels import _lagrange, _newton_divided, _newton_eval
+    """The Rosenbrock pass and the outputs read ``(Delta, calY)`` from the Newton form of the collocation
+    polynomial (``_newton_divided`` + ``_newton_eval``): it reproduces a cubic through 4 nodes at absolute times,
+    and equals the Lagrange form through 2-7 nodes."""
+    from powerbalance.compiled.kernels import _newton_divided, _newton_eval
 
     @njit
-    def both(ts, vals, tau):
+    def newton(ts, vals, tau):
         k = ts.shape[0]
-        z, coef, a, b = np.zeros(k), np.zeros((k, vals.shape[1])), np.zeros(vals.shape[1]), np.zeros(vals.shape[1])
+        z, coef, a = np.zeros(k), np.zeros((k, vals.shape[1])), np.zeros(vals.shape[1])
         _newton_divided(ts, vals, k, z, coef)
         _newton_eval(z, coef, k, tau, a)
-        _lagrange(ts, vals, tau, b)
-        return a, b
+        return a
+
+    def lagrange(ts, vals, tau):
+        w = [np.prod([(tau - tj) / (ti - tj) for j, tj in enumerate(ts) if j != i]) for i, ti in enumerate(ts)]
+        return np.asarray(w) @ vals
 
     rng = np.random.default_rng(5)
     c = rng.standard_normal((4, 3))
     ts = 17.3 + np.array([0.0, 0.0155, 0.0645, 0.1])
     vals = np.array([[np.polyval(c[:, j], t - 17.0) for j in range(3)] for t in ts])
     for tau in (17.29, 17.35, 17.45, 17.6):
-        a, b = both(ts, vals, tau)
-        np.testing.assert_allclose(a, [np.polyval(c[:, j], tau - 17.0) for j in range(3)], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(newton(ts, vals, tau), [np.polyval(c[:, j], tau - 17.0) for j in range(3)],
+                                   rtol=1e-9, atol=1e-12)
     for k in range(2, 8):
         ts = np.sort(rng.uniform(3.0, 3.5, k))
         vals = rng.standard_normal((k, 4))
-        a, b = both(ts, vals, 3.6)
-        np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10 * np.abs(b).max())
+        b = lagrange(ts, vals, 3.6)
+        np.testing.assert_allclose(newton(ts, vals, 3.6), b, rtol=1e-8, atol=1e-10 * np.abs(b).max())
 
 
 def test_hermite_interpolation_reproduces_quintics():

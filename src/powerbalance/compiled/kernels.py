@@ -213,38 +213,3 @@ def _newton_divided(ts, vals, k, z, coef):
             inv = 1.0 / (z[i] - z[i - j])
             for c in range(nv):
                 coef[i, c] = (coef[i, c] - coef[i - 1, c]) * inv
-
-
-@_inline
-def _lagrange(ts, vals, tau, out):
-    """Value at ``tau`` of the polynomial through ``(ts[i], vals[i])`` (rows of ``vals``)."""
-    k = ts.shape[0]
-    nv = vals.shape[1]
-    for j in range(nv):
-        out[j] = 0.0
-    for i in range(k):
-        num = 1.0
-        den = 1.0
-        for j in range(k):
-            if j != i:
-                num *= tau - ts[j]
-                den *= ts[i] - ts[j]
-        w = num / den
-        for j in range(nv):
-            out[j] += w * vals[i, j]
-
-
-@_inline
-def _lagrange_first(ts, vals, tau):
-    """First component of :func:`_lagrange`."""
-    k = ts.shape[0]
-    acc = 0.0
-    for i in range(k):
-        num = 1.0
-        den = 1.0
-        for j in range(k):
-            if j != i:
-                num *= tau - ts[j]
-                den *= ts[i] - ts[j]
-        acc += num / den * vals[i, 0]
-    return acc

@@ -4,7 +4,7 @@ continuous extension (:func:`_write_outputs_at`, a kernel called by its address,
 from __future__ import annotations
 
 from .jit import _entry, _inline, _unpin
-from .kernels import _dense, _dense_prepare, _lagrange_first, _newton_eval
+from .kernels import _dense, _dense_prepare, _newton_divided, _newton_eval
 
 
 @_inline
@@ -29,7 +29,8 @@ _unpin_write_outputs = _unpin("_write_outputs")
 @_entry
 def _write_outputs_at(ref, t, h, t_new, k_out, n_hist):
     """Outputs in ``(t, t_new]``: continuous extension of ``a`` (dense-output matrix ``H`` of the tableau),
-    Hermite signals, collocation polynomial of ``b``; returns the next output index (``ref``: the run's
+    Hermite signals, collocation polynomial of ``(Delta, calY)`` (its Newton form in ``cpl.pz``, ``cpl.pcoef``,
+    which the next Rosenbrock pass rebuilds for its own); returns the next output index (``ref``: the run's
     ``(model, P, W, dims, H, blk, ends, cpl, hist, out)``, only the groups it reads)."""
     model, P, W, dims, H, blk, ends, cpl, hist, out = _unpin_write_outputs(ref)
     gd = dims.fs != 0
@@ -58,13 +59,18 @@ def _write_outputs_at(ref, t, h, t_new, k_out, n_hist):
         else:
             if not prepared:
                 _dense_prepare(H, blk.U, na, ends.Kd)
+                if gd:      # Delta's rows from the step's collocation polynomial, in Newton form once a step
+                    _newton_divided(cpl.cts, cpl.cdc, 4, cpl.pz, cpl.pcoef)
                 prepared = True
             _dense(nk, ends.Kd, blk.a, blk.a1, blk.F0, blk.F1, h, (to - t) / h, na, Ys)
             model(5, to, Ys, P, W, W, W)
             _write_row(k_out, to, Ys, W[dims.o_u:], W[dims.o_thu:], dims, out)
             if gd:
                 _newton_eval(hist.hz, hist.hcoef, 2 * (n_hist + 1), to - t, sgbuf)
-                out.delta[k_out] = _lagrange_first(cpl.cts, cpl.cdc, to)
+                acc = cpl.pcoef[3, 0]
+                for j in range(2, -1, -1):
+                    acc = acc * (to - cpl.pz[j]) + cpl.pcoef[j, 0]
+                out.delta[k_out] = acc
             else:
                 model(1, to, Ys, P, W, W, Ft)
                 model(2, 0.0, Ys, P, W, W, Ft)
