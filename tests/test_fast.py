@@ -376,8 +376,10 @@ def test_rosenbrock_tableaus_reach_their_order(tab):
     assert np.log2(e1 / e2) > tab.order - 0.4
 
 
-def test_radau_first_stage_keeps_the_gd_identity():
-    """With Y = Omega^T G, theta_g - Phi theta_g0 = (I - Phi) G survives stiff steps (gamma_g |Omega|^2 h ~ 1e4)."""
+@pytest.mark.parametrize("m", [1, 2])
+def test_radau_first_stage_keeps_the_gd_identity(m):
+    """With Y = Omega^T G, theta_g - Phi theta_g0 = (I - Phi) G survives stiff steps (gamma_g |Omega|^2 h ~ 1e4),
+    on the rank-one path (m = 1) and the general collocation (m = 2, a standard LRE's)."""
     from numba import njit
 
     from powerbalance.compiled import layout
@@ -389,7 +391,7 @@ def test_radau_first_stage_keeps_the_gd_identity():
         return _radau_first_stage(h, gamma_g, mu, RA, DD, U1, 1e-9, 1e-7, col, rw)
 
     rng = np.random.default_rng(7)
-    p, m = 3, 1
+    p = 3
     G = np.array([1.0, 1.0, 1.5])
     tg0 = np.array([0.3, -0.2, 0.1])
     dims = layout.Dims(n=2, nz=2, ne=2, nb=p + p * p, p=p, q=2, m=1, my=m, q_used=2, nch=1, r=2, max_steps=1,
