@@ -171,20 +171,26 @@ def det_adj_small_into(A, adj):
         adj[1, 1] = A[0, 0]
         return A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
     if p == 3:
-        a, b, c = A[0, 0], A[0, 1], A[0, 2]
-        d, e, f = A[1, 0], A[1, 1], A[1, 2]
-        g, h, i = A[2, 0], A[2, 1], A[2, 2]
-        adj[0, 0] = e * i - f * h
-        adj[0, 1] = c * h - b * i
-        adj[0, 2] = b * f - c * e
-        adj[1, 0] = f * g - d * i
-        adj[1, 1] = a * i - c * g
-        adj[1, 2] = c * d - a * f
-        adj[2, 0] = d * h - e * g
-        adj[2, 1] = b * g - a * h
-        adj[2, 2] = a * e - b * d
-        return a * adj[0, 0] + b * adj[1, 0] + c * adj[2, 0]
+        (adj[0, 0], adj[0, 1], adj[0, 2], adj[1, 0], adj[1, 1], adj[1, 2], adj[2, 0], adj[2, 1], adj[2, 2],
+         det) = adjugate3(A[0, 0], A[0, 1], A[0, 2], A[1, 0], A[1, 1], A[1, 2], A[2, 0], A[2, 1], A[2, 2])
+        return det
     return np.nan
+
+
+@njit(fastmath=False, inline="always")
+def adjugate3(a, b, c, d, e, f, g, h, i):
+    """The adjugate of ``[[a, b, c], [d, e, f], [g, h, i]]`` by rows, then its determinant (cofactor formulas):
+    ``A^-1 = adj / det``. Inlined where it is called (scalars in, scalars out)."""
+    k00 = e * i - f * h
+    k01 = c * h - b * i
+    k02 = b * f - c * e
+    k10 = f * g - d * i
+    k11 = a * i - c * g
+    k12 = c * d - a * f
+    k20 = d * h - e * g
+    k21 = b * g - a * h
+    k22 = a * e - b * d
+    return k00, k01, k02, k10, k11, k12, k20, k21, k22, a * k00 + b * k10 + c * k20
 
 
 def adjugate(A) -> np.ndarray:

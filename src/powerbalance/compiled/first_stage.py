@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..linalg import det_adj_lu_into, det_adj_small_into
+from ..linalg import adjugate3, det_adj_lu_into, det_adj_small_into
 from .jit import _entry, _inline, _unpin
 from .kernels import _inverse_at
 from .rosenbrock import _err_norm
@@ -135,17 +135,8 @@ def _radau_rank_one(hw0, hw1, hw2, h, g0, RA, DD, U1, atol, rtol, col, rw):
     g00, g01, g02 = a00 * s00, a01 * s01, a02 * s02
     g10, g11, g12 = a10 * s01, a11 * s11, a12 * s12
     g20, g21, g22 = a20 * s02, a21 * s12, a22 * s22
-    c00, c11, c22 = 1.0 + g00, 1.0 + g11, 1.0 + g22
-    k00 = c11 * c22 - g12 * g21
-    k01 = g02 * g21 - g01 * c22
-    k02 = g01 * g12 - g02 * c11
-    k10 = g12 * g20 - g10 * c22
-    k11 = c00 * c22 - g02 * g20
-    k12 = g02 * g10 - c00 * g12
-    k20 = g10 * g21 - c11 * g20
-    k21 = g01 * g20 - c00 * g21
-    k22 = c00 * c11 - g01 * g10
-    det = c00 * k00 + g01 * k10 + g02 * k20
+    k00, k01, k02, k10, k11, k12, k20, k21, k22, det = adjugate3(1.0 + g00, g01, g02, g10, 1.0 + g11, g12,
+                                                                 g20, g21, 1.0 + g22)
     if det == 0.0:
         return False
     yn0, yn1, yn2 = Yn[0, 0], Yn[1, 0], Yn[2, 0]

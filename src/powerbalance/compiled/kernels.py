@@ -1,4 +1,5 @@
-"""Small allocation-free kernels of the driver: in-place LU, dense output, Hermite and Lagrange interpolation."""
+"""Small allocation-free kernels of the driver: in-place LU and inverse, dense output, Hermite and Newton
+interpolation."""
 
 from __future__ import annotations
 
@@ -11,6 +12,29 @@ from .jit import _hot, _inline
 # Generic compiled pieces (no user code)
 # ----------------------------------------------------------------------------
 @_inline
+def _pivot_row(A, o, k, nn, piv, po):
+    """Partial pivoting at step ``k`` of an elimination on the block ``A[o:o + nn, :nn]``: the row of the largest
+    ``|A[o + i, k]|``, ``i >= k``, swapped with row ``k`` and recorded in ``piv[po + k]``; False when that entry is
+    exactly zero (the matrix is singular)."""
+    pk = k
+    amax = abs(A[o + k, k])
+    for i in range(k + 1, nn):
+        v = abs(A[o + i, k])
+        if v > amax:
+            amax = v
+            pk = i
+    piv[po + k] = pk
+    if amax == 0.0:
+        return False
+    if pk != k:
+        for j in range(nn):
+            tmp = A[o + k, j]
+            A[o + k, j] = A[o + pk, j]
+            A[o + pk, j] = tmp
+    return True
+
+
+@_inline
 def _lu_factor_at(A, o, nn, piv):
     """:func:`powerbalance.linalg.lu_factor_inplace` of the block ``A[o:o + nn, :nn]``, pivots in ``piv[o:o + nn]``.
 
@@ -18,20 +42,8 @@ def _lu_factor_at(A, o, nn, piv):
     the per-stage code; returns False when a pivot is exactly zero.
     """
     for k in range(nn):
-        pk = k
-        amax = abs(A[o + k, k])
-        for i in range(k + 1, nn):
-            if abs(A[o + i, k]) > amax:
-                amax = abs(A[o + i, k])
-                pk = i
-        piv[o + k] = pk
-        if amax == 0.0:
+        if not _pivot_row(A, o, k, nn, piv, o):
             return False
-        if pk != k:
-            for j in range(nn):
-                tmp = A[o + k, j]
-                A[o + k, j] = A[o + pk, j]
-                A[o + pk, j] = tmp
         inv = 1.0 / A[o + k, k]
         for i in range(k + 1, nn):
             A[o + i, k] *= inv
@@ -76,21 +88,8 @@ def _inverse_at(A, o, nn, Ai, oi, piv):
         for j in range(nn):
             Ai[oi + i, j] = A[o + i, j]
     for k in range(nn):
-        pk = k
-        amax = abs(Ai[oi + k, k])
-        for i in range(k + 1, nn):
-            v = abs(Ai[oi + i, k])
-            if v > amax:
-                amax = v
-                pk = i
-        piv[o + k] = pk
-        if amax == 0.0:
+        if not _pivot_row(Ai, oi, k, nn, piv, o):
             return False
-        if pk != k:
-            for j in range(nn):
-                tmp = Ai[oi + k, j]
-                Ai[oi + k, j] = Ai[oi + pk, j]
-                Ai[oi + pk, j] = tmp
         d = 1.0 / Ai[oi + k, k]
         Ai[oi + k, k] = 1.0
         for j in range(nn):

@@ -26,7 +26,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 from numba import njit
 
-from ..linalg import sym_eig_into
+from ..linalg import adjugate3, sym_eig_into
 from ._kernels import second_stage_field_into
 
 __all__ = ["SCRATCH", "PROJ_SCRATCH", "box_tangent_flat", "CompiledField", "CHOLESKY_GATE", "cholesky_mixing", "lsd_field", "lsd_mix", "lsd_first_step", "drem_field", "drem_mix",
@@ -294,16 +294,7 @@ def information_first_step(b0, h, nodes, p, m, n1, beta, mu, RA, DD, U1, out):
     c20 = hb * RA[2, 0]
     c21 = hb * RA[2, 1]
     c22 = 1.0 + hb * RA[2, 2]
-    k00 = c11 * c22 - c12 * c21
-    k01 = c02 * c21 - c01 * c22
-    k02 = c01 * c12 - c02 * c11
-    k10 = c12 * c20 - c10 * c22
-    k11 = c00 * c22 - c02 * c20
-    k12 = c02 * c10 - c00 * c12
-    k20 = c10 * c21 - c11 * c20
-    k21 = c01 * c20 - c00 * c21
-    k22 = c00 * c11 - c01 * c10
-    det = c00 * k00 + c01 * k10 + c02 * k20
+    k00, k01, k02, k10, k11, k12, k20, k21, k22, det = adjugate3(c00, c01, c02, c10, c11, c12, c20, c21, c22)
     w0 = 1.0
     w1 = 1.0
     w2 = 1.0
