@@ -295,6 +295,10 @@ def information_first_step(b0, h, nodes, p, m, n1, beta, mu, RA, DD, U1, out):
     c21 = hb * RA[2, 1]
     c22 = 1.0 + hb * RA[2, 2]
     k00, k01, k02, k10, k11, k12, k20, k21, k22, det = adjugate3(c00, c01, c02, c10, c11, c12, c20, c21, c22)
+    # reciprocals once: compiled without fastmath, each division below would stay one (measured: ~78 a step)
+    idet = 1.0 / det
+    ih = 1.0 / h
+    ial = 1.0 / (U1 / h + beta)
     w0 = 1.0
     w1 = 1.0
     w2 = 1.0
@@ -352,16 +356,15 @@ def information_first_step(b0, h, nodes, p, m, n1, beta, mu, RA, DD, U1, out):
         r0 = b + h * (RA[0, 0] * f0 + RA[0, 1] * f1 + RA[0, 2] * f2)
         r1 = b + h * (RA[1, 0] * f0 + RA[1, 1] * f1 + RA[1, 2] * f2)
         r2 = b + h * (RA[2, 0] * f0 + RA[2, 1] * f1 + RA[2, 2] * f2)
-        B0 = (k00 * r0 + k01 * r1 + k02 * r2) / det
-        B1 = (k10 * r0 + k11 * r1 + k12 * r2) / det
-        B2 = (k20 * r0 + k21 * r1 + k22 * r2) / det
+        B0 = (k00 * r0 + k01 * r1 + k02 * r2) * idet
+        B1 = (k10 * r0 + k11 * r1 + k12 * r2) * idet
+        B2 = (k20 * r0 + k21 * r1 + k22 * r2) * idet
         out[c] = B0
         out[n1 + c] = B1
         out[2 * n1 + c] = B2
-        base = (DD[0] * (B0 - b) + DD[1] * (B1 - b) + DD[2] * (B2 - b)) / h
-        al = U1 / h + beta
-        e = (fs - beta * b + base) / al
-        e = (fs - beta * (b + e) + base) / al
+        base = (DD[0] * (B0 - b) + DD[1] * (B1 - b) + DD[2] * (B2 - b)) * ih
+        e = (fs - beta * b + base) * ial
+        e = (fs - beta * (b + e) + base) * ial
         err[c] = e
 
 
