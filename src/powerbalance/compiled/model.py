@@ -476,7 +476,7 @@ def _emit_est_rows(g, gd, field, G_disp, est0, n_proj):
     cg.emit("def est_rows(y, P, bd, W, out):", 0)
     p, my, q = L.p, L.my, L.q
     if gd:
-        cg.const("_second_stage_field_into", K.second_stage_field_into)
+        cg.const("_second_stage_field_into", K.second_stage_field_inline)
         G0 = _probe("G", G_disp, (est0.copy(),))
         cg.emit("_S = W")
         if not cg.value("_Gh", "G", G_disp, f"y[{nx + nz}:{nx + nz + ne}]", _probes((est0.copy(),)), G0):

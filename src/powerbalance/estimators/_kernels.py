@@ -81,6 +81,12 @@ def second_stage_field_into(delta, calY, G_hat, PT, q, gamma, out):
         out[i] = gamma * delta * s
 
 
+#: :func:`second_stage_field_into` inlined at numba IR level where it is called: the compiled engine's generated
+#: model evaluates it at every field evaluation (~4 000 a circuit run), where the call with its four array slices
+#: cost more than its ``q p`` multiply-adds. The same function, the caller's (no) fastmath.
+second_stage_field_inline = njit(fastmath=False, inline="always")(second_stage_field_into.py_func)
+
+
 @njit(cache=True, fastmath=False)
 def gradient_field_into(theta, y, omega, m, gamma, out):
     """Right-hand side of eq. (graest), ``gamma Omega (y - Omega^T theta)``, into ``out``; ``omega`` flat ``(p, m)``."""
