@@ -837,3 +837,26 @@ def test_codegen_keeps_the_functions_it_rewrote_alive():
     assert cg.value("_b", "thrice", d3, "x", _probes((x,)), _probe("thrice", d3, (x,)))
     src = "\n".join(cg.lines)
     assert "twice__into" in src and "thrice__into" in src
+
+
+@pytest.mark.parametrize("kind", ["gd", "lsd"])
+def test_second_order_filter_runs_the_general_stage_solve(kind):
+    """A second-order filter (r = 2) takes the stage solve's general filter blocks (first-order filters have their
+    own scalar path): the compiled run agrees with scipy at tight tolerances on the circuit."""
+    import powerbalance as pb
+    from powerbalance.estimators import LSDEstimator
+
+    reg = pb.PBEP(circuit.power_balance, filter=([100.0], [1.0, 20.0, 100.0]))
+    assert reg.filter.order == 2
+    if kind == "gd":
+        est = pb.GDEstimator(G=circuit.G, T=[[1, 0, 0], [0, 0, 1]], P=np.eye(2), gamma_g=100.0, gamma=50.0,
+                             theta_g0=np.zeros(3), theta0=[0.5, 0.5])
+    else:
+        est = LSDEstimator(G=circuit.G, T=[[1, 0, 0], [0, 0, 1]], P=np.eye(2), f0=1.0, gamma=50.0, theta0=[0.5, 0.5])
+    ctrl = CertaintyEquivalentController(circuit.beta, m=1, x_star=circuit.X_STAR)
+    common = dict(theta=circuit.THETA, x0=[0, 0], t_final=20.0, sources=[15.0], stall=None)
+    a = pb.simulate(circuit.plant, reg, est, ctrl, engine="fast", **common)
+    b = pb.simulate(circuit.plant, reg, est, ctrl, engine="scipy", rtol=1e-11, atol=1e-12, **common)
+    assert a.settings["engine"] == "fast" and a.status == 0
+    assert np.abs(a.theta_hat - b.theta_hat).max() < 5e-6
+    assert np.abs(a.x - b.x).max() < 1e-4

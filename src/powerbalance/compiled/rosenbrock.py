@@ -151,6 +151,14 @@ def _stage_solve(s, h, d_s, tc, gd, dims, blk, lin):
             acc += S[oc + k, j] * R[core[j]]
         wk[k] = acc
         U[s, core[k]] = acc
+    if r == 1:      # first-order filters (the usual F(p) = lam / (p + lam)): one scalar a channel
+        sf = S[of, 0]
+        for c in range(dims.nch):
+            acc = R[n + c]
+            for k in range(nc):
+                acc += J[n + c, k] * wk[k]
+            U[s, n + c] = sf * acc
+        return
     for c in range(dims.nch):
         base = n + c * r
         for i in range(r):
