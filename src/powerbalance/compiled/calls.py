@@ -63,8 +63,8 @@ def _spec() -> dict:
     blk, lin, ends = (T(group) for group in smooth)
     cpl, hist, col, rw = (T(group) for group in first)
     spec = {
-        "_ros_pass": ((model, b1, v1, v1, T(tab), T(dims), blk, lin, cpl), (f8, f8, i8, i8), types.Tuple((i8, b1))),
-        "_jacobian": ((model, b1, b1, v1, v1, T(dims), blk, lin, cpl, T(smooth.ends.v_cur)), (f8, i8, i8), i8),
+        "_ros_pass": ((model, b1, v1, v1, T(tab), T(dims), blk, lin, cpl), (f8, f8, i8), types.Tuple((i8, b1))),
+        "_jacobian": ((model, b1, b1, v1, v1, T(dims), blk, lin, cpl, T(smooth.ends.v_cur)), (f8, i8), i8),
         "_iteration_matrix": ((b1, v1, T(dims), lin), (f8,), b1),
         "_write_outputs": ((model, v1, v1, T(dims), T(tab.H), blk, ends, cpl, hist, T(out)), (f8, f8, f8, i8, i8), i8),
         "_radau_first_stage": ((T(tab.radau_a), T(tab.radau_dd), col, rw), (f8, f8, f8, f8, f8, f8), b1),

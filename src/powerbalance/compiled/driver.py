@@ -19,7 +19,7 @@ from .jit import _FASTMATH, _inline
 from .kernels import _all_finite, _hermite_newton, _newton_eval
 from .layout import KOUT, NCORR, NFEV, NJEV, NLU, NREJ, NSTEPS, STATUS, give_back_work_arrays, take_work_arrays
 from .outputs import _write_row
-from .rosenbrock import _err_norm
+from .rosenbrock import _err_norm, _stage_poly
 from .status import _MAX_STEPS, _NONFINITE, _SINGULAR, _START_NONFINITE, _STEP_TOO_SMALL
 
 
@@ -164,7 +164,7 @@ def _first_stage_step(t, h, n_hist, model, P, W, dims, opts, tab, cpl, hist, col
 
 
 @_inline
-def _trial_step(model, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, fw, ka, rf):
+def _trial_step(model, t, h, k_poly, n_hist, P, W, dims, opts, tab, ws, fw, ka, rf):
     """One trial step: the smooth block, then the first stage; the smooth step is redone once with this step's
     first-stage polynomial when the prediction was poor (error on the estimate's rows above ``corr_tol``).
     Returns (scaled error, 1e300 on failure; field evaluations; redone).
@@ -187,7 +187,7 @@ def _trial_step(model, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, fw, k
     eb_first = 0.0
     while True:
         n_pass += 1
-        k, ok = ros_pass(ka[K_ROS_PASS], (rf[R_ROS_PASS], t, h, src, npts))
+        k, ok = ros_pass(ka[K_ROS_PASS], (rf[R_ROS_PASS], t, h, k_poly))
         nfev += k
         if not ok:
             return 1e300, nfev, redone
@@ -222,7 +222,7 @@ def _trial_step(model, t, h, src, npts, n_hist, P, W, dims, opts, tab, ws, fw, k
                 ec += (0.5 * h * (Ft[ii] - F1[ii]) / sc) ** 2
             ec = np.sqrt(ec / ne)
             if ec > opts.corr_tol:
-                src = 2          # redo with this step's first-stage polynomial
+                k_poly = _stage_poly(2, 4, cpl)      # redo with this step's first-stage polynomial
                 redone = True
                 continue
         for i in range(ne):
@@ -337,8 +337,9 @@ def _loop(P, W, dims, opts, tab, out, model, ws, fw, ka):
             break
         src = 1 if (gd and n_pred > 0) else 0
         npts = n_pred if n_pred > 0 else 4
+        k_poly = _stage_poly(src, npts, cpl) if gd else 0     # (Delta, calY) for the Jacobian and the pass
         if not jac_valid:
-            cnt[NFEV] += jacobian(ka[K_JACOBIAN], (rf[R_JACOBIAN], t, src, npts))
+            cnt[NFEV] += jacobian(ka[K_JACOBIAN], (rf[R_JACOBIAN], t, k_poly))
             cnt[NJEV] += 1
             jac_valid = True
             h_lu = -1.0
@@ -348,7 +349,7 @@ def _loop(P, W, dims, opts, tab, out, model, ws, fw, ka):
                 break
             cnt[NLU] += 1
             h_lu = h_try
-        errn, k, redone = _trial_step(model, t, h_try, src, npts, n_hist, P, W, dims, opts, tab, ws, fw, ka, rf)
+        errn, k, redone = _trial_step(model, t, h_try, k_poly, n_hist, P, W, dims, opts, tab, ws, fw, ka, rf)
         cnt[NFEV] += k
         if redone:
             cnt[NCORR] += 1

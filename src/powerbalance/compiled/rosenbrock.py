@@ -12,9 +12,10 @@ from .kernels import _all_finite, _inverse_at, _lu_factor_at, _lu_solve_at, _new
 def _stage_poly(src, npts, cpl):
     """The polynomial :func:`_stage_bd` evaluates, in Newton form (``cpl.pz``, ``cpl.pcoef``): the current (src 2)
     or previous (src 1, its last ``npts`` nodes) first-stage collocation polynomial of ``(Delta, calY)``; returns
-    its number of nodes, 0 for ``(Delta, calY)`` held (src 0). Built once a pass, evaluated at each of its stages
-    by Horner's rule (measured against the Lagrange form at each stage: the circuit's warm LS+D run 0.958 ->
-    0.946 ms, A/B in fresh processes)."""
+    its number of nodes, 0 for ``(Delta, calY)`` held (src 0). Built by the driver once a trial step (again for a
+    redone pass), read by the step's Jacobian and Rosenbrock pass at each of its stages by Horner's rule
+    (measured against the Lagrange form at each stage: the circuit's warm LS+D run 0.958 -> 0.946 ms, A/B in
+    fresh processes)."""
     if src == 0:
         return 0
     if src == 2:
@@ -197,7 +198,7 @@ def _err_norm(err, y0, y1, atol, rtol, lo, hi):
 
 
 @_entry
-def _jacobian_at(ref, t, src, npts):
+def _jacobian_at(ref, t, k_poly):
     """Finite-difference columns of the core ``(x, estimate)`` and of time into ``lin.J``; ``d(estimate)/dz``
     (gradient) into ``lin.Jz`` (``v_cur`` the filter inputs at ``t``; ``ref``: the run's ``(model, gd, autonomous,
     P, W, dims, blk, lin, cpl, v_cur)``). Returns the number of field evaluations."""
@@ -224,7 +225,7 @@ def _jacobian_at(ref, t, src, npts):
     dl = 1.4901161193847656e-08 * max(abs(t), 1e-3)
     bd_t = cpl.bd_t
     if gd:
-        _stage_bd(t + dl, _stage_poly(src, npts, cpl), cpl, bd_t)
+        _stage_bd(t + dl, k_poly, cpl, bd_t)
     else:
         for i in range(bd.shape[0]):
             bd_t[i] = bd[i]
@@ -265,16 +266,15 @@ def _jacobian_at(ref, t, src, npts):
 
 
 @_entry
-def _ros_pass_at(ref, t, h, src, npts):
+def _ros_pass_at(ref, t, h, k_poly):
     """One Rosenbrock step of the smooth block from ``blk.a`` to ``blk.a1`` (error ``blk.err``), first stage
-    from ``src`` (see :func:`_stage_bd`); ``blk.F1`` = field at the end (``ref``: the run's ``(model, gd, P, W,
+    from the ``k_poly`` nodes of :func:`_stage_poly`'s polynomial (see :func:`_stage_bd`); ``blk.F1`` = field at the end (``ref``: the run's ``(model, gd, P, W,
     tab, dims, blk, lin, cpl)``). Returns (evaluations, finite)."""
     model, gd, P, W, tab, dims, blk, lin, cpl = _unpin_ros_pass(ref)
     a, a1, U, Ys, Fs, F1 = blk.a, blk.a1, blk.U, blk.Ys, blk.Fs, blk.F1
     bd_s = cpl.bd_s
     ns = tab.m.shape[0]
     nfev = 0
-    k_poly = _stage_poly(src, npts, cpl) if gd else 0
     for s in range(ns):
         ts_ = t + tab.c[s] * h
         if s == 0:   # (Delta, calY)(t) is the polynomials' common node value bd, so F0 is the stage field
