@@ -157,3 +157,15 @@ def test_example_rejects_unknown_estimator_and_theta_g0_for_gradient():
         circuit.simulate("gradient", theta_g0=np.zeros(3))
     with pytest.raises(ValueError, match=r"x0: expected shape \(2,\)"):
         circuit.simulate("gd", x0=np.zeros(3), t_final=0.1)
+
+
+@pytest.mark.parametrize("x0", [np.zeros(3), [0.0], [[0.0], [0.0]]])
+def test_wrong_x0_on_a_plant_never_run_is_named(x0):
+    """The power-balance consistency check runs before the solver's validation on a plant's first run; a
+    malformed ``x0`` there is the solver's clear error, not numpy's reshape message."""
+    cp = circuit.plant
+    fresh = pb.Plant(cp.f, cp.g, h=cp.h, n=cp.n, m=cp.m, q=cp.q, n_p=cp.n_p)
+    ctrl = pb.CertaintyEquivalentController(circuit.beta, m=1)
+    with pytest.raises(ValueError, match=r"x0: expected (a vector of )?shape \(2,\)"):
+        pb.simulate(fresh, circuit.pbep(10.0), gd(), ctrl, theta=circuit.THETA, x0=x0, t_final=0.1, sources=[15.0],
+                    engine="scipy")

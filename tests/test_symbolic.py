@@ -80,6 +80,11 @@ def test_circuit_symbolic_closed_loop_matches_hand_written(circ, circ_run):
                      sources=[15.0], n_points=401)
     assert np.abs(rs.theta_hat - r.theta_hat).max() < 1e-6        # integrator tolerance, not rounding
     assert np.abs(rs.x - r.x).max() < 1e-4
+    # the model's symbols name the result (names flow through: plant -> settings -> pandas)
+    assert rs.settings["names"]["x"] == [str(s) for s in circ.states]
+    assert rs.settings["names"]["theta"] == [str(s) for s in circ.params]
+    df = rs.to_pandas()
+    assert [str(s) for s in circ.states] == df.columns[:2].tolist()
 
 
 def test_ph_lti_from_port_hamiltonian_front_end():

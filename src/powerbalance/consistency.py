@@ -147,7 +147,10 @@ def warn_if_mismatched(plant: Plant, power_balance: PowerBalance, theta, x0, sta
     seen = _CHECKED.setdefault(plant, weakref.WeakSet()) if _weakrefable(plant) else None
     if seen is not None and power_balance in seen:
         return
-    x0 = np.asarray(x0, dtype=float).reshape(plant.n)
+    try:
+        x0 = np.asarray(x0, dtype=float).reshape(plant.n)
+    except (TypeError, ValueError):    # a malformed x0: the solver's checks name it, with what was expected
+        return
     rng = np.random.default_rng(1)           # not the check's own seed: states and ports drawn independently
     X = x0 + 0.5 * (1.0 + np.abs(x0)) * rng.standard_normal((8, plant.n))
     try:

@@ -147,7 +147,8 @@ class MixingEstimator(AbstractEstimator):
         if G0.shape != (p,) and not (G0.ndim == 0 and p == 1):
             call_checked("G", G, (theta0.copy(),), (p,))        # raises the shape error
         if p < q:
-            raise ValueError(f"{p_name}: A3 needs p >= q = {q}, got p = {p}")
+            raise ValueError(f"{p_name}: A3 needs p >= q = {q}, got p = {p} (theta0 has {q} entries, "
+                             f"G(theta0) {p}); expected a theta0 of at most {p} parameters or a G of at least {q} values")
         T_arr = real_array("T", T)
         if T_arr.ndim == 2 and T_arr.shape[1] == p and T_arr.shape[0] != q:
             raise ValueError(f"theta0, T: theta0 has length {q} but T has {T_arr.shape[0]} rows (T G maps theta to "

@@ -335,7 +335,9 @@ class DissipativeModel:
             hh = self._compile("h", h, args, shape=(self.n_p,))
             if any(sp.expand(e) != 0 for e in j):
                 jj = self._compile("j", j, args, shape=(self.n_p, self.n_p))
-        return Plant(ff, gg, h=hh, j=jj, n=self.n, m=self.m, q=self.q, n_p=self.n_p, theta=self._theta_probe())
+        return Plant(ff, gg, h=hh, j=jj, n=self.n, m=self.m, q=self.q, n_p=self.n_p, theta=self._theta_probe(),
+                     state_names=[str(s) for s in self.states], param_names=[str(s) for s in self.params],
+                     port_names=[str(s) for s in self.ports])
 
     def _term_functions(self, sep):
         out = {}
