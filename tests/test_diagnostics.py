@@ -216,3 +216,17 @@ def test_simulate_warns_when_a_wrong_T_makes_G_D_diverge():
         warnings.simplefilter("error", DivergingEstimateWarning)
         good = run([[1, 0, 0], [0, 0, 1]])
     assert "regression_misfit" not in good.settings
+
+
+def test_run_warnings_name_the_users_line(stalled_gd):
+    """A stall found in ``circuit.simulate`` (example -> simulate -> check) is reported at the caller's line, not
+    inside the package (``powerbalance._stack.user_stacklevel``)."""
+    _, caught = stalled_gd
+    stall = [w for w in caught if issubclass(w.category, StalledEstimatorWarning)]
+    assert stall and all(w.filename == __file__ for w in stall), [w.filename for w in stall]
+
+
+def test_user_stacklevel_counts_the_package_frames():
+    from powerbalance import _stack
+
+    assert _stack.user_stacklevel() == 1       # called from here: this frame is already outside the package

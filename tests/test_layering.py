@@ -3,7 +3,7 @@
 The graph counts every import statement, at module level or inside a function
 (a lazy import is still a dependency). Layers, bottom up::
 
-    _validation, io, linalg  <  filters, filterbank, model, estimators, control, inputs, noise, diagnostics
+    _validation, _stack, io, linalg  <  filters, filterbank, model, estimators, control, inputs, noise, diagnostics
     <  regression  <  simulate, results  <  fast, identification, symbolic, modelfile, examples, robustness
     <  plotting  <  cli
 """
@@ -71,7 +71,7 @@ def _top(name: str) -> str:
 
 LAYER = {}
 for rank, units in enumerate([
-        ["_validation", "io", "linalg", "_numba_compat", "_gencache"],
+        ["_validation", "_stack", "io", "linalg", "_numba_compat", "_gencache"],
         ["filters", "filterbank", "model", "qsr", "estimators", "control", "inputs", "noise", "diagnostics", "_into",
          "consistency"],
         ["regression"],

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._stack import user_stacklevel
 from .model import Plant, PowerBalance
 
 __all__ = ["BalanceCheck", "PowerBalanceMismatchWarning", "check_power_balance", "warn_if_mismatched"]
@@ -139,10 +140,11 @@ _CHECKED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 WARN_RTOL = 1e-5
 
 
-def warn_if_mismatched(plant: Plant, power_balance: PowerBalance, theta, x0, stacklevel: int = 3) -> None:
+def warn_if_mismatched(plant: Plant, power_balance: PowerBalance, theta, x0, stacklevel: int | None = None) -> None:
     """:func:`check_power_balance` near ``x0`` once per (plant, power balance); warn if they disagree.
 
-    Silent when the check cannot be made (the model's functions fail or are non-finite at every point).
+    Silent when the check cannot be made (the model's functions fail or are non-finite at every point). The
+    warning names the caller's line outside the package unless ``stacklevel`` is given.
     """
     seen = _CHECKED.setdefault(plant, weakref.WeakSet()) if _weakrefable(plant) else None
     if seen is not None and power_balance in seen:
@@ -160,7 +162,8 @@ def warn_if_mismatched(plant: Plant, power_balance: PowerBalance, theta, x0, sta
     if seen is not None:
         seen.add(power_balance)
     if report is not None and report.relative > WARN_RTOL:
-        warnings.warn(report.message, PowerBalanceMismatchWarning, stacklevel=stacklevel)
+        warnings.warn(report.message, PowerBalanceMismatchWarning,
+                      stacklevel=user_stacklevel() if stacklevel is None else stacklevel)
 
 
 def _weakrefable(obj) -> bool:

@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from ._stack import user_stacklevel
 from ._validation import finite_array, positive_scalar, real_array, reject_unknown
 
 __all__ = ["StalledEstimatorWarning", "StallCriterion", "StallReport", "ExcitationDiagnostics",
@@ -358,7 +359,7 @@ def regression_misfit(result, G=None, *, tail: float = 0.1, points: int = 8) -> 
 
 
 def check_divergence(result, estimator, *, growth: float = 100.0, ratio: float = 10.0, warn: bool = True,
-                     stacklevel: int = 2) -> float | None:
+                     stacklevel: int | None = None) -> float | None:
     """Warn (:class:`DivergingEstimateWarning`) when a run's estimate diverged; returns the misfit computed.
 
     Two tests, the second only when the first holds (it costs ``G`` evaluations): the final estimate is more
@@ -366,7 +367,8 @@ def check_divergence(result, estimator, *, growth: float = 100.0, ratio: float =
     than ``ratio`` times worse than zero does (:func:`regression_misfit`). An estimate that is legitimately
     large passes the first and fails the second. The misfit, when computed, is stored in
     ``result.settings["regression_misfit"]``. For the mixing estimators the usual cause is a ``T`` for which
-    ``T G`` is not P-monotone (A4).
+    ``T G`` is not P-monotone (A4). The warning names the caller's line outside the package unless
+    ``stacklevel`` is given.
     """
     th = result.theta_hat
     if th.shape[0] < 2 or th.shape[1] == 0:
@@ -388,6 +390,6 @@ def check_divergence(result, estimator, *, growth: float = 100.0, ratio: float =
             "over rms of Y, the last 10% of the run). For G+D and the mixing estimators T G(theta) must be "
             "P-monotone (A4) with G's blocks in their order (G_s, G_S, G_d): check T and P with "
             "pb.check_monotone(G, box); too large a gain does this too", DivergingEstimateWarning,
-            stacklevel=stacklevel)
+            stacklevel=user_stacklevel() if stacklevel is None else stacklevel)
     return misfit
 

@@ -39,6 +39,7 @@ import warnings
 
 import numpy as np
 
+from ._stack import user_stacklevel
 from .consistency import warn_if_mismatched
 from .control import CertaintyEquivalentController
 from .diagnostics import StallCriterion, StalledEstimatorWarning, check_divergence, check_stall
@@ -202,16 +203,18 @@ def simulate(plant: Plant, regression: FilteredRegression, estimator: AbstractEs
                       settings=dict(settings or {}, solver=repr(solver)), measurement_noise=measurement_noise,
                       noisy_control=noisy_control, x_bound=x_bound)
     result = solver.run(problem)
-    attach_stall_report(result, estimator, stall, stacklevel=3)
-    check_divergence(result, estimator, stacklevel=3)
+    attach_stall_report(result, estimator, stall)
+    check_divergence(result, estimator)
     return result
 
 
-def attach_stall_report(result: SimulationResult, estimator: AbstractEstimator, criterion, *, stacklevel: int = 2):
+def attach_stall_report(result: SimulationResult, estimator: AbstractEstimator, criterion, *,
+                        stacklevel: int | None = None):
     """Run the stall detector on ``result`` (gain from ``estimator``), store it in ``result.stall``, warn if stalled.
 
     Shared by every engine; ``criterion`` None skips the check. On a failed run the check covers the
     outputs kept (up to the failure); it is skipped when those hold a non-finite regressor or ``Delta``.
+    The warning names the caller's line outside the package unless ``stacklevel`` is given.
     """
     if criterion is None or result.t.size < 2:
         return result
@@ -219,5 +222,6 @@ def attach_stall_report(result: SimulationResult, estimator: AbstractEstimator, 
         return result
     result.stall = check_stall(result, criterion, gamma=estimator.gamma, warn=False)
     if result.stall.stalled:
-        warnings.warn(result.stall.message, StalledEstimatorWarning, stacklevel=stacklevel)
+        warnings.warn(result.stall.message, StalledEstimatorWarning,
+                      stacklevel=user_stacklevel() if stacklevel is None else stacklevel)
     return result
