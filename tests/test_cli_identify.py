@@ -117,3 +117,19 @@ def test_model_and_log_errors_from_the_library_exit_2(tmp_path):
     empty.write_text("t,q,v,u\n")
     code, out, err = _run("identify", "--model", "duffing", "--data", str(empty))
     assert code == 2 and "at least 20 samples, got 0" in err
+
+
+def test_input_hold_option_and_a_mismatch_printed_once(log, tmp_path):
+    """``--input-hold`` reaches identify; a log the model does not explain (a state's sign flipped) exits 0 with
+    one note saying so (the library's ModelMismatchWarning is not printed a second time)."""
+    code, out, err = _run("identify", "--model", "pendulum", "--data", str(log), "--input-hold", "zoh", "--json")
+    assert code == 0, err
+    assert json.loads(out)["method"]["input_hold"] == "zoh"
+
+    bad = tmp_path / "flipped.csv"
+    df = rigs.make_log("friction", snr_db=40, seed=2, t_final=20.0, rate=500.0)
+    df["w"] = -df["w"]
+    df.to_csv(bad, index=False)
+    code, out, err = _run("identify", "--model", "friction", "--data", str(bad))
+    assert code == 0, err
+    assert out.count("does not explain the data") == 1 and "ModelMismatchWarning" not in err

@@ -248,9 +248,57 @@ def test_input_hold_zoh_for_a_digital_rig():
     x = x + 1e-3 * x.std(axis=0) * np.random.default_rng(0).standard_normal(x.shape)
     df = pd.DataFrame({"t": t, "q": x[:, 0], "v": x[:, 1], "u": u})
     zoh = identify(r.model(), df, input_hold="zoh")
-    foh = identify(r.model(), df)
+    with pytest.warns(pb.ModelMismatchWarning):       # a smooth input assumed: residuals 6-8x the noise
+        foh = identify(r.model(), df)
     assert zoh.method["input_hold"] == "zoh"
+    assert max(zoh.method["residual_to_noise"].values()) < 1.5
     assert np.max(_relerr(zoh, "duffing")) < 2e-3
     assert np.max(_relerr(zoh, "duffing")) < 0.2 * np.max(_relerr(foh, "duffing"))
     with pytest.raises(ValueError, match="input_hold: expected one of"):
         identify(r.model(), df, input_hold="spline")
+
+
+@pytest.mark.parametrize("spoil", ["time in ms", "a state's sign flipped"])
+def test_a_model_that_does_not_explain_the_data_is_flagged(spoil):
+    """Wrong units or a flipped sign give a confident wrong estimate; the output-error residual, far above the
+    noise the log's fourth differences show, says so (a note, a ModelMismatchWarning, the ratios in method)."""
+    name = "friction"
+    df = rigs.make_log(name, snr_db=40, seed=2, **SHORT)
+    with pytest.warns() as record:                      # the right model on its own log: no mismatch
+        good = identify(rigs.rig(name).model(), df)
+        import warnings
+        warnings.warn("sentinel", UserWarning)
+    assert not any(issubclass(w.category, pb.ModelMismatchWarning) for w in record)
+    assert max(good.method["residual_to_noise"].values()) < 1.3
+    bad = df.copy()
+    if spoil == "time in ms":
+        bad["t"] = bad["t"] * 1e3
+    else:
+        bad["w"] = -bad["w"]
+    if spoil == "time in ms":     # this log then separates nothing: the error says why
+        with pytest.warns(pb.ModelMismatchWarning), pytest.raises(
+                IdentificationError, match="cannot separate .* But first: the model does not explain the data"):
+            identify(rigs.rig(name).model(), bad)
+        return
+    with pytest.warns(pb.ModelMismatchWarning, match="does not explain the data") as record:
+        res = identify(rigs.rig(name).model(), bad)
+    assert all(w.filename == __file__ for w in record if issubclass(w.category, pb.ModelMismatchWarning))
+    assert any("does not explain the data" in n for n in res.notes)
+    assert max(res.method["residual_to_noise"].values()) > 10
+    assert list(res.method["residual_to_noise"]) == ["q", "w"]
+
+
+def test_a_parameter_outside_the_power_balance_is_named():
+    """A DC motor's torque constant K cancels in its power balance (a gyrator): named, before any A3 error."""
+    i, w, V = sp.symbols("i w V", real=True)
+    R, K, J = sp.symbols("R K J", positive=True)
+    L, b = 0.005, 1e-4
+    with pytest.warns(UserWarning, match="do not enter the power balance"):
+        model = pb.DissipativeModel(states=[i, w], controls=[V], params=[R, K, J],
+                                    storage=L * i**2 / 2 + J * w**2 / 2, dissipation=R * i**2 + b * w**2,
+                                    supply=V * i, dynamics=[(V - R * i - K * w) / L, (K * i - b * w) / J],
+                                    name="dc motor")
+    t = np.linspace(0.0, 1.0, 201)
+    df = pd.DataFrame({"t": t, "i": np.sin(t), "w": np.cos(t), "V": np.ones_like(t)})
+    with pytest.raises(IdentificationError, match=r"parameter\(s\) \['K'\] do not enter the power balance"):
+        identify(model, df)

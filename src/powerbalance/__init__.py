@@ -74,6 +74,7 @@ _MODELFILE = {"load_model": "modelfile", "ModelFileError": "modelfile", "parse_e
               # identification from logs (issue 9), imported on first use
               "identify": "identification", "Identification": "identification",
               "IdentificationError": "identification", "LogError": "identification",
+              "ModelMismatchWarning": "identification",
               "default_filter": "identification", "filter_bank": "filterbank",
               # studies at scale (issue 12): xarray, dask and tqdm imported on first use
               "sweep": "sweeps", "load_sweep": "sweeps", "sweep_figures": "sweeps", "SweepSpec": "sweeps",

@@ -142,6 +142,9 @@ def _parser() -> argparse.ArgumentParser:
     ide.add_argument("--method", choices=("auto", "ls", "iv", "oe"), default="auto")
     ide.add_argument("--gaps", choices=("error", "keep"), default="error",
                      help="time steps > 10x the median: refuse (default) or integrate across")
+    ide.add_argument("--input-hold", choices=("cubic", "foh", "zoh"), default="cubic",
+                     help="how the simulation holds the logged inputs between samples: cubic (default, a smooth "
+                          "input), foh (linear), zoh (a DAC's zero-order hold: otherwise a bias of order h u')")
     ide.add_argument("--json", action="store_true", help="print the result as JSON instead of the table")
     ide.add_argument("--out", type=Path, default=None, metavar="DIR",
                      help="write identification.json and figures (PNG, SVG) into DIR, atomically")
@@ -447,14 +450,21 @@ def _columns(text):
 
 
 def _identify(args) -> int:
-    from .identification import IdentificationError, LogError, identify
+    from .identification import IdentificationError, LogError, ModelMismatchWarning, identify
     from .modelfile import ModelFileError, load_model
     from .symbolic.parse import ExpressionError
 
     columns = _columns(args.columns)
     try:
         model = load_model(args.model)
-        res = identify(model, args.data, method=args.method, columns=columns, gaps=args.gaps)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ModelMismatchWarning)     # printed below with the other notes
+            res = identify(model, args.data, method=args.method, columns=columns, gaps=args.gaps,
+                           input_hold=args.input_hold)
+    except LogError as exc:
+        text = str(exc).replace("pass gaps='keep'", "pass --gaps keep")
+        print(f"powerbalance identify: error: {text}", file=sys.stderr)
+        return 2
     except FileNotFoundError as exc:
         print(f"powerbalance identify: error: {exc}", file=sys.stderr)
         return 2

@@ -10,7 +10,8 @@
 
 from .core import default_filter, identify
 from .data import LogData, LogError, read_log
-from .methods import IdentificationError
+from .methods import IdentificationError, ModelMismatchWarning
 from .result import Identification
 
-__all__ = ["Identification", "IdentificationError", "LogData", "LogError", "default_filter", "identify", "read_log"]
+__all__ = ["Identification", "IdentificationError", "LogData", "LogError", "ModelMismatchWarning", "default_filter", "identify",
+           "read_log"]

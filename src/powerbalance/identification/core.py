@@ -19,13 +19,15 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 
 import numpy as np
 
+from .._stack import user_stacklevel
 from .._validation import reject_unknown
 from ..filters import LTIFilter, as_filter
 from .data import read_log
-from .methods import (IdentificationError, default_starts, instrumental_G, instruments, least_squares_G,
+from .methods import (IdentificationError, ModelMismatchWarning, default_starts, instrumental_G, instruments, least_squares_G,
                       noise_std, output_error, regression_from_log, second_stage)
 from .problem import Problem
 from .result import Identification
@@ -37,6 +39,9 @@ METHODS = ("auto", "ls", "iv", "oe")
 IDENTIFIABILITY_TOL = 1e-10
 NOISE_FREE = 1e-6          # relative level below which a log is taken as noise-free
 HOLDS = {"zoh": 0, "foh": 1, "cubic": 2}
+#: output-error residual (rms) over the noise the log's fourth differences show, above which the fit is flagged:
+#: 1.01 measured for a right model under white noise, 100-600 for time in ms or a flipped sign
+MISMATCH_RATIO = 2.0
 
 
 def default_filter(t, x) -> LTIFilter:
@@ -242,6 +247,7 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
     x0 = None
     state_res = None
     x_sim = None
+    residual_to_noise = None
     if chosen == "oe":
         oe = output_error(problem, t, x, u_p, theta, x[0], sigma, substeps=substeps, fit_x0=fit_x0, hold=hold)
         theta = oe.theta
@@ -249,6 +255,7 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
         x0 = pd.Series(oe.x0, index=list(states), name="x0")
         state_res = x - oe.x_sim
         x_sim = oe.x_sim
+        residual_to_noise = _mismatch(states, state_res, sigma, x, notes)
         sigma = oe.sigma
         JtJ = oe.jacobian.T @ oe.jacobian
         q = problem.q
@@ -273,9 +280,11 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
     weak, sv, worst = _unidentified(info, tscale, list(problem.params), IDENTIFIABILITY_TOL)
     if weak:
         desc = "; ".join(f"{w['combination']} (relative information {w['relative_information']:.2g})" for w in weak)
+        mismatch = [n for n in notes if n.startswith("the model does not explain the data")]
         raise IdentificationError(
             f"identify: the data cannot separate parameter(s) {sorted({p for w in weak for p in w['parameters']})}: "
-            f"{desc}. Fix some of them (constants=), reparameterise, or excite the system more")
+            f"{desc}. " + (f"But first: {mismatch[0]}" if mismatch else
+                           "Fix some of them (constants=), reparameterise, or excite the system more"))
     if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(cov))):
         raise IdentificationError(f"identify: the estimate is not finite ({theta.tolist()})")
     P = list(problem.params)
@@ -294,7 +303,7 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
     meth = {"name": chosen, "asked": method, "why": why[chosen], "steps": steps,
             "filter": {"num": F.num.tolist(), "den": F.den.tolist()},
             "substeps": substeps, "fit_x0": bool(fit_x0 and chosen == "oe"), "input_hold": input_hold,
-            "regression_relative_residual": rel_residual}
+            "regression_relative_residual": rel_residual, "residual_to_noise": residual_to_noise}
     return Identification(
         theta=pd.Series(theta, index=P, name="theta"),
         cov=pd.DataFrame(cov, index=P, columns=P),
@@ -303,3 +312,20 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
         x0=x0, noise=pd.Series(sigma, index=list(states), name="noise_std"), method=meth,
         excitation=excitation, residuals=pd.DataFrame(res).set_index("t"), fit=pd.DataFrame(fitdf).set_index("t"),
         notes=notes, model=problem.name, verification=problem.verification, n_samples=log.n_samples)
+
+
+def _mismatch(states, state_res, sigma, x, notes) -> dict:
+    """Each state's output-error residual (rms) over the noise its fourth differences show; a note and a
+    :class:`ModelMismatchWarning` where it exceeds :data:`MISMATCH_RATIO` (and is not numerically zero)."""
+    rms = np.sqrt(np.mean(state_res ** 2, axis=0))
+    ratio = rms / np.maximum(sigma, 1e-300)
+    floor = 10.0 * NOISE_FREE * np.std(x, axis=0)
+    off = [k for k in range(len(states)) if ratio[k] > MISMATCH_RATIO and rms[k] > floor[k]]
+    if off:
+        what = ", ".join(f"{states[k]} {ratio[k]:.3g} times" for k in off)
+        msg = (f"the model does not explain the data: the output-error residual of {what} the noise the log's "
+               "fourth differences show; check the units (time in seconds?), signs, delays and missing terms "
+               "(the estimate and its intervals assume the model is right)")
+        notes.append(msg)
+        warnings.warn(msg, ModelMismatchWarning, stacklevel=user_stacklevel())
+    return {s: float(r) for s, r in zip(states, ratio)}

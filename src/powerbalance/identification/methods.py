@@ -44,6 +44,10 @@ class IdentificationError(ValueError):
     """The data cannot give the asked-for estimate (e.g. parameters it cannot separate)."""
 
 
+class ModelMismatchWarning(UserWarning):
+    """The fitted model leaves residuals well above the measurement noise: units, signs, delays, missing terms."""
+
+
 @dataclass
 class Fit:
     """One linear estimate of ``G`` with its covariance and the regression it came from."""

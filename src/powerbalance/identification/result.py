@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -104,7 +105,7 @@ class Identification:
             "std": {k: fl(v) for k, v in self.std.items()},
             "cov": {"names": list(self.cov.index), "matrix": self.cov.to_numpy().tolist()},
             "G_hat": {k: fl(v) for k, v in self.G_hat.items()},
-            "G_cov": self.G_cov.to_numpy().tolist(),
+            "G_cov": {"names": list(self.G_cov.index), "matrix": self.G_cov.to_numpy().tolist()},
             "x0": None if self.x0 is None else {k: fl(v) for k, v in self.x0.items()},
             "noise": {k: fl(v) for k, v in self.noise.items()},
             "method": json_safe(self.method),
@@ -124,15 +125,20 @@ class Identification:
         return plot_identification(self, level)
 
     def save(self, out_dir, level: float = 0.95) -> dict:
-        """Write ``identification.json`` and ``identification.png`` / ``.svg`` into ``out_dir``, each atomically."""
+        """Write ``identification.png`` / ``.svg`` and then ``identification.json`` into ``out_dir``, each
+        atomically. An earlier run's JSON there is removed first and the new one written last, so a JSON marks
+        a complete set of one run (a run stopped on the way leaves no JSON)."""
         from ..io import write_atomic
 
         os.makedirs(out_dir, exist_ok=True)
-        paths = {"json": os.path.join(out_dir, "identification.json")}
+        paths = {}
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(os.path.join(out_dir, "identification.json"))
         fig = self.plot(level)
         text = self.to_json(level) + "\n"
-        write_atomic(paths["json"], text.encode())
         for ext in ("png", "svg"):
             paths[ext] = os.path.join(out_dir, f"identification.{ext}")
             write_atomic(paths[ext], lambda fh, ext=ext: fig.savefig(fh, format=ext, dpi=110))
+        paths["json"] = os.path.join(out_dir, "identification.json")
+        write_atomic(paths["json"], text.encode())
         return paths
