@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -228,6 +229,29 @@ def test_unknown_axis_and_mismatched_zip_are_named():
         SweepSpec(run=anything, axes={"gamma": [1.0, 2.0, 2.0]})
 
 
+@pytest.mark.parametrize("spec, match", [
+    (dict(axes={"noise_seed": [1, 2, 3]}), r"noise_seed: seeds of measurement noise, but the spec has no noise level"),
+    (dict(axes={"gamma": [10.0, 50.0]}, noise_seed=3), r"noise_seed: .* no noise level"),
+    (dict(axes={"noise_rate": [10.0, 50.0]}), r"noise_rate: a rate of measurement noise"),
+    (dict(axes={"noise_seed": [-1, 2]}, snr_db=40.0), r"axes.noise_seed: expected integers >= 0, got -1"),
+    (dict(axes={"noise_seed": [1.5, 2]}, snr_db=40.0), r"axes.noise_seed: expected integers >= 0, got 1.5"),
+    (dict(axes={"noise_seed": ["a"]}, snr_db=40.0), r"axes.noise_seed: expected integers >= 0, got 'a'"),
+    (dict(axes={"noise_seed": {"uniform": [0, 9], "n": 3}}, snr_db=40.0), r"axes.noise_seed: expected a list"),
+    (dict(axes={"estimator": ["gd", "lsdd"]}), r"axes.estimator: expected values among .* got 'lsdd'"),
+    (dict(axes={}), r"axes: empty; a sweep needs at least one axis"),
+])
+def test_noise_seeds_without_noise_and_bad_axis_values_are_refused(spec, match):
+    """A study that would silently run the same noise-free point, or fail in every run, is refused when read."""
+    with pytest.raises(SpecError, match=match):
+        SweepSpec(example="circuit", **spec)
+
+
+def test_snr_db_inf_is_the_noise_free_level():
+    spec = SweepSpec(example="circuit", axes={"snr_db": [math.inf, 40.0], "noise_seed": [1, 2]})
+    assert spec.n_runs == 4
+    assert SweepSpec(example="circuit", axes={"gamma": [10.0]}, snr_db=math.inf).snr_db == math.inf
+
+
 def test_a_raising_run_is_recorded_and_the_sweep_goes_on(tmp_path):
     ds = sweep({"run": toy, "axes": {"a": [-2.0, -1.0, 0.5, 1.0]}}, out=tmp_path / "f", progress=False)
     assert list(ds["status"].values) == [STATUS_RAISED, STATUS_RAISED, 0, 0]
@@ -350,3 +374,14 @@ def test_lazy_exports_of_the_package():
     assert pb.load_sweep is load_sweep and pb.SweepSpec is SweepSpec and pb.sweep_figures is sweep_figures
     ds = pb.sweep({"run": toy, "axes": {"a": [1.0, 2.0]}}, progress=False)   # the function, or the callable package
     assert ds.attrs["n_done"] == 2
+
+
+def test_cli_sweep_where_every_run_fails_exits_1(tmp_path, capsys):
+    """Every run failing (here a theta0 of the wrong length) is not a success: exit 1 with the first message."""
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('example = "circuit"\nestimator = "gd"\nt_final = 0.5\nengine = "scipy"\nn_points = 11\n'
+                   '[axes]\ntheta0 = [[1.0, 1.0, 1.0], [2.0, 2.0, 2.0]]\n')
+    assert main(["sweep", str(cfg), "--out", str(tmp_path / "o"), "--json", "--no-figures"]) == 1
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["n_failed"] == 2
+    assert "every run failed; the first: " in captured.err and "theta0" in captured.err

@@ -555,4 +555,8 @@ def _sweep(args) -> int:
               f"{summary['n_converged']} converged, {summary['n_failed']} failed, {summary['n_stalled']} stalled "
               f"({executor}, {summary['wall_time_s']:.1f} s); results, summary.json"
               f"{' and ' + str(len(figures)) + ' figure files' if figures else ''} in {out}")
+    if summary["n_runs"] and summary["n_failed"] == summary["n_runs"]:
+        msg = str(ds["message"].values.ravel()[0]) if "message" in ds else ""
+        print(f"powerbalance sweep: error: every run failed{'; the first: ' + msg if msg else ''}", file=sys.stderr)
+        return 1
     return 0

@@ -69,8 +69,9 @@ def _grid_component(where: str, g, log: bool) -> np.ndarray:
     return np.round(np.linspace(lo, hi, n), 12) if n > 1 else np.array([lo])
 
 
-def _scalar_or_vector(where: str, items: list):
-    """Check a list of values: all numbers, all strings, all bools, or all vectors of one length."""
+def _scalar_or_vector(where: str, items: list, allow_inf: bool = False):
+    """Check a list of values: all numbers, all strings, all bools, or all vectors of one length (``allow_inf``:
+    ``inf`` among the numbers, a noise-free level of ``snr_db``)."""
     if not items:
         raise SpecError(f"{where}: expected at least one value")
     if all(isinstance(v, str) for v in items):
@@ -86,7 +87,8 @@ def _scalar_or_vector(where: str, items: list):
                 _number(where, c)
         return True
     for v in items:
-        _number(where, v)
+        if not (allow_inf and isinstance(v, float) and v == math.inf):
+            _number(where, v)
     return False
 
 
@@ -119,7 +121,7 @@ def parse_axis(name: str, raw, seed: int) -> _Axis:
         vals = raw["values"]
         if not isinstance(vals, (list, tuple)):
             raise SpecError(f"{where}.values: expected a list, got {vals!r}")
-        vector = _scalar_or_vector(f"{where}.values", list(vals))
+        vector = _scalar_or_vector(f"{where}.values", list(vals), allow_inf=name == "snr_db")
         vals = [np.asarray(v, dtype=float) if vector else _plain(v) for v in vals]
         if not vector:
             seen = set()

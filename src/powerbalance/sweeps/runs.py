@@ -9,7 +9,8 @@ has not been done):
 ``error``      final max-norm error ``max_i |theta_hat_i(t_final) - theta_i|`` (inf when the run
                stopped before ``t_final``)
 ``t_tol``      time to tolerance (inf if never)
-``min_delta``  ``min_t Delta(t)`` (NaN for estimators without ``Delta``)
+``min_delta``  ``min Delta(t)`` over the run's second half (it starts at 0 while the first stage fills;
+               NaN without ``Delta``)
 ``stalled``    the stall detector's flag (:class:`~powerbalance.StallReport`)
 ``max_abs_u``  ``max_t |u(t)|``
 ``max_abs_x``  ``max_t max_i |x_i(t)|``
@@ -143,7 +144,11 @@ def outcomes_of(result: SimulationResult, *, tol: float, truth=None, t_final=Non
             out[f"error_{c}"] = math.nan if final is None else float(final[i])
     delta = result.delta
     has_delta = delta is not None and np.size(delta) and not np.all(np.isnan(delta))
-    out["min_delta"] = float(np.nanmin(delta)) if has_delta else math.nan
+    if has_delta:       # Delta starts at 0 while the first stage fills: its smallest value past the run's middle
+        tail = np.asarray(delta)[np.asarray(result.t) >= 0.5 * float(result.t[-1])]
+        out["min_delta"] = float(np.nanmin(tail)) if tail.size and not np.all(np.isnan(tail)) else math.nan
+    else:
+        out["min_delta"] = math.nan
     out["delta_final"] = float(np.asarray(delta)[-1]) if has_delta else math.nan
     u = np.abs(np.asarray(result.u, dtype=float))
     out["max_abs_u"] = float(np.nanmax(u)) if u.size and not np.all(np.isnan(u)) else math.nan

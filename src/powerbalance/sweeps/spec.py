@@ -104,6 +104,11 @@ def check_arguments(spec, known, context: str, expected: str) -> None:
         raise SpecError(f"params: {clash[0]!r} is a setting of the spec; give it at the top level or as an axis")
 
 
+def _axis_values(ax) -> list:
+    """The values of a one-dimensional parsed axis."""
+    return [float(v) for v in ax.values[0]] if ax.kind == "grid" else list(ax.values)
+
+
 @dataclass
 class SweepSpec:
     """A study: the run, the axes it varies and its settings (see the module docstring for every key)."""
@@ -166,8 +171,8 @@ class SweepSpec:
         self.noise_rate = _number("noise_rate", self.noise_rate, positive=True)
         if self.t_final is not None:
             self.t_final = _number("t_final", self.t_final, positive=True)
-        if self.snr_db is not None:
-            self.snr_db = _number("snr_db", self.snr_db)
+        if self.snr_db is not None and not (isinstance(self.snr_db, float) and self.snr_db == math.inf):
+            self.snr_db = _number("snr_db", self.snr_db)      # inf: noise-free
         if self.noise_seed is not None:
             self.noise_seed = _number("noise_seed", self.noise_seed, integer=True)
         if self.noise_rms is not None:
@@ -217,11 +222,41 @@ class SweepSpec:
         if both:
             raise SpecError(f"params: {both} are also axes; give each argument either as an axis or fixed")
         parsed = {str(n): parse_axis(str(n), raw, self.seed) for n, raw in self.axes.items()}
+        if not parsed:
+            raise SpecError("axes: empty; a sweep needs at least one axis, e.g. [axes] theta0 = { grid = ... }")
+        if self.run is None:
+            self._check_noise(parsed)
+            if self.example is not None and "estimator" in parsed:
+                from ..examples._common import ESTIMATORS
+
+                bad = [v for v in _axis_values(parsed["estimator"]) if v not in ESTIMATORS]
+                if bad:
+                    raise SpecError(f"axes.estimator: expected values among {ESTIMATORS}, got {bad[0]!r}")
         labels = {}
         if self.model_setup is not None:
             self.model_setup.check_parsed(parsed)
             labels = self.model_setup.labels
         self._layout = layout(parsed, zips, labels)
+
+    def _check_noise(self, parsed):
+        """Seeds and rates of measurement noise need a noise level; a seed is an integer >= 0."""
+        level = "snr_db" in parsed or (self.snr_db is not None and math.isfinite(self.snr_db))
+        given = [n for n in ("noise_seed", "noise_rate") if n in parsed] + (
+            ["noise_seed"] if self.noise_seed is not None and "noise_seed" not in parsed else [])
+        if given and not level:
+            raise SpecError(f"{given[0]}: {'seeds' if given[0] == 'noise_seed' else 'a rate'} of measurement noise, "
+                            "but the spec has no noise level: give snr_db = <dB> (or an axis of levels; inf is "
+                            "noise-free), else every run is the same noise-free run")
+        if self.noise_seed is not None and self.noise_seed < 0:
+            raise SpecError(f"noise_seed: expected an integer >= 0, got {self.noise_seed}")
+        if "noise_seed" in parsed:
+            ax = parsed["noise_seed"]
+            if ax.kind == "random" or ax.vector:
+                raise SpecError("axes.noise_seed: expected a list of integer seeds (values = [...] or a grid of "
+                                f"integers), got a {ax.kind} axis")
+            for v in _axis_values(ax):
+                if isinstance(v, (bool, str)) or not float(v).is_integer() or v < 0:
+                    raise SpecError(f"axes.noise_seed: expected integers >= 0, got {v!r}")
 
     def _check_names(self):
         if self.example is not None:
