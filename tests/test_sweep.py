@@ -177,6 +177,36 @@ def test_kill_9_then_resume_equals_uninterrupted(tmp_path):
     _same(resumed, reference)
 
 
+def test_ctrl_c_on_processes_stops_promptly_and_resumes(tmp_path):
+    """Ctrl-C on ``--executor processes``: the parent does not wait for the chunks in flight, says how to
+    resume, exits 130; the resumed study equals an uninterrupted one."""
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('example = "circuit"\nestimator = "gd"\nt_final = 3.0\nengine = "scipy"\nn_points = 51\n'
+                   '[axes]\ntheta0 = { grid = [[0.0, 3.0, 6], [0.0, 3.0, 4]] }\n')
+    out = tmp_path / "c"
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    proc = subprocess.Popen([sys.executable, "-m", "powerbalance", "sweep", str(cfg), "--out", str(out), "--json",
+                             "--no-figures", "--executor", "processes", "--workers", "2"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if out.exists() and len(_fragments(out)) >= 2:
+            break
+        time.sleep(0.02)
+    if proc.poll() is not None:
+        pytest.skip("the sweep finished before it could be interrupted")
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=60)
+    stopped = time.monotonic() - t0
+    err = proc.stderr.read().decode()
+    assert proc.returncode == 130, err
+    assert "interrupted; the finished runs are kept" in err and "Traceback" not in err
+    assert stopped < 5.0, stopped
+    assert 0 < len(set(_indices(out))) < 24
+    _same(sweep(cfg, out=out, progress=False), sweep(cfg, progress=False))
+
+
 # ---------------------------------------------------------------------------- executors
 
 def test_local_and_processes_are_bit_identical(circuit_full, tmp_path):

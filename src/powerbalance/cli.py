@@ -526,6 +526,10 @@ def _sweep(args) -> int:
     try:
         ds = sweep(spec, out=out, executor=executor, scheduler=args.scheduler, workers=args.workers,
                    resume=args.resume, progress=not args.json)
+    except KeyboardInterrupt:
+        print(f"powerbalance sweep: interrupted; the finished runs are kept in {str(out)!r}: run the same command "
+              "again to resume", file=sys.stderr)
+        return 130
     except SweepError as exc:
         text = str(exc).replace("out: ", "argument --out: ", 1) if str(exc).startswith("out: ") else str(exc)
         text = text.replace("scheduler ", "argument --scheduler: ", 1) if text.startswith("scheduler ") else text

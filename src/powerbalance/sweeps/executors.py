@@ -101,11 +101,12 @@ def _mp_context():
 def _processes(runner, items, n_todo, workers, chunk):
     workers = workers or os.cpu_count() or 1
     size = chunk or default_chunk(n_todo, workers, "processes")
+    before = set(multiprocessing.active_children())
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context(), initializer=_init_worker,
                                initargs=(runner,))
+    pending = set()
     try:
         chunks = _chunks(items, size)
-        pending = set()
         exhausted = False
         while True:
             while not exhausted and len(pending) < _IN_FLIGHT * workers:
@@ -119,8 +120,25 @@ def _processes(runner, items, n_todo, workers, chunk):
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
                 yield from fut.result()
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+    except KeyboardInterrupt:
+        # Ctrl-C while waiting: hand over the chunks that finished (the caller commits them), stop the rest now
+        finished = [f for f in pending if f.done() and not f.cancelled() and f.exception() is None]
+        _stop(pool, before)
+        for fut in finished:
+            yield from fut.result()
+        raise
+    except BaseException:       # the caller stopped iterating, or a chunk raised
+        _stop(pool, before)
+        raise
+    pool.shutdown(wait=True)
+
+
+def _stop(pool, before: set) -> None:
+    """Shut ``pool`` down without waiting for the chunks in flight: its processes (the children that appeared
+    with it) are terminated."""
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in set(multiprocessing.active_children()) - before:
+        proc.terminate()
 
 
 # ---------------------------------------------------------------------------- dask
