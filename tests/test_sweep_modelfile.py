@@ -217,3 +217,14 @@ def test_a_model_without_a_default_T_runs_with_the_T_given(tmp_path):
 def test_model_settings_are_refused_for_examples():
     with pytest.raises(SpecError, match=r"controller: a setting of a model file's sweep"):
         SweepSpec.from_dict({"example": "circuit", "controller": "u", "axes": {"theta0": [[1.0, 1.0]]}})
+
+
+def test_a_partial_table_of_fixed_components_beside_component_axes(drag):
+    """``[params.theta] m = 2.0, a = 0.3`` with the axis ``"theta.b"``: the table fixes those components (it used
+    to be read as the whole vector and refused for the missing b)."""
+    spec = base(drag, params={"theta": {"m": 2.0, "a": 0.3}}, axes={"theta.b": [0.2, 0.8], "theta0.m": [1.0]})
+    s = SweepSpec.from_dict(spec)
+    point = s.point(1)
+    assert point["theta.m"] == 2.0 and point["theta.a"] == 0.3 and point["theta.b"] == 0.8
+    with pytest.raises(SpecError, match=r"params.theta: missing value\(s\) for 'b'"):
+        SweepSpec.from_dict(base(drag, params={"theta": {"m": 2.0, "a": 0.3}}))    # no axis for b: still refused

@@ -284,6 +284,15 @@ class ModelSetup:
         check_arguments(spec, model_arguments(self.params, self.states), f"model {self.name!r}",
                         "theta, theta0, x0 (or their components theta.<name>, ...), lam, T, P, estimator gains, "
                         "x_bound or noise: see powerbalance.sweeps.modelspec")
+        for vec in VECTOR_ARGS:
+            fixed = spec.params.get(vec)
+            rest = [n for n in self.names_of(vec) if not isinstance(fixed, dict) or n not in fixed]
+            if isinstance(fixed, dict) and fixed and rest and all(f"{vec}.{n}" in spec.axes for n in rest):
+                # [params.theta] c = 0.5 beside the axis "theta.k" (the rest): those components fixed
+                for comp in fixed:
+                    self._check_component(f"params.{vec}", vec, str(comp), f"{vec}.{comp}")
+                del spec.params[vec]
+                spec.params.update({f"{vec}.{comp}": v for comp, v in fixed.items()})
         given = set(spec.axes) | set(spec.params)
         for vec in VECTOR_ARGS:
             comps = [n for n in self.names_of(vec) if f"{vec}.{n}" in spec.axes]
