@@ -302,3 +302,19 @@ def test_a_parameter_outside_the_power_balance_is_named():
     df = pd.DataFrame({"t": t, "i": np.sin(t), "w": np.cos(t), "V": np.ones_like(t)})
     with pytest.raises(IdentificationError, match=r"parameter\(s\) \['K'\] do not enter the power balance"):
         identify(model, df)
+
+
+def test_a_european_csv_and_a_reversed_renaming(tmp_path):
+    """A ';'-separated CSV with decimal commas reads as the comma CSV (a note says so); a renaming given the other
+    way round is refused with the hint."""
+    df = rigs.make_log("pendulum", t_final=5.0, rate=200.0)
+    df.to_csv(tmp_path / "log.csv", index=False)
+    df.to_csv(tmp_path / "eu.csv", index=False, sep=";", decimal=",")
+    model = rigs.rig("pendulum").model()
+    ref = identify(model, tmp_path / "log.csv", method="ls")
+    eu = identify(model, tmp_path / "eu.csv", method="ls")
+    np.testing.assert_allclose(eu.theta.to_numpy(), ref.theta.to_numpy(), rtol=1e-9)
+    assert any("not separated by commas" in n and "decimal commas" in n for n in eu.notes)
+    renamed = df.rename(columns={"phi": "angle"})
+    with pytest.raises(LogError, match=r"the renaming looks reversed: .* \(angle=phi\)"):
+        identify(model, renamed, columns={"phi": "angle"}, method="ls")

@@ -80,7 +80,16 @@ def _load_table(data):
             if ext in (".parquet", ".pq"):
                 return pd.read_parquet(path), path
             if ext in (".csv", ".txt"):
-                return pd.read_csv(path), path
+                df = pd.read_csv(path)
+                sep = next((c for c in ";\t|" if c in str(df.columns[0])), None) if df.shape[1] == 1 else None
+                if sep is not None:      # one column holding every name: another separator (a European CSV)
+                    df = pd.read_csv(path, sep=sep)
+                    text = sum(df[c].dtype.kind not in "biuf" for c in df.columns)
+                    comma = pd.read_csv(path, sep=sep, decimal=",") if text else None
+                    if comma is not None and sum(comma[c].dtype.kind not in "biuf" for c in comma.columns) < text:
+                        return comma, f"{path} (read as {sep!r}-separated, with decimal commas)"
+                    return df, f"{path} (read as {sep!r}-separated)"
+                return df, path
         except (ValueError, OSError, pd.errors.ParserError) as exc:
             raise LogError(f"data: could not read {path!r}: {exc}") from None
         raise LogError(f"data: expected a .csv or .parquet file, got {path!r}")
@@ -119,13 +128,14 @@ def read_log(data, *, states, ports, outputs=(), time="t", columns=None, gaps: s
     df, source = _load_table(data)
     if gaps not in ("error", "keep"):
         raise ValueError(f"gaps: expected 'error' or 'keep', got {gaps!r}")
-    notes = []
+    notes = [f"the file's columns are not separated by commas: {source}"] if "-separated" in source else []
     if columns:
         if not isinstance(columns, dict):
             raise TypeError(f"columns: expected a dict {{column in the data: model name}}, got {type(columns).__name__}")
         unknown = [c for c in columns if c not in df.columns]
         if unknown:
-            raise LogError(f"columns: {unknown} not in the data (its columns: {list(map(str, df.columns))})")
+            raise LogError(f"columns: {unknown} not in the data (its columns: {list(map(str, df.columns))})"
+                           f"{_layout_hint(df.columns, columns)}")
         df = df.rename(columns=columns)
     dup = df.columns[df.columns.duplicated()].tolist()
     if dup:
@@ -135,7 +145,7 @@ def read_log(data, *, states, ports, outputs=(), time="t", columns=None, gaps: s
     if missing:
         raise LogError(f"data: missing column(s) {missing}; the model needs {need}, the data has "
                        f"{list(map(str, df.columns))} (rename with columns={{'in data': 'model name'}}, or "
-                       "--columns in_data=model_name on the command line)")
+                       f"--columns in_data=model_name on the command line){_layout_hint(df.columns, None)}")
     extra = [str(c) for c in df.columns if c not in need]
     if extra:
         notes.append(f"columns not used by the model, ignored: {extra}")
@@ -193,3 +203,18 @@ def read_log(data, *, states, ports, outputs=(), time="t", columns=None, gaps: s
 
     return LogData(t=t.copy(), x=stack(states), u_p=stack(ports), y_p=stack(outputs), states=tuple(states),
                    ports=tuple(ports), outputs=tuple(outputs), source=source, notes=tuple(notes))
+
+
+def _layout_hint(have, columns) -> str:
+    """What a refused column list probably means: a renaming given the other way round, or a file whose columns
+    are not separated by commas (one column holding them all)."""
+    have = list(map(str, have))
+    if columns and all(str(v) in have for v in columns.values()):
+        pairs = ", ".join(f"{v}={k}" for k, v in columns.items())
+        return f"; the renaming looks reversed: it goes from the data's column to the model's name ({pairs})"
+    if len(have) == 1:
+        sep = next((c for c in ";\t|" if c in have[0]), None)
+        if sep is not None:
+            return (f"; the file looks separated by {sep!r}, not commas: read it with pandas (sep={sep!r}) and "
+                    "pass the DataFrame")
+    return ""
