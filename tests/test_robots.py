@@ -266,3 +266,54 @@ def test_wrong_state_size():
     with pytest.raises(ValueError, match="tau: expected shape"):
         robot.log(np.arange(3.0), np.zeros((3, 4)), np.zeros((3, 3)))
     assert issubclass(URDFNotFoundError, FileNotFoundError)
+
+
+ARM_WITH_A_MESH_LINK = """<robot name="arm"><link name="base"/>
+<link name="upper"><inertial><mass value="2"/><origin xyz="0.3 0 0"/>
+<inertia ixx="0.01" ixy="0" ixz="0" iyy="0.06" iyz="0" izz="0.06"/></inertial></link>
+<link name="fore"><inertial><mass value="1"/><origin xyz="0.2 0 0"/>
+<inertia ixx="0.005" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/></inertial></link>
+<link name="wrist"/>
+<joint name="shoulder" type="revolute"><parent link="base"/><child link="upper"/><axis xyz="0 1 0"/>
+<limit lower="-3" upper="3" effort="10" velocity="5"/></joint>
+<joint name="elbow" type="revolute"><parent link="upper"/><child link="fore"/><origin xyz="0.6 0 0"/><axis xyz="0 1 0"/>
+<limit lower="-3" upper="3" effort="10" velocity="5"/></joint>
+<joint name="wrist_j" type="revolute"><parent link="fore"/><child link="wrist"/><origin xyz="0.4 0 0"/><axis xyz="0 1 0"/>
+<limit lower="-3" upper="3" effort="1" velocity="5"/></joint></robot>"""
+
+
+def test_a_massless_moving_link_is_named_and_locking_it_works():
+    """A mesh-only link on a revolute joint: no silent NaN dynamics (FromDynamicParameters divides by m = 0);
+    the joint is named, and locked the arm agrees with Pinocchio's own RNEA."""
+    with pytest.raises(RobotModelError, match=r"joint\(s\) \['wrist_j'\] move no mass or inertia.*lock=\['wrist_j'\]"):
+        pb.robot_model(ARM_WITH_A_MESH_LINK, ["fore.mass"])
+    robot = pb.robot_model(ARM_WITH_A_MESH_LINK, ["fore.mass"], lock=["wrist_j"])
+    oracle_model, _ = pb.robots.load_pinocchio_model(ARM_WITH_A_MESH_LINK, lock=["wrist_j"])
+    d = oracle_model.createData()
+    x, a = np.array([0.3, -0.4, 0.5, 0.2]), np.array([0.1, -0.2])
+    np.testing.assert_allclose(robot.inverse_dynamics(x, a, robot.theta_nominal),
+                               pin.rnea(oracle_model, d, x[:2], x[2:], a), atol=1e-12)
+
+
+def test_a_massless_body_keeps_finite_inertias():
+    """Dynamic parameters of zero mass (a virtual link between two bodies) give a zero inertia, not NaN."""
+    from powerbalance.robots.model import _inertia
+
+    I = _inertia(pin, np.zeros(10))
+    assert I.mass == 0.0 and np.all(np.isfinite(I.lever)) and np.all(np.isfinite(I.inertia))
+
+
+def test_robot_names_reach_the_results_and_the_identification():
+    robot = pb.robot_model("two_link", ["payload.mass"], payload={"mass": 1.0, "com": [0.2, 0, 0]})
+    assert robot.plant.state_names == list(robot.states) and robot.plant.param_names == list(robot.params)
+    assert robot.plant.port_names == list(robot.ports)
+    ref = sinusoid_reference(np.zeros(robot.nv), 0.5, 1.5)          # a scalar amplitude and frequency
+    assert ref(0.2)[0].shape == (robot.nv,)
+    with pytest.raises(ValueError, match=r"amplitude: expected a number, shape \(2,\) or \(2, K\)"):
+        sinusoid_reference(np.zeros(robot.nv), [0.5, 0.5, 0.5], 1.5)
+    ctrl = computed_torque(robot, ref, robot.theta_nominal, kp=25.0, kd=10.0)
+    qd, vd, _ = ref(0.0)
+    t, X, U = simulate(robot, ctrl, np.concatenate([qd, vd]), 2.0, dt=1e-3, theta=robot.theta_nominal)
+    res = robot.identify(robot.log(t, X, U))
+    assert res.model == robot.name and list(res.G_hat.index) == list(robot.G_names)
+    assert res.excitation["G"]["names"] == list(robot.G_names)

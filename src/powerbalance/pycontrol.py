@@ -229,10 +229,13 @@ def _labels(loop: ClosedLoop) -> dict:
     """State and output labels of the loop: plant, filters, estimator, controller; outputs x, theta_hat, u."""
     plant, est = loop.plant, loop.estimator
     x = list(getattr(plant, "state_names", None) or [f"x[{i}]" for i in range(loop.n)])
-    th = list(getattr(plant, "param_names", None) or [f"theta[{i}]" for i in range(plant.q)])
+    th = getattr(plant, "param_names", None)
     ports = list(getattr(plant, "port_names", None) or [f"u[{i}]" for i in range(plant.n_p)])
     k = np.size(est.output(est.state))
-    hat = [f"{v}_hat" for v in th] if k == plant.q else [f"Theta_hat[{i}]" for i in range(k)]
+    if k != plant.q:
+        hat = [f"Theta_hat[{i}]" for i in range(k)]
+    else:      # the same labels as to_time_response's
+        hat = [f"{v}_hat" for v in th] if th else [f"theta_hat[{i}]" for i in range(k)]
     xc = list(loop.controller.names) if loop.nc else []
     states = (x + [f"z[{i}]" for i in range(loop.nz)] + [f"estimator[{i}]" for i in range(loop.ne)] + xc)
     return dict(states=states, outputs=x + hat + ports[:plant.m], x=x, theta_hat=hat, u=ports[:plant.m], xc=xc)

@@ -111,16 +111,17 @@ class Problem:
 
     def _init_core(self, pb, names):
         names = dict(names or {})
-        unknown = set(names) - {"params", "states", "ports", "outputs"}
+        unknown = set(names) - {"params", "states", "ports", "outputs", "G", "model"}
         if unknown:
-            raise ValueError(f"names: unknown key(s) {sorted(unknown)}; expected params, states, ports, outputs")
+            raise ValueError(f"names: unknown key(s) {sorted(unknown)}; expected params, states, ports, outputs "
+                             "(and optionally G, model)")
         for key, size in (("params", pb.q), ("states", pb.n), ("ports", pb.n_p)):
             got = names.get(key)
             if got is None:
                 raise ValueError(f"names: a core PowerBalance needs names['{key}'] ({size} names)")
             if len(got) != size:
                 raise ValueError(f"names['{key}']: expected {size} names, got {len(got)}: {list(got)}")
-        self.name = "power balance"
+        self.name = str(names.get("model", "power balance"))
         self.params = tuple(map(str, names["params"]))
         self.states = tuple(map(str, names["states"]))
         self.ports = tuple(map(str, names["ports"]))
@@ -128,7 +129,10 @@ class Problem:
         if self.outputs and len(self.outputs) != pb.n_p:
             raise ValueError(f"names['outputs']: expected {pb.n_p} names (one per port) or none, got {len(self.outputs)}")
         self.power_balance = pb
-        self.G_names = tuple(f"G[{k}]" for k in range(pb.p))
+        G_names = names.get("G")
+        if G_names is not None and len(G_names) != pb.p:
+            raise ValueError(f"names['G']: expected {pb.p} names (one per entry of G), got {len(G_names)}")
+        self.G_names = tuple(map(str, G_names)) if G_names is not None else tuple(f"G[{k}]" for k in range(pb.p))
         self._G = pb.G
         self._G_jac = None
         self.has_dynamics = False

@@ -22,8 +22,10 @@ class LibraryFace:
 
     @property
     def names(self) -> dict:
-        """``{"params", "states", "ports"}``: the ``names=`` of :func:`powerbalance.identify` for this model."""
-        return {"params": list(self.params), "states": list(self.states), "ports": list(self.ports)}
+        """``{"params", "states", "ports", "G", "model"}``: the ``names=`` of :func:`powerbalance.identify` for
+        this model (``G``: the monomials' names, ``model``: the robot's name)."""
+        return {"params": list(self.params), "states": list(self.states), "ports": list(self.ports),
+                "G": list(self.G_names), "model": self.name}
 
     def pbep(self, filter):
         """The PBEP of Proposition 1 on :attr:`power_balance` (``filter``: ``lam`` or any filter, remark P8)."""

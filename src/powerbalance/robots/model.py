@@ -149,6 +149,7 @@ class RobotModel(LibraryFace):
         self._parse(unknown)
         self._separate()
         self._build_maps()
+        self._check_moving_mass()
 
     # ------------------------------------------------------------------ building
     def _link_name(self, j):
@@ -321,6 +322,17 @@ class RobotModel(LibraryFace):
         parts = [self.params[j] + (f"^{int(p)}" if p > 1 else "") for j, p in enumerate(e) if p]
         return "*".join(parts)
 
+    def _check_moving_mass(self):
+        """A joint whose subtree holds no mass or inertia about its axis (a mesh-only or virtual link at the end of
+        a chain) makes the mass matrix singular and the forward dynamics undefined: refused, naming it."""
+        M = self.mass_matrix(self._pin.neutral(self._model), self.theta_nominal)
+        bad = [self.joint_names[k] for k in range(self.nv) if not M[k, k] > 1e-12 * max(1.0, float(np.max(np.diag(M))))]
+        if bad:
+            raise RobotModelError(f"{self.name}: joint(s) {bad} move no mass or inertia (their links have no <inertial>, "
+                             "or its nominal value is 0): the mass matrix is singular and the forward dynamics "
+                             "undefined; give the link an <inertial> (or a nominal payload), or lock the joint "
+                             f"(lock={bad!r})")
+
     def _build_maps(self):
         from ..model import Plant, PowerBalance
 
@@ -358,7 +370,8 @@ class RobotModel(LibraryFace):
         kw["b_s"] = b_s
         self.power_balance = PowerBalance(q=self.q, n=self.n, n_p=nv, theta=self.theta_nominal, **kw)
         self.plant = Plant(self._f, self._g, n=self.n, m=nv, q=self.q, h=lambda x, th: np.asarray(x, float)[nv:],
-                           theta=self.theta_nominal)
+                           theta=self.theta_nominal, state_names=self.states, param_names=self.params,
+                           port_names=self.ports)
 
     def _map(self, reduce, size):
         """A map of x (or of the transposed columns x (n, N)) built on the energy regressor ``phi_S``."""
@@ -480,7 +493,7 @@ class RobotModel(LibraryFace):
             mdl = pin.Model(self._model)
             pi = self.inertial_parameters(th)
             for j in range(1, mdl.njoints):
-                mdl.inertias[j] = pin.Inertia.FromDynamicParameters(pi[10 * (j - 1): 10 * j])
+                mdl.inertias[j] = _inertia(pin, pi[10 * (j - 1): 10 * j])
             mdl.damping = self.friction(th)
             self._at_model, self._at_data, self._at_key = mdl, mdl.createData(), key
         return self._at_model, self._at_data
@@ -572,3 +585,12 @@ def robot_model(urdf_or_pinocchio_model, unknown=None, *, payload=None, payload_
     model, name = load_pinocchio_model(urdf_or_pinocchio_model, lock=lock)
     return RobotModel(model, name, unknown=unknown, payload=payload, payload_frame=payload_frame,
                       friction=friction)
+
+
+def _inertia(pin, pi) -> object:
+    """``pin.Inertia`` of the dynamic parameters ``pi = (m, m c, I_o)``; a massless body (a mesh-only or virtual
+    link: ``m = 0``, for which ``FromDynamicParameters`` divides by the mass) has no lever and ``I = I_o``."""
+    if pi[0] != 0.0:
+        return pin.Inertia.FromDynamicParameters(pi)
+    I = np.array([[pi[4], pi[5], pi[7]], [pi[5], pi[6], pi[8]], [pi[7], pi[8], pi[9]]])
+    return pin.Inertia(0.0, np.zeros(3), I)

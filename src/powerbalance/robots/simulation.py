@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._validation import as_vector, positive_scalar
+from .._validation import as_vector, finite_array, positive_scalar
 
 __all__ = ["closed_loop_stiffness", "computed_torque", "simulate", "sinusoid_reference"]
 
@@ -23,9 +23,9 @@ def sinusoid_reference(q0, amplitude, frequency, phase=None):
     ``amplitude``, ``frequency`` [rad/s] and ``phase``: arrays ``(nv,)`` or ``(nv, K)`` (K harmonics).
     """
     q0 = as_vector("q0", q0)
-    a = np.atleast_2d(np.asarray(amplitude, dtype=float).T).T.reshape(q0.size, -1)
-    w = np.atleast_2d(np.asarray(frequency, dtype=float).T).T.reshape(q0.size, -1)
-    ph = np.zeros_like(a) if phase is None else np.atleast_2d(np.asarray(phase, float).T).T.reshape(q0.size, -1)
+    a = _per_joint("amplitude", amplitude, q0.size)
+    w = _per_joint("frequency", frequency, q0.size)
+    ph = np.zeros_like(a) if phase is None else _per_joint("phase", phase, q0.size)
     if not (a.shape == w.shape == ph.shape):
         raise ValueError(f"amplitude, frequency, phase: expected equal shapes, got {a.shape}, {w.shape}, {ph.shape}")
 
@@ -34,6 +34,17 @@ def sinusoid_reference(q0, amplitude, frequency, phase=None):
         return q0 + (a * s).sum(axis=1), (a * w * c).sum(axis=1), -(a * w * w * s).sum(axis=1)
 
     return ref
+
+
+def _per_joint(name, value, nv) -> np.ndarray:
+    """``value`` as ``(nv, K)``: a scalar for every joint, ``(nv,)`` one harmonic each, or ``(nv, K)``."""
+    arr = finite_array(name, value)
+    if arr.ndim == 0:
+        return np.full((nv, 1), float(arr))
+    if arr.shape[0] != nv or arr.ndim > 2:
+        raise ValueError(f"{name}: expected a number, shape ({nv},) or ({nv}, K) (one row a joint), got shape "
+                         f"{arr.shape}")
+    return arr.reshape(nv, -1)
 
 
 def computed_torque(robot, reference, theta_hat, kp, kd):
