@@ -318,3 +318,12 @@ def test_a_european_csv_and_a_reversed_renaming(tmp_path):
     renamed = df.rename(columns={"phi": "angle"})
     with pytest.raises(LogError, match=r"the renaming looks reversed: .* \(angle=phi\)"):
         identify(model, renamed, columns={"phi": "angle"}, method="ls")
+
+
+def test_save_wants_a_directory(tmp_path):
+    res = identify(rigs.rig("pendulum").model(), rigs.make_log("pendulum", t_final=5.0, rate=200.0), method="ls")
+    with pytest.raises(ValueError, match=r"out_dir: expected a directory .* got the file name"):
+        res.save(tmp_path / "id.json")
+    assert not (tmp_path / "id.json").exists()
+    paths = res.save(tmp_path / "out")
+    assert sorted(paths) == ["json", "png", "svg"] and json.loads((tmp_path / "out" / "identification.json").read_text())

@@ -130,6 +130,9 @@ class Identification:
         a complete set of one run (a run stopped on the way leaves no JSON)."""
         from ..io import write_atomic
 
+        if os.path.splitext(os.fspath(out_dir))[1].lower() in (".json", ".png", ".svg") and not os.path.isdir(out_dir):
+            raise ValueError(f"out_dir: expected a directory (save writes identification.json, .png and .svg into "
+                             f"it), got the file name {os.fspath(out_dir)!r}; use res.to_json() for the JSON text")
         os.makedirs(out_dir, exist_ok=True)
         paths = {}
         with contextlib.suppress(FileNotFoundError):
