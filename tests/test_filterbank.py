@@ -347,3 +347,23 @@ def test_non_finite_filter_inputs_from_finite_data_are_reported():
     with pytest.raises(ValueError, match=r"filter inputs evaluated at row \d+ are not finite"), \
             np.errstate(divide="ignore", invalid="ignore"):
         reg.from_data(np.arange(10.0), x, np.zeros(10))
+
+
+def test_sampled_regression_memo_stays_bounded_under_jitter():
+    """Jittered stamps give every step its own dt: the memo of hold matrices keeps the latest ones only (it grew
+    by one entry a step, ~0.7 kB, without bound), and the output is still the exact recursion's."""
+    from powerbalance import regression
+
+    filt = FILTERS[next(iter(FILTERS))]
+    rng = np.random.default_rng(7)
+    t = stamps("jittered", 2000, rng)
+    v = np.cumsum(rng.standard_normal((t.size, 2)), axis=0)
+    highpass = np.array([False, True])
+    reg = _Channels(filt, 1, 1)
+    online = SampledRegression(reg)
+    online.start(v[0], [0.0], [0.0])
+    for k in range(1, t.size):
+        online.step(t[k] - t[k - 1], v[k], [0.0], [0.0])
+    assert len(online._cache) <= regression._STEP_CACHE
+    np.testing.assert_allclose(sampled_loop(filt, t, v, highpass), filter_bank(filt, t, v, highpass=highpass),
+                               rtol=1e-9, atol=1e-12)

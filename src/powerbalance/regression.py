@@ -326,12 +326,19 @@ class SampledRegression:
                 raise ValueError(f"{name}: expected finite values, got {np.asarray(arr).tolist()!r} (NaN or inf)")
         v = self._inputs(x, u_p, y_p)
         key = round(h, 15)
-        if key not in self._cache:
-            self._cache[key] = _foh_matrices(self.regression.filter.A, self.regression.filter.B, h)
-        Ad, B0, B1 = self._cache[key]
+        mats = self._cache.get(key)
+        if mats is None:
+            if len(self._cache) >= _STEP_CACHE:      # jittered stamps: every dt its own (a bounded memo, oldest out)
+                del self._cache[next(iter(self._cache))]
+            mats = self._cache[key] = _foh_matrices(self.regression.filter.A, self.regression.filter.B, h)
+        Ad, B0, B1 = mats
         self._z = Ad @ self._z + np.outer(B0, self._v) + np.outer(B1, v)
         self._v = v
         return self._signals(v)
+
+
+#: step lengths whose exact hold matrices a SampledRegression keeps (a fixed rate needs one; jitter: the latest)
+_STEP_CACHE = 64
 
 
 def _foh_matrices(A, B, h):
