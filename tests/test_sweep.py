@@ -153,19 +153,26 @@ def test_corrupt_fragment_is_recomputed_with_a_warning(tmp_path, circuit_full):
     assert sorted(_indices(out)) == list(range(9))
 
 
+def _cli_sweep_until(cfg, out, fragments, timeout, *extra):
+    """``powerbalance sweep cfg`` in a subprocess, returned once ``out`` holds ``fragments`` fragments (or it
+    ended, or ``timeout`` seconds passed)."""
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    proc = subprocess.Popen([sys.executable, "-m", "powerbalance", "sweep", str(cfg), "--out", str(out), "--json",
+                             "--no-figures", *extra], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        if out.exists() and len(_fragments(out)) >= fragments:
+            break
+        time.sleep(0.02)
+    return proc
+
+
 def test_kill_9_then_resume_equals_uninterrupted(tmp_path):
     cfg = tmp_path / "k.toml"
     cfg.write_text('example = "circuit"\nestimator = "gd"\nt_final = 1.0\nengine = "scipy"\nn_points = 51\n'
                    '[axes]\ntheta0 = { grid = [[0.0, 3.0, 6], [0.0, 3.0, 5]] }\n')
     out = tmp_path / "k"
-    env = dict(os.environ, PYTHONWARNINGS="ignore")
-    proc = subprocess.Popen([sys.executable, "-m", "powerbalance", "sweep", str(cfg), "--out", str(out), "--json",
-                             "--no-figures"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and proc.poll() is None:
-        if out.exists() and len(_fragments(out)) >= 3:
-            break
-        time.sleep(0.02)
+    proc = _cli_sweep_until(cfg, out, 3, 60)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
@@ -184,15 +191,7 @@ def test_ctrl_c_on_processes_stops_promptly_and_resumes(tmp_path):
     cfg.write_text('example = "circuit"\nestimator = "gd"\nt_final = 3.0\nengine = "scipy"\nn_points = 51\n'
                    '[axes]\ntheta0 = { grid = [[0.0, 3.0, 6], [0.0, 3.0, 4]] }\n')
     out = tmp_path / "c"
-    env = dict(os.environ, PYTHONWARNINGS="ignore")
-    proc = subprocess.Popen([sys.executable, "-m", "powerbalance", "sweep", str(cfg), "--out", str(out), "--json",
-                             "--no-figures", "--executor", "processes", "--workers", "2"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        if out.exists() and len(_fragments(out)) >= 2:
-            break
-        time.sleep(0.02)
+    proc = _cli_sweep_until(cfg, out, 2, 120, "--executor", "processes", "--workers", "2")
     if proc.poll() is not None:
         pytest.skip("the sweep finished before it could be interrupted")
     t0 = time.monotonic()
