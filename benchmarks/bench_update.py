@@ -186,18 +186,31 @@ def main(argv=None):
             est.update(Ys[k], Oms[k], dt)
         return time.perf_counter() - t0
 
-    t_lean, t_plain = [], []
+    # README's loop: the rows of a result, y (1,) and omega (p, 1), as SampledRegression.step also gives them
+    Ys_rows, Oms_rows = Ys.reshape(-1, 1).copy(), Oms[:, :, None].copy()
+
+    def timed_rows(make):
+        est = make()
+        t0 = time.perf_counter()
+        for k in range(args.calls):
+            est.update(Ys_rows[k], Oms_rows[k], dt)
+        return time.perf_counter() - t0
+
+    t_lean, t_plain, t_rows = [], [], []
     for _ in range(args.repeat):
         t_lean.append(timed(lambda: LeanGD(**lean_kw)))
         t_plain.append(timed(lambda: GDEstimator(**lean_kw)))
+        t_rows.append(timed_rows(lambda: GDEstimator(**lean_kw)))
     ml, mn = float(np.median(t_lib)), float(np.median(t_np))
-    mlean, mplain = float(np.median(t_lean)), float(np.median(t_plain))
+    mlean, mplain, mrows = float(np.median(t_lean)), float(np.median(t_plain)), float(np.median(t_rows))
     print(f"lean numpy loop (explicit adjugate, explicit Euler): {args.calls / mlean:10.0f} calls/s "
           f"({mlean / args.calls * 1e6:6.2f} us/call)")
     print(f"GDEstimator.update, plain-Python G:                 {args.calls / mplain:10.0f} calls/s "
           f"({mplain / args.calls * 1e6:6.2f} us/call)")
+    print(f"the same with README's rows, y (1,), omega (p, 1): {args.calls / mrows:10.0f} calls/s "
+          f"({mrows / args.calls * 1e6:6.2f} us/call)")
     print(f"ratios against the lean loop: compiled G {mlean / ml:.1f}x, plain-Python G {mlean / mplain:.1f}x "
-          "(issue 11 target >= 10x with a plain-Python G)")
+          f"(README's rows {mlean / mrows:.1f}x; issue 11 target >= 10x with a plain-Python G)")
     print(f"GDEstimator.update (numba kernel):  {args.calls / ml:10.0f} calls/s  ({ml / args.calls * 1e6:6.2f} us/call)")
     print(f"numpy + scipy.linalg.expm baseline: {args.calls / mn:10.0f} calls/s  ({mn / args.calls * 1e6:6.2f} us/call)")
     print(f"ratio: {mn / ml:.1f}x (target >= 10x); medians of {args.repeat} runs of {args.calls} calls, same process")

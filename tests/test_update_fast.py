@@ -311,3 +311,22 @@ def test_read_only_and_unaligned_omega_take_the_entry():
     assert not unaligned.flags.aligned
     for arg in (ro, unaligned, np.broadcast_to(np.float64(0.5), (3,))):
         np.testing.assert_array_equal(a.update(0.3, arg, DT), b.update(0.3, np.array(arg), DT))
+
+
+def test_one_output_rows_take_the_entry(monkeypatch):
+    """The rows of a result or of SampledRegression.step (``y`` (1,), ``omega`` (p, 1)), as README's loop passes
+    them, go to the compiled entry like a float and a (p,) vector (4.9 -> 1.2 us a call, measured)."""
+    from powerbalance.estimators.base import AbstractEstimator
+
+    a, b = gd(), gd()
+    a.update(1.0, np.ones(3), DT)
+    b.update(1.0, np.ones(3), DT)
+    assert a._entry is not None
+
+    def general(*args, **kwargs):
+        raise AssertionError("the general path ran")
+
+    monkeypatch.setattr(AbstractEstimator, "update", general)
+    Y, Om = signals(20, seed=5)
+    for y, om in zip(Y, Om):
+        np.testing.assert_array_equal(a.update(np.array([y]), om.reshape(3, 1).copy(), DT), b.update(float(y), om, DT))

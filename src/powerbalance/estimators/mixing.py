@@ -399,15 +399,21 @@ class MixingEstimator(AbstractEstimator):
     def update(self, y, omega, dt) -> np.ndarray:
         """Advance by ``dt`` with ``y``, ``omega`` held; return the new estimate (see :meth:`AbstractEstimator.update`).
 
-        Fast path (compiled backend, after the first call): a float ``y``, a float64 ``omega`` of shape ``(p,)``
-        and a float ``dt`` go straight to the compiled entry (:func:`._kernels_ext.make_gd_entry`), which checks
-        ranges and finiteness itself and commits the state only on success; anything else, and any failure,
-        takes the general path, which names what is wrong. Either way the result is a new array.
+        Fast path (compiled backend, after the first call): a float ``y`` with a float64 ``omega`` of shape
+        ``(p,)``, or the one-output rows of a result or of :meth:`SampledRegression.step` (``y`` of shape
+        ``(1,)``, ``omega`` of shape ``(p, 1)``), and a float ``dt`` go straight to the compiled entry
+        (:func:`._kernels_ext.make_gd_entry`), which checks ranges and finiteness itself and commits the state
+        only on success; anything else, and any failure, takes the general path, which names what is wrong.
+        Either way the result is a new array.
         """
         entry = self._entry
-        if (entry is not None and type(omega) is np.ndarray and omega.ndim == 1 and omega.dtype is _F64
-                and type(dt) is float and isinstance(y, float) and entry(self._buf, y, omega, dt) == _OK):
-            return self._theta_view.copy()
+        if entry is not None and type(omega) is np.ndarray and omega.dtype is _F64 and type(dt) is float:
+            if omega.ndim == 1:
+                if isinstance(y, float) and entry(self._buf, y, omega, dt) == _OK:
+                    return self._theta_view.copy()
+            elif (omega.ndim == 2 and omega.shape[1] == 1 and type(y) is np.ndarray and y.shape == (1,)
+                  and y.dtype is _F64 and entry(self._buf, float(y[0]), omega[:, 0], dt) == _OK):
+                return self._theta_view.copy()
         return super().update(y, omega, dt)
 
     def _auto_compile(self) -> None:
