@@ -179,28 +179,21 @@ def main(argv=None):
         t_lib.append(run_lib()[0])
         t_np.append(run_np()[0])
 
-    def timed(make):
+    def timed(make, ys=Ys, oms=Oms):
         est = make()
         t0 = time.perf_counter()
         for k in range(args.calls):
-            est.update(Ys[k], Oms[k], dt)
+            est.update(ys[k], oms[k], dt)
         return time.perf_counter() - t0
 
     # README's loop: the rows of a result, y (1,) and omega (p, 1), as SampledRegression.step also gives them
     Ys_rows, Oms_rows = Ys.reshape(-1, 1).copy(), Oms[:, :, None].copy()
 
-    def timed_rows(make):
-        est = make()
-        t0 = time.perf_counter()
-        for k in range(args.calls):
-            est.update(Ys_rows[k], Oms_rows[k], dt)
-        return time.perf_counter() - t0
-
     t_lean, t_plain, t_rows = [], [], []
     for _ in range(args.repeat):
         t_lean.append(timed(lambda: LeanGD(**lean_kw)))
         t_plain.append(timed(lambda: GDEstimator(**lean_kw)))
-        t_rows.append(timed_rows(lambda: GDEstimator(**lean_kw)))
+        t_rows.append(timed(lambda: GDEstimator(**lean_kw), Ys_rows, Oms_rows))
     ml, mn = float(np.median(t_lib)), float(np.median(t_np))
     mlean, mplain, mrows = float(np.median(t_lean)), float(np.median(t_plain)), float(np.median(t_rows))
     print(f"lean numpy loop (explicit adjugate, explicit Euler): {args.calls / mlean:10.0f} calls/s "

@@ -27,8 +27,8 @@ from .._stack import user_stacklevel
 from .._validation import reject_unknown
 from ..filters import LTIFilter, as_filter
 from .data import read_log
-from .methods import (IdentificationError, ModelMismatchWarning, default_starts, instrumental_G, instruments, least_squares_G,
-                      noise_std, output_error, regression_from_log, second_stage)
+from .methods import (IdentificationError, ModelMismatchWarning, default_starts, instrumental_G, instruments,
+                      least_squares_G, noise_std, output_error, regression_from_log, second_stage)
 from .problem import Problem
 from .result import Identification
 from .simulation import SimulationError, choose_substeps
@@ -247,7 +247,7 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
     x0 = None
     state_res = None
     x_sim = None
-    residual_to_noise = None
+    residual_to_noise = mismatch = None
     if chosen == "oe":
         oe = output_error(problem, t, x, u_p, theta, x[0], sigma, substeps=substeps, fit_x0=fit_x0, hold=hold)
         theta = oe.theta
@@ -255,7 +255,9 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
         x0 = pd.Series(oe.x0, index=list(states), name="x0")
         state_res = x - oe.x_sim
         x_sim = oe.x_sim
-        residual_to_noise = _mismatch(states, state_res, sigma, x, notes)
+        residual_to_noise, mismatch = _mismatch(states, state_res, sigma, x)
+        if mismatch is not None:
+            notes.append(mismatch)
         sigma = oe.sigma
         JtJ = oe.jacobian.T @ oe.jacobian
         q = problem.q
@@ -280,10 +282,9 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
     weak, sv, worst = _unidentified(info, tscale, list(problem.params), IDENTIFIABILITY_TOL)
     if weak:
         desc = "; ".join(f"{w['combination']} (relative information {w['relative_information']:.2g})" for w in weak)
-        mismatch = [n for n in notes if n.startswith("the model does not explain the data")]
         raise IdentificationError(
             f"identify: the data cannot separate parameter(s) {sorted({p for w in weak for p in w['parameters']})}: "
-            f"{desc}. " + (f"But first: {mismatch[0]}" if mismatch else
+            f"{desc}. " + (f"But first: {mismatch}" if mismatch is not None else
                            "Fix some of them (constants=), reparameterise, or excite the system more"))
     if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(cov))):
         raise IdentificationError(f"identify: the estimate is not finite ({theta.tolist()})")
@@ -314,18 +315,19 @@ def identify(model, data, *, method: str = "auto", filter=None, columns=None, na
         notes=notes, model=problem.name, verification=problem.verification, n_samples=log.n_samples)
 
 
-def _mismatch(states, state_res, sigma, x, notes) -> dict:
-    """Each state's output-error residual (rms) over the noise its fourth differences show; a note and a
-    :class:`ModelMismatchWarning` where it exceeds :data:`MISMATCH_RATIO` (and is not numerically zero)."""
+def _mismatch(states, state_res, sigma, x) -> tuple[dict, str | None]:
+    """``(ratios, message)``: each state's output-error residual (rms) over the noise its fourth differences
+    show, and where one exceeds :data:`MISMATCH_RATIO` (and is not numerically zero) the message, also warned
+    (:class:`ModelMismatchWarning`); None otherwise."""
     rms = np.sqrt(np.mean(state_res ** 2, axis=0))
     ratio = rms / np.maximum(sigma, 1e-300)
     floor = 10.0 * NOISE_FREE * np.std(x, axis=0)
     off = [k for k in range(len(states)) if ratio[k] > MISMATCH_RATIO and rms[k] > floor[k]]
+    msg = None
     if off:
         what = ", ".join(f"{states[k]} {ratio[k]:.3g} times" for k in off)
         msg = (f"the model does not explain the data: the output-error residual of {what} the noise the log's "
                "fourth differences show; check the units (time in seconds?), signs, delays and missing terms "
                "(the estimate and its intervals assume the model is right)")
-        notes.append(msg)
         warnings.warn(msg, ModelMismatchWarning, stacklevel=user_stacklevel())
-    return {s: float(r) for s, r in zip(states, ratio)}
+    return {s: float(r) for s, r in zip(states, ratio)}, msg

@@ -70,7 +70,7 @@ def _load_table(data):
     import pandas as pd
 
     if isinstance(data, pd.DataFrame):
-        return data, "DataFrame"
+        return data, "DataFrame", None
     if isinstance(data, (str, os.PathLike)):
         path = os.fspath(data)
         if not os.path.exists(path):
@@ -78,18 +78,21 @@ def _load_table(data):
         ext = os.path.splitext(path)[1].lower()
         try:
             if ext in (".parquet", ".pq"):
-                return pd.read_parquet(path), path
+                return pd.read_parquet(path), path, None
             if ext in (".csv", ".txt"):
                 df = pd.read_csv(path)
-                sep = next((c for c in ";\t|" if c in str(df.columns[0])), None) if df.shape[1] == 1 else None
-                if sep is not None:      # one column holding every name: another separator (a European CSV)
-                    df = pd.read_csv(path, sep=sep)
-                    text = sum(df[c].dtype.kind not in "biuf" for c in df.columns)
-                    comma = pd.read_csv(path, sep=sep, decimal=",") if text else None
-                    if comma is not None and sum(comma[c].dtype.kind not in "biuf" for c in comma.columns) < text:
-                        return comma, f"{path} (read as {sep!r}-separated, with decimal commas)"
-                    return df, f"{path} (read as {sep!r}-separated)"
-                return df, path
+                sep = _other_separator(df.columns)
+                if sep is None:
+                    return df, path, None
+                # one column holding every name: another separator (a European CSV, maybe decimal commas)
+                df = pd.read_csv(path, sep=sep)
+                text = sum(df[c].dtype.kind not in "biuf" for c in df.columns)
+                comma = pd.read_csv(path, sep=sep, decimal=",") if text else None
+                if comma is not None and sum(comma[c].dtype.kind not in "biuf" for c in comma.columns) < text:
+                    df, sep_text = comma, f"{sep!r}-separated, with decimal commas"
+                else:
+                    sep_text = f"{sep!r}-separated"
+                return df, path, f"the file's columns are not separated by commas: {path} (read as {sep_text})"
         except (ValueError, OSError, pd.errors.ParserError) as exc:
             raise LogError(f"data: could not read {path!r}: {exc}") from None
         raise LogError(f"data: expected a .csv or .parquet file, got {path!r}")
@@ -125,10 +128,10 @@ def read_log(data, *, states, ports, outputs=(), time="t", columns=None, gaps: s
     """
     import pandas as pd
 
-    df, source = _load_table(data)
+    df, source, note = _load_table(data)
     if gaps not in ("error", "keep"):
         raise ValueError(f"gaps: expected 'error' or 'keep', got {gaps!r}")
-    notes = [f"the file's columns are not separated by commas: {source}"] if "-separated" in source else []
+    notes = [] if note is None else [note]
     if columns:
         if not isinstance(columns, dict):
             raise TypeError(f"columns: expected a dict {{column in the data: model name}}, got {type(columns).__name__}")
@@ -212,9 +215,13 @@ def _layout_hint(have, columns) -> str:
     if columns and all(str(v) in have for v in columns.values()):
         pairs = ", ".join(f"{v}={k}" for k, v in columns.items())
         return f"; the renaming looks reversed: it goes from the data's column to the model's name ({pairs})"
-    if len(have) == 1:
-        sep = next((c for c in ";\t|" if c in have[0]), None)
-        if sep is not None:
-            return (f"; the file looks separated by {sep!r}, not commas: read it with pandas (sep={sep!r}) and "
-                    "pass the DataFrame")
+    sep = _other_separator(have)
+    if sep is not None:
+        return (f"; the file looks separated by {sep!r}, not commas: read it with pandas (sep={sep!r}) and "
+                "pass the DataFrame")
     return ""
+
+
+def _other_separator(columns) -> str | None:
+    """The separator a table of one column holds in its name (``;``, tab, ``|``), else None."""
+    return next((c for c in ";\t|" if c in str(columns[0])), None) if len(columns) == 1 else None

@@ -84,15 +84,14 @@ class Problem:
         self.states = tuple(str(s) for s in model.states)
         self.ports = tuple(str(s) for s in model.ports)
         self.outputs = tuple(str(s) for s in model.output_symbols)
-        G = list(model.separation.G)
-        missing = [str(s) for s in model.params if not any(s in g.free_symbols for g in G)]
-        if missing or len(G) < len(model.params):
+        G = tuple(str(g) for g in model.separation.G)
+        if model.unseparated or len(G) < len(model.params):
+            outside = (f"parameter(s) {list(model.unseparated)} do not enter the power balance; "
+                       if model.unseparated else "")
             raise IdentificationError(
-                f"model: {'parameter(s) ' + str(missing) + ' do not enter the power balance' if missing else ''}"
-                f"{'; ' if missing else ''}G = {tuple(str(g) for g in G)} has {len(G)} entries for "
-                f"{len(model.params)} parameters {list(self.params)} (A3 needs as many): the identification starts "
-                "from the PBEP, which cannot estimate them; give them as constants (their known values) or "
-                "reparameterise")
+                f"model: {outside}G = {G} has {len(G)} entries for {len(model.params)} parameters "
+                f"{list(self.params)} (A3 needs as many): the identification starts from the PBEP, which cannot "
+                "estimate them; give them as constants (their known values) or reparameterise")
         cached = _VECTORISED.get(model)
         if cached is None:
             cached = _derive(model)

@@ -233,7 +233,10 @@ class DissipativeModel:
             self.verification["power_balance"] = (verify_power_balance(self) if verify
                                                   else "not checked (verify=False)")
         check_nonnegative(self)
-        missing = [str(s) for s in self.params if not any(s in g.free_symbols for g in self.separation.G)]
+        #: names of the parameters in no entry of G (a gyrator or transformer constant cancels in the balance)
+        self.unseparated = tuple(str(s) for s in self.params
+                                 if not any(s in g.free_symbols for g in self.separation.G))
+        missing = list(self.unseparated)
         if missing:
             warnings.warn(f"{self.name}: parameter(s) {missing} do not enter the power balance (e.g. a gyrator "
                           "or transformer constant cancels in it): they cannot be estimated from the PBEP",
